@@ -1,0 +1,38 @@
+"""The one exception hierarchy of gridtick.
+
+Every error subclasses the builtin a caller would catch anyway, so
+``except ValueError`` keeps working for code that does not know gridtick.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigurationError",
+    "GridtickError",
+    "SchedulerStateError",
+    "SignatureError",
+    "TimerError",
+]
+
+
+class GridtickError(Exception):
+    """Base class of every error gridtick raises on purpose."""
+
+
+class ConfigurationError(GridtickError, ValueError):
+    """A registration or option was rejected; nothing was changed.
+
+    The message names the argument, shows the value and states the rule.
+    """
+
+
+class SignatureError(ConfigurationError, TypeError):
+    """A callable or trigger of the wrong kind was given."""
+
+
+class SchedulerStateError(GridtickError, RuntimeError):
+    """The operation is not allowed in the scheduler's current state."""
+
+
+class TimerError(GridtickError, OSError):
+    """The master timer could not be created, armed or read."""

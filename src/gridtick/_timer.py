@@ -1,0 +1,305 @@
+"""The master timer: one wake source per scheduler.
+
+Some facts about timerfd (timerfd_create(2)):
+
+* Armed with ``TFD_TIMER_ABSTIME`` the first expiry is an absolute
+  ``CLOCK_MONOTONIC`` instant and later ones are ``first + k*interval``,
+  computed by the kernel. Nothing we do between ticks can shift the grid;
+  a relative re-arm would leak every wake-to-dispatch delay into the period.
+* The fd is readable while one or more expirations are unread. A read of
+  exactly 8 bytes returns them as a native uint64 and resets the count; a
+  late reader gets one readable event with a count > 1 (ticks are merged,
+  never queued). With ``TFD_NONBLOCK`` a read with nothing pending fails with
+  EAGAIN, which means 0 expirations (a spurious or already-drained wake).
+* The fd is level-triggered in epoll: a wake that is not drained fires again
+  at once, so every readiness event must read it.
+* epoll returns on readiness whatever its own timeout, so the event loop's
+  millisecond rounding of timeouts never delays a timerfd wake.
+* A value of 0 in ``it_value`` disarms the timer, so 0 is never a valid
+  absolute first expiry (CLOCK_MONOTONIC is far past 0 on a running host).
+
+``TimerFd`` is the fd itself; ``TimerFdMaster`` and ``CallAtMaster`` implement
+the ``MasterTimer`` protocol the scheduler drives (start / drain / close).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import ctypes.util
+import errno
+import os
+import sys
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+from ._exceptions import TimerError
+
+__all__ = [
+    "CallAtMaster",
+    "MasterTimer",
+    "TimerFd",
+    "TimerFdMaster",
+    "default_master_timer",
+    "timerfd_available",
+]
+
+_CLOCK_MONOTONIC = 1
+_TFD_TIMER_ABSTIME = 1
+_TFD_CLOEXEC = 0o2000000
+_TFD_NONBLOCK = 0o4000
+
+
+class MasterTimer(Protocol):
+    """What the scheduler needs of a wake source."""
+
+    def start(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_wake: Callable[[], None],
+        first_ns: int,
+        interval_ns: int,
+    ) -> None:
+        """Arm at absolute ``first_ns``, then every ``interval_ns`` (0 = one shot)."""
+
+    def drain(self) -> int:
+        """Consume and return the expirations since the last drain (0 = spurious)."""
+
+    def close(self) -> None:
+        """Stop waking; idempotent."""
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+def _load_libc() -> ctypes.CDLL | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.timerfd_create.argtypes = [ctypes.c_int, ctypes.c_int]
+        libc.timerfd_create.restype = ctypes.c_int
+        libc.timerfd_settime.argtypes = [
+            ctypes.c_int,
+            ctypes.c_int,
+            ctypes.POINTER(_Itimerspec),
+            ctypes.POINTER(_Itimerspec),
+        ]
+        libc.timerfd_settime.restype = ctypes.c_int
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+_HAVE_OS_TIMERFD = sys.version_info >= (3, 13) and hasattr(os, "timerfd_create")
+_libc = None if _HAVE_OS_TIMERFD else _load_libc()
+
+
+def _os_create() -> int:
+    if sys.version_info >= (3, 13):  # the os module has timerfd from 3.13
+        return os.timerfd_create(time.CLOCK_MONOTONIC, flags=os.TFD_NONBLOCK | os.TFD_CLOEXEC)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _os_settime(fd: int, first_ns: int, interval_ns: int) -> None:
+    if sys.version_info >= (3, 13):
+        os.timerfd_settime_ns(
+            fd, flags=os.TFD_TIMER_ABSTIME, initial=first_ns, interval=interval_ns
+        )
+
+
+def timerfd_available() -> bool:
+    """Whether this platform has timerfd (Linux, via ``os`` on 3.13+ or libc)."""
+    return bool(_HAVE_OS_TIMERFD or _libc is not None)
+
+
+class TimerFd:
+    """A non-blocking, close-on-exec ``CLOCK_MONOTONIC`` timerfd."""
+
+    __slots__ = ("_fd",)
+
+    def __init__(self) -> None:
+        if _HAVE_OS_TIMERFD:
+            try:
+                self._fd = _os_create()
+            except OSError as exc:
+                raise TimerError(exc.errno, f"timerfd_create failed: {exc.strerror}") from exc
+            return
+        if _libc is None:
+            raise TimerError(errno.ENOSYS, "timerfd is not available on this platform")
+        fd: int = _libc.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
+        if fd < 0:
+            err = ctypes.get_errno()
+            raise TimerError(err, f"timerfd_create failed: {os.strerror(err)}")
+        self._fd = fd
+
+    def fileno(self) -> int:
+        return self._fd
+
+    @property
+    def closed(self) -> bool:
+        return self._fd < 0
+
+    def arm_absolute(self, first_ns: int, interval_ns: int) -> None:
+        """First expiry at absolute CLOCK_MONOTONIC ``first_ns``, then every ``interval_ns``."""
+        if first_ns <= 0:
+            raise TimerError(errno.EINVAL, f"absolute first expiry must be > 0 (got {first_ns})")
+        if _HAVE_OS_TIMERFD:
+            try:
+                _os_settime(self._fd, first_ns, interval_ns)
+            except OSError as exc:
+                raise TimerError(exc.errno, f"timerfd_settime failed: {exc.strerror}") from exc
+            return
+        assert _libc is not None
+        spec = _Itimerspec(
+            _Timespec(*divmod(interval_ns, 1_000_000_000)),
+            _Timespec(*divmod(first_ns, 1_000_000_000)),
+        )
+        rc: int = _libc.timerfd_settime(self._fd, _TFD_TIMER_ABSTIME, ctypes.byref(spec), None)
+        if rc < 0:
+            err = ctypes.get_errno()
+            raise TimerError(err, f"timerfd_settime failed: {os.strerror(err)}")
+
+    def read_expirations(self) -> int:
+        """Expirations since the last read; 0 when none are pending (EAGAIN)."""
+        try:
+            data = os.read(self._fd, 8)
+        except BlockingIOError:
+            return 0
+        except InterruptedError:  # pragma: no cover - PEP 475 retries; kept for clarity
+            return 0
+        return int.from_bytes(data, sys.byteorder)
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            fd, self._fd = self._fd, -1
+            os.close(fd)
+
+    def __repr__(self) -> str:
+        return f"<TimerFd fd={self._fd}>"
+
+
+class TimerFdMaster:
+    """GRID's wake source on Linux: one absolute timerfd watched with ``add_reader``."""
+
+    __slots__ = ("_loop", "_timer")
+
+    def __init__(self) -> None:
+        self._timer: TimerFd | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def start(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_wake: Callable[[], None],
+        first_ns: int,
+        interval_ns: int,
+    ) -> None:
+        timer = TimerFd()
+        try:
+            timer.arm_absolute(first_ns, interval_ns)
+            loop.add_reader(timer.fileno(), on_wake)
+        except BaseException:
+            timer.close()
+            raise
+        self._timer, self._loop = timer, loop
+
+    def drain(self) -> int:
+        timer = self._timer
+        return 0 if timer is None else timer.read_expirations()
+
+    def close(self) -> None:
+        timer, loop = self._timer, self._loop
+        self._timer = self._loop = None
+        if timer is None:
+            return
+        try:
+            if loop is not None and not loop.is_closed():
+                loop.remove_reader(timer.fileno())
+        finally:
+            timer.close()
+
+    def __repr__(self) -> str:
+        return f"<TimerFdMaster {self._timer!r}>"
+
+
+class CallAtMaster:
+    """Fallback wake source: ``loop.call_at`` on absolute targets.
+
+    Each target is ``first + k*interval`` on the scheduler's clock, converted to
+    loop time afresh at every re-arm, so errors never accumulate (no drift); the
+    loop's timer resolution still rounds each wake (about 0.5 ms late on average).
+    """
+
+    __slots__ = ("_consumed", "_first", "_handle", "_interval", "_loop", "_now_ns", "_on_wake")
+
+    def __init__(self, now_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self._now_ns = now_ns
+        self._handle: asyncio.TimerHandle | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._on_wake: Callable[[], None] | None = None
+        self._first = self._interval = self._consumed = 0
+
+    def start(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_wake: Callable[[], None],
+        first_ns: int,
+        interval_ns: int,
+    ) -> None:
+        self._loop, self._on_wake = loop, on_wake
+        self._first, self._interval, self._consumed = first_ns, interval_ns, 0
+        self._arm(first_ns)
+
+    def _arm(self, target_ns: int) -> None:
+        assert self._loop is not None
+        delay = (target_ns - self._now_ns()) / 1e9
+        self._handle = self._loop.call_at(self._loop.time() + delay, self._fire)
+
+    def _fire(self) -> None:
+        self._handle = None
+        on_wake = self._on_wake
+        if on_wake is None:
+            return
+        on_wake()
+        if self._on_wake is None or self._handle is not None:
+            return
+        if self._interval:
+            elapsed = self._now_ns() - self._first
+            self._arm(self._first + (max(elapsed, 0) // self._interval + 1) * self._interval)
+        elif self._consumed == 0:
+            self._arm(self._first)  # one-shot not yet due (woke early): try again
+
+    def _expired(self, now_ns: int) -> int:
+        if now_ns < self._first:
+            return 0
+        if not self._interval:
+            return 1
+        return (now_ns - self._first) // self._interval + 1
+
+    def drain(self) -> int:
+        total = self._expired(self._now_ns())
+        pending, self._consumed = total - self._consumed, total
+        return max(pending, 0)
+
+    def close(self) -> None:
+        self._on_wake = None
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+
+    def __repr__(self) -> str:
+        return f"<CallAtMaster interval_ns={self._interval}>"
+
+
+def default_master_timer(now_ns: Callable[[], int] = time.monotonic_ns) -> MasterTimer:
+    """A timerfd master on Linux, the absolute ``call_at`` fallback elsewhere."""
+    if timerfd_available():
+        return TimerFdMaster()
+    return CallAtMaster(now_ns)
