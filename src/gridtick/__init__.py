@@ -1,7 +1,13 @@
-"""gridtick: cyclic tasks on an absolute CLOCK_MONOTONIC grid, with honest telemetry."""
+"""gridtick: cyclic tasks on an absolute CLOCK_MONOTONIC grid, with honest telemetry.
+
+Tasks registered on a :class:`Scheduler` run inside the asyncio (or uvloop)
+event loop, woken by one absolute timerfd at the gcd of their periods, and
+every run is measured against the task's own grid on a separate clock.
+"""
 
 from __future__ import annotations
 
+from ._clock import Clock, MonotonicClock
 from ._exceptions import (
     ConfigurationError,
     GridtickError,
@@ -10,16 +16,36 @@ from ._exceptions import (
     TimerError,
 )
 from ._grid import Due, GridTimer, base_period_ns
+from ._runner import run
+from ._scheduler import DispatchMode, Scheduler, SchedulerState
+from ._stats import Summary, TaskStats
+from ._telemetry import Cycle, CycleRecord
+from ._timer import MasterTimer, timerfd_available
+from ._trigger import Trigger
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "Clock",
     "ConfigurationError",
+    "Cycle",
+    "CycleRecord",
+    "DispatchMode",
     "Due",
     "GridTimer",
     "GridtickError",
+    "MasterTimer",
+    "MonotonicClock",
+    "Scheduler",
+    "SchedulerState",
     "SchedulerStateError",
     "SignatureError",
+    "Summary",
+    "TaskStats",
     "TimerError",
+    "Trigger",
+    "__version__",
     "base_period_ns",
+    "run",
+    "timerfd_available",
 ]

@@ -1,0 +1,802 @@
+"""The scheduler: one master timer, wake phases, barriers and telemetry.
+
+One place drives: ``_on_wake`` drains the master timer and starts a phase in
+every barrier group whose barrier is closed; ``_start_phase`` asks the group's
+grid which tasks are due, snapshots that set and submits each task once;
+``_close_barrier`` runs when the last of them has finished, records their
+telemetry, and hands anything that came due meanwhile to a fresh phase.
+
+Barrier semantics. A phase ends when every task submitted in it has finished.
+A task already submitted and not yet past its barrier is never submitted
+again: grid ticks that arrive while a group's barrier is open are drained and
+served when it closes, through the grid's skip-realign (the abandoned slots
+are counted, never replayed); an event task whose triggers fire during its run
+runs once more after the barrier. Groups (``group=``) share the master timer
+but each has its own barrier, so a slow group never stalls another. Exceptions
+in a task are never swallowed: the run is recorded as faulted and logged with
+its traceback; the other tasks keep their grid.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextvars
+import enum
+import functools
+import inspect
+import os
+import threading
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import structlog
+
+from ._clock import as_now_ns
+from ._eager import eager_start
+from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from ._grid import GridTimer, base_period_ns
+from ._stats import TaskStats
+from ._task import Task, exact_ns, inspect_callable, resolve_period, to_ns
+from ._telemetry import CycleRecord
+from ._timer import MasterTimer, default_master_timer
+from ._trigger import Trigger
+
+__all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
+
+F = TypeVar("F", bound=Callable[..., Any])
+_FOREVER = 1 << 80  # an end instant no clock reaches
+
+
+class DispatchMode(enum.Enum):
+    """How cyclic tasks are woken."""
+
+    GRID = "grid"
+    """One absolute master timer at the base period; no drift (the default)."""
+    LEGACY = "legacy"
+    """``loop.call_at(loop.time() + period)`` re-armed after each run: drifts, for comparison."""
+
+
+class SchedulerState(enum.Enum):
+    """Lifecycle: created → running → stopping → closed (or failed). Closed is final."""
+
+    CREATED = "created"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    CLOSED = "closed"
+    FAILED = "failed"
+
+
+class RelativeTimer:
+    """LEGACY's wake: ``loop.call_at(loop.time() + delay)``, exactly that naive."""
+
+    __slots__ = ("_loop",)
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def call_later(self, delay_ns: int, callback: Callable[[], None]) -> asyncio.TimerHandle:
+        loop = self._loop
+        return loop.call_at(loop.time() + delay_ns / 1e9, callback)
+
+
+class _Group:
+    """A barrier group: its tasks, its grid and its open phase."""
+
+    __slots__ = ("cyclic", "grid", "legacy", "name", "open", "pending", "phase")
+
+    def __init__(self, name: str, *, legacy: bool = False) -> None:
+        self.name = name
+        self.legacy = legacy
+        self.cyclic: list[Task] = []
+        self.grid: GridTimer | None = None
+        self.open = 0  # runs submitted in the current phase and not yet finished
+        self.phase: list[Task] = []
+        self.pending: list[Task] = []  # event tasks fired, waiting for the barrier
+
+    def __repr__(self) -> str:
+        return f"<group {self.name!r} tasks={len(self.cyclic)} open={self.open}>"
+
+
+class Scheduler:
+    """Runs cyclic and event tasks in the running asyncio (or uvloop) event loop.
+
+    Options (all keyword-only):
+
+    * ``mode``: ``DispatchMode.GRID`` (default) or ``DispatchMode.LEGACY``.
+    * ``clock``: scheduling clock, ``now_ns()`` of absolute CLOCK_MONOTONIC ns
+      (inject another only together with a matching ``timer``, as
+      ``gridtick.testing`` does).
+    * ``telemetry_clock``: the clock lateness is measured on (default: a
+      separate read of CLOCK_MONOTONIC), independent of the scheduling clock.
+    * ``logger``: a structlog logger (default ``structlog.get_logger("gridtick")``);
+      gridtick never configures structlog.
+    * ``name``: the scheduler's name in logs (default ``"scheduler"``).
+    * ``align``: round the epoch up to a multiple of the base period on the
+      CLOCK_MONOTONIC timeline, so schedulers and processes tick in phase.
+    * ``on_cycle``: called with each ``CycleRecord`` after its barrier.
+    * ``log_window``: seconds between per-task ``cycle_window`` events (None: off).
+    * ``log_cycles``: also log one ``cycle`` event per run (batched off the hot path).
+    * ``stop_timeout``: seconds to let runs in flight finish at stop before
+      they are cancelled.
+    * ``timer``: factory of the master timer (default: timerfd, or absolute
+      ``call_at`` where timerfd is missing); ``relative_timer``: factory of
+      LEGACY's relative timer, given the loop.
+
+    A scheduler runs once: after ``stop()`` it is closed (``run()`` again raises
+    ``SchedulerStateError``); create a new one to run again.
+    """
+
+    def __init__(
+        self,
+        *,
+        mode: DispatchMode = DispatchMode.GRID,
+        clock: object = None,
+        telemetry_clock: object = None,
+        logger: Any = None,
+        name: str = "scheduler",
+        align: bool = False,
+        on_cycle: Callable[[CycleRecord], object] | None = None,
+        log_window: float | None = 10.0,
+        log_cycles: bool = False,
+        stop_timeout: float = 1.0,
+        timer: Callable[[], MasterTimer] | None = None,
+        relative_timer: Callable[[asyncio.AbstractEventLoop], Any] | None = None,
+    ) -> None:
+        if not isinstance(mode, DispatchMode):
+            raise ConfigurationError(
+                f"`mode` must be a gridtick.DispatchMode (GRID or LEGACY) (got {mode!r})"
+            )
+        if on_cycle is not None and not callable(on_cycle):
+            raise SignatureError(f"`on_cycle` must be callable (got {on_cycle!r})")
+        if not isinstance(name, str) or not name:
+            raise ConfigurationError(f"`name` must be a non-empty str (got {name!r})")
+        self._mode = mode
+        self._now: Callable[[], int] = as_now_ns(clock, "clock")  # type: ignore[assignment]
+        self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
+        self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
+        self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
+        self.name = name
+        self._align = bool(align)
+        self._on_cycle = on_cycle
+        self._log_cycles = bool(log_cycles)
+        self._timer_factory = timer
+        self._relative_factory = relative_timer or RelativeTimer
+        base_log = logger if logger is not None else structlog.get_logger("gridtick")
+        self._log = base_log.bind(scheduler=name, pid=os.getpid())
+
+        self._state = SchedulerState.CREATED
+        self._tasks: list[Task] = []
+        self._by_name: dict[str, Task] = {}
+        self._kind_of: dict[int, str] = {}  # id(fn) -> "cyclic" | "event"
+        self._groups: dict[str, _Group] = {}
+        self._grid_groups: list[_Group] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._timer: MasterTimer | None = None
+        self._relative: Any = None
+        self._legacy_handles: dict[str, Any] = {}
+        self._stopped: asyncio.Future[None] | None = None
+        self._started: asyncio.Future[None] | None = None
+        self._run_task: asyncio.Task[None] | None = None
+        self._stop_reason = "stopped"
+        self._epoch_ns: int | None = None
+        self._base_ns = 0
+        self._end_ns = _FOREVER
+        self._event_wake_scheduled = False
+        self._queued_threadsafe: set[str] = set()
+        self._threadsafe_lock = threading.Lock()
+        self._log_queue: list[tuple[str, str, dict[str, Any]]] = []
+        self._log_flush_scheduled = False
+        self._window_start_ns = 0
+        self._next_window_ns = _FOREVER
+        self._anomalies_logged: set[tuple[str, str]] = set()
+
+    # ------------------------------------------------------------------ registration
+
+    def add_cyclic(
+        self,
+        fn: Callable[..., Any],
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+        name: str | None = None,
+        group: str | None = None,
+    ) -> Callable[..., Any]:
+        """Register ``fn`` to run every period on the grid; returns ``fn``.
+
+        ``period``/``offset`` are seconds (int, float) or ``timedelta``;
+        ``period_ns``/``offset_ns`` exact ints. Exactly one period form, at most
+        one offset form (default 0, ``0 <= offset < period``). ``fn`` is an
+        ``async def`` or a plain function (run inline in the dispatch pass),
+        taking no argument or one ``gridtick.Cycle``.
+        """
+        self._check_can_register()
+        p, o = resolve_period(period, period_ns, offset, offset_ns)
+        is_coro, takes_cycle, task_name, group_obj = self._check_task(fn, name, group, "cyclic")
+        task = Task(fn, task_name, is_coro, takes_cycle, p, o, group_obj)
+        self._register(task, "cyclic")
+        group_obj.cyclic.append(task)
+        return fn
+
+    def cyclic(
+        self,
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+        name: str | None = None,
+        group: str | None = None,
+    ) -> Callable[[F], F]:
+        """Decorator form of ``add_cyclic``."""
+
+        def register(fn: F) -> F:
+            self.add_cyclic(
+                fn,
+                period=period,
+                period_ns=period_ns,
+                offset=offset,
+                offset_ns=offset_ns,
+                name=name,
+                group=group,
+            )
+            return fn
+
+        return register
+
+    def add_event(
+        self,
+        fn: Callable[..., Any],
+        trigger: object,
+        *,
+        name: str | None = None,
+        group: str | None = None,
+    ) -> Callable[..., Any]:
+        """Register ``fn`` to run when ``trigger`` fires; returns ``fn``.
+
+        ``trigger`` is a ``gridtick.Trigger``, an int file descriptor or an
+        object with ``fileno()`` (readable = fire; the fd is not watched again
+        until the task has run, so the task should read it).
+        """
+        self._check_can_register()
+        fd: int | None = None
+        if isinstance(trigger, Trigger):
+            pass
+        elif isinstance(trigger, int) and not isinstance(trigger, bool):
+            fd = trigger
+        elif callable(getattr(trigger, "fileno", None)):
+            try:
+                fd = int(trigger.fileno())  # type: ignore[attr-defined]
+            except Exception as exc:
+                raise SignatureError(
+                    f"`trigger` has a fileno() that failed ({exc!r}) (got {trigger!r})"
+                ) from exc
+        else:
+            raise SignatureError(
+                "`trigger` must be a gridtick.Trigger, an int file descriptor or an "
+                f"object with fileno() (got {trigger!r})"
+            )
+        if fd is not None and fd < 0:
+            raise ConfigurationError(f"`trigger` file descriptor must be >= 0 (got {fd})")
+        is_coro, takes_cycle, task_name, group_obj = self._check_task(fn, name, group, "event")
+        task = Task(fn, task_name, is_coro, takes_cycle, 0, 0, group_obj)
+        self._register(task, "event")
+        if isinstance(trigger, Trigger):
+            task.triggers.append(trigger)
+            trigger._attach(self, task)
+        else:
+            task.fd = fd
+        return fn
+
+    def event(
+        self, trigger: object, *, name: str | None = None, group: str | None = None
+    ) -> Callable[[F], F]:
+        """Decorator form of ``add_event``."""
+
+        def register(fn: F) -> F:
+            self.add_event(fn, trigger, name=name, group=group)
+            return fn
+
+        return register
+
+    def _check_can_register(self) -> None:
+        if self._state is not SchedulerState.CREATED:
+            raise SchedulerStateError(
+                f"tasks can only be added before the scheduler runs (state is {self._state.value})"
+            )
+
+    def _check_task(
+        self, fn: object, name: str | None, group: str | None, kind: str
+    ) -> tuple[bool, bool, str, _Group]:
+        is_coro, takes_cycle, default_name = inspect_callable(fn)
+        task_name = default_name if name is None else name
+        if not isinstance(task_name, str) or not task_name:
+            raise ConfigurationError(f"`name` must be a non-empty str (got {name!r})")
+        if task_name in self._by_name:
+            raise ConfigurationError(
+                f"`name` must be unique in the scheduler ({task_name!r} is already registered)"
+            )
+        other = self._kind_of.get(id(fn))
+        if other is not None and other != kind:
+            raise ConfigurationError(
+                f"`fn` {default_name} is already registered as a {other} task; a task is "
+                "either cyclic or event-triggered, not both"
+            )
+        group_name = "default" if group is None else group
+        if not isinstance(group_name, str) or not group_name:
+            raise ConfigurationError(f"`group` must be a non-empty str or None (got {group!r})")
+        group_obj = self._groups.get(group_name) or _Group(group_name)
+        return is_coro, takes_cycle, task_name, group_obj
+
+    def _register(self, task: Task, kind: str) -> None:
+        # Only reached after every check passed: registration is all or nothing.
+        self._groups.setdefault(task.group.name, task.group)
+        self._tasks.append(task)
+        self._by_name[task.name] = task
+        self._kind_of[id(task.fn)] = kind
+
+    # ------------------------------------------------------------------ public state
+
+    @property
+    def state(self) -> SchedulerState:
+        return self._state
+
+    @property
+    def mode(self) -> DispatchMode:
+        return self._mode
+
+    @property
+    def epoch_ns(self) -> int | None:
+        """The scheduling epoch (scheduling clock), once running."""
+        return self._epoch_ns
+
+    @property
+    def base_period_ns(self) -> int:
+        """The master timer's period: gcd of all periods and non-zero offsets."""
+        values = [t.period_ns for t in self._tasks if t.period_ns]
+        values += [t.offset_ns for t in self._tasks if t.offset_ns]
+        return base_period_ns(values)
+
+    @property
+    def task_names(self) -> list[str]:
+        return [t.name for t in self._tasks]
+
+    def stats(self) -> dict[str, TaskStats]:
+        """A frozen snapshot of every task's statistics, by task name."""
+        return {t.name: t.telemetry.stats() for t in self._tasks}
+
+    def __repr__(self) -> str:
+        cycles = sum(t.telemetry.cycles for t in self._tasks)
+        return (
+            f"<Scheduler {self.name!r} {self._state.value} mode={self._mode.value} "
+            f"tasks={len(self._tasks)} base_period_ns={self.base_period_ns} cycles={cycles}>"
+        )
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def run(self, duration: object = None, *, duration_ns: int | None = None) -> None:
+        """Dispatch until ``stop()``, cancellation, or ``duration`` has elapsed.
+
+        ``duration`` is seconds (int/float) or a ``timedelta``; ``duration_ns`` an
+        exact int. The slot at exactly epoch + duration is still served.
+        """
+        if self._state is not SchedulerState.CREATED:
+            raise SchedulerStateError(
+                f"run() needs a scheduler that has not run yet (state is {self._state.value}); "
+                "a stopped scheduler is closed for good, create a new one"
+            )
+        if duration is not None and duration_ns is not None:
+            raise ConfigurationError(
+                "give at most one of `duration` and `duration_ns` (both were given)"
+            )
+        if duration_ns is not None:
+            duration_value: int | None = exact_ns(duration_ns, "duration_ns", allow_zero=False)
+        elif duration is not None:
+            duration_value = to_ns(duration, "duration")
+        else:
+            duration_value = None
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self._stopped = loop.create_future()
+        self._state = SchedulerState.RUNNING
+        cancelled = False
+        try:
+            self._start(loop, duration_value)
+            if self._started is not None and not self._started.done():
+                self._started.set_result(None)
+            await self._stopped
+        except asyncio.CancelledError:
+            cancelled = True
+            self._stop_reason = "cancelled"
+            raise
+        except BaseException:
+            self._stop_reason = "failed"
+            self._state = SchedulerState.FAILED
+            raise
+        finally:
+            await self._shutdown(cancelled)
+
+    def stop(self) -> None:
+        """Stop dispatching; idempotent, wakes the loop at once. Safe from any thread."""
+        loop = self._loop
+        if loop is None or self._state is not SchedulerState.RUNNING:
+            return
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is not loop:
+            loop.call_soon_threadsafe(self.stop)
+            return
+        self._state = SchedulerState.STOPPING
+        self._close_wakes()
+        if self._stopped is not None and not self._stopped.done():
+            self._stopped.set_result(None)
+
+    async def __aenter__(self) -> Scheduler:
+        loop = asyncio.get_running_loop()
+        self._started = loop.create_future()
+        self._run_task = loop.create_task(self.run(), name=f"gridtick:{self.name}")
+        started = self._started
+        await asyncio.wait([started, self._run_task], return_when=asyncio.FIRST_COMPLETED)
+        if self._run_task.done():
+            self._run_task.result()  # re-raise what prevented the start
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        self.stop()
+        if self._run_task is not None:
+            await self._run_task
+
+    def _start(self, loop: asyncio.AbstractEventLoop, duration: int | None) -> None:
+        timer_factory = self._timer_factory or functools.partial(default_master_timer, self._now)
+        self._base_ns = base = self.base_period_ns
+        epoch = self._now()  # sampled once, before arming, so no tick lands just before a slot
+        if self._align and base:
+            epoch = -(-epoch // base) * base
+        self._epoch_ns = epoch
+        self._end_ns = _FOREVER if duration is None else epoch + duration
+        if self._window_ns:
+            self._window_start_ns = self._tnow()
+            self._next_window_ns = self._window_start_ns + self._window_ns
+
+        legacy = self._mode is DispatchMode.LEGACY
+        for group in self._groups.values():
+            if group.cyclic and not legacy:
+                for i, task in enumerate(group.cyclic):
+                    task.grid_index = i
+                group.grid = GridTimer(
+                    epoch, [t.period_ns for t in group.cyclic], [t.offset_ns for t in group.cyclic]
+                )
+                self._grid_groups.append(group)
+        if legacy:
+            self._relative = self._relative_factory(loop)
+            for group in list(self._groups.values()):
+                for task in group.cyclic:
+                    task.group = _Group(f"legacy:{task.name}", legacy=True)
+                    task.group.cyclic.append(task)
+                    self._arm_legacy(task)
+
+        timer = timer_factory()
+        self._timer = timer
+        if self._grid_groups:
+            timer.start(loop, self._on_wake, epoch + base, base)
+        elif duration is not None:
+            timer.start(loop, self._on_wake, self._end_ns, 0)
+        for task in self._tasks:
+            if task.fd is not None:
+                loop.add_reader(task.fd, self._on_fd_ready, task)
+            if task.pending:  # fired before the start
+                task.pending = False
+                self._fire(task)
+        self._log.info(
+            "scheduler_started",
+            mode=self._mode.value,
+            epoch_ns=epoch,
+            base_period_ns=base,
+            tasks=len(self._tasks),
+            loop=type(loop).__module__.split(".")[0],
+        )
+
+    def _close_wakes(self) -> None:
+        """Remove every wake source from the loop (idempotent)."""
+        timer, self._timer = self._timer, None
+        try:
+            if timer is not None:
+                timer.close()
+        finally:
+            for handle in self._legacy_handles.values():
+                handle.cancel()
+            self._legacy_handles.clear()
+            loop = self._loop
+            if loop is not None and not loop.is_closed():
+                for task in self._tasks:
+                    if task.fd is not None:
+                        loop.remove_reader(task.fd)
+
+    async def _shutdown(self, cancelled: bool) -> None:
+        if self._state is SchedulerState.RUNNING:
+            self._state = SchedulerState.STOPPING
+        self._close_wakes()
+        try:
+            runs = [t.run_task for t in self._tasks if t.in_flight and t.run_task is not None]
+            if runs:
+                _, late = await asyncio.wait(runs, timeout=self._stop_timeout)
+                for run in late:
+                    run.cancel()
+                if late:
+                    await asyncio.wait(late, timeout=self._stop_timeout)
+                await asyncio.sleep(0)  # let their done callbacks close the barriers
+        finally:
+            self._flush_windows()
+            self._flush_log()
+            if self._state is not SchedulerState.FAILED:
+                self._state = SchedulerState.CLOSED
+            self._log.info(
+                "scheduler_stopped",
+                reason=self._stop_reason if not cancelled else "cancelled",
+                cycles=sum(t.telemetry.cycles for t in self._tasks),
+                skipped=sum(t.telemetry.skipped for t in self._tasks),
+                faults=sum(t.telemetry.faults for t in self._tasks),
+                overruns=sum(t.telemetry.overruns for t in self._tasks),
+            )
+
+    # ------------------------------------------------------------------ the dispatch pass
+
+    def _on_wake(self) -> None:
+        timer = self._timer
+        if timer is None or not timer.drain():
+            return  # spurious, or already drained
+        now = self._now()
+        for group in self._grid_groups:
+            if not group.open:
+                self._start_phase(group, now)
+        if now >= self._end_ns:
+            self._stop_reason = "duration"
+            self.stop()
+
+    def _start_phase(self, group: _Group, now: int) -> None:
+        grid = group.grid
+        due = grid.take_due(now) if grid is not None else ()
+        pending = group.pending
+        if not due and not pending:
+            return
+        group.open = 1  # held until every submit is done, so no run closes the phase early
+        cyclic = group.cyclic
+        submit = self._submit
+        for d in due:
+            submit(cyclic[d.task], d.skipped, d.late_by_ns, d.nominal_ns)
+        if pending:
+            group.pending = []
+            for task in pending:
+                task.pending = False
+                submit(task, 0, None, task.fire_ns)
+        group.open -= 1
+        if not group.open:
+            self._close_barrier(group)
+
+    def _submit(self, task: Task, skipped: int, late_by: int | None, nominal: int) -> None:
+        """The one place a run starts. The task is not in flight (barrier invariant)."""
+        group = task.group
+        group.open += 1
+        group.phase.append(task)
+        task.in_flight = True
+        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+        task.run_exc = task.run_task = None
+        start = self._tnow()
+        task.run_start = start
+        try:
+            if task.takes_cycle:
+                result = task.fn(task.telemetry.peek(start, skipped, late_by, nominal))
+            else:
+                result = task.fn()
+            if task.is_coro or inspect.iscoroutine(result):
+                assert self._loop is not None
+                run = eager_start(self._loop, result, contextvars.copy_context(), task.name)
+                if run is not None:
+                    task.run_task = run
+                    run.add_done_callback(functools.partial(self._on_run_done, task))
+                    return
+        except Exception as exc:  # recorded as a fault, logged at the barrier
+            task.run_exc = exc
+        except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
+            task.run_exc = exc
+            task.run_end = self._tnow()
+            self._finish(task)
+            raise
+        task.run_end = self._tnow()
+        self._finish(task)
+
+    def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
+        task.run_end = self._tnow()
+        task.run_task = None
+        if run.cancelled():
+            task.run_exc = asyncio.CancelledError()
+        else:
+            task.run_exc = run.exception()
+        self._finish(task)
+
+    def _finish(self, task: Task) -> None:
+        group = task.group
+        group.open -= 1
+        if not group.open:
+            self._close_barrier(group)
+
+    def _close_barrier(self, group: _Group) -> None:
+        phase, group.phase = group.phase, []
+        on_cycle = self._on_cycle
+        log_cycles = self._log_cycles
+        loop = self._loop
+        assert loop is not None
+        last_end = 0
+        for task in phase:
+            exc = task.run_exc
+            record = task.telemetry.record(
+                task.run_start,
+                task.run_end,
+                task.skipped,
+                task.late_by,
+                task.nominal,
+                exc is not None,
+            )
+            task.in_flight = False
+            last_end = task.run_end
+            if exc is not None:
+                task.run_exc = None
+                self._task_failed(task, record, exc)
+            if record.skipped:
+                self._anomaly(
+                    task,
+                    "slot_skipped",
+                    index=record.index,
+                    skipped=record.skipped,
+                    slot=record.slot,
+                )
+            if record.overrun:
+                self._anomaly(
+                    task,
+                    "task_overrun",
+                    index=record.index,
+                    exec_ns=record.exec_ns,
+                    period_ns=task.period_ns,
+                )
+            if log_cycles:
+                self._defer("debug", "cycle", record._asdict())
+            if on_cycle is not None:
+                try:
+                    on_cycle(record)
+                except Exception:
+                    self._anomaly(task, "on_cycle_failed", exc_info=True)
+            if task.fd is not None and self._state is SchedulerState.RUNNING:
+                loop.add_reader(task.fd, self._on_fd_ready, task)
+        if last_end >= self._next_window_ns:
+            self._next_window_ns = _FOREVER  # until the flush sets the next one
+            loop.call_soon(self._flush_windows)
+        if self._state is not SchedulerState.RUNNING:
+            return
+        if group.legacy:
+            self._arm_legacy(group.cyclic[0])
+        elif group.pending or (
+            group.grid is not None and (group.grid.next_deadline_ns() or _FOREVER) <= self._now()
+        ):
+            loop.call_soon(self._resume_group, group)  # ticks that came while the barrier was open
+
+    def _resume_group(self, group: _Group) -> None:
+        if self._state is SchedulerState.RUNNING and not group.open:
+            self._start_phase(group, self._now())
+
+    # ------------------------------------------------------------------ LEGACY
+
+    def _arm_legacy(self, task: Task) -> None:
+        self._legacy_handles[task.name] = self._relative.call_later(
+            task.period_ns, functools.partial(self._on_legacy_wake, task)
+        )
+
+    def _on_legacy_wake(self, task: Task) -> None:
+        if self._state is not SchedulerState.RUNNING:
+            return
+        group = task.group
+        group.open = 1
+        self._submit(task, 0, None, 0)
+        group.open -= 1
+        if not group.open:
+            self._close_barrier(group)
+
+    # ------------------------------------------------------------------ events
+
+    def _fire(self, task: Task) -> None:
+        if task.pending:
+            return  # merged with a fire not yet served
+        task.pending = True
+        task.fire_ns = self._tnow()
+        if self._state is not SchedulerState.RUNNING:
+            return  # kept; served at start
+        task.group.pending.append(task)
+        if not self._event_wake_scheduled:
+            self._event_wake_scheduled = True
+            assert self._loop is not None
+            self._loop.call_soon(self._on_event_wake)
+
+    def _fire_threadsafe(self, task: Task) -> None:
+        loop = self._loop
+        if loop is None:
+            task.pending = True  # not started yet: served at start
+            return
+        with self._threadsafe_lock:
+            if task.name in self._queued_threadsafe:
+                return  # a wake for this task is already on its way
+            self._queued_threadsafe.add(task.name)
+        try:
+            loop.call_soon_threadsafe(self._fire_from_thread, task)
+        except RuntimeError:  # loop closed: the scheduler is gone
+            with self._threadsafe_lock:
+                self._queued_threadsafe.discard(task.name)
+
+    def _fire_from_thread(self, task: Task) -> None:
+        with self._threadsafe_lock:
+            self._queued_threadsafe.discard(task.name)
+        self._fire(task)
+
+    def _on_fd_ready(self, task: Task) -> None:
+        assert self._loop is not None and task.fd is not None
+        self._loop.remove_reader(task.fd)  # level-triggered: watch again after the run
+        self._fire(task)
+
+    def _on_event_wake(self) -> None:
+        self._event_wake_scheduled = False
+        if self._state is not SchedulerState.RUNNING:
+            return
+        now = self._now()
+        for group in self._groups.values():  # event tasks stay in their groups in LEGACY too
+            if group.pending and not group.open:
+                self._start_phase(group, now)
+
+    # ------------------------------------------------------------------ logging, off the hot path
+
+    def _defer(self, level: str, event: str, fields: dict[str, Any]) -> None:
+        self._log_queue.append((level, event, fields))
+        if not self._log_flush_scheduled and self._loop is not None:
+            self._log_flush_scheduled = True
+            self._loop.call_soon(self._flush_log)
+
+    def _flush_log(self) -> None:
+        self._log_flush_scheduled = False
+        queue, self._log_queue = self._log_queue, []
+        log = self._log
+        for level, event, fields in queue:
+            getattr(log, level)(event, **fields)
+
+    def _anomaly(self, task: Task, event: str, **fields: Any) -> None:
+        # The first of each kind per task per window is logged; the window counts the rest.
+        key = (task.name, event)
+        if key in self._anomalies_logged:
+            return
+        self._anomalies_logged.add(key)
+        self._defer("warning", event, {"task": task.name, **fields})
+
+    def _task_failed(self, task: Task, record: CycleRecord, exc: BaseException) -> None:
+        # Throttled like the anomalies: a task failing every tick logs one traceback per window.
+        key = (task.name, "task_failed")
+        if key in self._anomalies_logged:
+            return
+        self._anomalies_logged.add(key)
+        self._defer(
+            "error",
+            "task_failed",
+            {"task": task.name, "index": record.index, "error": repr(exc), "exc_info": exc},
+        )
+
+    def _flush_windows(self) -> None:
+        if not self._window_ns or self._epoch_ns is None:
+            return
+        end = self._tnow()
+        start = self._window_start_ns
+        log = self._log
+        for task in self._tasks:
+            window = task.telemetry.take_window(start, end)
+            if window is not None:
+                log.info("cycle_window", task=task.name, **window)
+        self._anomalies_logged.clear()
+        self._window_start_ns = end
+        self._next_window_ns = end + self._window_ns

@@ -1,0 +1,380 @@
+"""Pure statistics core: histograms, running slopes and the frozen stats values.
+
+Theory of operation
+-------------------
+Everything here is integer nanoseconds and reads no clock, does no I/O and
+never touches asyncio: the runner feeds values in, and freezes snapshots out.
+
+``Histogram`` is an HDR-style log-linear histogram of signed ints. A value
+``v`` with ``|v| < 2**(SUB_BITS + 1)`` has a bucket of its own (exact). Above
+that, each power-of-two range ``[2**b, 2**(b+1))`` is split into
+``2**SUB_BITS`` equal sub-buckets of width ``w = 2**(b - SUB_BITS)``; the
+bucket of ``|v|`` is ``|v| >> e`` on the exponent ``e``, and a bucket's lower
+bound ``lo`` is at least ``2**SUB_BITS * w``. A percentile reports the
+bucket's midpoint ``lo + w/2``, so its error against the true order statistic
+is at most ``w/2 <= lo / 2**(SUB_BITS + 1)``: with ``SUB_BITS = 6`` that is
+``1/128 = 0.78 %`` relative (the same resolution as HdrHistogram with two
+significant digits, at half its buckets). Negative values use the negated
+bucket index of ``|v|``, so one dict sorted by key is sorted by value.
+
+Counts live in a sparse ``dict`` (bucket index -> count): only touched buckets
+cost memory, and values from 1 ns to 1 s touch at most ~1 600 of them.
+``total``, ``min`` and ``max`` are kept exactly beside the buckets (``count``
+is the sum of the bucket counts, not a separate counter on the hot path);
+``percentile(0)`` and ``percentile(100)`` are the exact min and max, and every
+reported percentile is clamped into ``[min, max]``.
+
+Percentiles use the nearest-rank rule: the smallest recorded value such that
+at least ``q`` percent of the values are ``<=`` it, i.e. the value of rank
+``max(1, ceil(q * count / 100))`` (``q`` taken to 1e-6 %, so 99.9 means
+exactly 999/10). Querying an empty histogram raises ``ValueError``;
+``summary()`` is the total form (all zeros when empty).
+
+``LinearFit`` keeps ``n, Σx, Σy, Σxy, Σx²`` as exact Python ints, so the
+least-squares slope is one correctly rounded int/int division, however many
+points (10**7 cycles of nanosecond lateness lose nothing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+__all__ = ["Histogram", "LinearFit", "Summary", "TaskStats"]
+
+_SUB_BITS = 6
+"""log2 of the sub-buckets per power of two; relative error <= 2**-(_SUB_BITS + 1)."""
+_EXACT = 1 << (_SUB_BITS + 1)
+"""Values with ``|v| < _EXACT`` have a bucket each (exact)."""
+_SHIFT = _SUB_BITS + 1
+"""``e = v.bit_length() - _SHIFT`` is the bucket exponent of ``v >= _EXACT``."""
+
+_Q_SCALE = 1_000_000
+"""Percentiles are resolved to 1e-6 % (``q`` is rounded to this many parts)."""
+_Q_FULL = 100 * _Q_SCALE
+
+
+def _bucket_value(key: int) -> int:
+    """The representative (midpoint) value of bucket ``key``."""
+    if key < 0:
+        return -_bucket_value(-key)
+    if key < _EXACT:
+        return key
+    e = (key >> _SUB_BITS) - 1
+    return ((key - (e << _SUB_BITS)) << e) + (1 << (e - 1))
+
+
+def _rank(q_scaled: int, count: int) -> int:
+    """Nearest rank (1-based) of the ``q_scaled / _Q_FULL`` quantile among ``count``."""
+    return max(1, -(-q_scaled * count // _Q_FULL))
+
+
+def _scale_q(q: float) -> int:
+    """``q`` in [0, 100] as an int in [0, _Q_FULL]; ``ValueError`` outside (or NaN)."""
+    if not 0 <= q <= 100:
+        raise ValueError(f"`q` must be in [0, 100] (got {q!r})")
+    return round(q * _Q_SCALE)
+
+
+_EMPTY_MESSAGE = "histogram is empty (check `count`, or use `summary()`)"
+
+
+class Histogram:
+    """Log-linear histogram of signed integer values (ns), <= 0.78 % relative error.
+
+    ``record`` is the hot path: constant time, no container or object of
+    ours allocated per value (CPython still boxes the new count and total
+    once they pass 256). ``min``, ``max``, ``mean()`` and ``percentile()`` raise
+    ``ValueError`` on an empty histogram; ``summary()`` never does.
+    """
+
+    SUB_BITS: ClassVar[int] = _SUB_BITS
+    """log2 of the sub-buckets each power-of-two range is split into."""
+    MAX_RELATIVE_ERROR: ClassVar[float] = 1 / (1 << (_SUB_BITS + 1))
+    """Bound on ``|percentile - exact| / |exact|`` for any ``q`` (1/128)."""
+
+    __slots__ = ("_counts", "_max", "_min", "_total")
+
+    def __init__(self) -> None:
+        self._counts: dict[int, int] = {}
+        self._total = 0
+        self._min = 0
+        self._max = 0
+
+    def __repr__(self) -> str:
+        if not self._counts:
+            return "<Histogram count=0>"
+        return (
+            f"<Histogram count={self.count} min={self._min} max={self._max} "
+            f"buckets={len(self._counts)}>"
+        )
+
+    def record(self, value: int) -> None:
+        """Count one value (an int, ns); not type-checked, for speed."""
+        if value >= 0:
+            if value < _EXACT:
+                key = value
+            else:
+                e = value.bit_length() - _SHIFT
+                key = (e << _SUB_BITS) + (value >> e)
+        else:
+            a = -value
+            if a < _EXACT:
+                key = value
+            else:
+                e = a.bit_length() - _SHIFT
+                key = -((e << _SUB_BITS) + (a >> e))
+        # No separate counter: an empty dict means "no value yet", and
+        # ``count`` is summed on demand (saves ~10 % of this method).
+        counts = self._counts
+        if counts:
+            if value < self._min:
+                self._min = value
+            elif value > self._max:
+                self._max = value
+        else:
+            self._min = self._max = value
+        counts[key] = counts.get(key, 0) + 1
+        self._total += value
+
+    @property
+    def count(self) -> int:
+        """Number of recorded values (summed over the buckets: O(buckets))."""
+        return sum(self._counts.values())
+
+    @property
+    def total(self) -> int:
+        """Exact sum of the recorded values (ns)."""
+        return self._total
+
+    @property
+    def min(self) -> int:
+        """Exact smallest recorded value (ns); ``ValueError`` if empty."""
+        if not self._counts:
+            raise ValueError(_EMPTY_MESSAGE)
+        return self._min
+
+    @property
+    def max(self) -> int:
+        """Exact largest recorded value (ns); ``ValueError`` if empty."""
+        if not self._counts:
+            raise ValueError(_EMPTY_MESSAGE)
+        return self._max
+
+    @property
+    def bucket_count(self) -> int:
+        """Number of non-empty buckets (the size of the sparse count map)."""
+        return len(self._counts)
+
+    def mean(self) -> float:
+        """Arithmetic mean (ns), correctly rounded from the exact sum; ``ValueError`` if empty."""
+        if not self._counts:
+            raise ValueError(_EMPTY_MESSAGE)
+        return self._total / self.count
+
+    def percentile(self, q: float) -> int:
+        """Nearest-rank ``q``-th percentile (ns), ``q`` in [0, 100].
+
+        ``q = 0`` is the exact min, ``q = 100`` the exact max; otherwise the
+        bucket midpoint of the ranked value, clamped into ``[min, max]``.
+        ``ValueError`` if ``q`` is out of range or the histogram is empty.
+        """
+        scaled = _scale_q(q)
+        if not self._counts:
+            raise ValueError(_EMPTY_MESSAGE)
+        n = self.count
+        return self._at_ranks(n, [_rank(scaled, n)])[0]
+
+    def _at_ranks(self, n: int, ranks: list[int]) -> list[int]:
+        """Values at the given 1-based ranks (ascending) of ``n``, exact at ranks 1 and n."""
+        lo, hi = self._min, self._max
+        out: list[int] = []
+        pending = iter(ranks)
+        rank = next(pending, None)
+        cumulative = 0
+        for key, c in sorted(self._counts.items()):
+            cumulative += c
+            while rank is not None and rank <= cumulative:
+                if rank == 1:
+                    value = lo
+                elif rank == n:
+                    value = hi
+                else:
+                    value = min(max(_bucket_value(key), lo), hi)
+                out.append(value)
+                rank = next(pending, None)
+            if rank is None:
+                break
+        return out
+
+    def reset(self) -> None:
+        """Forget every value (and release the buckets)."""
+        self._counts.clear()
+        self._total = 0
+        self._min = 0
+        self._max = 0
+
+    def merge(self, other: Histogram) -> None:
+        """Add ``other``'s values to this histogram, as if recorded here too."""
+        if not other._counts:
+            return
+        counts = self._counts
+        if counts:
+            self._min = min(self._min, other._min)
+            self._max = max(self._max, other._max)
+        else:
+            self._min, self._max = other._min, other._max
+        for key, c in list(other._counts.items()):
+            counts[key] = counts.get(key, 0) + c
+        self._total += other._total
+
+    def summary(self) -> Summary:
+        """Frozen snapshot: count, exact min/max/mean, p50/p90/p99/p99.9 (all 0 if empty)."""
+        n = self.count
+        if not n:
+            return Summary.empty()
+        p50, p90, p99, p999 = self._at_ranks(
+            n, [max(1, -(-n * k // d)) for k, d in ((1, 2), (9, 10), (99, 100), (999, 1000))]
+        )
+        return Summary(
+            count=n,
+            min_ns=self._min,
+            max_ns=self._max,
+            mean_ns=(2 * self._total + n) // (2 * n),
+            p50_ns=p50,
+            p90_ns=p90,
+            p99_ns=p99,
+            p999_ns=p999,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Summary:
+    """Distribution of one measured quantity (ns); every field 0 when ``count == 0``.
+
+    Percentiles are nearest-rank, within 0.78 % of the exact value (see
+    ``Histogram``); ``min_ns`` and ``max_ns`` are exact.
+    """
+
+    count: int
+    """Number of values (dimensionless)."""
+    min_ns: int
+    """Smallest value, ns, exact."""
+    max_ns: int
+    """Largest value, ns, exact."""
+    mean_ns: int
+    """Mean, ns, exact sum / count rounded half up to an int."""
+    p50_ns: int
+    """Median, ns."""
+    p90_ns: int
+    """90th percentile, ns."""
+    p99_ns: int
+    """99th percentile, ns."""
+    p999_ns: int
+    """99.9th percentile, ns."""
+
+    @classmethod
+    def empty(cls) -> Summary:
+        """The summary of no values: every field 0."""
+        return _EMPTY_SUMMARY
+
+    def to_dict(self) -> dict[str, int]:
+        """The fields as a plain ``{name: int}`` dict (JSON-serialisable)."""
+        return {
+            "count": self.count,
+            "min_ns": self.min_ns,
+            "max_ns": self.max_ns,
+            "mean_ns": self.mean_ns,
+            "p50_ns": self.p50_ns,
+            "p90_ns": self.p90_ns,
+            "p99_ns": self.p99_ns,
+            "p999_ns": self.p999_ns,
+        }
+
+
+_EMPTY_SUMMARY = Summary(0, 0, 0, 0, 0, 0, 0, 0)
+
+
+class LinearFit:
+    """Running least-squares slope of ``y`` over ``x``, exact integer accumulators."""
+
+    __slots__ = ("_n", "_sx", "_sxx", "_sxy", "_sy")
+
+    def __init__(self) -> None:
+        self._n = 0
+        self._sx = 0
+        self._sy = 0
+        self._sxy = 0
+        self._sxx = 0
+
+    def __repr__(self) -> str:
+        return f"<LinearFit n={self._n} slope={self.slope()!r}>"
+
+    def add(self, x: int, y: int) -> None:
+        """Add the point ``(x, y)`` (ints)."""
+        self._n += 1
+        self._sx += x
+        self._sy += y
+        self._sxy += x * y
+        self._sxx += x * x
+
+    @property
+    def count(self) -> int:
+        """Number of points added."""
+        return self._n
+
+    def slope(self) -> float:
+        """Least-squares ``dy/dx``; 0.0 with fewer than 2 distinct ``x``."""
+        n, sx = self._n, self._sx
+        den = n * self._sxx - sx * sx
+        if den == 0:
+            return 0.0
+        return (n * self._sxy - sx * self._sy) / den
+
+    def reset(self) -> None:
+        """Forget every point."""
+        self._n = self._sx = self._sy = self._sxy = self._sxx = 0
+
+
+@dataclass(frozen=True, slots=True)
+class TaskStats:
+    """Frozen timing statistics of one task (see SPEC §4-§5 for the definitions)."""
+
+    name: str
+    """The task's name."""
+    period_ns: int
+    """Declared period, ns; 0 for an event task."""
+    cycles: int
+    """Scans run (count), faulted scans included."""
+    skipped_slots: int
+    """Grid slots abandoned by skip-realigns (count)."""
+    overruns: int
+    """Scans whose execution time exceeded the period (count)."""
+    faults: int
+    """Scans whose body raised (count)."""
+    lateness: Summary
+    """Start minus grid point, ns, signed (positive = late)."""
+    jitter: Summary
+    """``|actual period - declared period|``, ns (from the second scan on)."""
+    exec_time: Summary
+    """Body execution time (end - start), ns."""
+    drift_ns_per_cycle: float
+    """Least-squares slope of lateness over cycle index, ns per cycle (0.0 if < 2 cycles)."""
+    last_lateness_ns: int | None
+    """Lateness of the latest scan, ns; ``None`` before the first."""
+
+    def to_dict(self) -> dict[str, object]:
+        """Nested plain dicts of ints, floats, str and None (JSON-serialisable)."""
+        return {
+            "name": self.name,
+            "period_ns": self.period_ns,
+            "cycles": self.cycles,
+            "skipped_slots": self.skipped_slots,
+            "overruns": self.overruns,
+            "faults": self.faults,
+            "lateness": self.lateness.to_dict(),
+            "jitter": self.jitter.to_dict(),
+            "exec_time": self.exec_time.to_dict(),
+            "drift_ns_per_cycle": self.drift_ns_per_cycle,
+            "last_lateness_ns": self.last_lateness_ns,
+        }

@@ -1,0 +1,195 @@
+"""Task registration: argument validation and the per-task runtime record."""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import math
+import numbers
+from collections.abc import Callable
+from datetime import timedelta
+from typing import TYPE_CHECKING, Any
+
+from ._exceptions import ConfigurationError, SignatureError
+from ._telemetry import TaskTelemetry
+
+if TYPE_CHECKING:
+    from ._scheduler import _Group
+    from ._trigger import Trigger
+
+__all__ = ["Task", "exact_ns", "inspect_callable", "resolve_period", "to_ns"]
+
+_NS_PER_S = 1_000_000_000
+
+
+def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
+    """Seconds (int, float, Real) or ``timedelta`` as exact integer nanoseconds."""
+    if isinstance(value, timedelta):
+        ns = ((value.days * 86_400 + value.seconds) * 1_000_000 + value.microseconds) * 1000
+    elif isinstance(value, numbers.Real) and not isinstance(value, bool):
+        as_float = float(value)
+        if math.isnan(as_float) or math.isinf(as_float):
+            raise ConfigurationError(f"`{argument}` must be a finite number (got {value!r})")
+        if isinstance(value, numbers.Integral):
+            ns = int(value) * _NS_PER_S
+        else:
+            scaled = as_float * _NS_PER_S
+            ns = round(scaled)
+            if ns == 0 and scaled != 0:
+                raise ConfigurationError(
+                    f"`{argument}` must be at least 1 ns (got {value!r} s, sub-nanosecond)"
+                )
+    else:
+        raise ConfigurationError(
+            f"`{argument}` must be seconds (int or float) or a timedelta (got {value!r})"
+        )
+    _check_ns_value(ns, argument, value, allow_zero=allow_zero)
+    return ns
+
+
+def _check_ns_value(ns: int, argument: str, shown: object, *, allow_zero: bool) -> None:
+    if ns < 0 or (ns == 0 and not allow_zero):
+        rule = "must not be negative" if allow_zero else "must be positive"
+        raise ConfigurationError(f"`{argument}` {rule} (got {shown!r})")
+
+
+def exact_ns(value: object, argument: str, *, allow_zero: bool) -> int:
+    if type(value) is not int:
+        raise ConfigurationError(f"`{argument}` must be an int of nanoseconds (got {value!r})")
+    _check_ns_value(value, argument, value, allow_zero=allow_zero)
+    return value
+
+
+def resolve_period(
+    period: object, period_ns: object, offset: object, offset_ns: object
+) -> tuple[int, int]:
+    """Validate the two period forms and the two offset forms into exact ns."""
+    if (period is None) == (period_ns is None):
+        both = "both were given" if period is not None else "neither was given"
+        raise ConfigurationError(
+            f"exactly one of `period` (seconds) or `period_ns` (int ns) is required ({both})"
+        )
+    if period is not None:
+        p = to_ns(period, "period")
+    else:
+        p = exact_ns(period_ns, "period_ns", allow_zero=False)
+    if offset is not None and offset_ns is not None:
+        raise ConfigurationError("give at most one of `offset` and `offset_ns` (both were given)")
+    if offset is not None:
+        name, o = "offset", to_ns(offset, "offset", allow_zero=True)
+    elif offset_ns is not None:
+        name, o = "offset_ns", exact_ns(offset_ns, "offset_ns", allow_zero=True)
+    else:
+        return p, 0
+    if o >= p:
+        shown = offset if offset is not None else offset_ns
+        raise ConfigurationError(f"`{name}` must be in [0, period) = [0, {p} ns) (got {shown!r})")
+    return p, o
+
+
+def inspect_callable(fn: object) -> tuple[bool, bool, str]:
+    """(is_coroutine_function, takes_cycle, default_name) of a task body, or a clear error."""
+    if inspect.iscoroutine(fn):
+        raise SignatureError(
+            f"`fn` must be a function or coroutine function, not a coroutine object (got {fn!r}); "
+            "pass the function itself, without calling it"
+        )
+    if not callable(fn):
+        raise SignatureError(f"`fn` must be a function or coroutine function (got {fn!r})")
+    if inspect.isasyncgenfunction(fn) or inspect.isgeneratorfunction(fn):
+        raise SignatureError(
+            f"`fn` must be a function or coroutine function, not a generator function (got {fn!r})"
+        )
+    call = getattr(fn, "__call__", None)  # noqa: B004 - instances with async __call__
+    is_coro = inspect.iscoroutinefunction(fn) or (
+        not inspect.isfunction(fn)
+        and not isinstance(fn, functools.partial)
+        and inspect.iscoroutinefunction(call)
+    )
+    try:
+        signature = inspect.signature(fn)
+    except (TypeError, ValueError):  # some builtins have none: call them without arguments
+        return is_coro, False, _name_of(fn)
+    required = [
+        p
+        for p in signature.parameters.values()
+        if p.default is p.empty
+        and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    ]
+    if len(required) > 1 or any(p.kind is p.KEYWORD_ONLY for p in required):
+        names = ", ".join(p.name for p in required)
+        raise SignatureError(
+            f"`fn` must take no argument or one gridtick.Cycle (got {_name_of(fn)}({names}), "
+            f"which requires {len(required)})"
+        )
+    return is_coro, bool(required), _name_of(fn)
+
+
+def _name_of(fn: object) -> str:
+    if isinstance(fn, functools.partial):
+        return _name_of(fn.func)
+    return str(getattr(fn, "__qualname__", None) or getattr(fn, "__name__", None) or repr(fn))
+
+
+class Task:
+    """One registered task and the state of its (at most one) run in flight."""
+
+    __slots__ = (
+        "fd",
+        "fire_ns",
+        "fn",
+        "grid_index",
+        "group",
+        "in_flight",
+        "is_coro",
+        "late_by",
+        "name",
+        "nominal",
+        "offset_ns",
+        "pending",
+        "period_ns",
+        "run_end",
+        "run_exc",
+        "run_start",
+        "run_task",
+        "skipped",
+        "takes_cycle",
+        "telemetry",
+        "triggers",
+    )
+
+    def __init__(
+        self,
+        fn: Callable[..., Any],
+        name: str,
+        is_coro: bool,
+        takes_cycle: bool,
+        period_ns: int,
+        offset_ns: int,
+        group: _Group,
+    ) -> None:
+        self.fn = fn
+        self.name = name
+        self.is_coro = is_coro
+        self.takes_cycle = takes_cycle
+        self.period_ns = period_ns  # 0 = event task
+        self.offset_ns = offset_ns
+        self.group = group
+        self.grid_index = -1
+        self.telemetry = TaskTelemetry(name, period_ns)
+        self.triggers: list[Trigger] = []
+        self.fd: int | None = None
+        # the run in flight (at most one per task, so it lives here)
+        self.in_flight = False
+        self.pending = False  # event fired and not yet submitted
+        self.fire_ns = 0
+        self.skipped = 0
+        self.late_by: int | None = None
+        self.nominal = 0
+        self.run_start = self.run_end = 0
+        self.run_exc: BaseException | None = None
+        self.run_task: Any = None
+
+    def __repr__(self) -> str:
+        kind = f"period_ns={self.period_ns}" if self.period_ns else "event"
+        return f"<Task {self.name!r} {kind} group={self.group.name!r}>"

@@ -1,0 +1,257 @@
+"""Per-task telemetry: lateness anchoring, cycle records and running statistics.
+
+The witness must not lie (SPEC §5). Lateness is measured on the telemetry
+clock, never on the scheduling clock, and the task's own grid is anchored
+once: on the first record ``grid_epoch := start - late_by`` (LEGACY has no
+late_by, so its first start is the epoch); afterwards the slot advances by
+``1 + skipped`` per record and is never rebuilt from the measured period. So a
+dispatcher that drifts shows linear slip, a coalesced late/early pair shows one
+spike that heals, and a skip re-anchors only through the skip count.
+
+Nothing here reads a clock or logs: the scheduler passes instants in.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+from ._stats import Histogram, LinearFit, TaskStats
+
+__all__ = ["Cycle", "CycleRecord", "TaskTelemetry"]
+
+
+class Cycle(NamedTuple):
+    """What a task function taking one argument receives at the start of each run.
+
+    Instants are on the telemetry clock, in integer nanoseconds.
+    """
+
+    index: int  # type: ignore[assignment]  # the field name is fixed; shadows tuple.index
+    """Run count of this task, from 0, gap-free (faulted runs included)."""
+    slot: int
+    """Grid slot being served, from 0 (the first run) on the task's anchored grid."""
+    nominal_ns: int
+    """Where the slot starts on the anchored grid."""
+    start_ns: int
+    """When this run started."""
+    lateness_ns: int
+    """``start_ns - nominal_ns``: signed, positive = late."""
+    skipped: int
+    """Whole slots abandoned before this run (skip-realign)."""
+    period_ns: int
+    """The task's declared period (0 for event tasks)."""
+
+
+class CycleRecord(NamedTuple):
+    """One finished run of a task (SPEC §4). Integer nanoseconds, telemetry clock."""
+
+    task: str
+    """Task name."""
+    index: int  # type: ignore[assignment]  # the field name is fixed; shadows tuple.index
+    """Run count, from 0, gap-free (faulted runs included)."""
+    slot: int
+    """Grid slot served (``index`` plus every skipped slot so far)."""
+    nominal_ns: int
+    """Start of the slot on the anchored grid (event tasks: when the trigger fired)."""
+    start_ns: int
+    """When the body started."""
+    end_ns: int
+    """When the body finished (or failed)."""
+    lateness_ns: int
+    """``start_ns - nominal_ns``, signed, positive = late."""
+    actual_period_ns: int | None
+    """``start_ns`` minus the previous run's ``start_ns``; ``None`` on the first record."""
+    jitter_ns: int | None
+    """``|actual_period_ns - (1 + skipped) * period|``; ``None`` on the first record."""
+    exec_ns: int
+    """``end_ns - start_ns``."""
+    skipped: int
+    """Whole slots abandoned just before this run."""
+    faulted: bool
+    """The body raised (or was cancelled)."""
+    overrun: bool
+    """``exec_ns > period`` (cyclic tasks only)."""
+
+
+class TaskTelemetry:
+    """Running telemetry of one task; ``record`` is on the hot path."""
+
+    __slots__ = (
+        "_epoch",
+        "_prev_start",
+        "_slot",
+        "cycles",
+        "exec_time",
+        "faults",
+        "fit",
+        "jitter",
+        "last_lateness",
+        "lateness",
+        "name",
+        "overruns",
+        "period_ns",
+        "skipped",
+        "w_cycles",
+        "w_faults",
+        "w_first_index",
+        "w_first_slot",
+        "w_lateness",
+        "w_overruns",
+        "w_skipped",
+    )
+
+    def __init__(self, name: str, period_ns: int) -> None:
+        self.name = name
+        self.period_ns = period_ns
+        self._epoch: int | None = None
+        self._slot = -1
+        self._prev_start: int | None = None
+        self.cycles = self.skipped = self.overruns = self.faults = 0
+        self.last_lateness: int | None = None
+        self.lateness = Histogram()
+        self.jitter = Histogram()
+        self.exec_time = Histogram()
+        self.fit = LinearFit()
+        self.w_lateness: list[int] = []
+        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
+        self.w_first_index = self.w_first_slot = 0
+
+    def peek(self, start_ns: int, skipped: int, late_by_ns: int | None, nominal_ns: int) -> Cycle:
+        """The ``Cycle`` the next ``record`` with these arguments will describe."""
+        period = self.period_ns
+        if not period:  # event task: lateness is trigger-to-start latency
+            return Cycle(
+                self.cycles, self.cycles, nominal_ns, start_ns, start_ns - nominal_ns, 0, 0
+            )
+        if self._epoch is None:
+            epoch, slot = start_ns - (late_by_ns or 0), 0
+        else:
+            epoch, slot = self._epoch, self._slot + 1 + skipped
+        nominal = epoch + slot * period
+        return Cycle(self.cycles, slot, nominal, start_ns, start_ns - nominal, skipped, period)
+
+    def record(
+        self,
+        start_ns: int,
+        end_ns: int,
+        skipped: int,
+        late_by_ns: int | None,
+        nominal_ns: int,
+        faulted: bool,
+    ) -> CycleRecord:
+        """Account one finished run and return its record.
+
+        ``late_by_ns`` is the dispatcher's offset from the grid point (GRID) or
+        ``None`` (LEGACY, events); it is used only on the first record.
+        ``nominal_ns`` is only used by event tasks (the trigger instant).
+        """
+        period = self.period_ns
+        index = self.cycles
+        if period:
+            if self._epoch is None:
+                self._epoch = start_ns - (late_by_ns or 0)
+                self._slot = slot = 0
+                skipped = 0  # slots before the first dispatch never count
+            else:
+                self._slot = slot = self._slot + 1 + skipped
+            nominal = self._epoch + slot * period
+        else:
+            slot, nominal, skipped = index, nominal_ns, 0
+        lateness = start_ns - nominal
+        exec_ns = end_ns - start_ns
+        prev = self._prev_start
+        self._prev_start = start_ns
+        if prev is None:
+            actual = jitter = None
+        else:
+            actual = start_ns - prev
+            if period:
+                jitter = abs(actual - (1 + skipped) * period)
+                self.jitter.record(jitter)
+            else:
+                jitter = None
+        overrun = 0 < period < exec_ns
+
+        self.cycles = index + 1
+        self.last_lateness = lateness
+        self.lateness.record(lateness)
+        self.exec_time.record(exec_ns)
+        self.fit.add(index, lateness)
+        if not self.w_cycles:
+            self.w_first_index, self.w_first_slot = index, slot
+        self.w_cycles += 1
+        self.w_lateness.append(lateness)
+        if skipped:
+            self.skipped += skipped
+            self.w_skipped += skipped
+        if overrun:
+            self.overruns += 1
+            self.w_overruns += 1
+        if faulted:
+            self.faults += 1
+            self.w_faults += 1
+        return CycleRecord(
+            self.name,
+            index,
+            slot,
+            nominal,
+            start_ns,
+            end_ns,
+            lateness,
+            actual,
+            jitter,
+            exec_ns,
+            skipped,
+            faulted,
+            overrun,
+        )
+
+    @property
+    def slot(self) -> int:
+        """The last slot recorded (-1 before the first record)."""
+        return self._slot if self.period_ns else self.cycles - 1
+
+    def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float] | None:
+        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
+        if not self.w_cycles:
+            return None
+        values = sorted(self.w_lateness)
+        count = len(values)
+        p99 = values[min(count - 1, max(0, -(-99 * count // 100) - 1))]  # nearest rank
+        window: dict[str, int | float] = {
+            "period_ns": self.period_ns,
+            "cycles": self.w_cycles,
+            "first_index": self.w_first_index,
+            "last_index": self.cycles - 1,
+            "first_slot": self.w_first_slot,
+            "last_slot": self.slot,
+            "skipped": self.w_skipped,
+            "overruns": self.w_overruns,
+            "faults": self.w_faults,
+            "lateness_min_ns": values[0],
+            "lateness_mean_ns": sum(values) // count,
+            "lateness_max_ns": values[-1],
+            "lateness_p99_ns": p99,
+            "drift_ns_per_cycle": self.fit.slope(),
+            "window_start_ns": start_ns,
+            "window_end_ns": end_ns,
+        }
+        self.w_lateness = []
+        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
+        return window
+
+    def stats(self) -> TaskStats:
+        """A frozen snapshot of everything recorded so far."""
+        return TaskStats(
+            name=self.name,
+            period_ns=self.period_ns,
+            cycles=self.cycles,
+            skipped_slots=self.skipped,
+            overruns=self.overruns,
+            faults=self.faults,
+            lateness=self.lateness.summary(),
+            jitter=self.jitter.summary(),
+            exec_time=self.exec_time.summary(),
+            drift_ns_per_cycle=self.fit.slope(),
+            last_lateness_ns=self.last_lateness,
+        )

@@ -1,0 +1,256 @@
+"""Virtual time: drive the real dispatcher deterministically, with no sleeps.
+
+``VirtualTime`` owns a virtual clock, a virtual master timer (the timerfd's
+semantics: absolute expiries, merged counts, level-triggered readiness) and a
+virtual relative timer for LEGACY. Build schedulers with ``vt.scheduler(...)``,
+then move time with ``await vt.advance(ns)``: every wake due in between is
+delivered in order, each followed by running the event loop until it is idle,
+so you see exactly which tasks ran, with what lateness and skip counts.
+
+* ``wake_latency_ns``: how late every wake is delivered after its expiry
+  (an int, or a callable ``expiry_ns -> latency``); a latency longer than the
+  base period merges ticks, exactly like a late timerfd reader.
+* ``vt.consume(ns)``: time passes inside the running code (a CPU-bound body);
+  no wake is delivered meanwhile, the next ones arrive late and merged.
+* ``await vt.sleep(ns)``: an ``await`` that takes ``ns`` of virtual time.
+
+Works on the standard asyncio loop (it reads the loop's ready queue to know
+when the loop is idle). The pytest plugin provides a ``virtual_time`` fixture.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import heapq
+import itertools
+from collections.abc import Callable
+from typing import Any
+
+from ._scheduler import Scheduler
+
+__all__ = ["VirtualClock", "VirtualMasterTimer", "VirtualTime"]
+
+
+class VirtualClock:
+    """A clock that moves only when told to. ``now_ns()`` like ``time.monotonic_ns``."""
+
+    __slots__ = ("_now",)
+
+    def __init__(self, start_ns: int = 1_000_000_000) -> None:
+        self._now = start_ns
+
+    def now_ns(self) -> int:
+        return self._now
+
+    def _move_to(self, instant_ns: int) -> None:
+        if instant_ns > self._now:
+            self._now = instant_ns
+
+    def __repr__(self) -> str:
+        return f"VirtualClock(now_ns={self._now})"
+
+
+class VirtualMasterTimer:
+    """The master-timer protocol on virtual time, with timerfd's counting rules."""
+
+    def __init__(self, vt: VirtualTime) -> None:
+        self._vt = vt
+        self._on_wake: Callable[[], None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._first = self._interval = self._consumed = 0
+        self.wakes = 0
+        """Readiness events delivered so far."""
+
+    def start(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        on_wake: Callable[[], None],
+        first_ns: int,
+        interval_ns: int,
+    ) -> None:
+        self._loop, self._on_wake = loop, on_wake
+        self._first, self._interval, self._consumed = first_ns, interval_ns, 0
+        self._schedule_delivery()
+
+    def _expired_by(self, instant_ns: int) -> int:
+        if instant_ns < self._first:
+            return 0
+        if not self._interval:
+            return 1
+        return (instant_ns - self._first) // self._interval + 1
+
+    def _schedule_delivery(self) -> None:
+        if self._interval == 0 and self._consumed:
+            return  # one-shot, already served
+        expiry = self._first + self._consumed * self._interval
+        self._vt._at(expiry + self._vt._latency(expiry), self._deliver)
+
+    def _deliver(self) -> None:
+        if self._on_wake is None or self._loop is None:
+            return
+        if self._expired_by(self._vt.clock.now_ns()) > self._consumed:
+            self.wakes += 1
+            self._loop.call_soon(self._wake_and_rearm)
+        else:
+            self._schedule_delivery()
+
+    def _wake_and_rearm(self) -> None:
+        if self._on_wake is None:
+            return
+        self._on_wake()
+        if self._on_wake is not None:
+            self._schedule_delivery()
+
+    def drain(self) -> int:
+        total = self._expired_by(self._vt.clock.now_ns())
+        pending, self._consumed = total - self._consumed, max(total, self._consumed)
+        return max(pending, 0)
+
+    def close(self) -> None:
+        self._on_wake = None
+
+    @property
+    def closed(self) -> bool:
+        return self._on_wake is None
+
+
+class _VirtualRelativeTimer:
+    """LEGACY's ``call_at(loop.time() + delay)`` on virtual time."""
+
+    def __init__(self, vt: VirtualTime, loop: asyncio.AbstractEventLoop) -> None:
+        self._vt, self._loop = vt, loop
+
+    def call_later(self, delay_ns: int, callback: Callable[[], None]) -> _Handle:
+        target = self._vt.clock.now_ns() + delay_ns
+        handle = _Handle(self._loop, callback)
+        self._vt._at(target + self._vt._latency(target), handle.fire)
+        return handle
+
+
+class _Handle:
+    __slots__ = ("_callback", "_loop", "cancelled")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, callback: Callable[[], None]) -> None:
+        self._loop, self._callback, self.cancelled = loop, callback, False
+
+    def cancel(self) -> None:
+        self.cancelled = True
+
+    def fire(self) -> None:
+        if not self.cancelled:
+            self._loop.call_soon(self._callback)
+
+
+class VirtualTime:
+    """A virtual clock plus virtual timers, and the means to move time."""
+
+    def __init__(
+        self,
+        start_ns: int = 1_000_000_000,
+        *,
+        wake_latency_ns: int | Callable[[int], int] = 0,
+    ) -> None:
+        self.clock = VirtualClock(start_ns)
+        self.wake_latency_ns = wake_latency_ns
+        self._queue: list[tuple[int, int, Callable[[], None]]] = []
+        self._seq = itertools.count()
+        self.timers: list[VirtualMasterTimer] = []
+        """Every master timer handed out, in order (inspect ``closed``, ``wakes``)."""
+
+    # -- what schedulers are built with
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    def master_timer(self) -> VirtualMasterTimer:
+        timer = VirtualMasterTimer(self)
+        self.timers.append(timer)
+        return timer
+
+    def relative_timer(self, loop: asyncio.AbstractEventLoop) -> _VirtualRelativeTimer:
+        return _VirtualRelativeTimer(self, loop)
+
+    def scheduler(self, **options: Any) -> Scheduler:
+        """A ``Scheduler`` on this virtual time (both clocks, both timers); options pass on."""
+        options.setdefault("clock", self.clock)
+        options.setdefault("telemetry_clock", self.clock)
+        options.setdefault("timer", self.master_timer)
+        options.setdefault("relative_timer", self.relative_timer)
+        return Scheduler(**options)
+
+    # -- moving time
+
+    def _latency(self, expiry_ns: int) -> int:
+        latency = self.wake_latency_ns
+        return latency(expiry_ns) if callable(latency) else latency
+
+    def _at(self, instant_ns: int, action: Callable[[], None]) -> None:
+        heapq.heappush(self._queue, (instant_ns, next(self._seq), action))
+
+    def consume(self, ns: int) -> None:
+        """Let ``ns`` pass inside running code: no wake is delivered meanwhile."""
+        if ns < 0:
+            raise ValueError(f"`ns` must not be negative (got {ns})")
+        self.clock._move_to(self.clock.now_ns() + ns)
+
+    async def sleep(self, ns: int) -> None:
+        """An await that lasts ``ns`` of virtual time."""
+        future = asyncio.get_running_loop().create_future()
+
+        def wake() -> None:
+            if not future.done():
+                future.set_result(None)
+
+        self._at(self.clock.now_ns() + ns, wake)
+        await future
+
+    async def advance(self, ns: int) -> None:
+        """Move time forward by ``ns``, delivering every wake due on the way."""
+        await self.advance_to(self.clock.now_ns() + ns)
+
+    async def advance_to(self, instant_ns: int) -> None:
+        """Move time to ``instant_ns``, delivering every wake due on the way, in order."""
+        await self.settle()
+        queue = self._queue
+        while queue and queue[0][0] <= instant_ns:
+            when, _, action = heapq.heappop(queue)
+            self.clock._move_to(when)
+            action()
+            await self.settle()
+        self.clock._move_to(instant_ns)
+        await self.settle()
+
+    async def run(
+        self, scheduler: Scheduler, duration_ns: int, *, step_ns: int | None = None
+    ) -> None:
+        """Run ``scheduler`` for ``duration_ns`` of virtual time and wait until it has stopped."""
+        run = asyncio.get_running_loop().create_task(scheduler.run(duration_ns=duration_ns))
+        await self.settle()
+        end = self.clock.now_ns() + duration_ns
+        step = step_ns or duration_ns
+        while not run.done() and self.clock.now_ns() < end:
+            await self.advance(min(step, end - self.clock.now_ns()))
+        if not run.done():
+            await self.advance(scheduler.base_period_ns or 1)
+        await run
+
+    async def settle(self) -> None:
+        """Run the event loop until nothing is ready (virtual wakes excluded)."""
+        loop = asyncio.get_running_loop()
+        for _ in range(10_000):
+            await asyncio.sleep(0)
+            ready = getattr(loop, "_ready", None)
+            if ready is None:  # a loop without a visible ready queue: a fixed number of rounds
+                for _ in range(50):
+                    await asyncio.sleep(0)
+                return
+            if not ready:
+                return
+        raise RuntimeError("the event loop never became idle (a busy callback loop?)")
+
+    def close(self) -> None:
+        """Drop pending virtual wakes."""
+        self._queue.clear()
+
+    def __repr__(self) -> str:
+        return f"<VirtualTime now_ns={self.clock.now_ns()} pending={len(self._queue)}>"
