@@ -526,7 +526,7 @@ class Scheduler:
                 for run in late:
                     run.cancel()
                 if late:
-                    await asyncio.wait(late, timeout=self._stop_timeout)
+                    await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
         finally:
             self._flush_windows()
@@ -611,10 +611,11 @@ class Scheduler:
     def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
         task.run_end = self._tnow()
         task.run_task = None
-        if run.cancelled():
-            task.run_exc = asyncio.CancelledError()
-        else:
+        if not run.cancelled():
             task.run_exc = run.exception()
+        elif self._state is SchedulerState.RUNNING:  # cancelled by someone else: a fault
+            task.run_exc = asyncio.CancelledError()
+        # else cancelled by our own shutdown: recorded, not a fault
         self._finish(task)
 
     def _finish(self, task: Task) -> None:

@@ -230,8 +230,10 @@ class VirtualTime:
         step = step_ns or duration_ns
         while not run.done() and self.clock.now_ns() < end:
             await self.advance(min(step, end - self.clock.now_ns()))
-        if not run.done():
-            await self.advance(scheduler.base_period_ns or 1)
+        # Runs still in flight at the end get virtual time to finish while the scheduler
+        # waits for them (its stop_timeout is real time, so this loop is bounded).
+        while not run.done():
+            await self.advance(scheduler.base_period_ns or 1_000_000)
         await run
 
     async def settle(self) -> None:
