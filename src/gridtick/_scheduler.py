@@ -582,8 +582,12 @@ class Scheduler:
         group.open += 1
         group.phase.append(task)
         task.in_flight = True
-        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
         task.run_exc = task.run_task = None
+        if late_by is not None and not task.telemetry.anchored:
+            # The anchor run: take late_by at the body's start, not at the wake, so the
+            # wake-to-start delay of this first run is not hidden from every later one.
+            late_by = self._now() - nominal
+        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
         start = self._tnow()
         task.run_start = start
         try:

@@ -80,6 +80,7 @@ class TaskTelemetry:
         "_epoch",
         "_prev_start",
         "_slot",
+        "anchored",
         "cycles",
         "exec_time",
         "faults",
@@ -104,6 +105,7 @@ class TaskTelemetry:
         self.name = name
         self.period_ns = period_ns
         self._epoch: int | None = None
+        self.anchored = False  # the grid epoch is set on the first record
         self._slot = -1
         self._prev_start: int | None = None
         self.cycles = self.skipped = self.overruns = self.faults = 0
@@ -150,6 +152,7 @@ class TaskTelemetry:
         if period:
             if self._epoch is None:
                 self._epoch = start_ns - (late_by_ns or 0)
+                self.anchored = True
                 self._slot = slot = 0
                 skipped = 0  # slots before the first dispatch never count
             else:

@@ -1,0 +1,348 @@
+"""One benchmark run in a fresh process: ``python -m gridtick._cli._bench_worker``.
+
+The parent (``gridtick bench``) starts one of these per run so that no run
+inherits another's heap, caches or loop state. The worker prints exactly one
+JSON object on stdout: the run's result, or ``{"error": ...}`` with exit 2.
+
+Every mode is measured the same way: per cycle, the start (raw: the wake)
+minus its point on the absolute grid ``epoch + k*period`` (task ``t0`` for
+the scheduler modes), summarised here with exact nearest-rank percentiles and
+the same least-squares slope. The scheduler's own ``stats()`` (lateness
+anchored as SPEC §5 says) are reported beside them, under ``"stats"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import gc
+import importlib
+import json
+import logging
+import os
+import sys
+import time
+from array import array
+from collections.abc import Callable, Coroutine, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import structlog
+
+import gridtick
+
+from .._stats import LinearFit
+from .._timer import TimerFd
+
+__all__ = ["MODES", "WorkerConfig", "WorkerError", "downsample", "main", "run_worker", "summarize"]
+
+MODES = ("grid", "legacy", "raw")
+LOOPS = ("asyncio", "uvloop")
+
+
+class WorkerError(Exception):
+    """A run could not start for a reason the user can fix (message says how)."""
+
+
+@dataclass(frozen=True, slots=True)
+class WorkerConfig:
+    """What one run measures."""
+
+    mode: str
+    loop: str
+    period_ns: int
+    duration_ns: int
+    tasks: int = 1
+    cpu: int | None = None
+    fifo: int | None = None
+    series_points: int = 0
+    """Downsample the lateness series to at most this many points (0 = no series)."""
+
+
+@dataclass(slots=True)
+class _Measured:
+    lateness: array[int]
+    skipped: int
+    cpu_ns: int
+    wall_ns: int
+    stats: dict[str, object] | None = None
+
+
+# --- placement ---------------------------------------------------------------------------
+
+
+def apply_placement(cpu: int | None, fifo: int | None) -> None:
+    """Pin to ``cpu`` and switch to SCHED_FIFO ``fifo``, before the loop starts."""
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError as exc:
+            raise WorkerError(
+                f"`--cpu` cannot pin to CPU {cpu}: {exc.strerror} (got {cpu})"
+            ) from None
+    if fifo is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+        except PermissionError:
+            raise WorkerError(
+                f"`--fifo` needs permission to use SCHED_FIFO (got {fifo}): run as root, "
+                "grant CAP_SYS_NICE, or raise RLIMIT_RTPRIO; or drop --fifo"
+            ) from None
+        except OSError as exc:
+            raise WorkerError(f"`--fifo` failed: {exc.strerror} (got {fifo})") from None
+
+
+# --- the three modes ---------------------------------------------------------------------
+
+
+async def _measure_raw(period_ns: int, duration_ns: int) -> _Measured:
+    """A bare absolute timerfd read from ``add_reader``: the floor with no framework."""
+    loop = asyncio.get_running_loop()
+    slots = duration_ns // period_ns
+    lateness: array[int] = array("q")
+    done: asyncio.Future[None] = loop.create_future()
+    timer = TimerFd()
+    k = 0
+    skipped = 0
+
+    def on_readable() -> None:
+        nonlocal k, skipped
+        n = timer.read_expirations()
+        if not n:
+            return  # spurious wake: nothing was due
+        # Stamp after the read: an expiry between a stamp and the read would count a
+        # grid point later than `now` and show as negative lateness.
+        now = time.monotonic_ns()
+        k += n
+        skipped += n - 1  # merged ticks: grid points that passed unserved
+        lateness.append(now - (epoch + k * period_ns))
+        if k >= slots and not done.done():
+            done.set_result(None)
+
+    _settle()
+    cpu0 = time.process_time_ns()
+    # Sampled before arming, so the first expiry can never precede its target.
+    epoch = time.monotonic_ns()
+    try:
+        timer.arm_absolute(epoch + period_ns, period_ns)
+        loop.add_reader(timer.fileno(), on_readable)
+        await done
+    finally:
+        loop.remove_reader(timer.fileno())
+        timer.close()
+    cpu_ns = time.process_time_ns() - cpu0
+    return _Measured(lateness, skipped, cpu_ns, time.monotonic_ns() - epoch)
+
+
+def _drop(_logger: object, _method: str, _event: object) -> Any:
+    raise structlog.DropEvent
+
+
+def _silent_logger() -> Any:
+    """A structlog logger that drops everything, without I/O or global configuration."""
+    return structlog.wrap_logger(
+        structlog.ReturnLogger(),
+        wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
+        processors=[_drop],
+    )
+
+
+async def _noop() -> None:
+    pass
+
+
+async def _measure_scheduler(mode: str, period_ns: int, duration_ns: int, tasks: int) -> _Measured:
+    """GRID or LEGACY through the public API, ``tasks`` no-op tasks of one period."""
+    api: Any = gridtick  # typed loosely: the bench must load even on a build without Scheduler
+    if not hasattr(api, "Scheduler"):
+        raise WorkerError(
+            f"`--mode {mode}` needs gridtick.Scheduler, which this gridtick build lacks; "
+            "use --mode raw"
+        )
+    lateness: array[int] = array("q")
+    skipped = 0
+    grid0: int | None = None  # absolute grid point of slot 0, set at the first record
+    anchor_offset_ns: int | None = None
+
+    def on_cycle(record: Any) -> None:
+        nonlocal skipped, grid0, anchor_offset_ns
+        if record.task != "t0":
+            return
+        if grid0 is None:
+            # Measure against the absolute grid epoch + k*P, as raw does. The record's own
+            # lateness is anchored on start - late_by (SPEC §5), which also absorbs the first
+            # run's wake-to-start delay; compare the two through "anchor_offset_ns".
+            epoch = sched.epoch_ns
+            # Slot 0 is epoch + P (SPEC §2) unless the first run came whole periods late;
+            # max() keeps a LEGACY timer that fired early (uvloop rounds) honest: negative.
+            k0 = max(1, (record.nominal_ns - epoch) // period_ns)
+            grid0 = epoch + (k0 - record.slot) * period_ns
+            anchor_offset_ns = record.nominal_ns - (grid0 + record.slot * period_ns)
+        lateness.append(record.start_ns - (grid0 + record.slot * period_ns))
+        skipped += record.skipped
+
+    dispatch = api.DispatchMode.GRID if mode == "grid" else api.DispatchMode.LEGACY
+    sched = api.Scheduler(mode=dispatch, logger=_silent_logger(), on_cycle=on_cycle)
+    for i in range(tasks):
+        sched.add_cyclic(_noop, period_ns=period_ns, name=f"t{i}")
+    _settle()
+    cpu0 = time.process_time_ns()
+    wall0 = time.monotonic_ns()
+    await sched.run(duration=duration_ns / 1e9)
+    cpu_ns = time.process_time_ns() - cpu0
+    wall_ns = time.monotonic_ns() - wall0
+    own: dict[str, object] = sched.stats()["t0"].to_dict()
+    own["anchor_offset_ns"] = anchor_offset_ns
+    return _Measured(lateness, skipped, cpu_ns, wall_ns, stats=own)
+
+
+def _settle() -> None:
+    # Same for every mode: collect setup garbage and move it out of the collector's way,
+    # but leave gc enabled (a benchmark that hides gc pauses would flatter everyone).
+    gc.collect()
+    gc.freeze()
+
+
+def _loop_factory(loop: str) -> Callable[[], asyncio.AbstractEventLoop]:
+    if loop == "asyncio":
+        return asyncio.new_event_loop
+    try:
+        uvloop: Any = importlib.import_module("uvloop")
+    except ImportError:
+        raise WorkerError("`--loop uvloop` needs uvloop: pip install 'gridtick[uvloop]'") from None
+    factory: Callable[[], asyncio.AbstractEventLoop] = uvloop.new_event_loop
+    return factory
+
+
+def _run(loop: str, coro: Callable[[], Coroutine[Any, Any, _Measured]]) -> _Measured:
+    # asyncio.Runner takes a loop_factory from 3.11 on: no global policy to install.
+    with asyncio.Runner(loop_factory=_loop_factory(loop)) as runner:
+        return runner.run(coro())
+
+
+# --- summary -----------------------------------------------------------------------------
+
+
+def summarize(lateness: Sequence[int]) -> dict[str, Any]:
+    """Exact nearest-rank p50/p99/p99.9/max, least-squares drift and final lateness."""
+    n = len(lateness)
+    if not n:
+        return {
+            "cycles": 0,
+            "lateness_ns": {"p50": None, "p99": None, "p999": None, "max": None},
+            "drift_ns_per_cycle": None,
+            "final_lateness_ns": None,
+        }
+    ordered = sorted(lateness)
+
+    def rank(num: int, den: int) -> int:
+        return ordered[max(1, -(-n * num // den)) - 1]
+
+    fit = LinearFit()
+    for i, value in enumerate(lateness):
+        fit.add(i, value)
+    return {
+        "cycles": n,
+        "lateness_ns": {
+            "p50": rank(1, 2),
+            "p99": rank(99, 100),
+            "p999": rank(999, 1000),
+            "max": ordered[-1],
+        },
+        "drift_ns_per_cycle": fit.slope(),
+        "final_lateness_ns": lateness[-1],
+    }
+
+
+def downsample(values: Sequence[int], max_points: int) -> tuple[list[int], list[int]]:
+    """At most ``max_points`` (index, value) pairs: per bucket, the value farthest from 0."""
+    n = len(values)
+    if n <= max_points:
+        return list(range(n)), list(values)
+    xs: list[int] = []
+    ys: list[int] = []
+    for b in range(max_points):
+        lo, hi = b * n // max_points, (b + 1) * n // max_points
+        best = max(range(lo, hi), key=lambda i: abs(values[i]))
+        xs.append(best)
+        ys.append(values[best])
+    return xs, ys
+
+
+def run_worker(config: WorkerConfig) -> dict[str, Any]:
+    """Measure one run in this process and return its JSON-ready result."""
+    if config.mode not in MODES:
+        raise WorkerError(f"`--mode` must be one of {', '.join(MODES)} (got {config.mode!r})")
+    apply_placement(config.cpu, config.fifo)
+    if config.mode == "raw":
+        measured = _run(config.loop, lambda: _measure_raw(config.period_ns, config.duration_ns))
+    else:
+        measured = _run(
+            config.loop,
+            lambda: _measure_scheduler(
+                config.mode, config.period_ns, config.duration_ns, config.tasks
+            ),
+        )
+    summary = summarize(measured.lateness)
+    cycles = summary["cycles"]
+    result: dict[str, Any] = {
+        "mode": config.mode,
+        "loop": config.loop,
+        "period_ns": config.period_ns,
+        **summary,
+        "skipped_slots": measured.skipped,
+        "cpu_ns_per_cycle": round(measured.cpu_ns / cycles) if cycles else None,
+        # Extras beyond SPEC §7's schema.
+        "tasks": 0 if config.mode == "raw" else config.tasks,
+        "duration_ns": config.duration_ns,
+        "wall_ns": measured.wall_ns,
+        "cpu_ns": measured.cpu_ns,
+        "python": sys.version.split()[0],
+        "cpu": config.cpu,
+        "fifo": config.fifo,
+    }
+    if measured.stats is not None:
+        result["stats"] = measured.stats
+    if config.series_points:
+        xs, ys = downsample(measured.lateness, config.series_points)
+        result["series"] = {"x": xs, "y": ys}
+    return result
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gridtick._cli._bench_worker", description=__doc__)
+    p.add_argument("--mode", choices=MODES, required=True)
+    p.add_argument("--loop", choices=LOOPS, required=True)
+    p.add_argument("--period-ns", type=int, required=True)
+    p.add_argument("--duration-ns", type=int, required=True)
+    p.add_argument("--tasks", type=int, default=1)
+    p.add_argument("--cpu", type=int, default=None)
+    p.add_argument("--fifo", type=int, default=None)
+    p.add_argument("--series-points", type=int, default=0)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one measurement; print its JSON on stdout. Exit 0, or 2 with ``{"error"}``."""
+    args = _parser().parse_args(argv)
+    config = WorkerConfig(
+        mode=args.mode,
+        loop=args.loop,
+        period_ns=args.period_ns,
+        duration_ns=args.duration_ns,
+        tasks=args.tasks,
+        cpu=args.cpu,
+        fifo=args.fifo,
+        series_points=args.series_points,
+    )
+    try:
+        result = run_worker(config)
+    except WorkerError as exc:
+        print(json.dumps({"error": str(exc)}), flush=True)
+        return 2
+    print(json.dumps(result), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

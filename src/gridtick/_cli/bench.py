@@ -1,0 +1,481 @@
+"""``gridtick bench``: the A/B of SPEC §7 (GRID vs LEGACY vs a bare timerfd).
+
+Each run is a fresh ``python -m gridtick._cli._bench_worker`` process, so no
+run inherits another's heap or loop state. Runs are interleaved (for each
+loop, every mode in the order given) so slow machine drift hits all modes
+alike. Every mode's lateness is summarised by the same code in the worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gridtick
+
+from ._bench_worker import LOOPS, MODES, WorkerConfig
+from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
+
+__all__ = ["BenchPlan", "add_arguments", "plan_from_args", "run"]
+
+_DEFAULT_MODES = ("grid", "legacy", "raw")
+_DEFAULT_LOOPS = ("asyncio", "uvloop")
+_SERIES_POINTS = 5000
+_PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+_WORKER_GRACE_S = 30.0
+"""Beyond ``--duration``, how long a worker may take (start-up, stats) before it is killed."""
+
+
+@dataclass(frozen=True, slots=True)
+class BenchPlan:
+    """The validated flags of one ``gridtick bench`` invocation."""
+
+    period_ns: int
+    duration_ns: int
+    modes: tuple[str, ...]
+    loops: tuple[str, ...]
+    tasks: int = 1
+    cpu: int | None = None
+    fifo: int | None = None
+    json_path: Path | None = None
+    plot_path: Path | None = None
+    warnings: tuple[str, ...] = field(default=())
+
+    def configs(self) -> list[WorkerConfig]:
+        """One worker per (loop, mode), loops outer: the interleaved run order."""
+        return [
+            WorkerConfig(
+                mode=mode,
+                loop=loop,
+                period_ns=self.period_ns,
+                duration_ns=self.duration_ns,
+                tasks=self.tasks,
+                cpu=self.cpu,
+                fifo=self.fifo,
+                series_points=_SERIES_POINTS if self.plot_path is not None else 0,
+            )
+            for loop in self.loops
+            for mode in self.modes
+        ]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare ``gridtick bench``'s flags (values are validated by ``plan_from_args``)."""
+    parser.description = (
+        "A/B benchmark: GRID vs LEGACY dispatch, each on asyncio and uvloop, plus a raw "
+        "baseline (a bare absolute timerfd read from loop.add_reader, no framework). "
+        "Each run is a fresh subprocess; runs are interleaved."
+    )
+    parser.add_argument(
+        "--period", default="1ms", help="cycle period, with a unit: ns, us, ms, s (default 1ms)"
+    )
+    parser.add_argument("--duration", default="2s", help="length of each run (default 2s)")
+    parser.add_argument(
+        "--mode",
+        default=None,
+        help=f"comma-separated modes, run in this order (default {','.join(_DEFAULT_MODES)})",
+    )
+    parser.add_argument(
+        "--loop",
+        default=None,
+        help=f"comma-separated event loops (default {','.join(_DEFAULT_LOOPS)}; "
+        "uvloop is skipped with a warning if it is not installed and was not asked for)",
+    )
+    parser.add_argument(
+        "--tasks",
+        default="1",
+        help="no-op cyclic tasks of the same period in grid/legacy runs; lateness is task "
+        "t0's, CPU is per tick (raw has no tasks: it is the bare wake)",
+    )
+    parser.add_argument("--json", metavar="FILE", default=None, help="write the runs as JSON")
+    parser.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        default=None,
+        help="draw lateness over cycles for every run (needs matplotlib: gridtick[plot])",
+    )
+    parser.add_argument("--cpu", metavar="N", default=None, help="pin each worker to CPU N")
+    parser.add_argument(
+        "--fifo", metavar="PRIO", default=None, help="run each worker SCHED_FIFO at PRIO"
+    )
+
+
+def _parse_list(text: str, *, flag: str, allowed: Sequence[str]) -> tuple[str, ...]:
+    items = tuple(item.strip() for item in text.split(","))
+    rule = f"a comma-separated list of {', '.join(allowed)}"
+    for item in items:
+        if item not in allowed:
+            raise UsageError(f"`{flag}` must be {rule} (got {text!r})")
+    if len(set(items)) != len(items):
+        raise UsageError(f"`{flag}` must not repeat an entry (got {text!r})")
+    return items
+
+
+def _have_module(name: str) -> bool:
+    try:
+        importlib.import_module(name)
+    except ImportError:
+        return False
+    return True
+
+
+def _output_path(text: str, *, flag: str, suffixes: Sequence[str] = ()) -> Path:
+    path = Path(text)
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise UsageError(f"`{flag}` must end in one of {', '.join(suffixes)} (got {text!r})")
+    parent = path.parent
+    if not parent.is_dir():
+        raise UsageError(f"`{flag}` must be in an existing directory (got {text!r})")
+    if path.is_dir():
+        raise UsageError(f"`{flag}` must be a file, not a directory (got {text!r})")
+    return path
+
+
+def plan_from_args(args: argparse.Namespace) -> BenchPlan:
+    """Validate every flag before any run starts; ``UsageError`` names the bad one."""
+    period_ns = parse_duration_ns(args.period, flag="--period")
+    duration_ns = parse_duration_ns(args.duration, flag="--duration")
+    if duration_ns < period_ns:
+        raise UsageError(
+            f"`--duration` must be at least one `--period` ({args.period}) (got {args.duration!r})"
+        )
+    modes = (
+        _DEFAULT_MODES
+        if args.mode is None
+        else _parse_list(args.mode, flag="--mode", allowed=MODES)
+    )
+    warnings: list[str] = []
+    if args.loop is None:
+        loops: tuple[str, ...] = _DEFAULT_LOOPS
+        if not _have_module("uvloop"):
+            loops = ("asyncio",)
+            warnings.append(
+                "uvloop is not installed: skipping the uvloop runs "
+                "(pip install 'gridtick[uvloop]' to include them)"
+            )
+    else:
+        loops = _parse_list(args.loop, flag="--loop", allowed=LOOPS)
+        if "uvloop" in loops and not _have_module("uvloop"):
+            raise UsageError(
+                "`--loop uvloop` needs uvloop, which is not installed: "
+                "pip install 'gridtick[uvloop]'"
+            )
+    if any(m != "raw" for m in modes) and not hasattr(gridtick, "Scheduler"):
+        wanted = ",".join(m for m in modes if m != "raw")
+        raise UsageError(
+            f"`--mode {wanted}` needs gridtick.Scheduler, which this gridtick build lacks; "
+            "use --mode raw"
+        )
+    tasks = parse_positive_int(args.tasks, flag="--tasks")
+    cpu = None if args.cpu is None else _parse_cpu(args.cpu)
+    fifo = None if args.fifo is None else _parse_fifo(args.fifo)
+    json_path = None if args.json is None else _output_path(args.json, flag="--json")
+    plot_path = None
+    if args.plot is not None:
+        plot_path = _output_path(args.plot, flag="--plot", suffixes=_PLOT_SUFFIXES)
+        if not _have_module("matplotlib"):
+            raise UsageError(
+                "`--plot` needs matplotlib, which is not installed: pip install 'gridtick[plot]'"
+            )
+    return BenchPlan(
+        period_ns=period_ns,
+        duration_ns=duration_ns,
+        modes=modes,
+        loops=loops,
+        tasks=tasks,
+        cpu=cpu,
+        fifo=fifo,
+        json_path=json_path,
+        plot_path=plot_path,
+        warnings=tuple(warnings),
+    )
+
+
+def _parse_cpu(text: str) -> int:
+    cpu = parse_positive_int(text, flag="--cpu", minimum=0)
+    if not hasattr(os, "sched_setaffinity"):
+        raise UsageError(f"`--cpu` needs os.sched_setaffinity (Linux) (got {text!r})")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise UsageError(
+            f"`--cpu` must be one of the CPUs this process may use, "
+            f"{', '.join(map(str, allowed))} (got {text!r})"
+        )
+    return cpu
+
+
+def _parse_fifo(text: str) -> int:
+    if not hasattr(os, "SCHED_FIFO"):
+        raise UsageError(f"`--fifo` needs SCHED_FIFO (Linux) (got {text!r})")
+    lo = os.sched_get_priority_min(os.SCHED_FIFO)
+    hi = os.sched_get_priority_max(os.SCHED_FIFO)
+    return parse_positive_int(text, flag="--fifo", minimum=lo, maximum=hi)
+
+
+# --- running the workers -----------------------------------------------------------------
+
+
+class _WorkerFailed(Exception):
+    """A worker crashed (not a user mistake): exit 1 with its stderr tail."""
+
+
+def _worker_command(config: WorkerConfig) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "gridtick._cli._bench_worker",
+        "--mode",
+        config.mode,
+        "--loop",
+        config.loop,
+        "--period-ns",
+        str(config.period_ns),
+        "--duration-ns",
+        str(config.duration_ns),
+        "--tasks",
+        str(config.tasks),
+        "--series-points",
+        str(config.series_points),
+    ]
+    if config.cpu is not None:
+        cmd += ["--cpu", str(config.cpu)]
+    if config.fifo is not None:
+        cmd += ["--fifo", str(config.fifo)]
+    return cmd
+
+
+def _run_worker(config: WorkerConfig, on_tick: Any) -> dict[str, Any]:
+    """Run one worker to completion, calling ``on_tick(elapsed_s)`` while it runs."""
+    limit = config.duration_ns / 1e9 + _WORKER_GRACE_S
+    start = time.monotonic()
+    proc = subprocess.Popen(
+        _worker_command(config),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        while True:
+            try:
+                out, err = proc.communicate(timeout=0.25)
+                break
+            except subprocess.TimeoutExpired:
+                elapsed = time.monotonic() - start
+                if elapsed > limit:
+                    proc.kill()
+                    proc.communicate()
+                    raise _WorkerFailed(
+                        f"{config.mode}/{config.loop} run did not finish within {limit:.0f} s"
+                    ) from None
+                on_tick(elapsed)
+    except BaseException:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        raise
+    lines = out.strip().splitlines()
+    result: Any = None
+    if lines:
+        try:
+            result = json.loads(lines[-1])
+        except json.JSONDecodeError:
+            result = None
+    if isinstance(result, dict) and "error" in result and proc.returncode == 2:
+        raise UsageError(str(result["error"]))
+    if proc.returncode != 0 or not isinstance(result, dict):
+        tail = "\n".join(err.strip().splitlines()[-5:]) or "(no output)"
+        raise _WorkerFailed(
+            f"{config.mode}/{config.loop} run failed (exit {proc.returncode}):\n{tail}"
+        )
+    return result
+
+
+def _run_all(plan: BenchPlan) -> list[dict[str, Any]]:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    configs = plan.configs()
+    run_s = plan.duration_ns / 1e9
+    results: list[dict[str, Any]] = []
+    progress = Progress(
+        TextColumn("{task.description:<16}"),
+        BarColumn(),
+        TextColumn("run {task.fields[run]}/{task.fields[runs]}"),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+        refresh_per_second=4,  # the parent shares the machine with the worker: stay quiet
+    )
+    with progress:
+        bar = progress.add_task("starting", total=len(configs) * run_s, run=0, runs=len(configs))
+        for i, config in enumerate(configs):
+            done_s = i * run_s
+            progress.update(bar, description=f"{config.mode}/{config.loop}", run=i + 1)
+
+            def on_tick(elapsed: float, done_s: float = done_s) -> None:
+                progress.update(bar, completed=done_s + min(elapsed, run_s))
+
+            results.append(_run_worker(config, on_tick))
+            progress.update(bar, completed=(i + 1) * run_s)
+    return results
+
+
+# --- reporting ---------------------------------------------------------------------------
+
+
+def _us(ns: float | None, fmt: str = ",.1f") -> str:
+    return "—" if ns is None else format(ns / 1000, fmt)
+
+
+def _ratio(value: int | None, base: int | None) -> str:
+    if value is None or not base:
+        return "—"
+    return f"{value / base:.2f}x"
+
+
+def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
+    from rich.table import Table
+
+    raw = {r["loop"]: r for r in runs if r["mode"] == "raw"}
+    python = runs[0]["python"] if runs else sys.version.split()[0]
+    title = (
+        f"gridtick bench: period {format_ns(plan.period_ns)}, {format_ns(plan.duration_ns)} "
+        f"per run, tasks {plan.tasks}, Python {python}"
+    )
+    if plan.cpu is not None:
+        title += f", CPU {plan.cpu}"
+    if plan.fifo is not None:
+        title += f", SCHED_FIFO {plan.fifo}"
+    table = Table(
+        title=title,
+        caption="lateness = start - grid point (µs); x raw = ratio to raw on the same loop",
+    )
+    for header in ("mode", "loop"):
+        table.add_column(header)
+    for header in (
+        "cycles",
+        "p50 µs",
+        "p99 µs",
+        "p99.9 µs",
+        "max µs",
+        "drift ns/cyc",
+        "final µs",
+        "skipped",
+        "CPU µs/cyc",
+        "p50 x raw",
+        "p99 x raw",
+    ):
+        table.add_column(header, justify="right")
+    for r in runs:
+        lat = r["lateness_ns"]
+        drift = r["drift_ns_per_cycle"]
+        base = raw.get(r["loop"])
+        base_lat = base["lateness_ns"] if base else {}
+        table.add_row(
+            r["mode"],
+            r["loop"],
+            str(r["cycles"]),
+            _us(lat["p50"]),
+            _us(lat["p99"]),
+            _us(lat["p999"]),
+            _us(lat["max"]),
+            "—" if drift is None else f"{drift:+,.1f}",
+            _us(r["final_lateness_ns"]),
+            str(r["skipped_slots"]),
+            _us(r["cpu_ns_per_cycle"]),
+            _ratio(lat["p50"], base_lat.get("p50")),
+            _ratio(lat["p99"], base_lat.get("p99")),
+        )
+    return table
+
+
+def _write_json(path: Path, runs: Sequence[dict[str, Any]]) -> None:
+    # The per-cycle series only feeds the plot; the file keeps SPEC §7's shape (+ extras).
+    clean = [{k: v for k, v in r.items() if k != "series"} for r in runs]
+    try:
+        path.write_text(json.dumps({"runs": clean}, indent=2) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"`--json` cannot write {str(path)!r}: {exc.strerror}") from None
+
+
+_COLORS = {
+    ("grid", "asyncio"): "tab:blue",
+    ("grid", "uvloop"): "tab:cyan",
+    ("legacy", "asyncio"): "tab:red",
+    ("legacy", "uvloop"): "tab:orange",
+    ("raw", "asyncio"): "black",
+    ("raw", "uvloop"): "tab:gray",
+}
+
+
+def _plot(plan: BenchPlan, path: Path, runs: Sequence[dict[str, Any]]) -> None:
+    matplotlib: Any = importlib.import_module("matplotlib")
+    matplotlib.use("Agg")  # files only: never open a window or need a display
+    plt: Any = importlib.import_module("matplotlib.pyplot")
+    fig, ax = plt.subplots(figsize=(11, 6), layout="constrained")
+    for r in runs:
+        series = r.get("series") or {"x": [], "y": []}
+        ax.plot(
+            series["x"],
+            [y / 1000 for y in series["y"]],
+            label=f"{r['mode']}/{r['loop']}",
+            color=_COLORS.get((r["mode"], r["loop"])),
+            linewidth=0.8,
+            alpha=0.85,
+        )
+    # symlog: LEGACY's drift spans decades while GRID stays in a flat band near the floor;
+    # lateness under 10 µs is noise on any Linux box, so that part stays linear.
+    ax.set_yscale("symlog", linthresh=10)
+    ticker: Any = importlib.import_module("matplotlib.ticker")
+    ax.yaxis.set_major_locator(
+        ticker.SymmetricalLogLocator(base=10, linthresh=10, subs=(1.0, 2.0, 5.0))
+    )
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _pos: f"{v:,g}"))
+    ax.set_xlabel("cycle index")
+    ax.set_ylabel("lateness (µs, symlog)")
+    ax.set_title(
+        f"lateness per cycle, period {format_ns(plan.period_ns)}, "
+        f"{format_ns(plan.duration_ns)} per run (max per bucket, ≤ {_SERIES_POINTS} points)"
+    )
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(loc="center right")  # upper left is where LEGACY climbs
+    try:
+        fig.savefig(path, dpi=120)
+    except OSError as exc:
+        raise UsageError(f"`--plot` cannot write {str(path)!r}: {exc.strerror}") from None
+    finally:
+        plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``gridtick bench``; 0 = done, 1 = a worker crashed, 2 = a usage error."""
+    from rich.console import Console
+
+    plan = plan_from_args(args)
+    err = Console(stderr=True)
+    for warning in plan.warnings:
+        err.print(f"gridtick bench: warning: {warning}", style="yellow", highlight=False)
+    try:
+        runs = _run_all(plan)
+    except _WorkerFailed as exc:
+        print(f"gridtick bench: error: {exc}", file=sys.stderr)
+        return 1
+    out = Console(width=None if sys.stdout.isatty() else 200)
+    out.print(_table(plan, runs))
+    if plan.json_path is not None:
+        _write_json(plan.json_path, runs)
+        err.print(f"wrote {plan.json_path}", highlight=False)
+    if plan.plot_path is not None:
+        _plot(plan, plan.plot_path, runs)
+        err.print(f"wrote {plan.plot_path}", highlight=False)
+    return 0
