@@ -9,7 +9,7 @@ import random
 from fractions import Fraction
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gridtick._stats import Histogram, LinearFit, Summary, TaskStats
@@ -359,3 +359,34 @@ def test_task_stats_to_dict_is_json() -> None:
     assert d["lateness"] == stats.lateness.to_dict()
     assert d["exec_time"] == dict.fromkeys(SUMMARY_FIELDS, 0)
     assert (d["drift_ns_per_cycle"], d["last_lateness_ns"]) == (0.25, None)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.integers(-(10**12), 10**12) | st.integers(-300, 300), max_size=400))
+def test_record_many_equals_record(values: list[int]) -> None:
+    """A batch gives exactly the buckets, min, max and total of one record per value."""
+    one, many = Histogram(), Histogram()
+    for v in values:
+        one.record(v)
+    many.record(5)
+    one.record(5)
+    many.record_many(values)
+    assert many._counts == one._counts
+    assert (many.min, many.max, many.total) == (one.min, one.max, one.total)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(-1000, 10**6), st.lists(st.integers(-(10**9), 10**9), max_size=300))
+def test_add_run_equals_add(x0: int, ys: list[int]) -> None:
+    """A run of consecutive x gives exactly the accumulators of one add per point."""
+    one, run = LinearFit(), LinearFit()
+    for k, y in enumerate(ys):
+        one.add(x0 + k, y)
+    run.add_run(x0, ys)
+    assert (run._n, run._sx, run._sy, run._sxy, run._sxx) == (
+        one._n,
+        one._sx,
+        one._sy,
+        one._sxy,
+        one._sxx,
+    )

@@ -59,9 +59,25 @@ class GridTimer:
 
     ``periods_ns[i]`` and ``offsets_ns[i]`` describe task ``i``. All tasks share
     ``epoch_ns``. See the module docstring for the exact rules.
+
+    Tasks with the same period and offset form one *lattice*: they are always due
+    together and share ``next``, ``carry`` and served-ness, so the heap holds one
+    entry per lattice and a tick with 100 due tasks of one period is one heap
+    operation.
     """
 
-    __slots__ = ("_carry", "_epoch", "_heap", "_next", "_offsets", "_periods", "_served")
+    __slots__ = (
+        "_carry",
+        "_epoch",
+        "_heap",
+        "_lattice_of",
+        "_members",
+        "_next",
+        "_offsets",
+        "_periods",
+        "_served",
+        "_task_count",
+    )
 
     def __init__(
         self,
@@ -87,22 +103,35 @@ class GridTimer:
                 raise ConfigurationError(
                     f"`offsets_ns[{i}]` must be an int in [0, {period}) (got {offset!r})"
                 )
+        lattices: dict[tuple[int, int], int] = {}
+        self._members: list[list[int]] = []
+        self._periods: list[int] = []
+        self._offsets: list[int] = []
+        self._lattice_of: list[int] = []
+        for i, key in enumerate(zip(periods, offsets, strict=True)):
+            lattice = lattices.get(key)
+            if lattice is None:
+                lattice = lattices[key] = len(self._members)
+                self._members.append([])
+                self._periods.append(key[0])
+                self._offsets.append(key[1])
+            self._members[lattice].append(i)
+            self._lattice_of.append(lattice)
         self._epoch = epoch_ns
-        self._periods = periods
-        self._offsets = offsets
-        self._next = [epoch_ns + o + p for p, o in zip(periods, offsets, strict=True)]
-        self._carry = [0] * len(periods)
-        self._served = [False] * len(periods)
-        self._heap = [(n, i) for i, n in enumerate(self._next)]
+        self._task_count = len(periods)
+        self._next = [epoch_ns + o + p for p, o in zip(self._periods, self._offsets, strict=True)]
+        self._carry = [0] * len(self._members)
+        self._served = [False] * len(self._members)
+        self._heap = [(n, j) for j, n in enumerate(self._next)]
         heapq.heapify(self._heap)
 
     def __len__(self) -> int:
-        return len(self._periods)
+        return self._task_count
 
     def __repr__(self) -> str:
         return (
-            f"<GridTimer tasks={len(self._periods)} epoch_ns={self._epoch} "
-            f"next_deadline_ns={self.next_deadline_ns()}>"
+            f"<GridTimer tasks={self._task_count} lattices={len(self._members)} "
+            f"epoch_ns={self._epoch} next_deadline_ns={self.next_deadline_ns()}>"
         )
 
     @property
@@ -111,7 +140,7 @@ class GridTimer:
 
     def next_of(self, task: int) -> int:
         """The next unserved slot of ``task``."""
-        return self._next[task]
+        return self._next[self._lattice_of[task]]
 
     def next_deadline_ns(self) -> int | None:
         """The earliest next slot of any task; ``None`` for an empty grid."""
@@ -125,31 +154,42 @@ class GridTimer:
 
     def take_due(self, now_ns: int) -> list[Due]:
         """Every task due at ``now_ns``, once each, in registration order."""
+        due = [
+            Due(i, skipped, late_by, nominal)
+            for members, skipped, late_by, nominal in self.take_due_lattices(now_ns)
+            for i in members
+        ]
+        if len(due) > 1:
+            due.sort()
+        return due
+
+    def take_due_lattices(self, now_ns: int) -> list[tuple[list[int], int, int, int]]:
+        """The due lattices: ``(task indices, skipped, late_by_ns, nominal_ns)`` each.
+
+        The dispatcher's form of ``take_due``: the same rules, one entry per
+        lattice instead of one ``Due`` per task. Do not modify the index lists.
+        """
         heap = self._heap
         if not heap or heap[0][0] > now_ns:
             return []
-        taken: list[int] = []
-        while heap and heap[0][0] <= now_ns:
-            taken.append(heapq.heappop(heap)[1])
-        if len(taken) > 1:
-            taken.sort()
         nexts, periods, carry, served = self._next, self._periods, self._carry, self._served
-        due: list[Due] = []
-        for i in taken:
-            period = periods[i]
-            skipped = carry[i]
-            carry[i] = 0
-            stepped = nexts[i] + period
+        members = self._members
+        due = []
+        while heap[0][0] <= now_ns:
+            j = heap[0][1]
+            period = periods[j]
+            skipped = carry[j]
+            stepped = nexts[j] + period
             if stepped > now_ns:
                 nxt = stepped
+                carry[j] = 0
             else:
-                base = self._epoch + self._offsets[i]
+                base = self._epoch + self._offsets[j]
                 nxt = base + ((now_ns - base) // period + 1) * period
-                if served[i]:
-                    carry[i] = (nxt - stepped) // period
-            served[i] = True
-            nexts[i] = nxt
+                carry[j] = (nxt - stepped) // period if served[j] else 0
+            served[j] = True
+            nexts[j] = nxt
             nominal = nxt - period
-            due.append(Due(i, skipped, now_ns - nominal, nominal))
-            heapq.heappush(heap, (nxt, i))
+            due.append((members[j], skipped, now_ns - nominal, nominal))
+            heapq.heapreplace(heap, (nxt, j))
         return due

@@ -32,12 +32,12 @@ from typing import Any, TypeVar
 import structlog
 
 from ._clock import as_now_ns
-from ._eager import eager_start
+from ._eager import StandIn, eager_start
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
 from ._grid import GridTimer, base_period_ns
 from ._stats import TaskStats
 from ._task import Task, exact_ns, inspect_callable, resolve_period, to_ns
-from ._telemetry import CycleRecord
+from ._telemetry import CycleRecord, TaskTelemetry
 from ._timer import MasterTimer, default_master_timer
 from ._trigger import Trigger
 
@@ -189,6 +189,8 @@ class Scheduler:
         self._window_start_ns = 0
         self._next_window_ns = _FOREVER
         self._anomalies_logged: set[tuple[str, str]] = set()
+        self._want_records = False
+        self._to_fold: list[TaskTelemetry] = []
 
     # ------------------------------------------------------------------ registration
 
@@ -461,6 +463,14 @@ class Scheduler:
             self._window_start_ns = self._tnow()
             self._next_window_ns = self._window_start_ns + self._window_ns
 
+        for task in self._tasks:
+            # Each task runs in its own context, copied from run()'s and kept across runs.
+            task.context = contextvars.copy_context()
+            task.done_cb = functools.partial(self._on_run_done, task)
+            task.telemetry.on_full = self._fold_soon
+            task.telemetry.on_anomaly = self._on_telemetry_anomaly
+        self._want_records = self._on_cycle is not None or self._log_cycles
+
         legacy = self._mode is DispatchMode.LEGACY
         for group in self._groups.values():
             if group.cyclic and not legacy:
@@ -520,7 +530,7 @@ class Scheduler:
             self._state = SchedulerState.STOPPING
         self._close_wakes()
         try:
-            runs = [t.run_task for t in self._tasks if t.in_flight and t.run_task is not None]
+            runs = [t.run_task for t in self._tasks if t.run_task is not None]
             if runs:
                 _, late = await asyncio.wait(runs, timeout=self._stop_timeout)
                 for run in late:
@@ -558,50 +568,63 @@ class Scheduler:
 
     def _start_phase(self, group: _Group, now: int) -> None:
         grid = group.grid
-        due = grid.take_due(now) if grid is not None else ()
+        due = grid.take_due_lattices(now) if grid is not None else ()
         pending = group.pending
         if not due and not pending:
             return
         group.open = 1  # held until every submit is done, so no run closes the phase early
         cyclic = group.cyclic
         submit = self._submit
-        for d in due:
-            submit(cyclic[d.task], d.skipped, d.late_by_ns, d.nominal_ns)
+        t = self._tnow()  # each run's end is the next one's start: one clock read per run
+        if len(due) == 1:
+            members, skipped, late_by, nominal = due[0]
+            for i in members:
+                t = submit(cyclic[i], skipped, late_by, nominal, t)
+        elif due:  # several lattices: submit in registration order
+            for i, (_, skipped, late_by, nominal) in sorted(
+                (i, lattice) for lattice in due for i in lattice[0]
+            ):
+                t = submit(cyclic[i], skipped, late_by, nominal, t)
         if pending:
             group.pending = []
             for task in pending:
                 task.pending = False
-                submit(task, 0, None, task.fire_ns)
+                t = submit(task, 0, None, task.fire_ns, t)
         group.open -= 1
         if not group.open:
             self._close_barrier(group)
 
-    def _submit(self, task: Task, skipped: int, late_by: int | None, nominal: int) -> None:
-        """The one place a run starts. The task is not in flight (barrier invariant)."""
+    def _submit(
+        self, task: Task, skipped: int, late_by: int | None, nominal: int, start: int
+    ) -> int:
+        """The one place a run starts; returns the telemetry time it finished (or left).
+
+        The task is not in flight (the barrier's rule). The caller holds the
+        phase open, so a run that finishes here never closes the barrier itself.
+        """
         group = task.group
         group.open += 1
         group.phase.append(task)
-        task.in_flight = True
-        task.run_exc = task.run_task = None
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
             late_by = self._now() - nominal
+            start = self._tnow()
         task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-        start = self._tnow()
         task.run_start = start
         try:
             if task.takes_cycle:
                 result = task.fn(task.telemetry.peek(start, skipped, late_by, nominal))
             else:
                 result = task.fn()
-            if task.is_coro or inspect.iscoroutine(result):
+            if task.is_coro or (result is not None and inspect.iscoroutine(result)):
                 assert self._loop is not None
-                run = eager_start(self._loop, result, contextvars.copy_context(), task.name)
-                if run is not None:
+                run = eager_start(self._loop, result, task.context, task.stand_in)
+                if run is not None:  # suspended: it finishes in its own Task
+                    task.stand_in = StandIn(task.name)
                     task.run_task = run
-                    run.add_done_callback(functools.partial(self._on_run_done, task))
-                    return
+                    run.add_done_callback(task.done_cb)  # type: ignore[arg-type]
+                    return self._tnow()
         except Exception as exc:  # recorded as a fault, logged at the barrier
             task.run_exc = exc
         except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
@@ -609,8 +632,9 @@ class Scheduler:
             task.run_end = self._tnow()
             self._finish(task)
             raise
-        task.run_end = self._tnow()
-        self._finish(task)
+        end = task.run_end = self._tnow()
+        group.open -= 1
+        return end
 
     def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
         task.run_end = self._tnow()
@@ -630,11 +654,7 @@ class Scheduler:
 
     def _close_barrier(self, group: _Group) -> None:
         phase, group.phase = group.phase, []
-        on_cycle = self._on_cycle
-        log_cycles = self._log_cycles
-        loop = self._loop
-        assert loop is not None
-        last_end = 0
+        want = self._want_records
         for task in phase:
             exc = task.run_exc
             record = task.telemetry.record(
@@ -644,40 +664,19 @@ class Scheduler:
                 task.late_by,
                 task.nominal,
                 exc is not None,
+                want,
             )
-            task.in_flight = False
-            last_end = task.run_end
             if exc is not None:
                 task.run_exc = None
-                self._task_failed(task, record, exc)
-            if record.skipped:
-                self._anomaly(
-                    task,
-                    "slot_skipped",
-                    index=record.index,
-                    skipped=record.skipped,
-                    slot=record.slot,
-                )
-            if record.overrun:
-                self._anomaly(
-                    task,
-                    "task_overrun",
-                    index=record.index,
-                    exec_ns=record.exec_ns,
-                    period_ns=task.period_ns,
-                )
-            if log_cycles:
-                self._defer("debug", "cycle", record._asdict())
-            if on_cycle is not None:
-                try:
-                    on_cycle(record)
-                except Exception:
-                    self._anomaly(task, "on_cycle_failed", exc_info=True)
+                self._task_failed(task, exc)
+            if record is not None:
+                self._emit(record)
             if task.fd is not None and self._state is SchedulerState.RUNNING:
-                loop.add_reader(task.fd, self._on_fd_ready, task)
-        if last_end >= self._next_window_ns:
+                assert self._loop is not None
+                self._loop.add_reader(task.fd, self._on_fd_ready, task)
+        if phase and phase[-1].run_end >= self._next_window_ns:
             self._next_window_ns = _FOREVER  # until the flush sets the next one
-            loop.call_soon(self._flush_windows)
+            self._call_soon(self._flush_windows)
         if self._state is not SchedulerState.RUNNING:
             return
         if group.legacy:
@@ -685,7 +684,45 @@ class Scheduler:
         elif group.pending or (
             group.grid is not None and (group.grid.next_deadline_ns() or _FOREVER) <= self._now()
         ):
-            loop.call_soon(self._resume_group, group)  # ticks that came while the barrier was open
+            self._call_soon(self._resume_group, group)  # ticks that came while it was open
+
+    def _emit(self, record: CycleRecord) -> None:
+        if self._log_cycles:
+            self._defer("debug", "cycle", record._asdict())
+        on_cycle = self._on_cycle
+        if on_cycle is not None:
+            try:
+                on_cycle(record)
+            except Exception:
+                task = self._by_name[record.task]
+                self._anomaly(task, "on_cycle_failed", exc_info=True)
+
+    def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
+        assert self._loop is not None
+        self._loop.call_soon(callback, *args)
+
+    def _fold_soon(self, telemetry: TaskTelemetry) -> None:
+        # Full buffers are folded into the histograms in the next loop iteration, after
+        # the phase, not inside it.
+        if not self._to_fold:
+            self._call_soon(self._fold)
+        self._to_fold.append(telemetry)
+
+    def _fold(self) -> None:
+        to_fold, self._to_fold = self._to_fold, []
+        for telemetry in to_fold:
+            telemetry.fold()
+
+    def _on_telemetry_anomaly(
+        self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
+    ) -> None:
+        task = self._by_name[telemetry.name]
+        if skipped:
+            self._anomaly(task, "slot_skipped", index=index, skipped=skipped, slot=slot)
+        if overrun_ns:
+            self._anomaly(
+                task, "task_overrun", index=index, exec_ns=overrun_ns, period_ns=task.period_ns
+            )
 
     def _resume_group(self, group: _Group) -> None:
         if self._state is SchedulerState.RUNNING and not group.open:
@@ -703,7 +740,7 @@ class Scheduler:
             return
         group = task.group
         group.open = 1
-        self._submit(task, 0, None, 0)
+        self._submit(task, 0, None, 0, self._tnow())
         group.open -= 1
         if not group.open:
             self._close_barrier(group)
@@ -780,7 +817,7 @@ class Scheduler:
         self._anomalies_logged.add(key)
         self._defer("warning", event, {"task": task.name, **fields})
 
-    def _task_failed(self, task: Task, record: CycleRecord, exc: BaseException) -> None:
+    def _task_failed(self, task: Task, exc: BaseException) -> None:
         # Throttled like the anomalies: a task failing every tick logs one traceback per window.
         key = (task.name, "task_failed")
         if key in self._anomalies_logged:
@@ -789,7 +826,12 @@ class Scheduler:
         self._defer(
             "error",
             "task_failed",
-            {"task": task.name, "index": record.index, "error": repr(exc), "exc_info": exc},
+            {
+                "task": task.name,
+                "index": task.telemetry.cycles - 1,
+                "error": repr(exc),
+                "exc_info": exc,
+            },
         )
 
     def _flush_windows(self) -> None:

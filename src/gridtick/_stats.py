@@ -37,6 +37,9 @@ points (10**7 cycles of nanosecond lateness lose nothing).
 
 from __future__ import annotations
 
+import operator
+from bisect import bisect_left
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -62,6 +65,22 @@ def _bucket_value(key: int) -> int:
         return key
     e = (key >> _SUB_BITS) - 1
     return ((key - (e << _SUB_BITS)) << e) + (1 << (e - 1))
+
+
+def _key_and_upper(value: int) -> tuple[int, int]:
+    """The bucket key of ``value`` and the smallest value above its bucket."""
+    if value >= 0:
+        if value < _EXACT:
+            return value, value + 1
+        e = value.bit_length() - _SHIFT
+        top = value >> e
+        return (e << _SUB_BITS) + top, (top + 1) << e
+    a = -value
+    if a < _EXACT:
+        return value, value + 1
+    e = a.bit_length() - _SHIFT
+    top = a >> e
+    return -((e << _SUB_BITS) + top), 1 - (top << e)
 
 
 def _rank(q_scaled: int, count: int) -> int:
@@ -136,6 +155,33 @@ class Histogram:
             self._min = self._max = value
         counts[key] = counts.get(key, 0) + 1
         self._total += value
+
+    def record_many(self, values: Iterable[int]) -> None:
+        """Count many values at once: the same result as ``record`` on each, cheaper.
+
+        The batch is sorted (in C) and each touched bucket is counted with one
+        bisect, so the Python-level work is per bucket, not per value.
+        """
+        ordered = sorted(values)
+        n = len(ordered)
+        if not n:
+            return
+        counts = self._counts
+        first, last = ordered[0], ordered[-1]
+        if counts:
+            if first < self._min:
+                self._min = first
+            if last > self._max:
+                self._max = last
+        else:
+            self._min, self._max = first, last
+        self._total += sum(ordered)
+        i = 0
+        while i < n:
+            key, upper = _key_and_upper(ordered[i])
+            j = bisect_left(ordered, upper, i) if ordered[-1] >= upper else n
+            counts[key] = counts.get(key, 0) + j - i
+            i = j
 
     @property
     def count(self) -> int:
@@ -295,6 +341,11 @@ class Summary:
 _EMPTY_SUMMARY = Summary(0, 0, 0, 0, 0, 0, 0, 0)
 
 
+def _sum_squares(n: int) -> int:
+    """0² + 1² + … + (n-1)²."""
+    return (n - 1) * n * (2 * n - 1) // 6
+
+
 class LinearFit:
     """Running least-squares slope of ``y`` over ``x``, exact integer accumulators."""
 
@@ -317,6 +368,18 @@ class LinearFit:
         self._sy += y
         self._sxy += x * y
         self._sxx += x * x
+
+    def add_run(self, x0: int, ys: Sequence[int]) -> None:
+        """Add the points ``(x0 + k, ys[k])``: one call for a run of consecutive ``x``."""
+        m = len(ys)
+        if not m:
+            return
+        x1 = x0 + m  # exclusive
+        self._n += m
+        self._sx += (x0 + x1 - 1) * m // 2
+        self._sxx += _sum_squares(x1) - _sum_squares(x0)
+        self._sy += sum(ys)
+        self._sxy += sum(map(operator.mul, range(x0, x1), ys))
 
     @property
     def count(self) -> int:

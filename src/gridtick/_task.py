@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextvars
 import functools
 import inspect
 import math
@@ -10,6 +11,7 @@ from collections.abc import Callable
 from datetime import timedelta
 from typing import TYPE_CHECKING, Any
 
+from ._eager import StandIn
 from ._exceptions import ConfigurationError, SignatureError
 from ._telemetry import TaskTelemetry
 
@@ -135,12 +137,13 @@ class Task:
     """One registered task and the state of its (at most one) run in flight."""
 
     __slots__ = (
+        "context",
+        "done_cb",
         "fd",
         "fire_ns",
         "fn",
         "grid_index",
         "group",
-        "in_flight",
         "is_coro",
         "late_by",
         "name",
@@ -153,6 +156,7 @@ class Task:
         "run_start",
         "run_task",
         "skipped",
+        "stand_in",
         "takes_cycle",
         "telemetry",
         "triggers",
@@ -179,8 +183,10 @@ class Task:
         self.telemetry = TaskTelemetry(name, period_ns)
         self.triggers: list[Trigger] = []
         self.fd: int | None = None
-        # the run in flight (at most one per task, so it lives here)
-        self.in_flight = False
+        # The run in flight: at most one per task (the barrier's rule), so it lives here.
+        self.context = contextvars.Context()  # replaced by a copy of run()'s context at start
+        self.stand_in = StandIn(name)
+        self.done_cb: Callable[[Any], None] | None = None
         self.pending = False  # event fired and not yet submitted
         self.fire_ns = 0
         self.skipped = 0

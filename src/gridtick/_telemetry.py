@@ -13,6 +13,7 @@ Nothing here reads a clock or logs: the scheduler passes instants in.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 from ._stats import Histogram, LinearFit, TaskStats
@@ -73,10 +74,28 @@ class CycleRecord(NamedTuple):
     """``exec_ns > period`` (cyclic tasks only)."""
 
 
+_BATCH = 256
+"""Values buffered per task before a fold into the histograms is requested."""
+_MAX_BUFFER = 16 * _BATCH
+"""Buffered values at which a fold happens at once, requested or not."""
+
+_new_record = tuple.__new__  # CycleRecord without NamedTuple's Python-level __new__
+
+
 class TaskTelemetry:
-    """Running telemetry of one task; ``record`` is on the hot path."""
+    """Running telemetry of one task; ``record`` is on the hot path.
+
+    ``record`` only computes the cycle's numbers and appends them to small
+    buffers; ``fold`` moves a buffer into the histograms and the drift fit in
+    one batch (sorted once, one bisect per bucket), off the hot path. Every
+    query folds first, so what it returns is exact up to the last record.
+    """
 
     __slots__ = (
+        "_buf_exec",
+        "_buf_index0",
+        "_buf_jitter",
+        "_buf_lateness",
         "_epoch",
         "_prev_start",
         "_slot",
@@ -89,6 +108,8 @@ class TaskTelemetry:
         "last_lateness",
         "lateness",
         "name",
+        "on_anomaly",
+        "on_full",
         "overruns",
         "period_ns",
         "skipped",
@@ -101,9 +122,19 @@ class TaskTelemetry:
         "w_skipped",
     )
 
-    def __init__(self, name: str, period_ns: int) -> None:
+    def __init__(
+        self,
+        name: str,
+        period_ns: int,
+        on_full: Callable[[TaskTelemetry], object] | None = None,
+        on_anomaly: Callable[[TaskTelemetry, int, int, int, int], object] | None = None,
+    ) -> None:
         self.name = name
         self.period_ns = period_ns
+        self.on_full = on_full or TaskTelemetry.fold
+        """Called when the buffers are full (default: fold at once)."""
+        self.on_anomaly = on_anomaly
+        """Called as ``(telemetry, index, slot, skipped, overrun exec_ns or 0)``."""
         self._epoch: int | None = None
         self.anchored = False  # the grid epoch is set on the first record
         self._slot = -1
@@ -114,9 +145,13 @@ class TaskTelemetry:
         self.jitter = Histogram()
         self.exec_time = Histogram()
         self.fit = LinearFit()
-        self.w_lateness: list[int] = []
+        self.w_lateness = Histogram()
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         self.w_first_index = self.w_first_slot = 0
+        self._buf_lateness: list[int] = []
+        self._buf_exec: list[int] = []
+        self._buf_jitter: list[int] = []
+        self._buf_index0 = 0
 
     def peek(self, start_ns: int, skipped: int, late_by_ns: int | None, nominal_ns: int) -> Cycle:
         """The ``Cycle`` the next ``record`` with these arguments will describe."""
@@ -140,8 +175,9 @@ class TaskTelemetry:
         late_by_ns: int | None,
         nominal_ns: int,
         faulted: bool,
-    ) -> CycleRecord:
-        """Account one finished run and return its record.
+        want_record: bool,
+    ) -> CycleRecord | None:
+        """Account one finished run; its ``CycleRecord`` if ``want_record``.
 
         ``late_by_ns`` is the dispatcher's offset from the grid point (GRID) or
         ``None`` (LEGACY, events); it is used only on the first record.
@@ -150,64 +186,99 @@ class TaskTelemetry:
         period = self.period_ns
         index = self.cycles
         if period:
-            if self._epoch is None:
-                self._epoch = start_ns - (late_by_ns or 0)
+            epoch = self._epoch
+            if epoch is None:
+                epoch = self._epoch = start_ns - (late_by_ns or 0)
                 self.anchored = True
-                self._slot = slot = 0
-                skipped = 0  # slots before the first dispatch never count
+                slot = skipped = 0  # slots before the first dispatch never count
             else:
-                self._slot = slot = self._slot + 1 + skipped
-            nominal = self._epoch + slot * period
+                slot = self._slot + 1 + skipped
+            self._slot = slot
+            nominal = epoch + slot * period
         else:
             slot, nominal, skipped = index, nominal_ns, 0
         lateness = start_ns - nominal
         exec_ns = end_ns - start_ns
         prev = self._prev_start
         self._prev_start = start_ns
-        if prev is None:
-            actual = jitter = None
-        else:
-            actual = start_ns - prev
-            if period:
-                jitter = abs(actual - (1 + skipped) * period)
-                self.jitter.record(jitter)
-            else:
-                jitter = None
-        overrun = 0 < period < exec_ns
-
+        jitter = None
+        if prev is not None and period:
+            jitter = start_ns - prev - (1 + skipped) * period
+            if jitter < 0:
+                jitter = -jitter
+            self._buf_jitter.append(jitter)
         self.cycles = index + 1
         self.last_lateness = lateness
-        self.lateness.record(lateness)
-        self.exec_time.record(exec_ns)
-        self.fit.add(index, lateness)
+        buf = self._buf_lateness
+        buf.append(lateness)
+        self._buf_exec.append(exec_ns)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = index, slot
         self.w_cycles += 1
-        self.w_lateness.append(lateness)
+        overrun = 0 < period < exec_ns
+        if skipped or overrun or faulted:
+            self._count_anomalies(index, slot, skipped, exec_ns if overrun else 0, faulted)
+        if len(buf) >= _BATCH:
+            if len(buf) == _BATCH:
+                self.on_full(self)  # usually folds soon, off the hot path
+            elif len(buf) >= _MAX_BUFFER:
+                self.fold()  # the loop never idled: keep memory bounded
+        if not want_record:
+            return None
+        return _new_record(
+            CycleRecord,
+            (
+                self.name,
+                index,
+                slot,
+                nominal,
+                start_ns,
+                end_ns,
+                lateness,
+                None if prev is None else start_ns - prev,
+                jitter,
+                exec_ns,
+                skipped,
+                faulted,
+                overrun,
+            ),
+        )
+
+    def _count_anomalies(
+        self, index: int, slot: int, skipped: int, overrun_ns: int, faulted: bool
+    ) -> None:
         if skipped:
             self.skipped += skipped
             self.w_skipped += skipped
-        if overrun:
+        if overrun_ns:
             self.overruns += 1
             self.w_overruns += 1
         if faulted:
             self.faults += 1
             self.w_faults += 1
-        return CycleRecord(
-            self.name,
-            index,
-            slot,
-            nominal,
-            start_ns,
-            end_ns,
-            lateness,
-            actual,
-            jitter,
-            exec_ns,
-            skipped,
-            faulted,
-            overrun,
-        )
+        if (skipped or overrun_ns) and self.on_anomaly is not None:
+            self.on_anomaly(self, index, slot, skipped, overrun_ns)
+
+    @property
+    def pending(self) -> int:
+        """Records not yet folded into the histograms."""
+        return len(self._buf_lateness)
+
+    def fold(self) -> None:
+        """Move the buffered values into the histograms and the drift fit."""
+        lateness = self._buf_lateness
+        if lateness:
+            self.lateness.record_many(lateness)
+            self.w_lateness.record_many(lateness)
+            self.fit.add_run(self._buf_index0, lateness)
+            self._buf_index0 += len(lateness)
+            self._buf_lateness = []
+        if self._buf_exec:
+            self.exec_time.record_many(self._buf_exec)
+            self._buf_exec = []
+        if self._buf_jitter:
+            self.jitter.record_many(self._buf_jitter)
+            self._buf_jitter = []
 
     @property
     def slot(self) -> int:
@@ -218,9 +289,8 @@ class TaskTelemetry:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
         if not self.w_cycles:
             return None
-        values = sorted(self.w_lateness)
-        count = len(values)
-        p99 = values[min(count - 1, max(0, -(-99 * count // 100) - 1))]  # nearest rank
+        self.fold()
+        w = self.w_lateness
         window: dict[str, int | float] = {
             "period_ns": self.period_ns,
             "cycles": self.w_cycles,
@@ -231,20 +301,21 @@ class TaskTelemetry:
             "skipped": self.w_skipped,
             "overruns": self.w_overruns,
             "faults": self.w_faults,
-            "lateness_min_ns": values[0],
-            "lateness_mean_ns": sum(values) // count,
-            "lateness_max_ns": values[-1],
-            "lateness_p99_ns": p99,
+            "lateness_min_ns": w.min,
+            "lateness_mean_ns": w.total // self.w_cycles,
+            "lateness_max_ns": w.max,
+            "lateness_p99_ns": w.percentile(99),
             "drift_ns_per_cycle": self.fit.slope(),
             "window_start_ns": start_ns,
             "window_end_ns": end_ns,
         }
-        self.w_lateness = []
+        w.reset()
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         return window
 
     def stats(self) -> TaskStats:
         """A frozen snapshot of everything recorded so far."""
+        self.fold()
         return TaskStats(
             name=self.name,
             period_ns=self.period_ns,

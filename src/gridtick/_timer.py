@@ -45,6 +45,7 @@ __all__ = [
     "timerfd_available",
 ]
 
+_BYTEORDER = sys.byteorder
 _CLOCK_MONOTONIC = 1
 _TFD_TIMER_ABSTIME = 1
 _TFD_CLOEXEC = 0o2000000
@@ -174,7 +175,7 @@ class TimerFd:
             return 0
         except InterruptedError:  # pragma: no cover - PEP 475 retries; kept for clarity
             return 0
-        return int.from_bytes(data, sys.byteorder)
+        return int.from_bytes(data, _BYTEORDER)
 
     def close(self) -> None:
         if self._fd >= 0:
@@ -211,8 +212,14 @@ class TimerFdMaster:
         self._timer, self._loop = timer, loop
 
     def drain(self) -> int:
+        # TimerFd.read_expirations inlined: this runs once per tick.
         timer = self._timer
-        return 0 if timer is None else timer.read_expirations()
+        if timer is None:
+            return 0
+        try:
+            return int.from_bytes(os.read(timer._fd, 8), _BYTEORDER)
+        except BlockingIOError:
+            return 0
 
     def close(self) -> None:
         timer, loop = self._timer, self._loop

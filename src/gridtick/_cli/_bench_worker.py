@@ -159,31 +159,19 @@ async def _measure_scheduler(mode: str, period_ns: int, duration_ns: int, tasks:
             f"`--mode {mode}` needs gridtick.Scheduler, which this gridtick build lacks; "
             "use --mode raw"
         )
-    lateness: array[int] = array("q")
-    skipped = 0
-    grid0: int | None = None  # absolute grid point of slot 0, set at the first record
-    anchor_offset_ns: int | None = None
+    # t0 stamps CLOCK_MONOTONIC as its body starts, as raw stamps its wake: the same
+    # cost and the same witness for every mode. Its grid point is found afterwards.
+    stamps: array[int] = array("q")
+    stamp = stamps.append
+    now = time.monotonic_ns
 
-    def on_cycle(record: Any) -> None:
-        nonlocal skipped, grid0, anchor_offset_ns
-        if record.task != "t0":
-            return
-        if grid0 is None:
-            # Measure against the absolute grid epoch + k*P, as raw does. The record's own
-            # lateness is anchored on start - late_by (SPEC §5), which also absorbs the first
-            # run's wake-to-start delay; compare the two through "anchor_offset_ns".
-            epoch = sched.epoch_ns
-            # Slot 0 is epoch + P (SPEC §2) unless the first run came whole periods late;
-            # max() keeps a LEGACY timer that fired early (uvloop rounds) honest: negative.
-            k0 = max(1, (record.nominal_ns - epoch) // period_ns)
-            grid0 = epoch + (k0 - record.slot) * period_ns
-            anchor_offset_ns = record.nominal_ns - (grid0 + record.slot * period_ns)
-        lateness.append(record.start_ns - (grid0 + record.slot * period_ns))
-        skipped += record.skipped
+    async def t0() -> None:
+        stamp(now())
 
     dispatch = api.DispatchMode.GRID if mode == "grid" else api.DispatchMode.LEGACY
-    sched = api.Scheduler(mode=dispatch, logger=_silent_logger(), on_cycle=on_cycle)
-    for i in range(tasks):
+    sched = api.Scheduler(mode=dispatch, logger=_silent_logger())
+    sched.add_cyclic(t0, period_ns=period_ns, name="t0")
+    for i in range(1, tasks):
         sched.add_cyclic(_noop, period_ns=period_ns, name=f"t{i}")
     _settle()
     cpu0 = time.process_time_ns()
@@ -192,8 +180,25 @@ async def _measure_scheduler(mode: str, period_ns: int, duration_ns: int, tasks:
     cpu_ns = time.process_time_ns() - cpu0
     wall_ns = time.monotonic_ns() - wall0
     own: dict[str, object] = sched.stats()["t0"].to_dict()
-    own["anchor_offset_ns"] = anchor_offset_ns
-    return _Measured(lateness, skipped, cpu_ns, wall_ns, stats=own)
+    lateness = grid_lateness(stamps, sched.epoch_ns, period_ns, follow_grid=mode == "grid")
+    return _Measured(lateness, int(own["skipped_slots"]), cpu_ns, wall_ns, stats=own)  # type: ignore[call-overload]
+
+
+def grid_lateness(
+    stamps: Sequence[int], epoch_ns: int, period_ns: int, *, follow_grid: bool
+) -> array[int]:
+    """Each stamp minus its point ``epoch + k*period`` on the absolute grid (k >= 1).
+
+    GRID serves the last grid point at or before its wake (skip-realign), so k is
+    that point, and at least one more than the previous k. LEGACY has no notion of
+    a grid point: its n-th run belongs to slot n, so its slip shows as it is.
+    """
+    lateness: array[int] = array("q")
+    k = 0
+    for stamp in stamps:
+        k = max(k + 1, (stamp - epoch_ns) // period_ns) if follow_grid else k + 1
+        lateness.append(stamp - (epoch_ns + k * period_ns))
+    return lateness
 
 
 def _settle() -> None:
