@@ -1,0 +1,47 @@
+"""Real timer, real time: GRID holds the grid, LEGACY drifts (few, tolerant bounds)."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+
+import pytest
+
+import gridtick
+from gridtick import DispatchMode
+
+pytestmark = pytest.mark.realtime
+
+
+def loop_factories() -> list[object]:
+    factories: list[object] = [pytest.param(asyncio.new_event_loop, id="asyncio")]
+    try:
+        import uvloop
+    except ImportError:  # pragma: no cover - uvloop is in the dev extra
+        return factories
+    return [*factories, pytest.param(uvloop.new_event_loop, id="uvloop")]
+
+
+@pytest.mark.parametrize("factory", loop_factories())
+def test_grid_holds_and_legacy_drifts(factory: Callable[[], asyncio.AbstractEventLoop]) -> None:
+    """1 ms for 2 s, side by side in one loop: GRID's slope ~0, LEGACY's clearly positive."""
+    grid = gridtick.Scheduler(name="grid", log_window=None)
+    legacy = gridtick.Scheduler(name="legacy", mode=DispatchMode.LEGACY, log_window=None)
+
+    async def noop() -> None:
+        pass
+
+    grid.add_cyclic(noop, period=0.001, name="t")
+    legacy.add_cyclic(noop, period=0.001, name="t")
+
+    async def main() -> None:
+        await asyncio.gather(grid.run(duration=2.0), legacy.run(duration=2.0))
+
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(main())
+    g, lg = grid.stats()["t"], legacy.stats()["t"]
+    assert g.cycles + g.skipped_slots == 2000
+    assert abs(g.drift_ns_per_cycle) < 500
+    assert g.lateness.p50_ns < 2_000_000
+    assert lg.drift_ns_per_cycle > 1_000
+    assert lg.last_lateness_ns is not None and lg.last_lateness_ns > 1_000_000  # and keeps it
