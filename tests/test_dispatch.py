@@ -147,7 +147,9 @@ async def test_at_most_one_submit_per_phase(virtual_time: VirtualTime) -> None:
     assert [r.skipped for r in records] == [0, 0, 2, 3, 2, 3]
     stats = sched.stats()["slow"]
     assert (stats.cycles, stats.overruns, stats.faults) == (6, 6, 0)
-    assert stats.cycles + stats.skipped_slots == records[-1].slot + 1
+    # every slot up to the last one served (18 ms) is run or skipped, the final
+    # realign's 2 abandoned slots included although no later run reported them
+    assert stats.cycles + stats.skipped_slots == 18
 
 
 async def test_barrier_groups_do_not_stall_each_other(virtual_time: VirtualTime) -> None:
@@ -315,3 +317,42 @@ async def test_stop_closes_the_timer_and_scheduler_cannot_rerun(virtual_time: Vi
     assert sched.state is gridtick.SchedulerState.CLOSED
     with pytest.raises(gridtick.SchedulerStateError, match=r"state is closed"):
         await sched.run()
+
+
+async def test_pending_skips_are_accounted_at_stop(virtual_time: VirtualTime) -> None:
+    """Slots abandoned just before the last run still reach the final count."""
+    vt = virtual_time
+    runs = [0]
+
+    def body() -> None:
+        runs[0] += 1
+        if runs[0] == 5:
+            vt.consume(2 * P + P // 2)  # slots 6 and 7 pass; the run at 7.5 ms is the last
+
+    sched = vt.scheduler()
+    sched.add_cyclic(body, period_ns=P, name="t")
+    await vt.run(sched, 7 * P + P // 2)
+    stats = sched.stats()["t"]
+    assert (stats.cycles, stats.skipped_slots) == (6, 1)  # served 1-5 and 7; 6 abandoned
+
+
+async def test_dispatcher_error_fails_the_scheduler_loudly() -> None:
+    """A broken injected clock fails run() with its error, logged; nothing hangs."""
+    import structlog
+
+    vt = VirtualTime()
+    reads = [0]
+
+    def flaky_clock() -> int:
+        reads[0] += 1
+        if reads[0] > 5:
+            raise OSError("clock read failed")
+        return vt.now_ns()
+
+    sched = vt.scheduler(telemetry_clock=flaky_clock)
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    with structlog.testing.capture_logs() as logs, pytest.raises(OSError, match="clock read"):
+        await vt.run(sched, 10 * P)
+    assert sched.state is gridtick.SchedulerState.FAILED
+    assert vt.timers[0].closed
+    assert [e["event"] for e in logs if e["log_level"] == "error"] == ["scheduler_failed"]

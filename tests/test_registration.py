@@ -176,8 +176,8 @@ def test_accepted_forms() -> None:
         "noop",
         "partial",
         "callable",
-        "test_accepted_forms.<locals>.decorated",
-        "test_accepted_forms.<locals>.on_event",
+        "decorated",
+        "on_event",
     ]
     assert sched.base_period_ns == 1000  # gcd of 1 ms, 1 s, 2 ms, 0.5 ms, 1 µs and 4 µs
 

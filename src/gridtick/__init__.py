@@ -16,7 +16,7 @@ from ._exceptions import (
     TimerError,
 )
 from ._grid import Due, GridTimer, base_period_ns
-from ._runner import run
+from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
 from ._stats import Summary, TaskStats
 from ._telemetry import Cycle, CycleRecord
@@ -46,6 +46,7 @@ __all__ = [
     "Trigger",
     "__version__",
     "base_period_ns",
+    "loop_factory",
     "run",
     "timerfd_available",
 ]

@@ -193,3 +193,14 @@ class GridTimer:
             due.append((members[j], skipped, now_ns - nominal, nominal))
             heapq.heapreplace(heap, (nxt, j))
         return due
+
+    def take_pending_skips(self) -> list[tuple[int, int]]:
+        """``(task, skipped)`` for slots abandoned but not yet reported, and forget them.
+
+        For a final account when no further dispatch will report them.
+        """
+        pending = [
+            (i, carry) for j, carry in enumerate(self._carry) if carry for i in self._members[j]
+        ]
+        self._carry = [0] * len(self._carry)
+        return sorted(pending)

@@ -11,13 +11,16 @@ from ._exceptions import ConfigurationError
 from ._scheduler import Scheduler
 from ._stats import TaskStats
 
-__all__ = ["run"]
+__all__ = ["loop_factory", "run"]
 
 LoopName = Literal["auto", "asyncio", "uvloop"]
 
 
 def loop_factory(loop: str) -> Callable[[], asyncio.AbstractEventLoop]:
-    """The event loop factory for ``loop`` ("auto" = uvloop when installed)."""
+    """The event loop factory for ``loop`` ("auto" = uvloop when installed).
+
+    For services that run their own ``asyncio.Runner(loop_factory=...)``.
+    """
     if loop not in ("auto", "asyncio", "uvloop"):
         raise ConfigurationError(f'`loop` must be "auto", "asyncio" or "uvloop" (got {loop!r})')
     if loop in ("auto", "uvloop"):

@@ -97,6 +97,27 @@ class _Group:
         return f"<group {self.name!r} tasks={len(self.cyclic)} open={self.open}>"
 
 
+_Method = TypeVar("_Method", bound=Callable[..., None])
+
+
+def _loop_callback(method: _Method) -> _Method:
+    """Guard a method the event loop calls: a dispatcher error fails the scheduler loudly.
+
+    Task errors never get here (they are recorded as faults); this catches bugs
+    and broken injected clocks, which would otherwise be printed once by the
+    loop and leave a barrier open forever.
+    """
+
+    @functools.wraps(method)
+    def guarded(self: Scheduler, *args: Any) -> None:
+        try:
+            method(self, *args)
+        except Exception as exc:
+            self._fail(exc)
+
+    return guarded  # type: ignore[return-value]
+
+
 class Scheduler:
     """Runs cyclic and event tasks in the running asyncio (or uvloop) event loop.
 
@@ -413,7 +434,9 @@ class Scheduler:
             self._stop_reason = "cancelled"
             raise
         except BaseException:
-            self._stop_reason = "failed"
+            if self._stop_reason != "failed":
+                self._stop_reason = "failed"
+                self._log.error("scheduler_failed", exc_info=True)
             self._state = SchedulerState.FAILED
             raise
         finally:
@@ -539,6 +562,7 @@ class Scheduler:
                     await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
         finally:
+            self._account_pending_skips()
             self._flush_windows()
             self._flush_log()
             if self._state is not SchedulerState.FAILED:
@@ -552,19 +576,44 @@ class Scheduler:
                 overruns=sum(t.telemetry.overruns for t in self._tasks),
             )
 
+    def _account_pending_skips(self) -> None:
+        # Slots abandoned just before the last run are normally reported on the next
+        # dispatch; at stop there is none, so they go into the final account here.
+        for group in self._grid_groups:
+            if group.grid is not None:
+                for i, skipped in group.grid.take_pending_skips():
+                    group.cyclic[i].telemetry.add_skipped(skipped)
+
     # ------------------------------------------------------------------ the dispatch pass
 
     def _on_wake(self) -> None:
-        timer = self._timer
-        if timer is None or not timer.drain():
-            return  # spurious, or already drained
-        now = self._now()
-        for group in self._grid_groups:
-            if not group.open:
-                self._start_phase(group, now)
-        if now >= self._end_ns:
-            self._stop_reason = "duration"
-            self.stop()
+        # The guard of _loop_callback, inlined: this runs once per tick.
+        try:
+            timer = self._timer
+            if timer is None or not timer.drain():
+                return  # spurious, or already drained
+            now = self._now()
+            for group in self._grid_groups:
+                if not group.open:
+                    self._start_phase(group, now)
+            if now >= self._end_ns:
+                self._stop_reason = "duration"
+                self.stop()
+        except Exception as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        """An error in the dispatcher itself (not in a task): stop and raise it from run()."""
+        if self._state in (SchedulerState.CLOSED, SchedulerState.FAILED):
+            return
+        self._stop_reason = "failed"
+        self._log.error("scheduler_failed", error=repr(exc), exc_info=exc)
+        self._state = SchedulerState.FAILED
+        try:
+            self._close_wakes()
+        finally:
+            if self._stopped is not None and not self._stopped.done():
+                self._stopped.set_exception(exc)
 
     def _start_phase(self, group: _Group, now: int) -> None:
         grid = group.grid
@@ -636,6 +685,7 @@ class Scheduler:
         group.open -= 1
         return end
 
+    @_loop_callback
     def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
         task.run_end = self._tnow()
         task.run_task = None
@@ -708,6 +758,7 @@ class Scheduler:
             self._call_soon(self._fold)
         self._to_fold.append(telemetry)
 
+    @_loop_callback
     def _fold(self) -> None:
         to_fold, self._to_fold = self._to_fold, []
         for telemetry in to_fold:
@@ -724,6 +775,7 @@ class Scheduler:
                 task, "task_overrun", index=index, exec_ns=overrun_ns, period_ns=task.period_ns
             )
 
+    @_loop_callback
     def _resume_group(self, group: _Group) -> None:
         if self._state is SchedulerState.RUNNING and not group.open:
             self._start_phase(group, self._now())
@@ -735,6 +787,7 @@ class Scheduler:
             task.period_ns, functools.partial(self._on_legacy_wake, task)
         )
 
+    @_loop_callback
     def _on_legacy_wake(self, task: Task) -> None:
         if self._state is not SchedulerState.RUNNING:
             return
@@ -775,16 +828,19 @@ class Scheduler:
             with self._threadsafe_lock:
                 self._queued_threadsafe.discard(task.name)
 
+    @_loop_callback
     def _fire_from_thread(self, task: Task) -> None:
         with self._threadsafe_lock:
             self._queued_threadsafe.discard(task.name)
         self._fire(task)
 
+    @_loop_callback
     def _on_fd_ready(self, task: Task) -> None:
         assert self._loop is not None and task.fd is not None
         self._loop.remove_reader(task.fd)  # level-triggered: watch again after the run
         self._fire(task)
 
+    @_loop_callback
     def _on_event_wake(self) -> None:
         self._event_wake_scheduled = False
         if self._state is not SchedulerState.RUNNING:
@@ -802,6 +858,7 @@ class Scheduler:
             self._log_flush_scheduled = True
             self._loop.call_soon(self._flush_log)
 
+    @_loop_callback
     def _flush_log(self) -> None:
         self._log_flush_scheduled = False
         queue, self._log_queue = self._log_queue, []
@@ -834,6 +891,7 @@ class Scheduler:
             },
         )
 
+    @_loop_callback
     def _flush_windows(self) -> None:
         if not self._window_ns or self._epoch_ns is None:
             return

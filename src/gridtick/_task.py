@@ -128,9 +128,14 @@ def inspect_callable(fn: object) -> tuple[bool, bool, str]:
 
 
 def _name_of(fn: object) -> str:
+    # __name__, not __qualname__: a task defined inside main() is "tick", not
+    # "main.<locals>.tick". Two same-named functions need name= (a clear error says so).
     if isinstance(fn, functools.partial):
         return _name_of(fn.func)
-    return str(getattr(fn, "__qualname__", None) or getattr(fn, "__name__", None) or repr(fn))
+    name = getattr(fn, "__name__", None)
+    if name is None:  # a callable instance: its class
+        name = type(fn).__name__
+    return str(name)
 
 
 class Task:

@@ -259,6 +259,11 @@ class TaskTelemetry:
         if (skipped or overrun_ns) and self.on_anomaly is not None:
             self.on_anomaly(self, index, slot, skipped, overrun_ns)
 
+    def add_skipped(self, skipped: int) -> None:
+        """Account slots abandoned after the last record (the final account at stop)."""
+        self.skipped += skipped
+        self.w_skipped += skipped
+
     @property
     def pending(self) -> int:
         """Records not yet folded into the histograms."""
