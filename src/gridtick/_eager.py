@@ -20,10 +20,10 @@ from __future__ import annotations
 import asyncio
 import contextvars
 from asyncio.tasks import _enter_task, _leave_task
-from collections.abc import Coroutine, Generator
+from collections.abc import Callable, Coroutine, Generator
 from typing import Any
 
-__all__ = ["StandIn", "eager_start"]
+__all__ = ["StandIn", "continue_in_task", "eager_start", "enter_task", "leave_task"]
 
 _Coro = Coroutine[Any, Any, Any]
 
@@ -109,6 +109,29 @@ async def _continue(coro: _Coro, yielded: Any) -> Any:
     return await _Suspended(coro, yielded)
 
 
+enter_task: Callable[[asyncio.AbstractEventLoop, Any], None] = _enter_task
+"""Make the stand-in the loop's current task (raises if another task is current)."""
+leave_task: Callable[[asyncio.AbstractEventLoop, Any], None] = _leave_task
+
+
+def continue_in_task(
+    loop: asyncio.AbstractEventLoop,
+    coro: _Coro,
+    yielded: Any,
+    context: contextvars.Context,
+    stand_in: StandIn,
+) -> asyncio.Task[Any]:
+    """The rest of a coroutine that suspended in its eager first step, as a Task.
+
+    ``stand_in`` forwards to the Task from now on and must not be reused.
+    """
+    task = loop.create_task(_continue(coro, yielded), name=stand_in.name, context=context)
+    stand_in.task = task
+    if stand_in._cancel_requested:
+        task.cancel(stand_in._cancel_msg)
+    return task
+
+
 def eager_start(
     loop: asyncio.AbstractEventLoop,
     coro: _Coro,
@@ -117,17 +140,13 @@ def eager_start(
 ) -> asyncio.Task[Any] | None:
     """Run ``coro`` eagerly: ``None`` if it finished (raising what it raised), else a Task.
 
-    When a Task is returned, ``stand_in`` now forwards to it and must not be reused.
+    The scheduler inlines these few lines on its hot path; this is the reference.
     """
-    _enter_task(loop, stand_in)  # type: ignore[arg-type]  # duck-typed stand-in
+    enter_task(loop, stand_in)
     try:
         yielded = context.run(coro.send, None)
     except StopIteration:
         return None
     finally:
-        _leave_task(loop, stand_in)  # type: ignore[arg-type]
-    task = loop.create_task(_continue(coro, yielded), name=stand_in.name, context=context)
-    stand_in.task = task
-    if stand_in._cancel_requested:
-        task.cancel(stand_in._cancel_msg)
-    return task
+        leave_task(loop, stand_in)
+    return continue_in_task(loop, coro, yielded, context, stand_in)

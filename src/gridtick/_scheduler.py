@@ -32,7 +32,7 @@ from typing import Any, TypeVar
 import structlog
 
 from ._clock import as_now_ns
-from ._eager import StandIn, eager_start
+from ._eager import StandIn, continue_in_task, enter_task, leave_task
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
 from ._grid import GridTimer, base_period_ns
 from ._stats import TaskStats
@@ -191,7 +191,7 @@ class Scheduler:
         self._kind_of: dict[int, str] = {}  # id(fn) -> "cyclic" | "event"
         self._groups: dict[str, _Group] = {}
         self._grid_groups: list[_Group] = []
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._loop: Any = None  # the running loop, from run() on
         self._timer: MasterTimer | None = None
         self._relative: Any = None
         self._legacy_handles: dict[str, Any] = {}
@@ -667,13 +667,18 @@ class Scheduler:
             else:
                 result = task.fn()
             if task.is_coro or (result is not None and inspect.iscoroutine(result)):
-                assert self._loop is not None
-                run = eager_start(self._loop, result, task.context, task.stand_in)
-                if run is not None:  # suspended: it finishes in its own Task
-                    task.stand_in = StandIn(task.name)
-                    task.run_task = run
-                    run.add_done_callback(task.done_cb)  # type: ignore[arg-type]
+                # Eager start (see _eager): the first step here, under the task's stand-in.
+                loop, stand_in = self._loop, task.stand_in
+                enter_task(loop, stand_in)
+                try:
+                    yielded = task.context.run(result.send, None)
+                except StopIteration:
+                    pass
+                else:  # suspended: it finishes in its own Task
+                    self._continue_in_task(task, result, yielded)
                     return self._tnow()
+                finally:
+                    leave_task(loop, stand_in)
         except Exception as exc:  # recorded as a fault, logged at the barrier
             task.run_exc = exc
         except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
@@ -684,6 +689,12 @@ class Scheduler:
         end = task.run_end = self._tnow()
         group.open -= 1
         return end
+
+    def _continue_in_task(self, task: Task, coro: Any, yielded: object) -> None:
+        run = continue_in_task(self._loop, coro, yielded, task.context, task.stand_in)
+        task.stand_in = StandIn(task.name)  # the old one now forwards to `run`
+        task.run_task = run
+        run.add_done_callback(task.done_cb)  # type: ignore[arg-type]
 
     @_loop_callback
     def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
@@ -707,20 +718,18 @@ class Scheduler:
         want = self._want_records
         for task in phase:
             exc = task.run_exc
-            record = task.telemetry.record(
-                task.run_start,
-                task.run_end,
-                task.skipped,
-                task.late_by,
-                task.nominal,
-                exc is not None,
-                want,
-            )
-            if exc is not None:
-                task.run_exc = None
-                self._task_failed(task, exc)
-            if record is not None:
-                self._emit(record)
+            start, end = task.run_start, task.run_end
+            if exc is None and not want and not task.skipped and end - start <= task.period_ns:
+                task.telemetry.push(start, end, task.late_by, task.nominal)  # the common run
+            else:
+                record = task.telemetry.record(
+                    start, end, task.skipped, task.late_by, task.nominal, exc is not None, want
+                )
+                if exc is not None:
+                    task.run_exc = None
+                    self._task_failed(task, exc)
+                if record is not None:
+                    self._emit(record)
             if task.fd is not None and self._state is SchedulerState.RUNNING:
                 assert self._loop is not None
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)

@@ -74,29 +74,35 @@ class CycleRecord(NamedTuple):
     """``exec_ns > period`` (cyclic tasks only)."""
 
 
-_BATCH = 256
-"""Values buffered per task before a fold into the histograms is requested."""
-_MAX_BUFFER = 16 * _BATCH
-"""Buffered values at which a fold happens at once, requested or not."""
+_BATCH = 128
+"""Runs buffered per task before a fold is requested (then done in the next loop pass)."""
+_MAX_BUFFER = 32 * _BATCH
+"""Buffered runs at which a fold happens at once, requested or not (memory bound)."""
 
 _new_record = tuple.__new__  # CycleRecord without NamedTuple's Python-level __new__
 
 
 class TaskTelemetry:
-    """Running telemetry of one task; ``record`` is on the hot path.
+    """Running telemetry of one task.
 
-    ``record`` only computes the cycle's numbers and appends them to small
-    buffers; ``fold`` moves a buffer into the histograms and the drift fit in
-    one batch (sorted once, one bisect per bucket), off the hot path. Every
-    query folds first, so what it returns is exact up to the last record.
+    Two ways in, one account. ``push`` is the hot path for an ordinary run (no
+    skip, no fault, no overrun, no record wanted): it only appends the run's raw
+    instants to a buffer. ``record`` accounts a run at once and returns its
+    ``CycleRecord``. ``fold`` replays the buffer through the same accounting in
+    one tight loop, off the hot path, and moves the values into the histograms
+    and the drift fit in batches (sorted once, one bisect per bucket). Code
+    that runs once per millisecond runs cold; the same code in a batch runs
+    warm, at a fraction of the cost. Every query folds first, so what it returns
+    is exact up to the last run.
     """
 
     __slots__ = (
-        "_buf_exec",
-        "_buf_index0",
-        "_buf_jitter",
-        "_buf_lateness",
+        "_buffer",
         "_epoch",
+        "_exe",
+        "_fit_index0",
+        "_jit",
+        "_lat",
         "_prev_start",
         "_slot",
         "anchored",
@@ -132,11 +138,11 @@ class TaskTelemetry:
         self.name = name
         self.period_ns = period_ns
         self.on_full = on_full or TaskTelemetry.fold
-        """Called when the buffers are full (default: fold at once)."""
+        """Called when the buffer is full (default: fold at once)."""
         self.on_anomaly = on_anomaly
         """Called as ``(telemetry, index, slot, skipped, overrun exec_ns or 0)``."""
         self._epoch: int | None = None
-        self.anchored = False  # the grid epoch is set on the first record
+        self.anchored = False  # the grid epoch is set by the first run
         self._slot = -1
         self._prev_start: int | None = None
         self.cycles = self.skipped = self.overruns = self.faults = 0
@@ -148,24 +154,22 @@ class TaskTelemetry:
         self.w_lateness = Histogram()
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         self.w_first_index = self.w_first_slot = 0
-        self._buf_lateness: list[int] = []
-        self._buf_exec: list[int] = []
-        self._buf_jitter: list[int] = []
-        self._buf_index0 = 0
+        self._buffer: list[tuple[int, int, int | None, int]] = []
+        # accounted values not yet in the histograms / the fit
+        self._lat: list[int] = []
+        self._exe: list[int] = []
+        self._jit: list[int] = []
+        self._fit_index0 = 0
 
-    def peek(self, start_ns: int, skipped: int, late_by_ns: int | None, nominal_ns: int) -> Cycle:
-        """The ``Cycle`` the next ``record`` with these arguments will describe."""
-        period = self.period_ns
-        if not period:  # event task: lateness is trigger-to-start latency
-            return Cycle(
-                self.cycles, self.cycles, nominal_ns, start_ns, start_ns - nominal_ns, 0, 0
-            )
-        if self._epoch is None:
-            epoch, slot = start_ns - (late_by_ns or 0), 0
-        else:
-            epoch, slot = self._epoch, self._slot + 1 + skipped
-        nominal = epoch + slot * period
-        return Cycle(self.cycles, slot, nominal, start_ns, start_ns - nominal, skipped, period)
+    def push(self, start_ns: int, end_ns: int, late_by_ns: int | None, nominal_ns: int) -> None:
+        """Buffer an ordinary run: no skip, no fault, ``exec <= period``, no record wanted."""
+        buffer = self._buffer
+        buffer.append((start_ns, end_ns, late_by_ns, nominal_ns))
+        if len(buffer) >= _BATCH:
+            if len(buffer) == _BATCH:
+                self.on_full(self)  # usually folds in the next loop pass
+            elif len(buffer) >= _MAX_BUFFER:
+                self.fold()  # the loop never came back: keep memory bounded
 
     def record(
         self,
@@ -177,12 +181,28 @@ class TaskTelemetry:
         faulted: bool,
         want_record: bool,
     ) -> CycleRecord | None:
-        """Account one finished run; its ``CycleRecord`` if ``want_record``.
+        """Account one finished run now; its ``CycleRecord`` if ``want_record``.
 
         ``late_by_ns`` is the dispatcher's offset from the grid point (GRID) or
-        ``None`` (LEGACY, events); it is used only on the first record.
+        ``None`` (LEGACY, events); it is used only by the first run.
         ``nominal_ns`` is only used by event tasks (the trigger instant).
         """
+        if self._buffer:
+            self._replay()
+        return self._account(
+            start_ns, end_ns, skipped, late_by_ns, nominal_ns, faulted, want_record
+        )
+
+    def _account(
+        self,
+        start_ns: int,
+        end_ns: int,
+        skipped: int,
+        late_by_ns: int | None,
+        nominal_ns: int,
+        faulted: bool,
+        want_record: bool,
+    ) -> CycleRecord | None:
         period = self.period_ns
         index = self.cycles
         if period:
@@ -203,26 +223,18 @@ class TaskTelemetry:
         self._prev_start = start_ns
         jitter = None
         if prev is not None and period:
-            jitter = start_ns - prev - (1 + skipped) * period
-            if jitter < 0:
-                jitter = -jitter
-            self._buf_jitter.append(jitter)
+            jitter = abs(start_ns - prev - (1 + skipped) * period)
+            self._jit.append(jitter)
         self.cycles = index + 1
         self.last_lateness = lateness
-        buf = self._buf_lateness
-        buf.append(lateness)
-        self._buf_exec.append(exec_ns)
+        self._lat.append(lateness)
+        self._exe.append(exec_ns)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = index, slot
         self.w_cycles += 1
         overrun = 0 < period < exec_ns
         if skipped or overrun or faulted:
             self._count_anomalies(index, slot, skipped, exec_ns if overrun else 0, faulted)
-        if len(buf) >= _BATCH:
-            if len(buf) == _BATCH:
-                self.on_full(self)  # usually folds soon, off the hot path
-            elif len(buf) >= _MAX_BUFFER:
-                self.fold()  # the loop never idled: keep memory bounded
         if not want_record:
             return None
         return _new_record(
@@ -244,6 +256,12 @@ class TaskTelemetry:
             ),
         )
 
+    def _replay(self) -> None:
+        buffer, self._buffer = self._buffer, []
+        account = self._account
+        for start_ns, end_ns, late_by_ns, nominal_ns in buffer:
+            account(start_ns, end_ns, 0, late_by_ns, nominal_ns, False, False)
+
     def _count_anomalies(
         self, index: int, slot: int, skipped: int, overrun_ns: int, faulted: bool
     ) -> None:
@@ -260,41 +278,60 @@ class TaskTelemetry:
             self.on_anomaly(self, index, slot, skipped, overrun_ns)
 
     def add_skipped(self, skipped: int) -> None:
-        """Account slots abandoned after the last record (the final account at stop)."""
+        """Account slots abandoned after the last run (the final account at stop)."""
+        self.fold()
         self.skipped += skipped
         self.w_skipped += skipped
 
     @property
     def pending(self) -> int:
-        """Records not yet folded into the histograms."""
-        return len(self._buf_lateness)
+        """Runs not yet folded into the histograms."""
+        return len(self._buffer) + len(self._lat)
 
     def fold(self) -> None:
-        """Move the buffered values into the histograms and the drift fit."""
-        lateness = self._buf_lateness
+        """Account the buffered runs and move every value into the histograms and the fit."""
+        if self._buffer:
+            self._replay()
+        lateness = self._lat
         if lateness:
             self.lateness.record_many(lateness)
             self.w_lateness.record_many(lateness)
-            self.fit.add_run(self._buf_index0, lateness)
-            self._buf_index0 += len(lateness)
-            self._buf_lateness = []
-        if self._buf_exec:
-            self.exec_time.record_many(self._buf_exec)
-            self._buf_exec = []
-        if self._buf_jitter:
-            self.jitter.record_many(self._buf_jitter)
-            self._buf_jitter = []
+            self.fit.add_run(self._fit_index0, lateness)
+            self._fit_index0 += len(lateness)
+            self._lat = []
+        if self._exe:
+            self.exec_time.record_many(self._exe)
+            self._exe = []
+        if self._jit:
+            self.jitter.record_many(self._jit)
+            self._jit = []
 
     @property
     def slot(self) -> int:
-        """The last slot recorded (-1 before the first record)."""
+        """The last slot accounted (-1 before the first run)."""
         return self._slot if self.period_ns else self.cycles - 1
+
+    def peek(self, start_ns: int, skipped: int, late_by_ns: int | None, nominal_ns: int) -> Cycle:
+        """The ``Cycle`` of a run starting now with these arguments."""
+        if self._buffer:
+            self._replay()
+        period = self.period_ns
+        if not period:  # event task: lateness is trigger-to-start latency
+            return Cycle(
+                self.cycles, self.cycles, nominal_ns, start_ns, start_ns - nominal_ns, 0, 0
+            )
+        if self._epoch is None:
+            epoch, slot = start_ns - (late_by_ns or 0), 0
+        else:
+            epoch, slot = self._epoch, self._slot + 1 + skipped
+        nominal = epoch + slot * period
+        return Cycle(self.cycles, slot, nominal, start_ns, start_ns - nominal, skipped, period)
 
     def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float] | None:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
+        self.fold()
         if not self.w_cycles:
             return None
-        self.fold()
         w = self.w_lateness
         window: dict[str, int | float] = {
             "period_ns": self.period_ns,
