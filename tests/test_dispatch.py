@@ -356,3 +356,11 @@ async def test_dispatcher_error_fails_the_scheduler_loudly() -> None:
     assert sched.state is gridtick.SchedulerState.FAILED
     assert vt.timers[0].closed
     assert [e["event"] for e in logs if e["log_level"] == "error"] == ["scheduler_failed"]
+
+
+async def test_readme_example(virtual_time: VirtualTime) -> None:
+    """The README's virtual-time test works as written."""
+    sched = virtual_time.scheduler()
+    sched.add_cyclic(lambda: virtual_time.consume(2_500_000), period_ns=1_000_000, name="t")
+    await virtual_time.run(sched, 10_000_000)
+    assert sched.stats()["t"].skipped_slots > 0

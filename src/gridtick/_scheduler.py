@@ -787,7 +787,11 @@ class Scheduler:
     @_loop_callback
     def _resume_group(self, group: _Group) -> None:
         if self._state is SchedulerState.RUNNING and not group.open:
-            self._start_phase(group, self._now())
+            now = self._now()
+            self._start_phase(group, now)
+            if now >= self._end_ns:  # back-to-back overrunning phases still end on time
+                self._stop_reason = "duration"
+                self.stop()
 
     # ------------------------------------------------------------------ LEGACY
 
