@@ -103,7 +103,7 @@ def _null_logger() -> Any:
     import structlog
 
     return structlog.wrap_logger(
-        structlog.PrintLogger(open(os.devnull, "w")),  # noqa: SIM115 - process lifetime
+        structlog.PrintLogger(open(os.devnull, "w")),
         wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
     )
 

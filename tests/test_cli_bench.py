@@ -27,10 +27,6 @@ RUN_KEYS = {
     "cpu_ns_per_cycle",
 }
 
-needs_scheduler = pytest.mark.skipif(
-    not hasattr(gridtick, "Scheduler"), reason="gridtick.Scheduler not in this build yet"
-)
-
 
 def _one_error_line(err: str) -> str:
     lines = err.strip().splitlines()
@@ -298,7 +294,6 @@ def test_plot_writes_png(tmp_path: Path) -> None:
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@needs_scheduler
 @pytest.mark.realtime
 def test_grid_vs_legacy(tmp_path: Path) -> None:
     """The A/B shows it: GRID does not drift, LEGACY does; both report scheduler stats."""
