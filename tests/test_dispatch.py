@@ -364,3 +364,47 @@ async def test_readme_example(virtual_time: VirtualTime) -> None:
     sched.add_cyclic(lambda: virtual_time.consume(2_500_000), period_ns=1_000_000, name="t")
     await virtual_time.run(sched, 10_000_000)
     assert sched.stats()["t"].skipped_slots > 0
+
+
+async def test_windows_account_every_slot_including_the_final_skips() -> None:
+    """Across cycle_window events, runs + skipped = slots elapsed, final skips included."""
+    import structlog
+
+    vt = VirtualTime()
+    runs = [0]
+
+    def body() -> None:
+        runs[0] += 1
+        if runs[0] in (3, 9):
+            vt.consume(2 * P + P // 2)  # the second one is the last run before the stop
+
+    sched = vt.scheduler(log_window=0.004)
+    sched.add_cyclic(body, period_ns=P, name="t")
+    with structlog.testing.capture_logs() as logs:
+        await vt.run(sched, 11 * P + P // 2)
+    windows = [e for e in logs if e["event"] == "cycle_window"]
+    assert len(windows) > 1
+    for prev, nxt in zip(windows, windows[1:], strict=False):
+        assert nxt["first_index"] == prev["last_index"] + 1
+    run_or_skipped = sum(w["cycles"] + w["skipped"] for w in windows)
+    assert run_or_skipped == windows[-1]["last_slot"] - windows[0]["first_slot"] + 1
+    stats = sched.stats()["t"]
+    assert stats.cycles + stats.skipped_slots == run_or_skipped
+
+
+async def test_anomalies_are_throttled_without_windows(virtual_time: VirtualTime) -> None:
+    """With log_window=None a failing task still logs again after the throttle interval."""
+    import structlog
+
+    vt = virtual_time
+
+    def bad() -> None:
+        raise RuntimeError("boom")
+
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(bad, period_ns=4_000_000_000, name="bad")  # one run every 4 s
+    with structlog.testing.capture_logs() as logs:
+        await vt.run(sched, 24_000_000_000)
+    failed = [e for e in logs if e["event"] == "task_failed"]
+    assert sched.stats()["bad"].faults == 6
+    assert [e["index"] for e in failed] == [0, 3]  # runs at 4 s and 16 s (>= 10 s later)

@@ -182,8 +182,8 @@ class Scheduler:
         self._log_cycles = bool(log_cycles)
         self._timer_factory = timer
         self._relative_factory = relative_timer or RelativeTimer
-        base_log = logger if logger is not None else structlog.get_logger("gridtick")
-        self._log = base_log.bind(scheduler=name, pid=os.getpid())
+        self._base_log = logger
+        self._log: Any = None  # bound at start, so a later structlog.configure() applies
 
         self._state = SchedulerState.CREATED
         self._tasks: list[Task] = []
@@ -209,7 +209,8 @@ class Scheduler:
         self._log_flush_scheduled = False
         self._window_start_ns = 0
         self._next_window_ns = _FOREVER
-        self._anomalies_logged: set[tuple[str, str]] = set()
+        self._anomalies_logged: dict[tuple[str, str], int] = {}  # -> when last logged
+        self._throttle_ns = self._window_ns or 10 * 1_000_000_000
         self._want_records = False
         self._to_fold: list[TaskTelemetry] = []
 
@@ -475,6 +476,10 @@ class Scheduler:
             await self._run_task
 
     def _start(self, loop: asyncio.AbstractEventLoop, duration: int | None) -> None:
+        base_log = (
+            self._base_log if self._base_log is not None else structlog.get_logger("gridtick")
+        )
+        self._log = base_log.bind(scheduler=self.name, pid=os.getpid())
         timer_factory = self._timer_factory or functools.partial(default_master_timer, self._now)
         self._base_ns = base = self.base_period_ns
         epoch = self._now()  # sampled once, before arming, so no tick lands just before a slot
@@ -663,9 +668,11 @@ class Scheduler:
         task.run_start = start
         try:
             if task.takes_cycle:
-                result = task.fn(task.telemetry.peek(start, skipped, late_by, nominal))
+                result = task.context.run(
+                    task.fn, task.telemetry.peek(start, skipped, late_by, nominal)
+                )
             else:
-                result = task.fn()
+                result = task.context.run(task.fn)
             if task.is_coro or (result is not None and inspect.iscoroutine(result)):
                 # Eager start (see _eager): the first step here, under the task's stand-in.
                 loop, stand_in = self._loop, task.stand_in
@@ -752,9 +759,9 @@ class Scheduler:
         if on_cycle is not None:
             try:
                 on_cycle(record)
-            except Exception:
+            except Exception as exc:
                 task = self._by_name[record.task]
-                self._anomaly(task, "on_cycle_failed", exc_info=True)
+                self._anomaly(task, "on_cycle_failed", error=repr(exc), exc_info=exc)
 
     def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
         assert self._loop is not None
@@ -879,20 +886,25 @@ class Scheduler:
         for level, event, fields in queue:
             getattr(log, level)(event, **fields)
 
-    def _anomaly(self, task: Task, event: str, **fields: Any) -> None:
-        # The first of each kind per task per window is logged; the window counts the rest.
+    def _throttled(self, task: Task, event: str) -> bool:
+        # The first event of each kind per task and throttle interval (the log window,
+        # or 10 s without windows) is logged; the counts in stats() and cycle_window
+        # carry the rest. A task failing every tick logs one traceback per interval.
         key = (task.name, event)
-        if key in self._anomalies_logged:
-            return
-        self._anomalies_logged.add(key)
-        self._defer("warning", event, {"task": task.name, **fields})
+        now = self._tnow()
+        last = self._anomalies_logged.get(key)
+        if last is not None and now - last < self._throttle_ns:
+            return True
+        self._anomalies_logged[key] = now
+        return False
+
+    def _anomaly(self, task: Task, event: str, **fields: Any) -> None:
+        if not self._throttled(task, event):
+            self._defer("warning", event, {"task": task.name, **fields})
 
     def _task_failed(self, task: Task, exc: BaseException) -> None:
-        # Throttled like the anomalies: a task failing every tick logs one traceback per window.
-        key = (task.name, "task_failed")
-        if key in self._anomalies_logged:
+        if self._throttled(task, "task_failed"):
             return
-        self._anomalies_logged.add(key)
         self._defer(
             "error",
             "task_failed",
@@ -915,6 +927,5 @@ class Scheduler:
             window = task.telemetry.take_window(start, end)
             if window is not None:
                 log.info("cycle_window", task=task.name, **window)
-        self._anomalies_logged.clear()
         self._window_start_ns = end
         self._next_window_ns = end + self._window_ns

@@ -278,10 +278,16 @@ class TaskTelemetry:
             self.on_anomaly(self, index, slot, skipped, overrun_ns)
 
     def add_skipped(self, skipped: int) -> None:
-        """Account slots abandoned after the last run (the final account at stop)."""
+        """Account slots abandoned before the last run but not reported by a later one.
+
+        The final account at stop: the slot count moves with them, so served +
+        skipped still equals the slots elapsed, in ``stats()`` and in the last
+        ``cycle_window`` alike.
+        """
         self.fold()
         self.skipped += skipped
         self.w_skipped += skipped
+        self._slot += skipped
 
     @property
     def pending(self) -> int:
@@ -330,10 +336,33 @@ class TaskTelemetry:
     def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float] | None:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
         self.fold()
+        window: dict[str, int | float]
         if not self.w_cycles:
-            return None
+            if not self.w_skipped:
+                return None
+            # no run since the last window, only the final account of skipped slots
+            window = {
+                "period_ns": self.period_ns,
+                "cycles": 0,
+                "first_index": self.cycles,
+                "last_index": self.cycles - 1,
+                "first_slot": self.slot - self.w_skipped + 1,
+                "last_slot": self.slot,
+                "skipped": self.w_skipped,
+                "overruns": 0,
+                "faults": 0,
+                "lateness_min_ns": 0,
+                "lateness_mean_ns": 0,
+                "lateness_max_ns": 0,
+                "lateness_p99_ns": 0,
+                "drift_ns_per_cycle": self.fit.slope(),
+                "window_start_ns": start_ns,
+                "window_end_ns": end_ns,
+            }
+            self.w_skipped = 0
+            return window
         w = self.w_lateness
-        window: dict[str, int | float] = {
+        window = {
             "period_ns": self.period_ns,
             "cycles": self.w_cycles,
             "first_index": self.w_first_index,
