@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 import gridtick
@@ -384,7 +386,7 @@ async def test_windows_account_every_slot_including_the_final_skips() -> None:
         await vt.run(sched, 11 * P + P // 2)
     windows = [e for e in logs if e["event"] == "cycle_window"]
     assert len(windows) > 1
-    for prev, nxt in zip(windows, windows[1:], strict=False):
+    for prev, nxt in itertools.pairwise(windows):
         assert nxt["first_index"] == prev["last_index"] + 1
     run_or_skipped = sum(w["cycles"] + w["skipped"] for w in windows)
     assert run_or_skipped == windows[-1]["last_slot"] - windows[0]["first_slot"] + 1
