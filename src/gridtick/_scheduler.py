@@ -20,6 +20,7 @@ its traceback; the other tasks keep their grid.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextvars
 import enum
 import functools
@@ -89,7 +90,7 @@ class _Group:
         self.legacy = legacy
         self.cyclic: list[Task] = []
         self.grid: GridTimer | None = None
-        self.open = 0  # runs submitted in the current phase and not yet finished
+        self.open = 0  # suspended runs of the current phase still in flight, + the submit guard
         self.phase: list[Task] = []
         self.pending: list[Task] = []  # event tasks fired, waiting for the barrier
 
@@ -212,7 +213,9 @@ class Scheduler:
         self._anomalies_logged: dict[tuple[str, str], int] = {}  # -> when last logged
         self._throttle_ns = self._window_ns or 10 * 1_000_000_000
         self._want_records = False
-        self._to_fold: list[TaskTelemetry] = []
+        self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
+        self._fold_scheduled = False
+        self._fold_budget_ns = 250_000
 
     # ------------------------------------------------------------------ registration
 
@@ -482,6 +485,8 @@ class Scheduler:
         self._log = base_log.bind(scheduler=self.name, pid=os.getpid())
         timer_factory = self._timer_factory or functools.partial(default_master_timer, self._now)
         self._base_ns = base = self.base_period_ns
+        # a quarter of the base period per fold slice, within [50 µs, 1 ms]
+        self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
         epoch = self._now()  # sampled once, before arming, so no tick lands just before a slot
         if self._align and base:
             epoch = -(-epoch // base) * base
@@ -654,11 +659,10 @@ class Scheduler:
         """The one place a run starts; returns the telemetry time it finished (or left).
 
         The task is not in flight (the barrier's rule). The caller holds the
-        phase open, so a run that finishes here never closes the barrier itself.
+        phase open; a run that suspends holds it too (``group.open``) until its
+        Task is done, one that finishes here is simply in ``group.phase``.
         """
-        group = task.group
-        group.open += 1
-        group.phase.append(task)
+        task.group.phase.append(task)
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
@@ -666,23 +670,33 @@ class Scheduler:
             start = self._tnow()
         task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
         task.run_start = start
+        context = task.context
         try:
-            if task.takes_cycle:
-                result = task.context.run(
-                    task.fn, task.telemetry.peek(start, skipped, late_by, nominal)
-                )
-            else:
-                result = task.context.run(task.fn)
-            if task.is_coro or (result is not None and inspect.iscoroutine(result)):
+            if task.is_coro:  # creating the coroutine runs none of its body
+                if task.takes_cycle:
+                    coro = task.fn(task.telemetry.peek(start, skipped, late_by, nominal))
+                else:
+                    coro = task.fn()
+            else:  # a plain body runs here, in its task's context
+                if task.takes_cycle:
+                    coro = context.run(
+                        task.fn, task.telemetry.peek(start, skipped, late_by, nominal)
+                    )
+                else:
+                    coro = context.run(task.fn)
+                if coro is not None and not inspect.iscoroutine(coro):
+                    coro = None  # a plain result, ignored
+            if coro is not None:
                 # Eager start (see _eager): the first step here, under the task's stand-in.
                 loop, stand_in = self._loop, task.stand_in
                 enter_task(loop, stand_in)
                 try:
-                    yielded = task.context.run(result.send, None)
+                    yielded = context.run(coro.send, None)
                 except StopIteration:
                     pass
-                else:  # suspended: it finishes in its own Task
-                    self._continue_in_task(task, result, yielded)
+                else:  # suspended: it finishes in its own Task, and holds the barrier
+                    task.group.open += 1
+                    self._continue_in_task(task, coro, yielded)
                     return self._tnow()
                 finally:
                     leave_task(loop, stand_in)
@@ -691,10 +705,8 @@ class Scheduler:
         except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
             task.run_exc = exc
             task.run_end = self._tnow()
-            self._finish(task)
             raise
         end = task.run_end = self._tnow()
-        group.open -= 1
         return end
 
     def _continue_in_task(self, task: Task, coro: Any, yielded: object) -> None:
@@ -726,10 +738,17 @@ class Scheduler:
         for task in phase:
             exc = task.run_exc
             start, end = task.run_start, task.run_end
-            if exc is None and not want and not task.skipped and end - start <= task.period_ns:
-                task.telemetry.push(start, end, task.late_by, task.nominal)  # the common run
+            telemetry = task.telemetry
+            if (
+                exc is None
+                and not want
+                and not task.skipped
+                and end - start <= task.period_ns  # no overrun (and not an event task)
+                and telemetry.anchored
+            ):
+                telemetry.push(start, end)  # the ordinary run: accounted later, in a batch
             else:
-                record = task.telemetry.record(
+                record = telemetry.record(
                     start, end, task.skipped, task.late_by, task.nominal, exc is not None, want
                 )
                 if exc is not None:
@@ -740,6 +759,9 @@ class Scheduler:
             if task.fd is not None and self._state is SchedulerState.RUNNING:
                 assert self._loop is not None
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)
+        if self._to_fold and not self._fold_scheduled:
+            self._fold_scheduled = True
+            self._call_soon(self._fold)
         if phase and phase[-1].run_end >= self._next_window_ns:
             self._next_window_ns = _FOREVER  # until the flush sets the next one
             self._call_soon(self._flush_windows)
@@ -768,17 +790,23 @@ class Scheduler:
         self._loop.call_soon(callback, *args)
 
     def _fold_soon(self, telemetry: TaskTelemetry) -> None:
-        # Full buffers are folded into the histograms in the next loop iteration, after
-        # the phase, not inside it.
-        if not self._to_fold:
-            self._call_soon(self._fold)
+        # Full buffers are folded after a phase, a bounded slice at a time, so folding
+        # never sits inside a phase and never piles up into one long stall.
         self._to_fold.append(telemetry)
+        if not self._fold_scheduled:
+            self._fold_scheduled = True
+            self._call_soon(self._fold)
 
     @_loop_callback
     def _fold(self) -> None:
-        to_fold, self._to_fold = self._to_fold, []
-        for telemetry in to_fold:
-            telemetry.fold()
+        self._fold_scheduled = False
+        to_fold = self._to_fold
+        deadline = self._tnow() + self._fold_budget_ns
+        while to_fold:
+            to_fold.popleft().fold()
+            if self._tnow() >= deadline:
+                break
+        # what is left waits for the next phase to close (see _close_barrier)
 
     def _on_telemetry_anomaly(
         self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int

@@ -13,6 +13,8 @@ Nothing here reads a clock or logs: the scheduler passes instants in.
 
 from __future__ import annotations
 
+import itertools
+import operator
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -74,8 +76,8 @@ class CycleRecord(NamedTuple):
     """``exec_ns > period`` (cyclic tasks only)."""
 
 
-_BATCH = 128
-"""Runs buffered per task before a fold is requested (then done in the next loop pass)."""
+_BATCH = 64
+"""Runs buffered per task before a fold is requested (done after a later phase)."""
 _MAX_BUFFER = 32 * _BATCH
 """Buffered runs at which a fold happens at once, requested or not (memory bound)."""
 
@@ -97,7 +99,7 @@ class TaskTelemetry:
     """
 
     __slots__ = (
-        "_buffer",
+        "_ends",
         "_epoch",
         "_exe",
         "_fit_index0",
@@ -105,6 +107,7 @@ class TaskTelemetry:
         "_lat",
         "_prev_start",
         "_slot",
+        "_starts",
         "anchored",
         "cycles",
         "exec_time",
@@ -154,21 +157,26 @@ class TaskTelemetry:
         self.w_lateness = Histogram()
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         self.w_first_index = self.w_first_slot = 0
-        self._buffer: list[tuple[int, int, int | None, int]] = []
+        self._starts: list[int] = []  # ordinary runs, not yet accounted
+        self._ends: list[int] = []
         # accounted values not yet in the histograms / the fit
         self._lat: list[int] = []
         self._exe: list[int] = []
         self._jit: list[int] = []
         self._fit_index0 = 0
 
-    def push(self, start_ns: int, end_ns: int, late_by_ns: int | None, nominal_ns: int) -> None:
-        """Buffer an ordinary run: no skip, no fault, ``exec <= period``, no record wanted."""
-        buffer = self._buffer
-        buffer.append((start_ns, end_ns, late_by_ns, nominal_ns))
-        if len(buffer) >= _BATCH:
-            if len(buffer) == _BATCH:
-                self.on_full(self)  # usually folds in the next loop pass
-            elif len(buffer) >= _MAX_BUFFER:
+    def push(self, start_ns: int, end_ns: int) -> None:
+        """Buffer an ordinary run of an anchored cyclic task.
+
+        Ordinary: no skip, no fault, ``exec <= period``, no record wanted.
+        """
+        starts = self._starts
+        starts.append(start_ns)
+        self._ends.append(end_ns)
+        if len(starts) >= _BATCH:
+            if len(starts) == _BATCH:
+                self.on_full(self)  # usually folds after a later phase
+            elif len(starts) >= _MAX_BUFFER:
                 self.fold()  # the loop never came back: keep memory bounded
 
     def record(
@@ -187,7 +195,7 @@ class TaskTelemetry:
         ``None`` (LEGACY, events); it is used only by the first run.
         ``nominal_ns`` is only used by event tasks (the trigger instant).
         """
-        if self._buffer:
+        if self._starts:
             self._replay()
         return self._account(
             start_ns, end_ns, skipped, late_by_ns, nominal_ns, faulted, want_record
@@ -257,10 +265,27 @@ class TaskTelemetry:
         )
 
     def _replay(self) -> None:
-        buffer, self._buffer = self._buffer, []
-        account = self._account
-        for start_ns, end_ns, late_by_ns, nominal_ns in buffer:
-            account(start_ns, end_ns, 0, late_by_ns, nominal_ns, False, False)
+        # The accounting of _account for a run of ordinary runs, in C-level maps: slots
+        # are consecutive, so nominal, lateness, exec and jitter are elementwise.
+        starts, ends = self._starts, self._ends
+        self._starts, self._ends = [], []
+        n = len(starts)
+        period = self.period_ns
+        assert self._epoch is not None and self._prev_start is not None  # anchored
+        slot0 = self._slot + 1
+        nominal0 = self._epoch + slot0 * period
+        lateness = list(map(operator.sub, starts, range(nominal0, nominal0 + n * period, period)))
+        self._lat += lateness
+        self._exe += map(operator.sub, ends, starts)
+        gaps = map(operator.sub, starts, itertools.chain((self._prev_start,), starts))
+        self._jit += map(abs, map(operator.sub, gaps, itertools.repeat(period, n)))
+        if not self.w_cycles:
+            self.w_first_index, self.w_first_slot = self.cycles, slot0
+        self.w_cycles += n
+        self.cycles += n
+        self._slot = slot0 + n - 1
+        self._prev_start = starts[-1]
+        self.last_lateness = lateness[-1]
 
     def _count_anomalies(
         self, index: int, slot: int, skipped: int, overrun_ns: int, faulted: bool
@@ -292,11 +317,11 @@ class TaskTelemetry:
     @property
     def pending(self) -> int:
         """Runs not yet folded into the histograms."""
-        return len(self._buffer) + len(self._lat)
+        return len(self._starts) + len(self._lat)
 
     def fold(self) -> None:
         """Account the buffered runs and move every value into the histograms and the fit."""
-        if self._buffer:
+        if self._starts:
             self._replay()
         lateness = self._lat
         if lateness:
@@ -319,7 +344,7 @@ class TaskTelemetry:
 
     def peek(self, start_ns: int, skipped: int, late_by_ns: int | None, nominal_ns: int) -> Cycle:
         """The ``Cycle`` of a run starting now with these arguments."""
-        if self._buffer:
+        if self._starts:
             self._replay()
         period = self.period_ns
         if not period:  # event task: lateness is trigger-to-start latency
