@@ -323,7 +323,7 @@ def test_slope_matches_references(points: list[tuple[int, int]]) -> None:
 
 
 def test_task_stats_fields_in_order() -> None:
-    """TaskStats has the fixed fields, in the documented order."""
+    """TaskStats has the fixed fields in the documented order, then the fault state."""
     assert [f.name for f in dataclasses.fields(TaskStats)] == [
         "name",
         "period_ns",
@@ -336,6 +336,8 @@ def test_task_stats_fields_in_order() -> None:
         "exec_time",
         "drift_ns_per_cycle",
         "last_lateness_ns",
+        "fault_state",
+        "consecutive_faults",
     ]
 
 

@@ -13,6 +13,7 @@ from ._exceptions import (
     GridtickError,
     SchedulerStateError,
     SignatureError,
+    TaskFailedError,
     TimerError,
 )
 from ._grid import Due, GridTimer, base_period_ns
@@ -41,6 +42,7 @@ __all__ = [
     "SchedulerStateError",
     "SignatureError",
     "Summary",
+    "TaskFailedError",
     "TaskStats",
     "TimerError",
     "Trigger",

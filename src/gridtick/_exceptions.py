@@ -11,6 +11,7 @@ __all__ = [
     "GridtickError",
     "SchedulerStateError",
     "SignatureError",
+    "TaskFailedError",
     "TimerError",
 ]
 
@@ -32,6 +33,10 @@ class SignatureError(ConfigurationError, TypeError):
 
 class SchedulerStateError(GridtickError, RuntimeError):
     """The operation is not allowed in the scheduler's current state."""
+
+
+class TaskFailedError(GridtickError, RuntimeError):
+    """A task whose ``on_fault`` policy is ``"stop"`` failed; ``__cause__`` is its error."""
 
 
 class TimerError(GridtickError, OSError):

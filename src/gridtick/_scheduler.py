@@ -34,10 +34,23 @@ import structlog
 
 from ._clock import as_now_ns
 from ._eager import StandIn, continue_in_task, enter_task, leave_task
-from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from ._exceptions import (
+    ConfigurationError,
+    SchedulerStateError,
+    SignatureError,
+    TaskFailedError,
+)
 from ._grid import GridTimer, base_period_ns
 from ._stats import TaskStats
-from ._task import Task, exact_ns, inspect_callable, resolve_period, to_ns
+from ._task import (
+    Body,
+    Task,
+    exact_ns,
+    inspect_callable,
+    resolve_fault_options,
+    resolve_period,
+    to_ns,
+)
 from ._telemetry import CycleRecord, TaskTelemetry
 from ._timer import MasterTimer, default_master_timer
 from ._trigger import Trigger
@@ -83,7 +96,7 @@ class RelativeTimer:
 class _Group:
     """A barrier group: its tasks, its grid and its open phase."""
 
-    __slots__ = ("cyclic", "grid", "legacy", "name", "open", "pending", "phase")
+    __slots__ = ("cyclic", "grid", "legacy", "name", "open", "pending", "phase", "watch_overruns")
 
     def __init__(self, name: str, *, legacy: bool = False) -> None:
         self.name = name
@@ -93,6 +106,7 @@ class _Group:
         self.open = 0  # suspended runs of the current phase still in flight, + the submit guard
         self.phase: list[Task] = []
         self.pending: list[Task] = []  # event tasks fired, waiting for the barrier
+        self.watch_overruns = False  # a task here cancels runs that overrun
 
     def __repr__(self) -> str:
         return f"<group {self.name!r} tasks={len(self.cyclic)} open={self.open}>"
@@ -117,6 +131,16 @@ def _loop_callback(method: _Method) -> _Method:
             self._fail(exc)
 
     return guarded  # type: ignore[return-value]
+
+
+def _apply_fault_options(task: Task, options: tuple[str, Body | None, int, int, bool]) -> None:
+    task.fault_policy, task.fault_handler, task.max_faults, task.budget_ns, cancel = options
+    task.cancel_overrun = cancel
+    task.telemetry.overrun_ns = task.budget_ns or task.period_ns
+
+
+def _use_body(task: Task, body: Body) -> None:
+    task.fn, task.is_coro, task.takes_cycle = body.fn, body.is_coro, body.takes_cycle
 
 
 class Scheduler:
@@ -213,6 +237,9 @@ class Scheduler:
         self._anomalies_logged: dict[tuple[str, str], int] = {}  # -> when last logged
         self._throttle_ns = self._window_ns or 10 * 1_000_000_000
         self._want_records = False
+        self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
+        self._ticks = 0  # master timer expirations so far
+        self._stalls = 0  # wakes that found merged ticks
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
         self._fold_budget_ns = 250_000
@@ -229,6 +256,11 @@ class Scheduler:
         offset_ns: int | None = None,
         name: str | None = None,
         group: str | None = None,
+        on_fault: str | Callable[..., Any] = "continue",
+        max_faults: int = 3,
+        budget: object = None,
+        budget_ns: int | None = None,
+        on_overrun: str = "continue",
     ) -> Callable[..., Any]:
         """Register ``fn`` to run every period on the grid; returns ``fn``.
 
@@ -237,37 +269,34 @@ class Scheduler:
         one offset form (default 0, ``0 <= offset < period``). ``fn`` is an
         ``async def`` or a plain function (run inline in the dispatch pass),
         taking no argument or one ``gridtick.Cycle``.
+
+        Faults (the body raised): ``on_fault="continue"`` records and logs them
+        and keeps the task on its grid; ``"disable"`` takes it out of service
+        after ``max_faults`` consecutive faults (its slots count as skipped until
+        ``clear_fault``); ``"stop"`` stops the scheduler, whose ``run()`` then
+        raises ``TaskFailedError``; a function runs as the fault handler in the
+        task's place, on its grid, from the first fault until ``clear_fault``.
+
+        Overruns: a run longer than ``budget`` (default: the period) is counted
+        and logged as an overrun. ``on_overrun="cancel"`` cancels a suspended
+        run once it has outlived its budget (or, without one, its next slot);
+        CPU-bound code cannot be preempted: see ``loop_stalled``.
         """
         self._check_can_register()
         p, o = resolve_period(period, period_ns, offset, offset_ns)
+        faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
         is_coro, takes_cycle, task_name, group_obj = self._check_task(fn, name, group, "cyclic")
         task = Task(fn, task_name, is_coro, takes_cycle, p, o, group_obj)
+        _apply_fault_options(task, faults)
         self._register(task, "cyclic")
         group_obj.cyclic.append(task)
         return fn
 
-    def cyclic(
-        self,
-        *,
-        period: object = None,
-        period_ns: int | None = None,
-        offset: object = None,
-        offset_ns: int | None = None,
-        name: str | None = None,
-        group: str | None = None,
-    ) -> Callable[[F], F]:
-        """Decorator form of ``add_cyclic``."""
+    def cyclic(self, **options: Any) -> Callable[[F], F]:
+        """Decorator form of ``add_cyclic``; takes the same keyword arguments."""
 
         def register(fn: F) -> F:
-            self.add_cyclic(
-                fn,
-                period=period,
-                period_ns=period_ns,
-                offset=offset,
-                offset_ns=offset_ns,
-                name=name,
-                group=group,
-            )
+            self.add_cyclic(fn, **options)
             return fn
 
         return register
@@ -279,14 +308,22 @@ class Scheduler:
         *,
         name: str | None = None,
         group: str | None = None,
+        on_fault: str | Callable[..., Any] = "continue",
+        max_faults: int = 3,
+        budget: object = None,
+        budget_ns: int | None = None,
+        on_overrun: str = "continue",
     ) -> Callable[..., Any]:
         """Register ``fn`` to run when ``trigger`` fires; returns ``fn``.
 
         ``trigger`` is a ``gridtick.Trigger``, an int file descriptor or an
         object with ``fileno()`` (readable = fire; the fd is not watched again
-        until the task has run, so the task should read it).
+        until the task has run, so the task should read it). The fault and
+        overrun options are those of ``add_cyclic`` (an event task has no
+        period: without a ``budget`` it never overruns).
         """
         self._check_can_register()
+        faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
         fd: int | None = None
         if isinstance(trigger, Trigger):
             pass
@@ -308,6 +345,7 @@ class Scheduler:
             raise ConfigurationError(f"`trigger` file descriptor must be >= 0 (got {fd})")
         is_coro, takes_cycle, task_name, group_obj = self._check_task(fn, name, group, "event")
         task = Task(fn, task_name, is_coro, takes_cycle, 0, 0, group_obj)
+        _apply_fault_options(task, faults)
         self._register(task, "event")
         if isinstance(trigger, Trigger):
             task.triggers.append(trigger)
@@ -316,16 +354,26 @@ class Scheduler:
             task.fd = fd
         return fn
 
-    def event(
-        self, trigger: object, *, name: str | None = None, group: str | None = None
-    ) -> Callable[[F], F]:
-        """Decorator form of ``add_event``."""
+    def event(self, trigger: object, **options: Any) -> Callable[[F], F]:
+        """Decorator form of ``add_event``; takes the same keyword arguments."""
 
         def register(fn: F) -> F:
-            self.add_event(fn, trigger, name=name, group=group)
+            self.add_event(fn, trigger, **options)
             return fn
 
         return register
+
+    def clear_fault(self, name: str) -> None:
+        """Return a faulted or disabled task to service (its own body, from its next slot)."""
+        task = self._by_name.get(name) if isinstance(name, str) else None
+        if task is None:
+            raise ConfigurationError(f"`name` must be a registered task (got {name!r})")
+        if task.fault_state is None:
+            return
+        task.fault_state, task.disabled, task.consecutive_faults = None, False, 0
+        _use_body(task, task.body)
+        if self._log is not None:
+            self._defer("info", "fault_cleared", {"task": task.name})
 
     def _check_can_register(self) -> None:
         if self._state is not SchedulerState.CREATED:
@@ -391,7 +439,10 @@ class Scheduler:
 
     def stats(self) -> dict[str, TaskStats]:
         """A frozen snapshot of every task's statistics, by task name."""
-        return {t.name: t.telemetry.stats() for t in self._tasks}
+        return {
+            t.name: t.telemetry.stats(t.fault_state or "ok", t.consecutive_faults)
+            for t in self._tasks
+        }
 
     def __repr__(self) -> str:
         cycles = sum(t.telemetry.cycles for t in self._tasks)
@@ -445,6 +496,8 @@ class Scheduler:
             raise
         finally:
             await self._shutdown(cancelled)
+        if self._failure is not None:
+            raise self._failure
 
     def stop(self) -> None:
         """Stop dispatching; idempotent, wakes the loop at once. Safe from any thread."""
@@ -497,6 +550,8 @@ class Scheduler:
             self._next_window_ns = self._window_start_ns + self._window_ns
 
         for task in self._tasks:
+            if task.cancel_overrun:
+                task.group.watch_overruns = True
             # Each task runs in its own context, copied from run()'s and kept across runs.
             task.context = contextvars.copy_context()
             task.done_cb = functools.partial(self._on_run_done, task)
@@ -584,6 +639,7 @@ class Scheduler:
                 skipped=sum(t.telemetry.skipped for t in self._tasks),
                 faults=sum(t.telemetry.faults for t in self._tasks),
                 overruns=sum(t.telemetry.overruns for t in self._tasks),
+                loop_stalls=self._stalls,
             )
 
     def _account_pending_skips(self) -> None:
@@ -600,12 +656,20 @@ class Scheduler:
         # The guard of _loop_callback, inlined: this runs once per tick.
         try:
             timer = self._timer
-            if timer is None or not timer.drain():
+            if timer is None:
+                return
+            expirations = timer.drain()
+            if not expirations:
                 return  # spurious, or already drained
             now = self._now()
+            self._ticks += expirations
+            if expirations > 1:  # ticks merged: the loop was blocked past a whole tick
+                self._loop_stalled(expirations, now)
             for group in self._grid_groups:
                 if not group.open:
                     self._start_phase(group, now)
+                elif group.watch_overruns:
+                    self._cancel_overruns(group)
             if now >= self._end_ns:
                 self._stop_reason = "duration"
                 self.stop()
@@ -662,6 +726,9 @@ class Scheduler:
         phase open; a run that suspends holds it too (``group.open``) until its
         Task is done, one that finishes here is simply in ``group.phase``.
         """
+        if task.disabled:  # out of service after its faults: the slot counts as skipped
+            task.telemetry.add_skipped(1 + skipped)
+            return start
         task.group.phase.append(task)
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
@@ -721,9 +788,12 @@ class Scheduler:
         task.run_task = None
         if not run.cancelled():
             task.run_exc = run.exception()
+        elif task.cancelling:  # cancelled for its overrun: counted as one, not a fault
+            pass
         elif self._state is SchedulerState.RUNNING:  # cancelled by someone else: a fault
             task.run_exc = asyncio.CancelledError()
         # else cancelled by our own shutdown: recorded, not a fault
+        task.cancelling = False
         self._finish(task)
 
     def _finish(self, task: Task) -> None:
@@ -743,10 +813,12 @@ class Scheduler:
                 exc is None
                 and not want
                 and not task.skipped
-                and end - start <= task.period_ns  # no overrun (and not an event task)
+                and end - start <= telemetry.overrun_ns  # no overrun (never for events)
                 and telemetry.anchored
             ):
                 telemetry.push(start, end)  # the ordinary run: accounted later, in a batch
+                if task.consecutive_faults and task.fault_state is None:
+                    task.consecutive_faults = 0
             else:
                 record = telemetry.record(
                     start, end, task.skipped, task.late_by, task.nominal, exc is not None, want
@@ -754,6 +826,9 @@ class Scheduler:
                 if exc is not None:
                     task.run_exc = None
                     self._task_failed(task, exc)
+                    self._apply_fault_policy(task, exc)
+                elif task.consecutive_faults and task.fault_state is None:
+                    task.consecutive_faults = 0
                 if record is not None:
                     self._emit(record)
             if task.fd is not None and self._state is SchedulerState.RUNNING:
@@ -773,6 +848,65 @@ class Scheduler:
             group.grid is not None and (group.grid.next_deadline_ns() or _FOREVER) <= self._now()
         ):
             self._call_soon(self._resume_group, group)  # ticks that came while it was open
+
+    def _apply_fault_policy(self, task: Task, exc: BaseException) -> None:
+        if task.fault_state == "faulted":
+            return  # the fault handler itself failed: logged, the task stays faulted
+        task.consecutive_faults += 1
+        policy = task.fault_policy
+        if policy == "continue":
+            return
+        if policy == "stop":
+            if self._failure is None:
+                self._failure = TaskFailedError(
+                    f"task {task.name!r} failed and its on_fault policy is 'stop': {exc!r}"
+                )
+                self._failure.__cause__ = exc
+                self._stop_reason = "task_failed"
+                self.stop()
+        elif policy == "disable":
+            if task.consecutive_faults >= task.max_faults:
+                task.fault_state, task.disabled = "disabled", True
+                self._defer(
+                    "error",
+                    "task_disabled",
+                    {"task": task.name, "consecutive_faults": task.consecutive_faults},
+                )
+        elif task.fault_handler is not None:  # a handler stands in until clear_fault()
+            task.fault_state = "faulted"
+            _use_body(task, task.fault_handler)
+            self._defer("error", "task_faulted", {"task": task.name, "handler": True})
+
+    def _cancel_overruns(self, group: _Group) -> None:
+        # A barrier is open at a tick: cancel runs (of tasks that asked for it) that
+        # have outlived their budget, or without one, their next slot.
+        now = self._tnow()
+        for task in group.phase:
+            run = task.run_task
+            if run is None or not task.cancel_overrun or task.cancelling:
+                continue
+            if now - task.run_start >= (task.budget_ns or task.period_ns or _FOREVER):
+                task.cancelling = True
+                run.cancel()
+
+    def _loop_stalled(self, expirations: int, now: int) -> None:
+        # The first tick of this wake was due at `first`; the loop was blocked since.
+        first = (self._epoch_ns or 0) + (self._ticks - expirations + 1) * self._base_ns
+        self._stalls += 1
+        key = ("", "loop_stalled")
+        last = self._anomalies_logged.get(key)
+        tnow = self._tnow()
+        if last is None or tnow - last >= self._throttle_ns:
+            self._anomalies_logged[key] = tnow
+            self._defer(
+                "warning",
+                "loop_stalled",
+                {
+                    "blocked_ns": now - first,
+                    "missed_ticks": expirations - 1,
+                    "stalls": self._stalls,
+                },
+            )
 
     def _emit(self, record: CycleRecord) -> None:
         if self._log_cycles:

@@ -412,7 +412,7 @@ class TaskStats:
     skipped_slots: int
     """Grid slots abandoned by skip-realigns (count)."""
     overruns: int
-    """Scans whose execution time exceeded the period (count)."""
+    """Scans whose execution time exceeded the period, or the task's budget (count)."""
     faults: int
     """Scans whose body raised (count)."""
     lateness: Summary
@@ -425,6 +425,10 @@ class TaskStats:
     """Least-squares slope of lateness over cycle index, ns per cycle (0.0 if < 2 cycles)."""
     last_lateness_ns: int | None
     """Lateness of the latest scan, ns; ``None`` before the first."""
+    fault_state: str = "ok"
+    """``"ok"``, ``"faulted"`` (its fault handler runs in its place) or ``"disabled"``."""
+    consecutive_faults: int = 0
+    """Faults of the task's own body since its last clean run (count)."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts of ints, floats, str and None (JSON-serialisable)."""
@@ -440,4 +444,6 @@ class TaskStats:
             "exec_time": self.exec_time.to_dict(),
             "drift_ns_per_cycle": self.drift_ns_per_cycle,
             "last_lateness_ns": self.last_lateness_ns,
+            "fault_state": self.fault_state,
+            "consecutive_faults": self.consecutive_faults,
         }

@@ -19,7 +19,15 @@ if TYPE_CHECKING:
     from ._scheduler import _Group
     from ._trigger import Trigger
 
-__all__ = ["Task", "exact_ns", "inspect_callable", "resolve_period", "to_ns"]
+__all__ = [
+    "Body",
+    "Task",
+    "exact_ns",
+    "inspect_callable",
+    "resolve_fault_options",
+    "resolve_period",
+    "to_ns",
+]
 
 _NS_PER_S = 1_000_000_000
 
@@ -89,6 +97,59 @@ def resolve_period(
     return p, o
 
 
+FAULT_POLICIES = ("continue", "disable", "stop")
+OVERRUN_POLICIES = ("continue", "cancel")
+
+
+class Body:
+    """A callable to run as a task's body: the task function or its fault handler."""
+
+    __slots__ = ("fn", "is_coro", "takes_cycle")
+
+    def __init__(self, fn: Callable[..., Any], is_coro: bool, takes_cycle: bool) -> None:
+        self.fn, self.is_coro, self.takes_cycle = fn, is_coro, takes_cycle
+
+
+def resolve_fault_options(
+    on_fault: object, max_faults: object, budget: object, budget_ns: object, on_overrun: object
+) -> tuple[str, Body | None, int, int, bool]:
+    """Validate the fault and overrun options: (policy, handler, max_faults, budget_ns, cancel)."""
+    handler: Body | None = None
+    if isinstance(on_fault, str):
+        if on_fault not in FAULT_POLICIES:
+            raise ConfigurationError(
+                f"`on_fault` must be one of {', '.join(map(repr, FAULT_POLICIES))} or a "
+                f"fault handler function (got {on_fault!r})"
+            )
+        policy = on_fault
+    elif callable(on_fault):
+        try:
+            is_coro, takes_cycle, _ = inspect_callable(on_fault)
+        except SignatureError as exc:
+            raise SignatureError(str(exc).replace("`fn`", "`on_fault`", 1)) from None
+        policy, handler = "handler", Body(on_fault, is_coro, takes_cycle)
+    else:
+        raise ConfigurationError(
+            f"`on_fault` must be one of {', '.join(map(repr, FAULT_POLICIES))} or a "
+            f"fault handler function (got {on_fault!r})"
+        )
+    if type(max_faults) is not int or max_faults < 1:
+        raise ConfigurationError(f"`max_faults` must be an int >= 1 (got {max_faults!r})")
+    if budget is not None and budget_ns is not None:
+        raise ConfigurationError("give at most one of `budget` and `budget_ns` (both were given)")
+    limit = 0
+    if budget is not None:
+        limit = to_ns(budget, "budget")
+    elif budget_ns is not None:
+        limit = exact_ns(budget_ns, "budget_ns", allow_zero=False)
+    if on_overrun not in OVERRUN_POLICIES:
+        raise ConfigurationError(
+            f"`on_overrun` must be one of {', '.join(map(repr, OVERRUN_POLICIES))} "
+            f"(got {on_overrun!r})"
+        )
+    return policy, handler, max_faults, limit, on_overrun == "cancel"
+
+
 def inspect_callable(fn: object) -> tuple[bool, bool, str]:
     """(is_coroutine_function, takes_cycle, default_name) of a task body, or a clear error."""
     if inspect.iscoroutine(fn):
@@ -142,8 +203,17 @@ class Task:
     """One registered task and the state of its (at most one) run in flight."""
 
     __slots__ = (
+        "body",
+        "budget_ns",
+        "cancel_overrun",
+        "cancelling",
+        "consecutive_faults",
         "context",
+        "disabled",
         "done_cb",
+        "fault_handler",
+        "fault_policy",
+        "fault_state",
         "fd",
         "fire_ns",
         "fn",
@@ -151,6 +221,7 @@ class Task:
         "group",
         "is_coro",
         "late_by",
+        "max_faults",
         "name",
         "nominal",
         "offset_ns",
@@ -187,6 +258,17 @@ class Task:
         self.grid_index = -1
         self.telemetry = TaskTelemetry(name, period_ns)
         self.triggers: list[Trigger] = []
+        # fault and overrun policy (set by the scheduler after validation)
+        self.body = Body(fn, is_coro, takes_cycle)  # what runs when not faulted
+        self.fault_policy = "continue"
+        self.fault_handler: Body | None = None
+        self.max_faults = 3
+        self.consecutive_faults = 0
+        self.fault_state: str | None = None  # None, "faulted" (handler runs) or "disabled"
+        self.disabled = False
+        self.budget_ns = 0  # 0: the overrun limit is the period
+        self.cancel_overrun = False
+        self.cancelling = False  # the scheduler cancelled this run for its overrun
         self.fd: int | None = None
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start

@@ -119,6 +119,7 @@ class TaskTelemetry:
         "name",
         "on_anomaly",
         "on_full",
+        "overrun_ns",
         "overruns",
         "period_ns",
         "skipped",
@@ -143,6 +144,8 @@ class TaskTelemetry:
         self.on_full = on_full or TaskTelemetry.fold
         """Called when the buffer is full (default: fold at once)."""
         self.on_anomaly = on_anomaly
+        self.overrun_ns = period_ns
+        """A run longer than this is an overrun: the period, or the task's budget."""
         """Called as ``(telemetry, index, slot, skipped, overrun exec_ns or 0)``."""
         self._epoch: int | None = None
         self.anchored = False  # the grid epoch is set by the first run
@@ -240,7 +243,7 @@ class TaskTelemetry:
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = index, slot
         self.w_cycles += 1
-        overrun = 0 < period < exec_ns
+        overrun = 0 < self.overrun_ns < exec_ns
         if skipped or overrun or faulted:
             self._count_anomalies(index, slot, skipped, exec_ns if overrun else 0, faulted)
         if not want_record:
@@ -409,7 +412,7 @@ class TaskTelemetry:
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         return window
 
-    def stats(self) -> TaskStats:
+    def stats(self, fault_state: str = "ok", consecutive_faults: int = 0) -> TaskStats:
         """A frozen snapshot of everything recorded so far."""
         self.fold()
         return TaskStats(
@@ -424,4 +427,6 @@ class TaskTelemetry:
             exec_time=self.exec_time.summary(),
             drift_ns_per_cycle=self.fit.slope(),
             last_lateness_ns=self.last_lateness,
+            fault_state=fault_state,
+            consecutive_faults=consecutive_faults,
         )

@@ -1,0 +1,782 @@
+"""``gridtick audit LOG [LOG...]``: check the timing gridtick schedulers logged, as a CI gate.
+
+Reads structlog JSON lines (plain or gzip, several files and processes merged,
+in the order given) and reports per task ``(pid, scheduler, task)``: cycles,
+skipped slots, overruns, faults, lateness (p50/p99/p99.9/max), the drift slope
+with a verdict, and whether every grid slot is accounted for. The precise
+source is the task's per-cycle ``cycle`` events; without them its
+``cycle_window`` summaries (p99 is then the max of the windows' p99, an upper
+bound, and the drift the last window's cumulative slope). Line rules and
+continuity checks: see ``_logscan``.
+
+Exit status: 0 every task within the thresholds; 1 a threshold exceeded, a
+task drifting or its slot accounting violated (each printed: task, check, value
+vs limit); 2 unreadable input (one line naming the file and line), no gridtick
+event at all, or a bad flag.
+
+Thresholds: ``--max-drift`` (ns/cycle, default 1000: 0.1 % of a 1 ms period;
+GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio),
+``--max-p99`` (a duration: 250us, 1ms), ``--max-skipped``, ``--max-faults``,
+``--max-overruns`` (counts per task; unset = not checked).
+
+``--json FILE`` (``-`` = stdout, the table then goes to stderr) writes::
+
+    {"schema": "gridtick.audit/1",
+     "files": [str], "lines": int, "events": int,
+     "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
+                    "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null},
+     "tasks": [{"pid": int, "scheduler": str, "task": str,
+                "mode": "grid"|"legacy"|null, "period_ns": int|null,
+                "source": "cycles"|"windows"|"anomalies",
+                "cycles": int|null, "skipped": int, "overruns": int, "faults": int,
+                "lateness_ns": {"min": int, "mean": int, "p50": int|null, "p99": int,
+                                "p999": int|null, "max": int, "p99_upper_bound": bool} | null,
+                "drift_ns_per_cycle": float|null, "verdict": "bounded"|"drifting"|"n/a",
+                "slot_accounting": {"status": "ok"|"violated"|"n/a", "run": int|null,
+                                    "skipped": int|null, "elapsed": int|null,
+                                    "breaks": int, "problem": str|null},
+                "anomaly_events": {"slot_skipped": int, "task_overrun": int,
+                                   "task_failed": int, "last_error": str|null},
+                "ok": bool}],
+     "violations": [{"pid": int, "scheduler": str, "task": str,
+                     "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
+                              "max_overruns"|"slot_accounting",
+                     "value": int|float, "limit": int|float, "message": str}],
+     "ok": bool, "exit_code": 0|1}
+
+All ``*_ns`` are integer nanoseconds. With source ``anomalies`` (only
+``slot_skipped``/``task_overrun``/``task_failed`` seen) the counts are lower
+bounds from those throttled events.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from ._logscan import (
+    AnomalyAcc,
+    CycleAcc,
+    Decimator,
+    LogInputError,
+    Partial,
+    WindowAcc,
+    default_jobs,
+    scan,
+)
+from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
+
+__all__ = [
+    "Accounting",
+    "AnomalyEvents",
+    "Lateness",
+    "TaskReport",
+    "Violation",
+    "add_arguments",
+    "run",
+]
+
+SCHEMA = "gridtick.audit/1"
+DEFAULT_MAX_DRIFT = 1000.0
+"""ns/cycle: 1 µs per cycle is a 1 ms loop a whole period behind after 1000 cycles."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare ``gridtick audit``'s flags (values are validated by ``run``)."""
+    parser.description = (
+        "Audit structlog JSON-lines logs of gridtick schedulers: per task cycles, skipped "
+        "slots, overruns, faults, lateness percentiles, drift and slot accounting. "
+        "Exit 0 = within the thresholds, 1 = violated, 2 = unreadable input."
+    )
+    parser.add_argument("logs", nargs="+", metavar="LOG", help="log files (plain or .gz)")
+    parser.add_argument(
+        "--task",
+        action="append",
+        metavar="NAME",
+        help="audit only tasks with this name (repeatable)",
+    )
+    parser.add_argument(
+        "--max-drift",
+        metavar="NS_PER_CYCLE",
+        default=None,
+        help=f"drifting above this |slope| of lateness (default {DEFAULT_MAX_DRIFT:g} ns/cycle)",
+    )
+    parser.add_argument("--max-p99", metavar="DURATION", help="p99 lateness limit, e.g. 250us")
+    parser.add_argument("--max-skipped", metavar="N", help="skipped slots allowed per task")
+    parser.add_argument("--max-faults", metavar="N", help="faulted cycles allowed per task")
+    parser.add_argument("--max-overruns", metavar="N", help="overruns allowed per task")
+    parser.add_argument("--json", metavar="FILE", help="write the report as JSON (- = stdout)")
+    parser.add_argument(
+        "--plot", metavar="FILE.png", help="draw lateness per task (needs matplotlib)"
+    )
+    parser.add_argument(
+        "--jobs",
+        metavar="N",
+        help="worker processes for big plain files (default: the CPUs available)",
+    )
+
+
+# --- the report -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Lateness:
+    """Lateness of one task's cycles, ns, signed (positive = late)."""
+
+    min_ns: int
+    """Smallest, exact."""
+    mean_ns: int
+    """Mean, rounded to an int."""
+    p50_ns: int | None
+    """Median (cycle events only; within 0.78 %)."""
+    p99_ns: int
+    """99th percentile; from windows only, the max of their p99 (an upper bound)."""
+    p999_ns: int | None
+    """99.9th percentile (cycle events only)."""
+    max_ns: int
+    """Largest, exact."""
+    p99_upper_bound: bool
+    """``p99_ns`` is an upper bound, not an estimate."""
+
+
+@dataclass(frozen=True, slots=True)
+class Accounting:
+    """Whether every grid slot of a task is accounted for: run + skipped = elapsed."""
+
+    status: str
+    """``"ok"``, ``"violated"`` or ``"n/a"`` (no cycle or window data)."""
+    run: int | None
+    """Cycles run in the observed span (count)."""
+    skipped: int | None
+    """Slots skipped inside the observed span (count)."""
+    elapsed: int | None
+    """``last_slot - first_slot + 1`` (slots)."""
+    breaks: int
+    """Continuity breaks found (count): gaps, slot jumps, windows that do not follow on."""
+    problem: str | None
+    """The first break seen, ``file:line: what``."""
+
+
+@dataclass(frozen=True, slots=True)
+class AnomalyEvents:
+    """The (throttled, informative) anomaly events logged for one task."""
+
+    slot_skipped: int
+    """``slot_skipped`` events (count)."""
+    task_overrun: int
+    """``task_overrun`` events (count)."""
+    task_failed: int
+    """``task_failed`` events (count)."""
+    last_error: str | None
+    """Last line of the latest failure's exception text."""
+
+
+@dataclass(frozen=True, slots=True)
+class TaskReport:
+    """Everything the audit concluded about one task."""
+
+    pid: int
+    scheduler: str
+    task: str
+    mode: str | None
+    """``grid``/``legacy`` from ``scheduler_started``, if logged."""
+    period_ns: int | None
+    """From ``cycle_window`` (ns), if logged."""
+    source: str
+    """``cycles``, ``windows`` or ``anomalies``: where the figures come from."""
+    cycles: int | None
+    skipped: int
+    overruns: int
+    faults: int
+    lateness: Lateness | None
+    drift_ns_per_cycle: float | None
+    """Least-squares slope of lateness over cycle index, ns/cycle."""
+    verdict: str
+    """``bounded``, ``drifting`` or ``n/a``."""
+    accounting: Accounting
+    anomalies: AnomalyEvents
+
+    @property
+    def label(self) -> str:
+        """``task (scheduler main, pid 42)``."""
+        return f"{self.task} (scheduler {self.scheduler}, pid {self.pid})"
+
+
+@dataclass(frozen=True, slots=True)
+class Violation:
+    """One failed check of one task."""
+
+    report: TaskReport
+    check: str
+    """``max_drift``, ``max_p99``, ``max_skipped``, ``max_faults``, ``max_overruns``
+    or ``slot_accounting``."""
+    value: int | float
+    limit: int | float
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class _Options:
+    logs: tuple[str, ...]
+    tasks: frozenset[str] | None
+    max_drift: float
+    max_p99_ns: int | None
+    max_skipped: int | None
+    max_faults: int | None
+    max_overruns: int | None
+    json_path: str | None
+    plot_path: Path | None
+    jobs: int
+
+
+def _where(at: tuple[str, int] | None, text: str) -> str:
+    return text if at is None else f"{at[0]}:{at[1]}: {text}"
+
+
+def _from_cycles(c: CycleAcc, w: WindowAcc | None) -> tuple[Lateness, int, Accounting]:
+    """Lateness, skipped slots and accounting from cycle events (windows cross-checked)."""
+    h = c.hist
+    lateness = Lateness(
+        min_ns=h.min,
+        mean_ns=(2 * c.sy + c.n) // (2 * c.n),
+        p50_ns=h.percentile(50),
+        p99_ns=h.percentile(99),
+        p999_ns=h.percentile(99.9),
+        max_ns=h.max,
+        p99_upper_bound=False,
+    )
+    # Slots skipped after the last run have no cycle event: at stop the scheduler puts
+    # them in the final account, which only cycle_window shows (its last_slot moves on).
+    trailing = 0
+    if w is not None and w.last_index == c.last_index and w.last_slot > c.last_slot:
+        trailing = w.last_slot - c.last_slot
+    # The first record's skip (when the log starts mid-run) lies before first_slot.
+    skipped = c.skipped - c.first_skipped + trailing
+    elapsed = c.last_slot + trailing - c.first_slot + 1
+    problems = _Problems()
+    problems.add(c.gaps, _where(c.problem_at, c.problem or ""))
+    if c.first_index == 0 and c.first_skipped:
+        text = f"the first cycle reports skipped {c.first_skipped} (a first cycle never skips)"
+        problems.add(1, _where(c.first_at, text))
+    if w is not None:
+        _window_problems(w, problems)
+        if w.first_index == c.first_index == 0 and w.last_index == c.last_index:
+            # Both cover the whole run: their totals must agree exactly.
+            names = ("cycles", "skipped", "overruns", "faults", "last_slot")
+            ours = (c.n, c.skipped + trailing, c.overruns, c.faults, c.last_slot + trailing)
+            theirs = (w.cycles, w.skipped, w.overruns, w.faults, w.last_slot)
+            diff = [
+                f"{n} {a} vs {b}" for n, a, b in zip(names, ours, theirs, strict=True) if a != b
+            ]
+            if diff:
+                problems.add(
+                    1, "cycle events and cycle_window summaries disagree: " + ", ".join(diff)
+                )
+    return lateness, c.skipped + trailing, problems.accounting(c.n, skipped, elapsed)
+
+
+class _Problems:
+    """Accounting breaks found so far: how many, and the first one's text."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.first: str | None = None
+
+    def add(self, count: int, text: str) -> None:
+        if count:
+            self.count += count
+            self.first = self.first or text
+
+    def accounting(self, run: int, skipped: int, elapsed: int) -> Accounting:
+        ok = not self.count and run + skipped == elapsed
+        return Accounting(
+            "ok" if ok else "violated", run, skipped, elapsed, self.count, self.first
+        )
+
+
+def _window_problems(w: WindowAcc, problems: _Problems) -> None:
+    problems.add(w.problems, _where(w.problem_at, w.problem or ""))
+    # Slots the first window's first record skipped, implied by the window's identity:
+    # never negative, and 0 when that record is the task's very first.
+    s0 = w.first_slot - 1 - w.first_prev_slot
+    if s0 < 0 or (w.first_index == 0 and s0):
+        text = (
+            f"the first cycle_window accounts for slots from {w.first_prev_slot + 1}, "
+            f"but its first slot is {w.first_slot}"
+        )
+        problems.add(1, _where(w.first_at, text))
+
+
+def _from_windows(w: WindowAcc) -> tuple[Lateness | None, Accounting]:
+    lateness = None
+    if w.lmin is not None and w.lmax is not None and w.p99max is not None and w.cycles:
+        lateness = Lateness(
+            min_ns=w.lmin,
+            mean_ns=(2 * w.mean_sum + w.cycles) // (2 * w.cycles),
+            p50_ns=None,
+            p99_ns=w.p99max,
+            p999_ns=None,
+            max_ns=w.lmax,
+            p99_upper_bound=True,
+        )
+    problems = _Problems()
+    _window_problems(w, problems)
+    # A log starting mid-run: its first record's skip lies before first_slot.
+    skipped = w.skipped - max(0, w.first_slot - 1 - w.first_prev_slot)
+    return lateness, problems.accounting(w.cycles, skipped, w.last_slot - w.first_slot + 1)
+
+
+def _reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
+    keys = sorted(set(scanned.cycles) | set(scanned.windows) | set(scanned.anomalies))
+    out = []
+    for key in keys:
+        pid, scheduler, task = key
+        c = scanned.cycles.get(key)
+        w = scanned.windows.get(key)
+        a = scanned.anomalies.get(key) or AnomalyAcc()
+        drift: float | None
+        lateness: Lateness | None
+        counts: tuple[int | None, int, int, int]
+        if c is not None:
+            source = "cycles"
+            lateness, skipped, accounting = _from_cycles(c, w)
+            counts = (c.n, skipped, c.overruns, c.faults)
+            drift = c.slope()
+        elif w is not None:
+            source = "windows"
+            counts = (w.cycles, w.skipped, w.overruns, w.faults)
+            lateness, accounting = _from_windows(w)
+            drift = w.drift
+        else:  # lower bounds from the throttled anomaly events
+            source = "anomalies"
+            counts = (None, a.slots_reported_skipped, a.task_overrun, a.task_failed)
+            lateness, accounting = None, Accounting("n/a", None, None, None, 0, None)
+            drift = None
+        if drift is None:
+            verdict = "n/a"
+        elif abs(drift) > max_drift:
+            verdict = "drifting"
+        else:
+            verdict = "bounded"
+        cycles, skipped, overruns, faults = counts
+        out.append(
+            TaskReport(
+                pid=pid,
+                scheduler=scheduler,
+                task=task,
+                mode=scanned.modes.get((pid, scheduler)),
+                period_ns=None if w is None else w.period_ns,
+                source=source,
+                cycles=cycles,
+                skipped=skipped,
+                overruns=overruns,
+                faults=faults,
+                lateness=lateness,
+                drift_ns_per_cycle=drift,
+                verdict=verdict,
+                accounting=accounting,
+                anomalies=AnomalyEvents(
+                    a.slot_skipped, a.task_overrun, a.task_failed, a.last_error
+                ),
+            )
+        )
+    return out
+
+
+def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
+    out: list[Violation] = []
+    for r in reports:
+        if r.verdict == "drifting" and r.drift_ns_per_cycle is not None:
+            out.append(
+                Violation(
+                    r,
+                    "max_drift",
+                    r.drift_ns_per_cycle,
+                    o.max_drift,
+                    f"drift {_drift(r.drift_ns_per_cycle, '+.1f')} ns/cycle exceeds --max-drift "
+                    f"{o.max_drift:g} ns/cycle",
+                )
+            )
+        if o.max_p99_ns is not None and r.lateness is not None:
+            p99 = r.lateness.p99_ns
+            if p99 > o.max_p99_ns:
+                bound = " (upper bound: max of the cycle_window p99s)" * r.lateness.p99_upper_bound
+                out.append(
+                    Violation(
+                        r,
+                        "max_p99",
+                        p99,
+                        o.max_p99_ns,
+                        f"p99 lateness {format_ns(p99)}{bound} exceeds --max-p99 "
+                        f"{format_ns(o.max_p99_ns)}",
+                    )
+                )
+        for check, value, limit, what in (
+            ("max_skipped", r.skipped, o.max_skipped, "skipped slots"),
+            ("max_faults", r.faults, o.max_faults, "faulted cycles"),
+            ("max_overruns", r.overruns, o.max_overruns, "overruns"),
+        ):
+            if limit is not None and value > limit:
+                flag = "--" + check.replace("_", "-")
+                out.append(
+                    Violation(r, check, value, limit, f"{value} {what} exceeds {flag} {limit}")
+                )
+        acc = r.accounting
+        if acc.status == "violated":
+            text = "slot accounting violated"
+            if acc.run is not None and acc.skipped is not None and acc.elapsed is not None:
+                text += (
+                    f": run {acc.run} + skipped {acc.skipped} = {acc.run + acc.skipped}, "
+                    f"elapsed {acc.elapsed} slots"
+                )
+            if acc.problem is not None:
+                text += f"; {acc.breaks} break(s), the first at {acc.problem}"
+            out.append(
+                Violation(
+                    r,
+                    "slot_accounting",
+                    (acc.run or 0) + (acc.skipped or 0),
+                    acc.elapsed or 0,
+                    text,
+                )
+            )
+    return out
+
+
+# --- options --------------------------------------------------------------------------------
+
+
+def _count(text: str | None, flag: str) -> int | None:
+    return None if text is None else parse_positive_int(text, flag=flag, minimum=0)
+
+
+def _output(text: str, flag: str) -> Path:
+    path = Path(text)
+    if not path.parent.is_dir():
+        raise UsageError(f"`{flag}` must be in an existing directory (got {text!r})")
+    if path.is_dir():
+        raise UsageError(f"`{flag}` must be a file, not a directory (got {text!r})")
+    return path
+
+
+def _options(args: argparse.Namespace) -> _Options:
+    max_drift = DEFAULT_MAX_DRIFT
+    if args.max_drift is not None:
+        try:
+            max_drift = float(args.max_drift)
+        except ValueError:
+            max_drift = math.nan
+        if not (math.isfinite(max_drift) and max_drift >= 0):
+            raise UsageError(
+                f"`--max-drift` must be a finite number of ns/cycle >= 0 (got {args.max_drift!r})"
+            )
+    max_p99 = None
+    if args.max_p99 is not None:
+        max_p99 = parse_duration_ns(args.max_p99, flag="--max-p99")
+    if args.json is not None and args.json != "-":
+        _output(args.json, "--json")
+    plot = None
+    if args.plot is not None:
+        plot = _output(args.plot, "--plot")
+        try:
+            importlib.import_module("matplotlib")
+        except ImportError:
+            raise UsageError(
+                "`--plot` needs matplotlib, which is not installed: pip install 'gridtick[plot]'"
+            ) from None
+    jobs = default_jobs()
+    if args.jobs is not None:
+        jobs = parse_positive_int(args.jobs, flag="--jobs", minimum=1)
+    logs = tuple(args.logs)
+    seen: dict[str, str] = {}
+    for log in logs:
+        real = os.path.realpath(log)
+        if real in seen:  # read twice, every task would look discontinuous
+            raise UsageError(f"LOG {log!r} is the same file as {seen[real]!r}")
+        seen[real] = log
+    return _Options(
+        logs=logs,
+        tasks=None if not args.task else frozenset(args.task),
+        max_drift=max_drift,
+        max_p99_ns=max_p99,
+        max_skipped=_count(args.max_skipped, "--max-skipped"),
+        max_faults=_count(args.max_faults, "--max-faults"),
+        max_overruns=_count(args.max_overruns, "--max-overruns"),
+        json_path=args.json,
+        plot_path=plot,
+        jobs=jobs,
+    )
+
+
+# --- output ---------------------------------------------------------------------------------
+
+
+def _drift(drift: float | None, fmt: str = "+,.1f") -> str:
+    # round(...) or 0.0: a slope of -0.01 is shown as +0.0, not the confusing -0.0
+    return "—" if drift is None else format(round(drift, 1) or 0.0, fmt)
+
+
+def _us(ns: int | None) -> str:
+    return "—" if ns is None else f"{ns / 1000:,.1f}"
+
+
+def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
+    from rich.table import Table
+    from rich.text import Text
+
+    table = Table(title="gridtick audit (lateness in µs)", title_justify="left")
+    for name, justify in (
+        ("task", "left"),
+        ("scheduler", "left"),
+        ("pid", "right"),
+        ("mode", "left"),
+        ("source", "left"),
+        ("cycles", "right"),
+        ("skipped", "right"),
+        ("overruns", "right"),
+        ("faults", "right"),
+        ("p50", "right"),
+        ("p99", "right"),
+        ("p99.9", "right"),
+        ("max", "right"),
+        ("drift ns/cyc", "right"),
+        ("verdict", "left"),
+        ("slots", "left"),
+    ):
+        table.add_column(name, justify=justify)  # type: ignore[arg-type]  # literal names
+    for i, r in enumerate(reports):
+        lat = r.lateness
+        p99 = "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
+        drift = _drift(r.drift_ns_per_cycle)
+        verdict_style = {"bounded": "green", "drifting": "bold red"}.get(r.verdict, "")
+        slots = {"ok": "ok", "violated": "VIOLATED"}.get(r.accounting.status, "n/a")
+        table.add_row(
+            # Text(), not str: names come from the log and must not be read as markup.
+            Text(r.task, style="bold red" if i in failed else ""),
+            Text(r.scheduler),
+            str(r.pid),
+            Text(r.mode or "—"),
+            r.source,
+            "—" if r.cycles is None else f"{r.cycles:,}",
+            f"{r.skipped:,}",
+            f"{r.overruns:,}",
+            f"{r.faults:,}",
+            _us(None if lat is None else lat.p50_ns),
+            p99,
+            _us(None if lat is None else lat.p999_ns),
+            _us(None if lat is None else lat.max_ns),
+            drift,
+            Text(r.verdict, style=verdict_style),
+            Text(slots, style="bold red" if slots == "VIOLATED" else ""),
+        )
+    return table
+
+
+def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
+    lat = r.lateness
+    acc = r.accounting
+    a = r.anomalies
+    return {
+        "pid": r.pid,
+        "scheduler": r.scheduler,
+        "task": r.task,
+        "mode": r.mode,
+        "period_ns": r.period_ns,
+        "source": r.source,
+        "cycles": r.cycles,
+        "skipped": r.skipped,
+        "overruns": r.overruns,
+        "faults": r.faults,
+        "lateness_ns": None
+        if lat is None
+        else {
+            "min": lat.min_ns,
+            "mean": lat.mean_ns,
+            "p50": lat.p50_ns,
+            "p99": lat.p99_ns,
+            "p999": lat.p999_ns,
+            "max": lat.max_ns,
+            "p99_upper_bound": lat.p99_upper_bound,
+        },
+        "drift_ns_per_cycle": r.drift_ns_per_cycle,
+        "verdict": r.verdict,
+        "slot_accounting": {
+            "status": acc.status,
+            "run": acc.run,
+            "skipped": acc.skipped,
+            "elapsed": acc.elapsed,
+            "breaks": acc.breaks,
+            "problem": acc.problem,
+        },
+        "anomaly_events": {
+            "slot_skipped": a.slot_skipped,
+            "task_overrun": a.task_overrun,
+            "task_failed": a.task_failed,
+            "last_error": a.last_error,
+        },
+        "ok": ok,
+    }
+
+
+def _document(
+    o: _Options, scanned: Partial, reports: Sequence[TaskReport], violations: Sequence[Violation]
+) -> dict[str, Any]:
+    failed = {id(v.report) for v in violations}
+    return {
+        "schema": SCHEMA,
+        "files": list(o.logs),
+        "lines": scanned.lines,
+        "events": scanned.events,
+        "thresholds": {
+            "max_drift_ns_per_cycle": o.max_drift,
+            "max_p99_ns": o.max_p99_ns,
+            "max_skipped": o.max_skipped,
+            "max_faults": o.max_faults,
+            "max_overruns": o.max_overruns,
+        },
+        "tasks": [_task_json(r, id(r) not in failed) for r in reports],
+        "violations": [
+            {
+                "pid": v.report.pid,
+                "scheduler": v.report.scheduler,
+                "task": v.report.task,
+                "check": v.check,
+                "value": v.value,
+                "limit": v.limit,
+                "message": v.message,
+            }
+            for v in violations
+        ],
+        "ok": not violations,
+        "exit_code": 1 if violations else 0,
+    }
+
+
+def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
+    matplotlib: Any = importlib.import_module("matplotlib")
+    matplotlib.use("Agg")  # files only: never open a window or need a display
+    plt: Any = importlib.import_module("matplotlib.pyplot")
+    fig, axes = plt.subplots(
+        len(reports),
+        1,
+        figsize=(11, 2.6 * len(reports) + 0.6),
+        squeeze=False,
+        layout="constrained",
+    )
+    for ax, r in zip(axes[:, 0], reports, strict=True):
+        key = (r.pid, r.scheduler, r.task)
+        c, w = scanned.cycles.get(key), scanned.windows.get(key)
+        if c is not None and c.plot is not None:
+            xs, los, his = c.plot.series()
+            ax.fill_between(xs, _to_us(los), _to_us(his), step="post", alpha=0.35, linewidth=0)
+            ax.plot(xs, _to_us(his), drawstyle="steps-post", linewidth=0.7, label="max")
+            ax.set_xlabel("cycle index (min..max per bucket)")
+        elif w is not None and w.plot_max is not None and w.plot_p99 is not None:
+            for series, label in ((w.plot_max, "window max"), (w.plot_p99, "window p99")):
+                xs, _, his = Decimator.series(series)
+                ax.plot(xs, _to_us(his), linewidth=0.8, label=label)
+            ax.set_xlabel("cycle_window number")
+        else:
+            ax.text(0.5, 0.5, "no cycle or window data", ha="center", transform=ax.transAxes)
+        ax.set_title(f"{r.label}: drift {_drift(r.drift_ns_per_cycle)} ns/cycle, {r.verdict}")
+        ax.set_ylabel("lateness (µs)")
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper left", fontsize=8)
+    try:
+        fig.savefig(path, dpi=110)
+    except OSError as exc:
+        raise UsageError(f"`--plot` cannot write {str(path)!r}: {exc.strerror}") from None
+    finally:
+        plt.close(fig)
+
+
+def _to_us(values: Sequence[int]) -> list[float]:
+    return [v / 1000 for v in values]
+
+
+def _write_json(target: str, doc: dict[str, Any]) -> None:
+    text = json.dumps(doc, indent=2) + "\n"
+    if target == "-":
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return
+    try:
+        Path(target).write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise UsageError(f"`--json` cannot write {target!r}: {exc.strerror}") from None
+
+
+def _console(stream: IO[str]) -> Any:
+    from rich.console import Console
+
+    # Not a terminal (CI): rich would assume 80 columns and fold the table.
+    width = None if stream.isatty() else 180
+    return Console(file=stream, width=width, highlight=False, soft_wrap=False)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``gridtick audit``: 0 = within thresholds, 1 = violated, 2 = unreadable input."""
+    try:
+        return _run(args)
+    except UsageError as exc:
+        print(f"gridtick audit: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    o = _options(args)
+    try:
+        scanned = scan(o.logs, jobs=o.jobs, plot=o.plot_path is not None)
+    except LogInputError as exc:
+        print(f"gridtick audit: error: {exc}", file=sys.stderr)
+        return 2
+    names = ", ".join(o.logs)
+    if not scanned.events:
+        print(f"gridtick audit: error: no gridtick events found in {names}", file=sys.stderr)
+        return 2
+    reports = _reports(scanned, o.max_drift)
+    if not reports:  # lifecycle events only: nothing to judge, and passing would be a lie
+        print(f"gridtick audit: error: no task events found in {names}", file=sys.stderr)
+        return 2
+    if o.tasks is not None:
+        missing = sorted(o.tasks - {r.task for r in reports})
+        if missing:
+            known = ", ".join(sorted({r.task for r in reports})) or "none"
+            raise UsageError(
+                f"`--task` {', '.join(map(repr, missing))} matches no task in the logs "
+                f"(tasks: {known})"
+            )
+        reports = [r for r in reports if r.task in o.tasks]
+    violations = _violations(reports, o)
+
+    human = sys.stderr if o.json_path == "-" else sys.stdout
+    console = _console(human)
+    failed = {i for i, r in enumerate(reports) if any(v.report is r for v in violations)}
+    console.print(_table(reports, failed))
+    from rich.text import Text
+
+    # soft_wrap: one line per finding, whatever the width, so CI logs stay greppable.
+    for v in violations:
+        console.print(Text(f"FAIL {v.report.label}: {v.message}", style="red"), soft_wrap=True)
+    if violations:
+        summary = (
+            f"{len(failed)} of {len(reports)} task(s) failed ({len(violations)} violation(s))"
+        )
+    else:
+        summary = f"{len(reports)} task(s) within thresholds"
+    console.print(Text(summary), soft_wrap=True)
+
+    if o.json_path is not None:
+        _write_json(o.json_path, _document(o, scanned, reports, violations))
+    if o.plot_path is not None:
+        _plot(o.plot_path, scanned, reports)
+    return 1 if violations else 0

@@ -1,0 +1,209 @@
+"""Fault and overrun policies, on virtual time, exactly."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+import structlog
+
+import gridtick
+from gridtick import CycleRecord
+from gridtick.testing import VirtualTime
+
+P = 1_000_000
+
+
+def failing_until(limit: int, runs: list[int]) -> object:
+    def body() -> None:
+        runs.append(len(runs))
+        if len(runs) <= limit:
+            raise RuntimeError(f"fault {len(runs)}")
+
+    return body
+
+
+@pytest.mark.asyncio
+async def test_continue_is_the_default(virtual_time: VirtualTime) -> None:
+    """A failing task keeps its grid; faults counted; consecutive count resets on success."""
+    runs: list[int] = []
+    sched = virtual_time.scheduler()
+    sched.add_cyclic(failing_until(3, runs), period_ns=P, name="t")
+    await virtual_time.run(sched, 6 * P)
+    stats = sched.stats()["t"]
+    assert (stats.cycles, stats.faults, stats.consecutive_faults, stats.fault_state) == (
+        6,
+        3,
+        0,
+        "ok",
+    )
+
+
+@pytest.mark.asyncio
+async def test_disable_after_consecutive_faults_and_clear(virtual_time: VirtualTime) -> None:
+    """'disable' takes the task out after max_faults in a row; its slots count as skipped."""
+    vt = virtual_time
+    runs: list[int] = []
+    sched = vt.scheduler()
+    sched.add_cyclic(
+        failing_until(100, runs), period_ns=P, name="t", on_fault="disable", max_faults=2
+    )
+    with structlog.testing.capture_logs() as logs:
+        async with sched:
+            await vt.advance(5 * P)
+            stats = sched.stats()["t"]
+            assert (len(runs), stats.fault_state, stats.cycles, stats.skipped_slots) == (
+                2,
+                "disabled",
+                2,
+                3,
+            )
+            sched.clear_fault("t")
+            await vt.advance(2 * P)
+            sched.stop()
+    stats = sched.stats()["t"]
+    assert len(runs) == 4  # back in service after clear_fault, and faulting again
+    assert stats.fault_state == "disabled"
+    assert stats.cycles + stats.skipped_slots == 7
+    assert [e["event"] for e in logs if e["event"] in ("task_disabled", "fault_cleared")] == [
+        "task_disabled",
+        "fault_cleared",
+        "task_disabled",
+    ]
+
+
+@pytest.mark.asyncio
+async def test_stop_policy_stops_and_raises(virtual_time: VirtualTime) -> None:
+    """'stop': the first fault stops the scheduler; run() raises TaskFailedError from it."""
+    runs: list[int] = []
+    sched = virtual_time.scheduler()
+    sched.add_cyclic(failing_until(1, runs), period_ns=P, name="t", on_fault="stop", group="a")
+    sched.add_cyclic(lambda: None, period_ns=P, name="other", group="b")
+    with pytest.raises(gridtick.TaskFailedError, match=r"task 't' failed") as info:
+        await virtual_time.run(sched, 10 * P)
+    assert isinstance(info.value.__cause__, RuntimeError)
+    assert sched.state is gridtick.SchedulerState.CLOSED
+    assert sched.stats()["t"].cycles == 1
+    assert virtual_time.timers[0].closed
+
+
+@pytest.mark.asyncio
+async def test_fault_handler_runs_in_place_until_cleared(virtual_time: VirtualTime) -> None:
+    """A handler stands in for the faulted task, on its grid, once per slot, until cleared."""
+    vt = virtual_time
+    log: list[str] = []
+
+    def body() -> None:
+        log.append("body")
+        if log.count("body") == 2:
+            raise RuntimeError("boom")
+
+    async def safe_state(cycle: gridtick.Cycle) -> None:
+        log.append(f"handler@{cycle.slot}")
+
+    records: list[CycleRecord] = []
+    sched = vt.scheduler(on_cycle=records.append)
+    sched.add_cyclic(body, period_ns=P, name="t", on_fault=safe_state)
+    async with sched:
+        await vt.advance(4 * P)
+        assert sched.stats()["t"].fault_state == "faulted"
+        sched.clear_fault("t")
+        await vt.advance(2 * P)
+        sched.stop()
+    assert log == ["body", "body", "handler@2", "handler@3", "body", "body"]
+    assert [r.slot for r in records] == [0, 1, 2, 3, 4, 5]
+    assert sched.stats()["t"].fault_state == "ok"
+
+
+@pytest.mark.asyncio
+async def test_budget_overrun_counted_and_cancelled(virtual_time: VirtualTime) -> None:
+    """A run past its budget is an overrun; on_overrun='cancel' cancels it at the next tick."""
+    vt = virtual_time
+    finished: list[int] = []
+
+    async def slow() -> None:
+        await vt.sleep(3 * P)
+        finished.append(1)
+
+    sched = vt.scheduler()
+    sched.add_cyclic(slow, period_ns=4 * P, name="slow", budget_ns=P + P // 2, on_overrun="cancel")
+    sched.add_cyclic(lambda: None, period_ns=P, name="tick")
+    await vt.run(sched, 10 * P)
+    stats = sched.stats()["slow"]
+    assert finished == []  # both runs (4 and 8 ms) were cancelled at the tick after 1.5 ms
+    assert (stats.cycles, stats.overruns, stats.faults) == (2, 2, 0)
+    assert stats.exec_time.max_ns == 2 * P  # cancelled at the 2 ms tick after its start
+
+
+@pytest.mark.asyncio
+async def test_budget_without_cancel_only_counts(virtual_time: VirtualTime) -> None:
+    """With a budget and the default policy, long runs finish and are counted as overruns."""
+    vt = virtual_time
+
+    def body() -> None:
+        vt.consume(P // 2)
+
+    sched = vt.scheduler()
+    sched.add_cyclic(body, period_ns=P, name="t", budget_ns=P // 4)
+    await vt.run(sched, 4 * P)
+    stats = sched.stats()["t"]
+    assert (stats.overruns, stats.skipped_slots) == (4, 0)
+
+
+@pytest.mark.asyncio
+async def test_loop_stalled_is_logged(virtual_time: VirtualTime) -> None:
+    """Merged ticks (a blocked loop) log loop_stalled with how long the loop was blocked."""
+    vt = virtual_time
+    sched = vt.scheduler()
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    with structlog.testing.capture_logs() as logs:
+        async with sched:
+            await vt.advance(2 * P)
+            vt.consume(3 * P + 200_000)  # the loop is blocked past three ticks
+            await vt.advance(P)
+            sched.stop()
+    stalls = [e for e in logs if e["event"] == "loop_stalled"]
+    assert len(stalls) == 1
+    assert (stalls[0]["missed_ticks"], stalls[0]["blocked_ns"]) == (2, 2 * P + 200_000)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"on_fault": "explode"}, r"^`on_fault` must be one of 'continue', 'disable', 'stop'"),
+        ({"on_fault": 3}, r"^`on_fault` must be one of"),
+        ({"on_fault": lambda a, b: None}, r"^`on_fault` must take no argument or one"),
+        ({"max_faults": 0}, r"^`max_faults` must be an int >= 1 \(got 0\)$"),
+        ({"budget": -1}, r"^`budget` must be positive \(got -1\)$"),
+        ({"budget": 0.001, "budget_ns": 5}, r"^give at most one of `budget` and `budget_ns`"),
+        ({"on_overrun": "kill"}, r"^`on_overrun` must be one of 'continue', 'cancel'"),
+    ],
+)
+def test_bad_policy_options(kwargs: dict[str, object], message: str) -> None:
+    """Bad fault and overrun options are refused; nothing registered."""
+    sched = gridtick.Scheduler()
+    with pytest.raises(gridtick.ConfigurationError, match=message):
+        sched.add_cyclic(lambda: None, period_ns=P, name="t", **kwargs)  # type: ignore[arg-type]
+    assert sched.task_names == []
+
+
+def test_clear_fault_unknown_task() -> None:
+    """clear_fault names the unknown task."""
+    with pytest.raises(gridtick.ConfigurationError, match=r"^`name` must be a registered task"):
+        gridtick.Scheduler().clear_fault("nope")
+
+
+@pytest.mark.asyncio
+async def test_cancelling_run_task_stops_cleanly(virtual_time: VirtualTime) -> None:
+    """Cancelling the task that runs sched.run() closes the timer and the scheduler."""
+    vt = virtual_time
+    sched = vt.scheduler()
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    run = asyncio.get_running_loop().create_task(sched.run())
+    await vt.advance(3 * P)
+    run.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await run
+    assert vt.timers[0].closed
+    assert sched.state is gridtick.SchedulerState.CLOSED
+    assert sched.stats()["t"].cycles == 3
