@@ -17,6 +17,7 @@ from ._exceptions import (
     TimerError,
 )
 from ._grid import Due, GridTimer, base_period_ns
+from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
 from ._stats import Summary, TaskStats
@@ -37,6 +38,7 @@ __all__ = [
     "GridtickError",
     "MasterTimer",
     "MonotonicClock",
+    "RealtimeError",
     "Scheduler",
     "SchedulerState",
     "SchedulerStateError",

@@ -27,7 +27,7 @@ import functools
 import inspect
 import os
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
 import structlog
@@ -41,6 +41,7 @@ from ._exceptions import (
     TaskFailedError,
 )
 from ._grid import GridTimer, base_period_ns
+from ._realtime import GcIdle, RealtimeSettings
 from ._stats import TaskStats
 from ._task import (
     Body,
@@ -164,6 +165,11 @@ class Scheduler:
     * ``log_cycles``: also log one ``cycle`` event per run (batched off the hot path).
     * ``stop_timeout``: seconds to let runs in flight finish at stop before
       they are cancelled.
+    * ``timer_slack_ns``: the dispatch thread's timer slack while running
+      (default 1 µs; None leaves it); ``priority``: a SCHED_FIFO priority for it
+      (needs privileges: ``RealtimeError`` otherwise); ``cpus``: CPUs to pin it
+      to; ``gc="idle"``: no automatic garbage collection inside phases, young
+      collections after them instead. All undone at stop.
     * ``timer``: factory of the master timer (default: timerfd, or absolute
       ``call_at`` where timerfd is missing); ``relative_timer``: factory of
       LEGACY's relative timer, given the loop.
@@ -185,6 +191,10 @@ class Scheduler:
         log_window: float | None = 10.0,
         log_cycles: bool = False,
         stop_timeout: float = 1.0,
+        timer_slack_ns: int | None = 1000,
+        priority: int | None = None,
+        cpus: Iterable[int] | None = None,
+        gc: str = "auto",
         timer: Callable[[], MasterTimer] | None = None,
         relative_timer: Callable[[asyncio.AbstractEventLoop], Any] | None = None,
     ) -> None:
@@ -201,6 +211,10 @@ class Scheduler:
         self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
+        self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus)
+        if gc not in ("auto", "idle"):
+            raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
+        self._gc_idle: GcIdle | None = GcIdle() if gc == "idle" else None
         self.name = name
         self._align = bool(align)
         self._on_cycle = on_cycle
@@ -537,6 +551,9 @@ class Scheduler:
         )
         self._log = base_log.bind(scheduler=self.name, pid=os.getpid())
         timer_factory = self._timer_factory or functools.partial(default_master_timer, self._now)
+        self._realtime.apply()
+        if self._gc_idle is not None:
+            self._gc_idle.start()
         self._base_ns = base = self.base_period_ns
         # a quarter of the base period per fold slice, within [50 µs, 1 ms]
         self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
@@ -627,6 +644,9 @@ class Scheduler:
                     await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
         finally:
+            self._realtime.restore()
+            if self._gc_idle is not None:
+                self._gc_idle.stop()
             self._account_pending_skips()
             self._flush_windows()
             self._flush_log()
@@ -834,7 +854,8 @@ class Scheduler:
             if task.fd is not None and self._state is SchedulerState.RUNNING:
                 assert self._loop is not None
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)
-        if self._to_fold and not self._fold_scheduled:
+        gc_idle = self._gc_idle
+        if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
             self._fold_scheduled = True
             self._call_soon(self._fold)
         if phase and phase[-1].run_end >= self._next_window_ns:
@@ -941,6 +962,15 @@ class Scheduler:
             if self._tnow() >= deadline:
                 break
         # what is left waits for the next phase to close (see _close_barrier)
+        gc_idle = self._gc_idle
+        if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
+            gc_idle.collect()
+
+    def _idle_ns(self) -> int:
+        """Time until the next grid slot of any group (scheduling clock)."""
+        deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
+        nearest = min((d for d in deadlines if d is not None), default=None)
+        return _FOREVER if nearest is None else nearest - self._now()
 
     def _on_telemetry_anomaly(
         self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
