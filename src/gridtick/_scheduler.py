@@ -254,6 +254,7 @@ class Scheduler:
         self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
         self._ticks = 0  # master timer expirations so far
         self._stalls = 0  # wakes that found merged ticks
+        self._worst_stall_ns = 0
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
         self._fold_budget_ns = 250_000
@@ -913,17 +914,21 @@ class Scheduler:
     def _loop_stalled(self, expirations: int, now: int) -> None:
         # The first tick of this wake was due at `first`; the loop was blocked since.
         first = (self._epoch_ns or 0) + (self._ticks - expirations + 1) * self._base_ns
+        blocked = now - first
         self._stalls += 1
+        # Throttled like the anomalies, except that a longer stall than the last one
+        # logged is always logged: the worst one must not hide behind a small one.
         key = ("", "loop_stalled")
         last = self._anomalies_logged.get(key)
         tnow = self._tnow()
-        if last is None or tnow - last >= self._throttle_ns:
+        if last is None or tnow - last >= self._throttle_ns or blocked > self._worst_stall_ns:
             self._anomalies_logged[key] = tnow
+            self._worst_stall_ns = blocked
             self._defer(
                 "warning",
                 "loop_stalled",
                 {
-                    "blocked_ns": now - first,
+                    "blocked_ns": blocked,
                     "missed_ticks": expirations - 1,
                     "stalls": self._stalls,
                 },
