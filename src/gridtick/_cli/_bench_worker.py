@@ -31,6 +31,7 @@ import structlog
 
 import gridtick
 
+from .._realtime import set_timer_slack_ns
 from .._stats import LinearFit
 from .._timer import TimerFd
 
@@ -55,6 +56,10 @@ class WorkerConfig:
     tasks: int = 1
     cpu: int | None = None
     fifo: int | None = None
+    slack_ns: int | None = 1000
+    """Timer slack of the dispatch thread (None: leave the kernel's); for every mode."""
+    gc: str = "auto"
+    """Garbage collector mode of grid/legacy runs ("auto" or "idle")."""
     series_points: int = 0
     """Downsample the lateness series to at most this many points (0 = no series)."""
 
@@ -151,7 +156,15 @@ async def _noop() -> None:
     pass
 
 
-async def _measure_scheduler(mode: str, period_ns: int, duration_ns: int, tasks: int) -> _Measured:
+async def _measure_scheduler(
+    mode: str,
+    period_ns: int,
+    duration_ns: int,
+    tasks: int,
+    *,
+    slack_ns: int | None = 1000,
+    gc_mode: str = "auto",
+) -> _Measured:
     """GRID or LEGACY through the public API, ``tasks`` no-op tasks of one period."""
     api: Any = gridtick  # typed loosely: the bench must load even on a build without Scheduler
     if not hasattr(api, "Scheduler"):
@@ -169,7 +182,9 @@ async def _measure_scheduler(mode: str, period_ns: int, duration_ns: int, tasks:
         stamp(now())
 
     dispatch = api.DispatchMode.GRID if mode == "grid" else api.DispatchMode.LEGACY
-    sched = api.Scheduler(mode=dispatch, logger=_silent_logger())
+    sched = api.Scheduler(
+        mode=dispatch, logger=_silent_logger(), timer_slack_ns=slack_ns, gc=gc_mode
+    )
     sched.add_cyclic(t0, period_ns=period_ns, name="t0")
     for i in range(1, tasks):
         sched.add_cyclic(_noop, period_ns=period_ns, name=f"t{i}")
@@ -279,13 +294,20 @@ def run_worker(config: WorkerConfig) -> dict[str, Any]:
     if config.mode not in MODES:
         raise WorkerError(f"`--mode` must be one of {', '.join(MODES)} (got {config.mode!r})")
     apply_placement(config.cpu, config.fifo)
+    if config.slack_ns is not None:  # raw gets what the scheduler sets for itself
+        set_timer_slack_ns(config.slack_ns)
     if config.mode == "raw":
         measured = _run(config.loop, lambda: _measure_raw(config.period_ns, config.duration_ns))
     else:
         measured = _run(
             config.loop,
             lambda: _measure_scheduler(
-                config.mode, config.period_ns, config.duration_ns, config.tasks
+                config.mode,
+                config.period_ns,
+                config.duration_ns,
+                config.tasks,
+                slack_ns=config.slack_ns,
+                gc_mode=config.gc,
             ),
         )
     summary = summarize(measured.lateness)
@@ -305,6 +327,8 @@ def run_worker(config: WorkerConfig) -> dict[str, Any]:
         "python": sys.version.split()[0],
         "cpu": config.cpu,
         "fifo": config.fifo,
+        "slack_ns": config.slack_ns,
+        "gc": config.gc,
     }
     if measured.stats is not None:
         result["stats"] = measured.stats
@@ -323,6 +347,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", type=int, default=1)
     p.add_argument("--cpu", type=int, default=None)
     p.add_argument("--fifo", type=int, default=None)
+    p.add_argument("--slack-ns", type=int, default=1000, help="0: leave the kernel's")
+    p.add_argument("--gc", choices=("auto", "idle"), default="auto")
     p.add_argument("--series-points", type=int, default=0)
     return p
 
@@ -338,6 +364,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         tasks=args.tasks,
         cpu=args.cpu,
         fifo=args.fifo,
+        slack_ns=args.slack_ns or None,
+        gc=args.gc,
         series_points=args.series_points,
     )
     try:

@@ -46,6 +46,8 @@ class BenchPlan:
     tasks: int = 1
     cpu: int | None = None
     fifo: int | None = None
+    slack_ns: int | None = 1000
+    gc: str = "auto"
     json_path: Path | None = None
     plot_path: Path | None = None
     warnings: tuple[str, ...] = field(default=())
@@ -61,6 +63,8 @@ class BenchPlan:
                 tasks=self.tasks,
                 cpu=self.cpu,
                 fifo=self.fifo,
+                slack_ns=self.slack_ns,
+                gc=self.gc,
                 series_points=_SERIES_POINTS if self.plot_path is not None else 0,
             )
             for loop in self.loops
@@ -106,6 +110,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpu", metavar="N", default=None, help="pin each worker to CPU N")
     parser.add_argument(
         "--fifo", metavar="PRIO", default=None, help="run each worker SCHED_FIFO at PRIO"
+    )
+    parser.add_argument(
+        "--slack",
+        metavar="DURATION",
+        default="1us",
+        help="timer slack of every run's thread (gridtick's default 1us; 'kernel' leaves it)",
+    )
+    parser.add_argument(
+        "--gc",
+        choices=("auto", "idle"),
+        default="auto",
+        help="the scheduler's garbage-collector mode in grid/legacy runs",
     )
 
 
@@ -178,6 +194,7 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
     tasks = parse_positive_int(args.tasks, flag="--tasks")
     cpu = None if args.cpu is None else _parse_cpu(args.cpu)
     fifo = None if args.fifo is None else _parse_fifo(args.fifo)
+    slack_ns = None if args.slack == "kernel" else parse_duration_ns(args.slack, flag="--slack")
     json_path = None if args.json is None else _output_path(args.json, flag="--json")
     plot_path = None
     if args.plot is not None:
@@ -194,6 +211,8 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
         tasks=tasks,
         cpu=cpu,
         fifo=fifo,
+        slack_ns=slack_ns,
+        gc=args.gc,
         json_path=json_path,
         plot_path=plot_path,
         warnings=tuple(warnings),
@@ -250,6 +269,7 @@ def _worker_command(config: WorkerConfig) -> list[str]:
         cmd += ["--cpu", str(config.cpu)]
     if config.fifo is not None:
         cmd += ["--fifo", str(config.fifo)]
+    cmd += ["--slack-ns", str(config.slack_ns or 0), "--gc", config.gc]
     return cmd
 
 
@@ -356,6 +376,10 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         title += f", CPU {plan.cpu}"
     if plan.fifo is not None:
         title += f", SCHED_FIFO {plan.fifo}"
+    if plan.slack_ns != 1000:
+        title += ", timer slack " + ("kernel" if plan.slack_ns is None else f"{plan.slack_ns} ns")
+    if plan.gc != "auto":
+        title += f", gc {plan.gc}"
     table = Table(
         title=title,
         caption="lateness = start - grid point (µs); x raw = ratio to raw on the same loop",
