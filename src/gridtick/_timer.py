@@ -38,6 +38,7 @@ from ._exceptions import TimerError
 
 __all__ = [
     "CallAtMaster",
+    "ClockedMaster",
     "MasterTimer",
     "TimerFd",
     "TimerFdMaster",
@@ -236,19 +237,17 @@ class TimerFdMaster:
         return f"<TimerFdMaster {self._timer!r}>"
 
 
-class CallAtMaster:
-    """Fallback wake source: ``loop.call_at`` on absolute targets.
-
-    Each target is ``first + k*interval`` on the scheduler's clock, converted to
-    loop time afresh at every re-arm, so errors never accumulate (no drift); the
-    loop's timer resolution still rounds each wake (about 0.5 ms late on average).
+class ClockedMaster:
+    """A master timer counted on a clock, with timerfd's rules: expiry ``k`` is at
+    ``first + k*interval``, ``drain`` returns how many passed since the last drain
+    (merged, never queued), 0 when none did. Subclasses decide how a wake is
+    delivered (``_armed`` is called once the schedule is set).
     """
 
-    __slots__ = ("_consumed", "_first", "_handle", "_interval", "_loop", "_now_ns", "_on_wake")
+    __slots__ = ("_consumed", "_first", "_interval", "_loop", "_now_ns", "_on_wake")
 
-    def __init__(self, now_ns: Callable[[], int] = time.monotonic_ns) -> None:
+    def __init__(self, now_ns: Callable[[], int]) -> None:
         self._now_ns = now_ns
-        self._handle: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._on_wake: Callable[[], None] | None = None
         self._first = self._interval = self._consumed = 0
@@ -262,7 +261,47 @@ class CallAtMaster:
     ) -> None:
         self._loop, self._on_wake = loop, on_wake
         self._first, self._interval, self._consumed = first_ns, interval_ns, 0
-        self._arm(first_ns)
+        self._armed()
+
+    def _armed(self) -> None:
+        raise NotImplementedError
+
+    def _expired_by(self, instant_ns: int) -> int:
+        if instant_ns < self._first:
+            return 0
+        if not self._interval:
+            return 1
+        return (instant_ns - self._first) // self._interval + 1
+
+    def drain(self) -> int:
+        total = self._expired_by(self._now_ns())
+        pending, self._consumed = total - self._consumed, max(total, self._consumed)
+        return max(pending, 0)
+
+    def close(self) -> None:
+        self._on_wake = None
+
+    @property
+    def closed(self) -> bool:
+        return self._on_wake is None
+
+
+class CallAtMaster(ClockedMaster):
+    """Fallback wake source: ``loop.call_at`` on absolute targets.
+
+    Each target is ``first + k*interval`` on the scheduler's clock, converted to
+    loop time afresh at every re-arm, so errors never accumulate (no drift); the
+    loop's timer resolution still rounds each wake (about 0.5 ms late on average).
+    """
+
+    __slots__ = ("_handle",)
+
+    def __init__(self, now_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        super().__init__(now_ns)
+        self._handle: asyncio.TimerHandle | None = None
+
+    def _armed(self) -> None:
+        self._arm(self._first)
 
     def _arm(self, target_ns: int) -> None:
         assert self._loop is not None
@@ -283,20 +322,8 @@ class CallAtMaster:
         elif self._consumed == 0:
             self._arm(self._first)  # one-shot not yet due (woke early): try again
 
-    def _expired(self, now_ns: int) -> int:
-        if now_ns < self._first:
-            return 0
-        if not self._interval:
-            return 1
-        return (now_ns - self._first) // self._interval + 1
-
-    def drain(self) -> int:
-        total = self._expired(self._now_ns())
-        pending, self._consumed = total - self._consumed, total
-        return max(pending, 0)
-
     def close(self) -> None:
-        self._on_wake = None
+        super().close()
         if self._handle is not None:
             self._handle.cancel()
             self._handle = None

@@ -27,6 +27,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ._scheduler import Scheduler
+from ._timer import ClockedMaster
 
 __all__ = ["VirtualClock", "VirtualMasterTimer", "VirtualTime"]
 
@@ -50,34 +51,17 @@ class VirtualClock:
         return f"VirtualClock(now_ns={self._now})"
 
 
-class VirtualMasterTimer:
+class VirtualMasterTimer(ClockedMaster):
     """The master-timer protocol on virtual time, with timerfd's counting rules."""
 
     def __init__(self, vt: VirtualTime) -> None:
+        super().__init__(vt.clock.now_ns)
         self._vt = vt
-        self._on_wake: Callable[[], None] | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._first = self._interval = self._consumed = 0
         self.wakes = 0
         """Readiness events delivered so far."""
 
-    def start(
-        self,
-        loop: asyncio.AbstractEventLoop,
-        on_wake: Callable[[], None],
-        first_ns: int,
-        interval_ns: int,
-    ) -> None:
-        self._loop, self._on_wake = loop, on_wake
-        self._first, self._interval, self._consumed = first_ns, interval_ns, 0
+    def _armed(self) -> None:
         self._schedule_delivery()
-
-    def _expired_by(self, instant_ns: int) -> int:
-        if instant_ns < self._first:
-            return 0
-        if not self._interval:
-            return 1
-        return (instant_ns - self._first) // self._interval + 1
 
     def _schedule_delivery(self) -> None:
         if self._interval == 0 and self._consumed:
@@ -88,7 +72,7 @@ class VirtualMasterTimer:
     def _deliver(self) -> None:
         if self._on_wake is None or self._loop is None:
             return
-        if self._expired_by(self._vt.clock.now_ns()) > self._consumed:
+        if self._expired_by(self._now_ns()) > self._consumed:
             self.wakes += 1
             self._loop.call_soon(self._wake_and_rearm)
         else:
@@ -100,18 +84,6 @@ class VirtualMasterTimer:
         self._on_wake()
         if self._on_wake is not None:
             self._schedule_delivery()
-
-    def drain(self) -> int:
-        total = self._expired_by(self._vt.clock.now_ns())
-        pending, self._consumed = total - self._consumed, max(total, self._consumed)
-        return max(pending, 0)
-
-    def close(self) -> None:
-        self._on_wake = None
-
-    @property
-    def closed(self) -> bool:
-        return self._on_wake is None
 
 
 class _VirtualRelativeTimer:

@@ -1,0 +1,52 @@
+"""The master timer: timerfd facts (flags, merged counts, EAGAIN) and the call_at fallback."""
+
+from __future__ import annotations
+
+import asyncio
+import fcntl
+import os
+import time
+
+import pytest
+
+import gridtick
+from gridtick._timer import CallAtMaster, TimerFd, timerfd_available
+
+pytestmark = pytest.mark.skipif(not timerfd_available(), reason="timerfd is Linux-only")
+
+
+def test_timerfd_is_nonblocking_cloexec_and_counts_merged_expirations() -> None:
+    """A fresh timerfd reads 0 (EAGAIN); a late read returns every expiry once; close is final."""
+    timer = TimerFd()
+    fd = timer.fileno()
+    assert os.get_blocking(fd) is False
+    assert fcntl.fcntl(fd, fcntl.F_GETFD) & fcntl.FD_CLOEXEC
+    assert timer.read_expirations() == 0
+    timer.arm_absolute(time.monotonic_ns() + 1_000_000, 1_000_000)
+    time.sleep(0.0105)  # about ten expirations, read at once
+    assert 9 <= timer.read_expirations() <= 11
+    assert timer.read_expirations() == 0
+    timer.close()
+    timer.close()
+    assert timer.closed
+    with pytest.raises(OSError):
+        os.fstat(fd)
+
+
+def test_arm_rejects_zero() -> None:
+    """An absolute expiry of 0 would disarm the timer: refused."""
+    timer = TimerFd()
+    with pytest.raises(gridtick.TimerError, match="must be > 0"):
+        timer.arm_absolute(0, 1_000_000)
+    timer.close()
+
+
+@pytest.mark.realtime
+def test_call_at_fallback_holds_the_grid() -> None:
+    """Without timerfd, GRID on absolute call_at targets does not drift (ms-rounded wakes)."""
+    sched = gridtick.Scheduler(timer=CallAtMaster, log_window=None)
+    sched.add_cyclic(lambda: None, period=0.002, name="t")
+    asyncio.run(sched.run(duration=1.0))
+    stats = sched.stats()["t"]
+    assert 490 <= stats.cycles + stats.skipped_slots <= 500
+    assert abs(stats.drift_ns_per_cycle) < 2_000
