@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import pytest
 import structlog
@@ -207,3 +208,34 @@ async def test_cancelling_run_task_stops_cleanly(virtual_time: VirtualTime) -> N
     assert vt.timers[0].closed
     assert sched.state is gridtick.SchedulerState.CLOSED
     assert sched.stats()["t"].cycles == 3
+
+
+@pytest.mark.asyncio
+async def test_stop_awaits_in_flight_runs_then_cancels_them() -> None:
+    """At stop, runs in flight get stop_timeout to finish, then are cancelled: no fault."""
+    vt = VirtualTime()
+    finished: list[str] = []
+    done = asyncio.Event()
+
+    async def forever() -> None:
+        await asyncio.Event().wait()
+
+    async def finishes_soon() -> None:
+        await done.wait()
+        finished.append("soon")
+
+    sched = vt.scheduler(stop_timeout=0.2)
+    sched.add_cyclic(forever, period_ns=P, name="forever", group="a")
+    sched.add_cyclic(finishes_soon, period_ns=P, name="soon", group="b")
+    async with sched:
+        await vt.advance(P)
+        asyncio.get_running_loop().call_later(0.02, done.set)  # within the stop timeout
+        started = time.monotonic()
+        sched.stop()  # both runs are in flight
+    waited = time.monotonic() - started
+    stats = sched.stats()
+    assert finished == ["soon"]
+    assert 0.15 <= waited < 2  # waited for the other one up to stop_timeout
+    assert (stats["forever"].cycles, stats["forever"].faults) == (1, 0)
+    assert (stats["soon"].cycles, stats["soon"].faults) == (1, 0)
+    assert sched.state is gridtick.SchedulerState.CLOSED
