@@ -25,12 +25,9 @@ import contextvars
 import enum
 import functools
 import inspect
-import os
 import threading
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
-
-import structlog
 
 from ._clock import as_now_ns
 from ._eager import StandIn, continue_in_task, enter_task, leave_task
@@ -41,6 +38,7 @@ from ._exceptions import (
     TaskFailedError,
 )
 from ._grid import GridTimer, base_period_ns
+from ._log import FOREVER, EventLog
 from ._realtime import GcIdle, RealtimeSettings
 from ._stats import TaskStats
 from ._task import (
@@ -59,7 +57,7 @@ from ._trigger import Trigger
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
 F = TypeVar("F", bound=Callable[..., Any])
-_FOREVER = 1 << 80  # an end instant no clock reaches
+_FOREVER = FOREVER
 
 
 class DispatchMode(enum.Enum):
@@ -221,8 +219,7 @@ class Scheduler:
         self._log_cycles = bool(log_cycles)
         self._timer_factory = timer
         self._relative_factory = relative_timer or RelativeTimer
-        self._base_log = logger
-        self._log: Any = None  # bound at start, so a later structlog.configure() applies
+        self._events = EventLog(logger, name, self._window_ns, self._tnow)
 
         self._state = SchedulerState.CREATED
         self._tasks: list[Task] = []
@@ -244,17 +241,10 @@ class Scheduler:
         self._event_wake_scheduled = False
         self._queued_threadsafe: set[str] = set()
         self._threadsafe_lock = threading.Lock()
-        self._log_queue: list[tuple[str, str, dict[str, Any]]] = []
-        self._log_flush_scheduled = False
-        self._window_start_ns = 0
-        self._next_window_ns = _FOREVER
-        self._anomalies_logged: dict[tuple[str, str], int] = {}  # -> when last logged
-        self._throttle_ns = self._window_ns or 10 * 1_000_000_000
         self._want_records = False
         self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
         self._ticks = 0  # master timer expirations so far
         self._stalls = 0  # wakes that found merged ticks
-        self._worst_stall_ns = 0
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
         self._fold_budget_ns = 250_000
@@ -387,8 +377,7 @@ class Scheduler:
             return
         task.fault_state, task.disabled, task.consecutive_faults = None, False, 0
         _use_body(task, task.body)
-        if self._log is not None:
-            self._defer("info", "fault_cleared", {"task": task.name})
+        self._events.defer("info", "fault_cleared", {"task": task.name})
 
     def _check_can_register(self) -> None:
         if self._state is not SchedulerState.CREATED:
@@ -506,7 +495,8 @@ class Scheduler:
         except BaseException:
             if self._stop_reason != "failed":
                 self._stop_reason = "failed"
-                self._log.error("scheduler_failed", exc_info=True)
+                if self._events.log is not None:
+                    self._events.log.error("scheduler_failed", exc_info=True)
             self._state = SchedulerState.FAILED
             raise
         finally:
@@ -547,10 +537,7 @@ class Scheduler:
             await self._run_task
 
     def _start(self, loop: asyncio.AbstractEventLoop, duration: int | None) -> None:
-        base_log = (
-            self._base_log if self._base_log is not None else structlog.get_logger("gridtick")
-        )
-        self._log = base_log.bind(scheduler=self.name, pid=os.getpid())
+        self._events.start(lambda: self._call_soon(self._flush_log))
         timer_factory = self._timer_factory or functools.partial(default_master_timer, self._now)
         self._realtime.apply()
         if self._gc_idle is not None:
@@ -563,9 +550,6 @@ class Scheduler:
             epoch = -(-epoch // base) * base
         self._epoch_ns = epoch
         self._end_ns = _FOREVER if duration is None else epoch + duration
-        if self._window_ns:
-            self._window_start_ns = self._tnow()
-            self._next_window_ns = self._window_start_ns + self._window_ns
 
         for task in self._tasks:
             if task.cancel_overrun:
@@ -606,7 +590,7 @@ class Scheduler:
             if task.pending:  # fired before the start
                 task.pending = False
                 self._fire(task)
-        self._log.info(
+        self._events.log.info(
             "scheduler_started",
             mode=self._mode.value,
             epoch_ns=epoch,
@@ -653,7 +637,7 @@ class Scheduler:
             self._flush_log()
             if self._state is not SchedulerState.FAILED:
                 self._state = SchedulerState.CLOSED
-            self._log.info(
+            self._events.log.info(  # bound: _start binds it before anything can fail
                 "scheduler_stopped",
                 reason=self._stop_reason if not cancelled else "cancelled",
                 cycles=sum(t.telemetry.cycles for t in self._tasks),
@@ -702,7 +686,8 @@ class Scheduler:
         if self._state in (SchedulerState.CLOSED, SchedulerState.FAILED):
             return
         self._stop_reason = "failed"
-        self._log.error("scheduler_failed", error=repr(exc), exc_info=exc)
+        if self._events.log is not None:
+            self._events.log.error("scheduler_failed", error=repr(exc), exc_info=exc)
         self._state = SchedulerState.FAILED
         try:
             self._close_wakes()
@@ -846,7 +831,7 @@ class Scheduler:
                 )
                 if exc is not None:
                     task.run_exc = None
-                    self._task_failed(task, exc)
+                    self._events.task_failed(task.name, telemetry.cycles - 1, exc)
                     self._apply_fault_policy(task, exc)
                 elif task.consecutive_faults and task.fault_state is None:
                     task.consecutive_faults = 0
@@ -859,8 +844,7 @@ class Scheduler:
         if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
             self._fold_scheduled = True
             self._call_soon(self._fold)
-        if phase and phase[-1].run_end >= self._next_window_ns:
-            self._next_window_ns = _FOREVER  # until the flush sets the next one
+        if phase and self._events.window_due(phase[-1].run_end):
             self._call_soon(self._flush_windows)
         if self._state is not SchedulerState.RUNNING:
             return
@@ -889,7 +873,7 @@ class Scheduler:
         elif policy == "disable":
             if task.consecutive_faults >= task.max_faults:
                 task.fault_state, task.disabled = "disabled", True
-                self._defer(
+                self._events.defer(
                     "error",
                     "task_disabled",
                     {"task": task.name, "consecutive_faults": task.consecutive_faults},
@@ -897,7 +881,7 @@ class Scheduler:
         elif task.fault_handler is not None:  # a handler stands in until clear_fault()
             task.fault_state = "faulted"
             _use_body(task, task.fault_handler)
-            self._defer("error", "task_faulted", {"task": task.name, "handler": True})
+            self._events.defer("error", "task_faulted", {"task": task.name, "handler": True})
 
     def _cancel_overruns(self, group: _Group) -> None:
         # A barrier is open at a tick: cancel runs (of tasks that asked for it) that
@@ -914,36 +898,19 @@ class Scheduler:
     def _loop_stalled(self, expirations: int, now: int) -> None:
         # The first tick of this wake was due at `first`; the loop was blocked since.
         first = (self._epoch_ns or 0) + (self._ticks - expirations + 1) * self._base_ns
-        blocked = now - first
         self._stalls += 1
-        # Throttled like the anomalies, except that a longer stall than the last one
-        # logged is always logged: the worst one must not hide behind a small one.
-        key = ("", "loop_stalled")
-        last = self._anomalies_logged.get(key)
-        tnow = self._tnow()
-        if last is None or tnow - last >= self._throttle_ns or blocked > self._worst_stall_ns:
-            self._anomalies_logged[key] = tnow
-            self._worst_stall_ns = blocked
-            self._defer(
-                "warning",
-                "loop_stalled",
-                {
-                    "blocked_ns": blocked,
-                    "missed_ticks": expirations - 1,
-                    "stalls": self._stalls,
-                },
-            )
+        self._events.loop_stalled(now - first, expirations - 1, self._stalls)
 
     def _emit(self, record: CycleRecord) -> None:
         if self._log_cycles:
-            self._defer("debug", "cycle", record._asdict())
+            self._events.defer("debug", "cycle", record._asdict())
         on_cycle = self._on_cycle
         if on_cycle is not None:
             try:
                 on_cycle(record)
             except Exception as exc:
                 task = self._by_name[record.task]
-                self._anomaly(task, "on_cycle_failed", error=repr(exc), exc_info=exc)
+                self._events.anomaly(task.name, "on_cycle_failed", error=repr(exc), exc_info=exc)
 
     def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
         assert self._loop is not None
@@ -980,12 +947,17 @@ class Scheduler:
     def _on_telemetry_anomaly(
         self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
     ) -> None:
-        task = self._by_name[telemetry.name]
+        name = telemetry.name
         if skipped:
-            self._anomaly(task, "slot_skipped", index=index, skipped=skipped, slot=slot)
+            self._events.anomaly(name, "slot_skipped", index=index, skipped=skipped, slot=slot)
         if overrun_ns:
-            self._anomaly(
-                task, "task_overrun", index=index, exec_ns=overrun_ns, period_ns=task.period_ns
+            self._events.anomaly(
+                name,
+                "task_overrun",
+                index=index,
+                exec_ns=overrun_ns,
+                period_ns=telemetry.period_ns,
+                limit_ns=telemetry.overrun_ns,  # the budget, or the period
             )
 
     @_loop_callback
@@ -1069,60 +1041,11 @@ class Scheduler:
 
     # ------------------------------------------------------------------ logging, off the hot path
 
-    def _defer(self, level: str, event: str, fields: dict[str, Any]) -> None:
-        self._log_queue.append((level, event, fields))
-        if not self._log_flush_scheduled and self._loop is not None:
-            self._log_flush_scheduled = True
-            self._loop.call_soon(self._flush_log)
-
     @_loop_callback
     def _flush_log(self) -> None:
-        self._log_flush_scheduled = False
-        queue, self._log_queue = self._log_queue, []
-        log = self._log
-        for level, event, fields in queue:
-            getattr(log, level)(event, **fields)
-
-    def _throttled(self, task: Task, event: str) -> bool:
-        # The first event of each kind per task and throttle interval (the log window,
-        # or 10 s without windows) is logged; the counts in stats() and cycle_window
-        # carry the rest. A task failing every tick logs one traceback per interval.
-        key = (task.name, event)
-        now = self._tnow()
-        last = self._anomalies_logged.get(key)
-        if last is not None and now - last < self._throttle_ns:
-            return True
-        self._anomalies_logged[key] = now
-        return False
-
-    def _anomaly(self, task: Task, event: str, **fields: Any) -> None:
-        if not self._throttled(task, event):
-            self._defer("warning", event, {"task": task.name, **fields})
-
-    def _task_failed(self, task: Task, exc: BaseException) -> None:
-        if self._throttled(task, "task_failed"):
-            return
-        self._defer(
-            "error",
-            "task_failed",
-            {
-                "task": task.name,
-                "index": task.telemetry.cycles - 1,
-                "error": repr(exc),
-                "exc_info": exc,
-            },
-        )
+        self._events.flush()
 
     @_loop_callback
     def _flush_windows(self) -> None:
-        if not self._window_ns or self._epoch_ns is None:
-            return
-        end = self._tnow()
-        start = self._window_start_ns
-        log = self._log
-        for task in self._tasks:
-            window = task.telemetry.take_window(start, end)
-            if window is not None:
-                log.info("cycle_window", task=task.name, **window)
-        self._window_start_ns = end
-        self._next_window_ns = end + self._window_ns
+        if self._epoch_ns is not None:
+            self._events.flush_windows(t.telemetry for t in self._tasks)

@@ -1,0 +1,136 @@
+"""The scheduler's structlog events, written outside the dispatch pass.
+
+gridtick never configures structlog: it logs through the logger it is given
+(default ``structlog.get_logger("gridtick")``), bound once at start with
+``scheduler`` and ``pid``. Event names are stable snake_case, instants and
+durations integer ``*_ns``. Nothing is written inside a phase: events are
+queued and flushed in the next loop pass. Anomalies (skips, overruns,
+failures, stalls) are throttled per task and kind to one per throttle
+interval (the log window, or 10 s without windows); the counts in ``stats()``
+and in ``cycle_window`` carry the rest.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import structlog
+
+from ._telemetry import TaskTelemetry
+
+__all__ = ["FOREVER", "EventLog"]
+
+FOREVER = 1 << 80  # an instant no clock reaches
+_DEFAULT_THROTTLE_NS = 10 * 1_000_000_000
+
+
+class EventLog:
+    """Queue, throttle and window bookkeeping for one scheduler's events."""
+
+    def __init__(self, logger: Any, name: str, window_ns: int, tnow: Callable[[], int]) -> None:
+        self._base = logger
+        self._name = name
+        self._tnow = tnow
+        self.window_ns = window_ns
+        self.throttle_ns = window_ns or _DEFAULT_THROTTLE_NS
+        self.log: Any = None
+        """The bound logger, from ``start`` on; for events written at once (lifecycle)."""
+        self._queue: list[tuple[str, str, dict[str, Any]]] = []
+        self._flush_soon: Callable[[], None] | None = None
+        self._flush_scheduled = False
+        self._last_logged: dict[tuple[str, str], int] = {}
+        self._worst_stall_ns = 0
+        self.window_start_ns = 0
+        self.next_window_ns = FOREVER
+
+    def start(self, flush_soon: Callable[[], None]) -> None:
+        """Bind the logger (so a ``structlog.configure()`` made earlier applies) and open
+        the first window; ``flush_soon`` asks the loop to call ``flush`` in its next pass."""
+        base = self._base if self._base is not None else structlog.get_logger("gridtick")
+        self.log = base.bind(scheduler=self._name, pid=os.getpid())
+        self._flush_soon = flush_soon
+        if self.window_ns:
+            self.window_start_ns = self._tnow()
+            self.next_window_ns = self.window_start_ns + self.window_ns
+
+    # -- queued events
+
+    def defer(self, level: str, event: str, fields: dict[str, Any]) -> None:
+        """Queue an event for the next loop pass."""
+        self._queue.append((level, event, fields))
+        if not self._flush_scheduled and self._flush_soon is not None:
+            self._flush_scheduled = True
+            self._flush_soon()
+
+    def flush(self) -> None:
+        """Write every queued event."""
+        self._flush_scheduled = False
+        queue, self._queue = self._queue, []
+        log = self.log
+        if log is None:
+            return
+        for level, event, fields in queue:
+            getattr(log, level)(event, **fields)
+
+    # -- throttled anomalies
+
+    def _throttled(self, key: tuple[str, str]) -> bool:
+        now = self._tnow()
+        last = self._last_logged.get(key)
+        if last is not None and now - last < self.throttle_ns:
+            return True
+        self._last_logged[key] = now
+        return False
+
+    def anomaly(self, task: str, event: str, **fields: Any) -> None:
+        """``slot_skipped``, ``task_overrun``, ...: the first per task and interval."""
+        if not self._throttled((task, event)):
+            self.defer("warning", event, {"task": task, **fields})
+
+    def task_failed(self, task: str, index: int, exc: BaseException) -> None:
+        """A task's body raised: its traceback, the first per task and interval."""
+        if not self._throttled((task, "task_failed")):
+            self.defer(
+                "error",
+                "task_failed",
+                {"task": task, "index": index, "error": repr(exc), "exc_info": exc},
+            )
+
+    def loop_stalled(self, blocked_ns: int, missed_ticks: int, stalls: int) -> None:
+        """The loop was blocked past a tick. A stall longer than the last one logged is
+        logged even inside the interval: the worst must not hide behind a small one."""
+        key = ("", "loop_stalled")
+        worse = blocked_ns > self._worst_stall_ns
+        if self._throttled(key) and not worse:
+            return
+        self._last_logged[key] = self._tnow()
+        self._worst_stall_ns = blocked_ns
+        self.defer(
+            "warning",
+            "loop_stalled",
+            {"blocked_ns": blocked_ns, "missed_ticks": missed_ticks, "stalls": stalls},
+        )
+
+    # -- windows
+
+    def window_due(self, now_ns: int) -> bool:
+        """Whether the window has ended at ``now_ns`` (once: until ``flush_windows``)."""
+        if now_ns < self.next_window_ns:
+            return False
+        self.next_window_ns = FOREVER
+        return True
+
+    def flush_windows(self, telemetries: Iterable[TaskTelemetry]) -> None:
+        """One ``cycle_window`` per task with runs (or skips) since the last window."""
+        if not self.window_ns or self.log is None:
+            return
+        end = self._tnow()
+        start = self.window_start_ns
+        for telemetry in telemetries:
+            window = telemetry.take_window(start, end)
+            if window is not None:
+                self.log.info("cycle_window", task=telemetry.name, **window)
+        self.window_start_ns = end
+        self.next_window_ns = end + self.window_ns
