@@ -1,0 +1,29 @@
+"""The README's examples run as written (the service one with a shorter sleep)."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parent.parent / "README.md"
+
+
+@pytest.mark.realtime
+def test_service_example_runs(tmp_path: Path) -> None:
+    """The 'cyclic task in your service' block runs and prints stats for both tasks."""
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    code = blocks[0].replace("await asyncio.sleep(5)", "await asyncio.sleep(0.3)")
+    assert code != blocks[0]
+    script = tmp_path / "example.py"
+    script.write_text(code)
+    proc = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()[-2:]
+    assert [line.split()[0] for line in lines] == ["control", "planner"]
+    assert int(lines[0].split()[1]) > 200
