@@ -721,7 +721,7 @@ class Scheduler:
                 t = submit(task, 0, None, task.fire_ns, t)
         group.open -= 1
         if not group.open:
-            self._close_barrier(group)
+            self._close_barrier(group, t)
 
     def _submit(
         self, task: Task, skipped: int, late_by: int | None, nominal: int, start: int
@@ -730,12 +730,13 @@ class Scheduler:
 
         The task is not in flight (the barrier's rule). The caller holds the
         phase open; a run that suspends holds it too (``group.open``) until its
-        Task is done, one that finishes here is simply in ``group.phase``.
+        Task is done. An ordinary run that finishes here (no skip, fault or
+        overrun, nothing to report) goes straight into its telemetry buffer;
+        every other run waits in ``group.phase`` to be accounted at the barrier.
         """
         if task.disabled:  # out of service after its faults: the slot counts as skipped
             task.telemetry.add_skipped(1 + skipped)
             return start
-        task.group.phase.append(task)
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
@@ -769,6 +770,7 @@ class Scheduler:
                     pass
                 else:  # suspended: it finishes in its own Task, and holds the barrier
                     task.group.open += 1
+                    task.group.phase.append(task)
                     self._continue_in_task(task, coro, yielded)
                     return self._tnow()
                 finally:
@@ -778,8 +780,22 @@ class Scheduler:
         except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
             task.run_exc = exc
             task.run_end = self._tnow()
+            task.group.phase.append(task)
             raise
-        end = task.run_end = self._tnow()
+        end = self._tnow()
+        telemetry = task.telemetry
+        if (
+            task.run_exc is None
+            and not skipped
+            and end - start <= telemetry.overrun_ns  # no overrun (never for events)
+            and telemetry.anchored
+            and not task.consecutive_faults
+            and not self._want_records
+        ):
+            telemetry.push(start, end)  # the ordinary run: accounted later, in a batch
+        else:
+            task.run_end = end
+            task.group.phase.append(task)
         return end
 
     def _continue_in_task(self, task: Task, coro: Any, yielded: object) -> None:
@@ -806,45 +822,53 @@ class Scheduler:
         group = task.group
         group.open -= 1
         if not group.open:
-            self._close_barrier(group)
+            self._close_barrier(group, task.run_end)
 
-    def _close_barrier(self, group: _Group) -> None:
+    def _close_barrier(self, group: _Group, now_tns: int) -> None:
+        """The phase is over: account the runs that waited for it, then what comes next.
+
+        ``now_tns`` is the telemetry time the last run ended.
+        """
         phase, group.phase = group.phase, []
         want = self._want_records
         for task in phase:
             exc = task.run_exc
-            start, end = task.run_start, task.run_end
             telemetry = task.telemetry
             if (
                 exc is None
-                and not want
                 and not task.skipped
-                and end - start <= telemetry.overrun_ns  # no overrun (never for events)
+                and not want
                 and telemetry.anchored
-            ):
-                telemetry.push(start, end)  # the ordinary run: accounted later, in a batch
+                and task.run_end - task.run_start <= telemetry.overrun_ns
+            ):  # an ordinary run that suspended: buffered like the others
+                telemetry.push(task.run_start, task.run_end)
                 if task.consecutive_faults and task.fault_state is None:
                     task.consecutive_faults = 0
-            else:
-                record = telemetry.record(
-                    start, end, task.skipped, task.late_by, task.nominal, exc is not None, want
-                )
-                if exc is not None:
-                    task.run_exc = None
-                    self._events.task_failed(task.name, telemetry.cycles - 1, exc)
-                    self._apply_fault_policy(task, exc)
-                elif task.consecutive_faults and task.fault_state is None:
-                    task.consecutive_faults = 0
-                if record is not None:
-                    self._emit(record)
+                continue
+            record = telemetry.record(
+                task.run_start,
+                task.run_end,
+                task.skipped,
+                task.late_by,
+                task.nominal,
+                exc is not None,
+                want,
+            )
+            if exc is not None:
+                task.run_exc = None
+                self._events.task_failed(task.name, telemetry.cycles - 1, exc)
+                self._apply_fault_policy(task, exc)
+            elif task.consecutive_faults and task.fault_state is None:
+                task.consecutive_faults = 0
+            if record is not None:
+                self._emit(record)
             if task.fd is not None and self._state is SchedulerState.RUNNING:
-                assert self._loop is not None
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)
         gc_idle = self._gc_idle
         if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
             self._fold_scheduled = True
             self._call_soon(self._fold)
-        if phase and self._events.window_due(phase[-1].run_end):
+        if now_tns >= self._events.next_window_ns and self._events.window_due(now_tns):
             self._call_soon(self._flush_windows)
         if self._state is not SchedulerState.RUNNING:
             return
@@ -982,10 +1006,10 @@ class Scheduler:
             return
         group = task.group
         group.open = 1
-        self._submit(task, 0, None, 0, self._tnow())
+        end = self._submit(task, 0, None, 0, self._tnow())
         group.open -= 1
         if not group.open:
-            self._close_barrier(group)
+            self._close_barrier(group, end)
 
     # ------------------------------------------------------------------ events
 
