@@ -11,6 +11,7 @@ nav:
   - How-to:
       - Embed in an asyncio service: howto/service.md
       - A robot loop with barrier groups: howto/robot-loop.md
+      - Faults, overruns and shutdown: howto/faults.md
       - Structured logs and audit: howto/audit.md
       - Real-time tuning: howto/realtime.md
       - Testing with virtual time: howto/testing.md

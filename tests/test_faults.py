@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import time
 
 import pytest
@@ -57,7 +58,7 @@ async def test_disable_after_consecutive_faults_and_clear(virtual_time: VirtualT
                 2,
                 "disabled",
                 2,
-                3,
+                3,  # slots 3, 4 and 5 while disabled
             )
             sched.clear_fault("t")
             await vt.advance(2 * P)
@@ -128,12 +129,40 @@ async def test_budget_overrun_counted_and_cancelled(virtual_time: VirtualTime) -
 
     sched = vt.scheduler()
     sched.add_cyclic(slow, period_ns=4 * P, name="slow", budget_ns=P + P // 2, on_overrun="cancel")
-    sched.add_cyclic(lambda: None, period_ns=P, name="tick")
-    await vt.run(sched, 10 * P)
+    await vt.run(sched, 8 * P)
     stats = sched.stats()["slow"]
-    assert finished == []  # both runs (4 and 8 ms) were cancelled at the tick after 1.5 ms
+    assert finished == []  # both runs (4 and 8 ms) were cancelled 1.5 ms after their start
     assert (stats.cycles, stats.overruns, stats.faults) == (2, 2, 0)
-    assert stats.exec_time.max_ns == 2 * P  # cancelled at the 2 ms tick after its start
+    assert stats.exec_time.max_ns == P + P // 2
+
+
+@pytest.mark.asyncio
+async def test_event_task_and_legacy_runs_are_cancelled_too() -> None:
+    """The overrun cancel works for an event task alone in its group and in LEGACY."""
+    for mode in (gridtick.DispatchMode.GRID, gridtick.DispatchMode.LEGACY):
+        vt = VirtualTime()
+        finished: list[str] = []
+        trigger = gridtick.Trigger()
+
+        async def slow(label: str, vt: VirtualTime = vt, finished: list[str] = finished) -> None:
+            await vt.sleep(5 * P)
+            finished.append(label)
+
+        sched = vt.scheduler(mode=mode, stop_timeout=0.01)
+        sched.add_event(
+            lambda: slow("event"), trigger, name="ev", budget_ns=P, on_overrun="cancel"
+        )
+        sched.add_cyclic(lambda: slow("cyclic"), period_ns=2 * P, name="cy", on_overrun="cancel")
+        async with sched:
+            trigger.fire()
+            await vt.advance(12 * P)
+            sched.stop()  # a run in flight now is cancelled by the stop, not an overrun
+        stats = sched.stats()
+        assert finished == [], mode
+        assert stats["ev"].overruns == 1
+        assert stats["cy"].cycles >= 3
+        # every run was cancelled at its period, but one still in flight at the stop
+        assert stats["cy"].cycles - 1 <= stats["cy"].overruns <= stats["cy"].cycles
 
 
 @pytest.mark.asyncio
@@ -238,4 +267,43 @@ async def test_stop_awaits_in_flight_runs_then_cancels_them() -> None:
     assert 0.15 <= waited < 2  # waited for the other one up to stop_timeout
     assert (stats["forever"].cycles, stats["forever"].faults) == (1, 0)
     assert (stats["soon"].cycles, stats["soon"].faults) == (1, 0)
+    assert sched.state is gridtick.SchedulerState.CLOSED
+
+
+@pytest.mark.asyncio
+async def test_disabled_slots_reach_the_next_record() -> None:
+    """Slots skipped while disabled are reported with the next run: slot = prev + 1 + skipped."""
+    vt = VirtualTime()
+    runs: list[int] = []
+    records: list[CycleRecord] = []
+    sched = vt.scheduler(on_cycle=records.append)
+    sched.add_cyclic(
+        failing_until(2, runs), period_ns=P, name="t", on_fault="disable", max_faults=2
+    )
+    async with sched:
+        await vt.advance(5 * P)
+        sched.clear_fault("t")
+        await vt.advance(3 * P)
+        sched.stop()
+    assert [(r.slot, r.skipped) for r in records] == [(0, 0), (1, 0), (5, 3), (6, 0), (7, 0)]
+    for prev, nxt in itertools.pairwise(records):
+        assert nxt.slot == prev.slot + 1 + nxt.skipped
+
+
+def test_keyboard_interrupt_in_a_body_is_recorded_then_propagates() -> None:
+    """A KeyboardInterrupt raised by a task ends the loop, but its run is still accounted."""
+    vt = VirtualTime()
+    runs: list[int] = []
+
+    def body() -> None:
+        runs.append(1)
+        if len(runs) == 3:
+            raise KeyboardInterrupt
+
+    sched = vt.scheduler()
+    sched.add_cyclic(body, period_ns=P, name="t")
+    with pytest.raises(KeyboardInterrupt):
+        asyncio.run(vt.run(sched, 10 * P))
+    stats = sched.stats()["t"]
+    assert (stats.cycles, stats.faults) == (3, 1)
     assert sched.state is gridtick.SchedulerState.CLOSED

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextvars
+import dataclasses
 import enum
 import functools
 import inspect
@@ -95,7 +96,7 @@ class RelativeTimer:
 class _Group:
     """A barrier group: its tasks, its grid and its open phase."""
 
-    __slots__ = ("cyclic", "grid", "legacy", "name", "open", "pending", "phase", "watch_overruns")
+    __slots__ = ("cyclic", "grid", "legacy", "name", "open", "pending", "phase")
 
     def __init__(self, name: str, *, legacy: bool = False) -> None:
         self.name = name
@@ -105,7 +106,6 @@ class _Group:
         self.open = 0  # suspended runs of the current phase still in flight, + the submit guard
         self.phase: list[Task] = []
         self.pending: list[Task] = []  # event tasks fired, waiting for the barrier
-        self.watch_overruns = False  # a task here cancels runs that overrun
 
     def __repr__(self) -> str:
         return f"<group {self.name!r} tasks={len(self.cyclic)} open={self.open}>"
@@ -136,6 +136,13 @@ def _apply_fault_options(task: Task, options: tuple[str, Body | None, int, int, 
     task.fault_policy, task.fault_handler, task.max_faults, task.budget_ns, cancel = options
     task.cancel_overrun = cancel
     task.telemetry.overrun_ns = task.budget_ns or task.period_ns
+
+
+def _in_loop_thread(loop: asyncio.AbstractEventLoop) -> bool:
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False
 
 
 def _use_body(task: Task, body: Body) -> None:
@@ -373,9 +380,14 @@ class Scheduler:
         task = self._by_name.get(name) if isinstance(name, str) else None
         if task is None:
             raise ConfigurationError(f"`name` must be a registered task (got {name!r})")
+        loop = self._loop
+        if loop is not None and not _in_loop_thread(loop):
+            loop.call_soon_threadsafe(self.clear_fault, name)
+            return
         if task.fault_state is None:
             return
-        task.fault_state, task.disabled, task.consecutive_faults = None, False, 0
+        task.fault_state, task.consecutive_faults = None, 0
+        task.disabled = task.pending_skips > 0  # the next run still reports them
         _use_body(task, task.body)
         self._events.defer("info", "fault_cleared", {"task": task.name})
 
@@ -443,10 +455,16 @@ class Scheduler:
 
     def stats(self) -> dict[str, TaskStats]:
         """A frozen snapshot of every task's statistics, by task name."""
-        return {
-            t.name: t.telemetry.stats(t.fault_state or "ok", t.consecutive_faults)
-            for t in self._tasks
-        }
+        return {t.name: self._task_stats(t) for t in self._tasks}
+
+    @staticmethod
+    def _task_stats(task: Task) -> TaskStats:
+        stats = task.telemetry.stats(task.fault_state or "ok", task.consecutive_faults)
+        if task.pending_skips:  # skipped while disabled, reported with its next run
+            stats = dataclasses.replace(
+                stats, skipped_slots=stats.skipped_slots + task.pending_skips
+            )
+        return stats
 
     def __repr__(self) -> str:
         cycles = sum(t.telemetry.cycles for t in self._tasks)
@@ -509,11 +527,7 @@ class Scheduler:
         loop = self._loop
         if loop is None or self._state is not SchedulerState.RUNNING:
             return
-        try:
-            running = asyncio.get_running_loop()
-        except RuntimeError:
-            running = None
-        if running is not loop:
+        if not _in_loop_thread(loop):
             loop.call_soon_threadsafe(self.stop)
             return
         self._state = SchedulerState.STOPPING
@@ -552,8 +566,6 @@ class Scheduler:
         self._end_ns = _FOREVER if duration is None else epoch + duration
 
         for task in self._tasks:
-            if task.cancel_overrun:
-                task.group.watch_overruns = True
             # Each task runs in its own context, copied from run()'s and kept across runs.
             task.context = contextvars.copy_context()
             task.done_cb = functools.partial(self._on_run_done, task)
@@ -570,8 +582,8 @@ class Scheduler:
                     epoch, [t.period_ns for t in group.cyclic], [t.offset_ns for t in group.cyclic]
                 )
                 self._grid_groups.append(group)
+        self._relative = self._relative_factory(loop)  # LEGACY's wakes, overrun cancels
         if legacy:
-            self._relative = self._relative_factory(loop)
             for group in list(self._groups.values()):
                 for task in group.cyclic:
                     task.group = _Group(f"legacy:{task.name}", legacy=True)
@@ -629,6 +641,13 @@ class Scheduler:
                     await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
         finally:
+            for task in self._tasks:  # overrun watches still armed (runs are done now)
+                if task.cancel_handle is not None:
+                    task.cancel_handle.cancel()
+                    task.cancel_handle = None
+            for group in {t.group for t in self._tasks}:
+                if group.phase:  # left open by a KeyboardInterrupt/SystemExit in a body
+                    self._close_barrier(group, self._tnow())
             self._realtime.restore()
             if self._gc_idle is not None:
                 self._gc_idle.stop()
@@ -654,6 +673,10 @@ class Scheduler:
             if group.grid is not None:
                 for i, skipped in group.grid.take_pending_skips():
                     group.cyclic[i].telemetry.add_skipped(skipped)
+        for task in self._tasks:  # slots skipped while disabled, not yet reported
+            if task.pending_skips:
+                task.telemetry.add_skipped(task.pending_skips)
+                task.pending_skips = 0
 
     # ------------------------------------------------------------------ the dispatch pass
 
@@ -673,8 +696,6 @@ class Scheduler:
             for group in self._grid_groups:
                 if not group.open:
                     self._start_phase(group, now)
-                elif group.watch_overruns:
-                    self._cancel_overruns(group)
             if now >= self._end_ns:
                 self._stop_reason = "duration"
                 self.stop()
@@ -734,9 +755,15 @@ class Scheduler:
         overrun, nothing to report) goes straight into its telemetry buffer;
         every other run waits in ``group.phase`` to be accounted at the barrier.
         """
-        if task.disabled:  # out of service after its faults: the slot counts as skipped
-            task.telemetry.add_skipped(1 + skipped)
-            return start
+        if task.disabled:
+            if task.fault_state == "disabled":
+                # Out of service: this slot (and any abandoned before it) is skipped,
+                # reported with the task's next run like a skip-realign's.
+                if task.period_ns:
+                    task.pending_skips += 1 + skipped
+                return start
+            skipped += task.pending_skips  # back in service: hand the skips over
+            task.pending_skips, task.disabled = 0, False
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
@@ -803,15 +830,20 @@ class Scheduler:
         task.stand_in = StandIn(task.name)  # the old one now forwards to `run`
         task.run_task = run
         run.add_done_callback(task.done_cb)  # type: ignore[arg-type]
+        if task.cancel_overrun:
+            self._watch_overrun(task)
 
     @_loop_callback
     def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
         task.run_end = self._tnow()
         task.run_task = None
+        if task.cancel_handle is not None:
+            task.cancel_handle.cancel()
+            task.cancel_handle = None
         if not run.cancelled():
             task.run_exc = run.exception()
         elif task.cancelling:  # cancelled for its overrun: counted as one, not a fault
-            pass
+            task.overran = True
         elif self._state is SchedulerState.RUNNING:  # cancelled by someone else: a fault
             task.run_exc = asyncio.CancelledError()
         # else cancelled by our own shutdown: recorded, not a fault
@@ -839,6 +871,7 @@ class Scheduler:
                 and not task.skipped
                 and not want
                 and telemetry.anchored
+                and not task.overran
                 and task.run_end - task.run_start <= telemetry.overrun_ns
             ):  # an ordinary run that suspended: buffered like the others
                 telemetry.push(task.run_start, task.run_end)
@@ -853,7 +886,9 @@ class Scheduler:
                 task.nominal,
                 exc is not None,
                 want,
+                overran=task.overran,
             )
+            task.overran = False
             if exc is not None:
                 task.run_exc = None
                 self._events.task_failed(task.name, telemetry.cycles - 1, exc)
@@ -907,17 +942,23 @@ class Scheduler:
             _use_body(task, task.fault_handler)
             self._events.defer("error", "task_faulted", {"task": task.name, "handler": True})
 
-    def _cancel_overruns(self, group: _Group) -> None:
-        # A barrier is open at a tick: cancel runs (of tasks that asked for it) that
-        # have outlived their budget, or without one, their next slot.
-        now = self._tnow()
-        for task in group.phase:
-            run = task.run_task
-            if run is None or not task.cancel_overrun or task.cancelling:
-                continue
-            if now - task.run_start >= (task.budget_ns or task.period_ns or _FOREVER):
-                task.cancelling = True
-                run.cancel()
+    def _watch_overrun(self, task: Task) -> None:
+        # A run that suspended, of a task with on_overrun="cancel": cancel it once it has
+        # outlived its budget (or, without one, its period), on the relative timer so it
+        # works alike for cyclic and event tasks, GRID and LEGACY, real and virtual time.
+        limit = task.budget_ns or task.period_ns
+        if limit:
+            left = task.run_start + limit - self._tnow()
+            task.cancel_handle = self._relative.call_later(
+                max(left, 0), functools.partial(self._cancel_overrun, task, task.run_task)
+            )
+
+    @_loop_callback
+    def _cancel_overrun(self, task: Task, run: asyncio.Task[Any] | None) -> None:
+        task.cancel_handle = None
+        if run is not None and task.run_task is run and not run.done():
+            task.cancelling = True
+            run.cancel()
 
     def _loop_stalled(self, expirations: int, now: int) -> None:
         # The first tick of this wake was due at `first`; the loop was blocked since.

@@ -205,6 +205,7 @@ class Task:
     __slots__ = (
         "body",
         "budget_ns",
+        "cancel_handle",
         "cancel_overrun",
         "cancelling",
         "consecutive_faults",
@@ -225,7 +226,9 @@ class Task:
         "name",
         "nominal",
         "offset_ns",
+        "overran",
         "pending",
+        "pending_skips",
         "period_ns",
         "run_end",
         "run_exc",
@@ -269,6 +272,9 @@ class Task:
         self.budget_ns = 0  # 0: the overrun limit is the period
         self.cancel_overrun = False
         self.cancelling = False  # the scheduler cancelled this run for its overrun
+        self.cancel_handle: Any = None  # the timer that will cancel it
+        self.overran = False  # ... and it was: account it as an overrun
+        self.pending_skips = 0  # slots skipped while disabled, reported with the next run
         self.fd: int | None = None
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start

@@ -191,8 +191,13 @@ class TaskTelemetry:
         nominal_ns: int,
         faulted: bool,
         want_record: bool,
+        *,
+        overran: bool = False,
     ) -> CycleRecord | None:
         """Account one finished run now; its ``CycleRecord`` if ``want_record``.
+
+        ``overran``: the run was cancelled for outliving its limit (an overrun even
+        if it was cancelled at exactly the limit).
 
         ``late_by_ns`` is the dispatcher's offset from the grid point (GRID) or
         ``None`` (LEGACY, events); it is used only by the first run.
@@ -201,7 +206,7 @@ class TaskTelemetry:
         if self._starts:
             self._replay()
         return self._account(
-            start_ns, end_ns, skipped, late_by_ns, nominal_ns, faulted, want_record
+            start_ns, end_ns, skipped, late_by_ns, nominal_ns, faulted, want_record, overran
         )
 
     def _account(
@@ -213,6 +218,7 @@ class TaskTelemetry:
         nominal_ns: int,
         faulted: bool,
         want_record: bool,
+        overran: bool = False,
     ) -> CycleRecord | None:
         period = self.period_ns
         index = self.cycles
@@ -243,7 +249,7 @@ class TaskTelemetry:
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = index, slot
         self.w_cycles += 1
-        overrun = 0 < self.overrun_ns < exec_ns
+        overrun = overran or 0 < self.overrun_ns < exec_ns
         if skipped or overrun or faulted:
             self._count_anomalies(index, slot, skipped, exec_ns if overrun else 0, faulted)
         if not want_record:
