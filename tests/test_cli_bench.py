@@ -310,3 +310,12 @@ def test_grid_vs_legacy(tmp_path: Path) -> None:
         assert r["lateness_ns"]["p50"] >= r["stats"]["lateness"]["p50_ns"] * 0.9  # same order
     assert abs(grid["drift_ns_per_cycle"]) < 5_000
     assert legacy["drift_ns_per_cycle"] > grid["drift_ns_per_cycle"] + 5_000
+
+
+def test_grid_lateness_finds_the_served_points() -> None:
+    """A stamp that crossed into the next slot is still measured against the slot served."""
+    from gridtick._cli._bench_worker import grid_lateness
+
+    stamps = [1_010, 2_010, 4_001, 4_020, 7_500, 8_010]  # run 3 stamped late; 5, 6 skipped
+    assert list(grid_lateness(stamps, 0, 1000, follow_grid=True)) == [10, 10, 1001, 20, 500, 10]
+    assert list(grid_lateness([1_010, 2_120], 0, 1000, follow_grid=False)) == [10, 120]

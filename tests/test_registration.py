@@ -35,6 +35,10 @@ def snapshot(sched: gridtick.Scheduler) -> tuple[Any, ...]:
             {"period": timedelta(0)},
             r"^`period` must be positive \(got datetime\.timedelta\(0\)\)$",
         ),
+        ({"period": 1e300}, r"^`period` must be at most 2\*\*63 - 1 ns \(got 1e\+300\)$"),
+        ({"period": 10**400}, r"^`period` must be at most 2\*\*63 - 1 ns"),
+        ({"period": -1e-12}, r"^`period` must be positive \(got -1e-12\)$"),
+        ({"period_ns": 2**63}, r"^`period_ns` must be at most 2\*\*63 - 1 ns"),
         ({"period_ns": 0}, r"^`period_ns` must be positive \(got 0\)$"),
         ({"period_ns": 1.5}, r"^`period_ns` must be an int of nanoseconds \(got 1\.5\)$"),
         (
@@ -137,6 +141,23 @@ def test_cyclic_and_event_at_once() -> None:
     with pytest.raises(ConfigurationError, match=r"already registered as a cyclic task"):
         sched.add_event(noop, gridtick.Trigger(), name="b")
     assert sched.task_names == ["a"]
+
+
+def test_fd_out_of_range() -> None:
+    """A file descriptor beyond what the OS can have is refused at registration."""
+    sched = gridtick.Scheduler()
+    with pytest.raises(ConfigurationError, match=r"^`trigger` file descriptor must be in"):
+        sched.add_event(noop, 10**30)
+    assert sched.task_names == []
+
+
+def test_exact_fractions() -> None:
+    """A Fraction of a second converts exactly; 1/3 ms rounds to the nearest ns."""
+    from fractions import Fraction
+
+    sched = gridtick.Scheduler()
+    sched.add_cyclic(noop, period=Fraction(1, 3000), name="a")
+    assert sched.base_period_ns == 333_333
 
 
 @pytest.mark.parametrize("trigger", [None, "fd", 1.5, True, object()])

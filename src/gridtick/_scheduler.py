@@ -353,8 +353,8 @@ class Scheduler:
                 "`trigger` must be a gridtick.Trigger, an int file descriptor or an "
                 f"object with fileno() (got {trigger!r})"
             )
-        if fd is not None and fd < 0:
-            raise ConfigurationError(f"`trigger` file descriptor must be >= 0 (got {fd})")
+        if fd is not None and not 0 <= fd < 2**31:
+            raise ConfigurationError(f"`trigger` file descriptor must be in [0, 2**31) (got {fd})")
         is_coro, takes_cycle, task_name, group_obj = self._check_task(fn, name, group, "event")
         task = Task(fn, task_name, is_coro, takes_cycle, 0, 0, group_obj)
         _apply_fault_options(task, faults)
@@ -693,12 +693,7 @@ class Scheduler:
             self._ticks += expirations
             if expirations > 1:  # ticks merged: the loop was blocked past a whole tick
                 self._loop_stalled(expirations, now)
-            for group in self._grid_groups:
-                if not group.open:
-                    self._start_phase(group, now)
-            if now >= self._end_ns:
-                self._stop_reason = "duration"
-                self.stop()
+            self._serve(self._grid_groups, now)
         except Exception as exc:
             self._fail(exc)
 
@@ -1029,10 +1024,24 @@ class Scheduler:
     def _resume_group(self, group: _Group) -> None:
         if self._state is SchedulerState.RUNNING and not group.open:
             now = self._now()
-            self._start_phase(group, now)
-            if now >= self._end_ns:  # back-to-back overrunning phases still end on time
-                self._stop_reason = "duration"
-                self.stop()
+            # At or past the end, every group gets its last slots before the stop, as at
+            # a tick (so back-to-back overrunning phases also end on time).
+            self._serve(self._grid_groups if now >= self._end_ns else (group,), now)
+
+    def _serve(self, groups: Iterable[_Group], now: int) -> None:
+        """Start a phase in each of ``groups`` whose barrier is closed; stop at the end.
+
+        No slot after the end is served: past it, the grid is asked at the end instant
+        (a late last wake serves the last slot of the run, late, not a later one).
+        """
+        end = self._end_ns
+        at = now if now < end else end
+        for group in groups:
+            if not group.open:
+                self._start_phase(group, at)
+        if now >= end:
+            self._stop_reason = "duration"
+            self.stop()
 
     # ------------------------------------------------------------------ LEGACY
 

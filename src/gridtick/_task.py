@@ -5,10 +5,10 @@ from __future__ import annotations
 import contextvars
 import functools
 import inspect
-import math
 import numbers
 from collections.abc import Callable
 from datetime import timedelta
+from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
 from ._eager import StandIn
@@ -32,23 +32,31 @@ __all__ = [
 _NS_PER_S = 1_000_000_000
 
 
+MAX_NS = 2**63 - 1
+"""The largest duration accepted (about 292 years): what a signed 64-bit timer holds."""
+
+
 def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
-    """Seconds (int, float, Real) or ``timedelta`` as exact integer nanoseconds."""
+    """Seconds (int, float, any Real) or ``timedelta`` as exact integer nanoseconds."""
     if isinstance(value, timedelta):
         ns = ((value.days * 86_400 + value.seconds) * 1_000_000 + value.microseconds) * 1000
+    elif isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        ns = int(value) * _NS_PER_S  # exact, never through a float
     elif isinstance(value, numbers.Real) and not isinstance(value, bool):
-        as_float = float(value)
-        if math.isnan(as_float) or math.isinf(as_float):
-            raise ConfigurationError(f"`{argument}` must be a finite number (got {value!r})")
-        if isinstance(value, numbers.Integral):
-            ns = int(value) * _NS_PER_S
-        else:
-            scaled = as_float * _NS_PER_S
-            ns = round(scaled)
-            if ns == 0 and scaled != 0:
-                raise ConfigurationError(
-                    f"`{argument}` must be at least 1 ns (got {value!r} s, sub-nanosecond)"
-                )
+        try:
+            exact = Fraction(value)  # type: ignore[call-overload]  # a float: its exact value
+        except (ValueError, OverflowError, TypeError):  # nan, inf, or not convertible
+            raise ConfigurationError(
+                f"`{argument}` must be a finite number (got {value!r})"
+            ) from None
+        scaled = exact * _NS_PER_S
+        ns = round(scaled)
+        if ns == 0 and scaled > 0:
+            raise ConfigurationError(
+                f"`{argument}` must be at least 1 ns (got {value!r} s, sub-nanosecond)"
+            )
+        if ns == 0 and scaled < 0:
+            ns = -1  # a negative value is refused as negative, however small
     else:
         raise ConfigurationError(
             f"`{argument}` must be seconds (int or float) or a timedelta (got {value!r})"
@@ -61,6 +69,8 @@ def _check_ns_value(ns: int, argument: str, shown: object, *, allow_zero: bool) 
     if ns < 0 or (ns == 0 and not allow_zero):
         rule = "must not be negative" if allow_zero else "must be positive"
         raise ConfigurationError(f"`{argument}` {rule} (got {shown!r})")
+    if ns > MAX_NS:
+        raise ConfigurationError(f"`{argument}` must be at most 2**63 - 1 ns (got {shown!r})")
 
 
 def exact_ns(value: object, argument: str, *, allow_zero: bool) -> int:
@@ -171,7 +181,7 @@ def inspect_callable(fn: object) -> tuple[bool, bool, str]:
     )
     try:
         signature = inspect.signature(fn)
-    except (TypeError, ValueError):  # some builtins have none: call them without arguments
+    except Exception:  # some builtins have none, some objects break it: call without arguments
         return is_coro, False, _name_of(fn)
     required = [
         p
@@ -193,10 +203,13 @@ def _name_of(fn: object) -> str:
     # "main.<locals>.tick". Two same-named functions need name= (a clear error says so).
     if isinstance(fn, functools.partial):
         return _name_of(fn.func)
-    name = getattr(fn, "__name__", None)
-    if name is None:  # a callable instance: its class
+    try:
+        name = getattr(fn, "__name__", None)
+    except Exception:  # a property that raises: fall back to the type
+        name = None
+    if not isinstance(name, str) or not name:  # a callable instance: its class
         name = type(fn).__name__
-    return str(name)
+    return name
 
 
 class Task:

@@ -204,16 +204,21 @@ def grid_lateness(
 ) -> array[int]:
     """Each stamp minus its point ``epoch + k*period`` on the absolute grid (k >= 1).
 
-    GRID serves the last grid point at or before its wake (skip-realign), so k is
-    that point, and at least one more than the previous k. LEGACY has no notion of
-    a grid point: its n-th run belongs to slot n, so its slip shows as it is.
+    LEGACY has no notion of a grid point: its n-th run belongs to slot n, so its
+    slip shows as it is. GRID serves the last grid point at or before its wake,
+    and the body's stamp comes a little after the wake, so a stamp can cross into
+    the next slot; the served points are the greatest increasing sequence with
+    ``k_i <= floor((stamp_i - epoch) / period)``, found backwards.
     """
-    lateness: array[int] = array("q")
-    k = 0
-    for stamp in stamps:
-        k = max(k + 1, (stamp - epoch_ns) // period_ns) if follow_grid else k + 1
-        lateness.append(stamp - (epoch_ns + k * period_ns))
-    return lateness
+    n = len(stamps)
+    points = list(range(1, n + 1))
+    if follow_grid:
+        latest = [(stamp - epoch_ns) // period_ns for stamp in stamps]
+        for i in range(n - 1, -1, -1):
+            points[i] = latest[i] if i == n - 1 else min(latest[i], points[i + 1] - 1)
+    return array(
+        "q", (stamp - (epoch_ns + k * period_ns) for stamp, k in zip(stamps, points, strict=True))
+    )
 
 
 def _settle() -> None:
