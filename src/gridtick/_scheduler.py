@@ -214,6 +214,8 @@ class Scheduler:
         self._mode = mode
         self._now: Callable[[], int] = as_now_ns(clock, "clock")  # type: ignore[assignment]
         self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
+        # One clock for both (the default): a telemetry instant may stand for "now".
+        self._one_clock = self._now == self._tnow
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus)
@@ -693,7 +695,12 @@ class Scheduler:
             self._ticks += expirations
             if expirations > 1:  # ticks merged: the loop was blocked past a whole tick
                 self._loop_stalled(expirations, now)
-            self._serve(self._grid_groups, now)
+            if now < self._end_ns:  # _serve, inlined for the common tick
+                for group in self._grid_groups:
+                    if not group.open:
+                        self._start_phase(group, now)
+            else:
+                self._serve(self._grid_groups, now)
         except Exception as exc:
             self._fail(exc)
 
@@ -856,7 +863,9 @@ class Scheduler:
 
         ``now_tns`` is the telemetry time the last run ended.
         """
-        phase, group.phase = group.phase, []
+        phase = group.phase
+        if phase:  # the runs that waited for the barrier (usually none)
+            group.phase = []
         want = self._want_records
         for task in phase:
             exc = task.run_exc
@@ -905,7 +914,9 @@ class Scheduler:
         if group.legacy:
             self._arm_legacy(group.cyclic[0])
         elif group.pending or (
-            group.grid is not None and (group.grid.next_deadline_ns() or _FOREVER) <= self._now()
+            group.grid is not None
+            and (group.grid.next_deadline_ns() or _FOREVER)
+            <= (now_tns if self._one_clock else self._now())
         ):
             self._call_soon(self._resume_group, group)  # ticks that came while it was open
 
