@@ -392,3 +392,15 @@ def test_add_run_equals_add(x0: int, ys: list[int]) -> None:
         one._sxy,
         one._sxx,
     )
+
+
+def test_percentile_since_measures_only_the_later_values() -> None:
+    """percentile_since(counts()) sees only what was recorded after the copy."""
+    h = Histogram()
+    h.record_many([10_000] * 1000)
+    before = h.counts()
+    h.record_many(list(range(1_000_000, 1_100_000, 1000)))
+    p99 = h.percentile_since(before, 99)
+    assert abs(p99 - 1_099_000) <= 1_099_000 * Histogram.MAX_RELATIVE_ERROR
+    with pytest.raises(ValueError, match="empty"):
+        h.percentile_since(h.counts(), 50)

@@ -1001,7 +1001,7 @@ class Scheduler:
         to_fold = self._to_fold
         deadline = self._tnow() + self._fold_budget_ns
         while to_fold:
-            to_fold.popleft().fold()
+            to_fold.popleft().fold_some()
             if self._tnow() >= deadline:
                 break
         # what is left waits for the next phase to close (see _close_barrier)

@@ -183,6 +183,32 @@ class Histogram:
             counts[key] = counts.get(key, 0) + j - i
             i = j
 
+    def counts(self) -> dict[int, int]:
+        """A copy of the bucket counts, to measure a later interval with ``percentile_since``."""
+        return dict(self._counts)
+
+    def percentile_since(self, earlier: dict[int, int], q: float) -> int:
+        """The ``q`` percentile of the values recorded since ``earlier = self.counts()``.
+
+        Bucket resolution (the bucket's representative value), not clamped: the
+        caller knows the interval's exact min and max.
+        """
+        delta = sorted(
+            (key, n - earlier.get(key, 0))
+            for key, n in self._counts.items()
+            if n != earlier.get(key, 0)
+        )
+        total = sum(n for _, n in delta)
+        if not total:
+            raise ValueError(_EMPTY_MESSAGE)
+        rank = _rank(_scale_q(q), total)
+        seen = 0
+        for key, n in delta:
+            seen += n
+            if seen >= rank:
+                return _bucket_value(key)
+        return _bucket_value(delta[-1][0])  # pragma: no cover - rank <= total
+
     @property
     def count(self) -> int:
         """Number of recorded values (summed over the buckets: O(buckets))."""

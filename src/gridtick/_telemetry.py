@@ -78,6 +78,8 @@ class CycleRecord(NamedTuple):
 
 _BATCH = 64
 """Runs buffered per task before a fold is requested (done after a later phase)."""
+_HIST_BATCH = 1024
+"""Values piled up per series before they go into its histogram (see fold_some)."""
 _MAX_BUFFER = 32 * _BATCH
 """Buffered runs at which a fold happens at once, requested or not (memory bound)."""
 
@@ -123,13 +125,16 @@ class TaskTelemetry:
         "overruns",
         "period_ns",
         "skipped",
+        "w_base",
         "w_cycles",
         "w_faults",
         "w_first_index",
         "w_first_slot",
-        "w_lateness",
+        "w_max",
+        "w_min",
         "w_overruns",
         "w_skipped",
+        "w_sum",
     )
 
     def __init__(
@@ -157,7 +162,10 @@ class TaskTelemetry:
         self.jitter = Histogram()
         self.exec_time = Histogram()
         self.fit = LinearFit()
-        self.w_lateness = Histogram()
+        # the window: exact min/max/sum here; its p99 from the lateness histogram's
+        # counts minus their copy at the window's start
+        self.w_base: dict[int, int] = {}
+        self.w_min = self.w_max = self.w_sum = 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         self.w_first_index = self.w_first_slot = 0
         self._starts: list[int] = []  # ordinary runs, not yet accounted
@@ -248,6 +256,12 @@ class TaskTelemetry:
         self._exe.append(exec_ns)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = index, slot
+            self.w_min = self.w_max = lateness
+        elif lateness < self.w_min:
+            self.w_min = lateness
+        elif lateness > self.w_max:
+            self.w_max = lateness
+        self.w_sum += lateness
         self.w_cycles += 1
         overrun = overran or 0 < self.overrun_ns < exec_ns
         if skipped or overrun or faulted:
@@ -288,8 +302,13 @@ class TaskTelemetry:
         self._exe += map(operator.sub, ends, starts)
         gaps = map(operator.sub, starts, itertools.chain((self._prev_start,), starts))
         self._jit += map(abs, map(operator.sub, gaps, itertools.repeat(period, n)))
+        low, high = min(lateness), max(lateness)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = self.cycles, slot0
+            self.w_min, self.w_max = low, high
+        else:
+            self.w_min, self.w_max = min(self.w_min, low), max(self.w_max, high)
+        self.w_sum += sum(lateness)
         self.w_cycles += n
         self.cycles += n
         self._slot = slot0 + n - 1
@@ -330,21 +349,28 @@ class TaskTelemetry:
 
     def fold(self) -> None:
         """Account the buffered runs and move every value into the histograms and the fit."""
+        self.fold_some(everything=True)
+
+    def fold_some(self, *, everything: bool = False) -> None:
+        """Account the buffered runs; fill the histograms once enough values piled up.
+
+        Histograms are filled in batches of ``_HIST_BATCH`` values (sorting is what
+        makes a batch cheap, and it pays only for large ones), or of all of them when
+        ``everything``: every query asks for that.
+        """
         if self._starts:
             self._replay()
         lateness = self._lat
-        if lateness:
+        if lateness and (everything or len(lateness) >= _HIST_BATCH):
             self.lateness.record_many(lateness)
-            self.w_lateness.record_many(lateness)
             self.fit.add_run(self._fit_index0, lateness)
             self._fit_index0 += len(lateness)
             self._lat = []
-        if self._exe:
             self.exec_time.record_many(self._exe)
             self._exe = []
-        if self._jit:
-            self.jitter.record_many(self._jit)
-            self._jit = []
+            if self._jit:
+                self.jitter.record_many(self._jit)
+                self._jit = []
 
     @property
     def slot(self) -> int:
@@ -395,7 +421,8 @@ class TaskTelemetry:
             }
             self.w_skipped = 0
             return window
-        w = self.w_lateness
+        p99 = self.lateness.percentile_since(self.w_base, 99)
+        self.w_base = self.lateness.counts()
         window = {
             "period_ns": self.period_ns,
             "cycles": self.w_cycles,
@@ -406,15 +433,15 @@ class TaskTelemetry:
             "skipped": self.w_skipped,
             "overruns": self.w_overruns,
             "faults": self.w_faults,
-            "lateness_min_ns": w.min,
-            "lateness_mean_ns": w.total // self.w_cycles,
-            "lateness_max_ns": w.max,
-            "lateness_p99_ns": w.percentile(99),
+            "lateness_min_ns": self.w_min,
+            "lateness_mean_ns": self.w_sum // self.w_cycles,
+            "lateness_max_ns": self.w_max,
+            "lateness_p99_ns": min(max(p99, self.w_min), self.w_max),
             "drift_ns_per_cycle": self.fit.slope(),
             "window_start_ns": start_ns,
             "window_end_ns": end_ns,
         }
-        w.reset()
+        self.w_sum = 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         return window
 
