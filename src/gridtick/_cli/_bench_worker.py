@@ -166,12 +166,6 @@ async def _measure_scheduler(
     gc_mode: str = "auto",
 ) -> _Measured:
     """GRID or LEGACY through the public API, ``tasks`` no-op tasks of one period."""
-    api: Any = gridtick  # typed loosely: the bench must load even on a build without Scheduler
-    if not hasattr(api, "Scheduler"):
-        raise WorkerError(
-            f"`--mode {mode}` needs gridtick.Scheduler, which this gridtick build lacks; "
-            "use --mode raw"
-        )
     # t0 stamps CLOCK_MONOTONIC as its body starts, as raw stamps its wake: the same
     # cost and the same witness for every mode. Its grid point is found afterwards.
     stamps: array[int] = array("q")
@@ -181,8 +175,8 @@ async def _measure_scheduler(
     async def t0() -> None:
         stamp(now())
 
-    dispatch = api.DispatchMode.GRID if mode == "grid" else api.DispatchMode.LEGACY
-    sched = api.Scheduler(
+    dispatch = gridtick.DispatchMode.GRID if mode == "grid" else gridtick.DispatchMode.LEGACY
+    sched = gridtick.Scheduler(
         mode=dispatch, logger=_silent_logger(), timer_slack_ns=slack_ns, gc=gc_mode
     )
     sched.add_cyclic(t0, period_ns=period_ns, name="t0")
@@ -191,12 +185,14 @@ async def _measure_scheduler(
     _settle()
     cpu0 = time.process_time_ns()
     wall0 = time.monotonic_ns()
-    await sched.run(duration=duration_ns / 1e9)
+    await sched.run(duration_ns=duration_ns)
     cpu_ns = time.process_time_ns() - cpu0
     wall_ns = time.monotonic_ns() - wall0
-    own: dict[str, object] = sched.stats()["t0"].to_dict()
-    lateness = grid_lateness(stamps, sched.epoch_ns, period_ns, follow_grid=mode == "grid")
-    return _Measured(lateness, int(own["skipped_slots"]), cpu_ns, wall_ns, stats=own)  # type: ignore[call-overload]
+    stats = sched.stats()["t0"]
+    epoch = sched.epoch_ns
+    assert epoch is not None  # it ran
+    lateness = grid_lateness(stamps, epoch, period_ns, follow_grid=mode == "grid")
+    return _Measured(lateness, stats.skipped_slots, cpu_ns, wall_ns, stats=stats.to_dict())
 
 
 def grid_lateness(

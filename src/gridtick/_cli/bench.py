@@ -20,8 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import gridtick
-
 from ._bench_worker import LOOPS, MODES, WorkerConfig
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
@@ -185,12 +183,6 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
                 "`--loop uvloop` needs uvloop, which is not installed: "
                 "pip install 'gridtick[uvloop]'"
             )
-    if any(m != "raw" for m in modes) and not hasattr(gridtick, "Scheduler"):
-        wanted = ",".join(m for m in modes if m != "raw")
-        raise UsageError(
-            f"`--mode {wanted}` needs gridtick.Scheduler, which this gridtick build lacks; "
-            "use --mode raw"
-        )
     tasks = parse_positive_int(args.tasks, flag="--tasks")
     cpu = None if args.cpu is None else _parse_cpu(args.cpu)
     fifo = None if args.fifo is None else _parse_fifo(args.fifo)
