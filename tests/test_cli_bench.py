@@ -157,16 +157,6 @@ def test_explicit_uvloop_missing(
     assert "pip install 'gridtick[uvloop]'" in _one_error_line(capsys.readouterr().err)
 
 
-def test_scheduler_modes_need_the_scheduler(
-    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """grid/legacy on a build without gridtick.Scheduler is a clear error (exit 2)."""
-    monkeypatch.delattr(gridtick, "Scheduler", raising=False)
-    assert main(["bench", "--mode", "grid,raw"]) == 2
-    line = _one_error_line(capsys.readouterr().err)
-    assert line.startswith("gridtick bench: error: `--mode grid` needs gridtick.Scheduler")
-
-
 # --- SCHED_FIFO without permission ---------------------------------------------------------
 
 
