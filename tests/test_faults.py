@@ -307,3 +307,17 @@ def test_keyboard_interrupt_in_a_body_is_recorded_then_propagates() -> None:
     stats = sched.stats()["t"]
     assert (stats.cycles, stats.faults) == (3, 1)
     assert sched.state is gridtick.SchedulerState.CLOSED
+
+
+@pytest.mark.asyncio
+async def test_stall_threshold_logs_a_late_wake_without_merged_ticks() -> None:
+    """With stall_threshold, a wake 600 µs late (no tick merged) logs loop_stalled."""
+    vt = VirtualTime()
+    start = vt.now_ns()
+    vt.wake_latency_ns = lambda expiry: 600_000 if expiry == start + 3 * P else 0
+    sched = vt.scheduler(stall_threshold=0.0005)
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    with structlog.testing.capture_logs() as logs:
+        await vt.run(sched, 6 * P)
+    stalls = [e for e in logs if e["event"] == "loop_stalled"]
+    assert [(s["missed_ticks"], s["blocked_ns"]) for s in stalls] == [(0, 600_000)]

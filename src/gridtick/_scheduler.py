@@ -170,6 +170,9 @@ class Scheduler:
     * ``log_cycles``: also log one ``cycle`` event per run (batched off the hot path).
     * ``stop_timeout``: seconds to let runs in flight finish at stop before
       they are cancelled.
+    * ``stall_threshold``: seconds; a master-timer wake later than this after its
+      expiry logs ``loop_stalled`` (default None: only when ticks were merged, i.e.
+      the loop was blocked for more than a whole base period).
     * ``timer_slack_ns``: the dispatch thread's timer slack while running
       (default 1 µs; None leaves it); ``priority``: a SCHED_FIFO priority for it
       (needs privileges: ``RealtimeError`` otherwise); ``cpus``: CPUs to pin it
@@ -196,6 +199,7 @@ class Scheduler:
         log_window: float | None = 10.0,
         log_cycles: bool = False,
         stop_timeout: float = 1.0,
+        stall_threshold: object = None,
         timer_slack_ns: int | None = 1000,
         priority: int | None = None,
         cpus: Iterable[int] | None = None,
@@ -218,6 +222,9 @@ class Scheduler:
         self._one_clock = self._now == self._tnow
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
+        self._stall_ns = (
+            0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
+        )
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
@@ -693,7 +700,9 @@ class Scheduler:
                 return  # spurious, or already drained
             now = self._now()
             self._ticks += expirations
-            if expirations > 1:  # ticks merged: the loop was blocked past a whole tick
+            if expirations > 1 or (
+                self._stall_ns and now - self._last_tick_ns() > self._stall_ns
+            ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
                 self._loop_stalled(expirations, now)
             if now < self._end_ns:  # _serve, inlined for the common tick
                 for group in self._grid_groups:
@@ -965,6 +974,10 @@ class Scheduler:
         if run is not None and task.run_task is run and not run.done():
             task.cancelling = True
             run.cancel()
+
+    def _last_tick_ns(self) -> int:
+        """When the latest master-timer expiry was due."""
+        return (self._epoch_ns or 0) + self._ticks * self._base_ns
 
     def _loop_stalled(self, expirations: int, now: int) -> None:
         # The first tick of this wake was due at `first`; the loop was blocked since.
