@@ -194,8 +194,9 @@ def test_one_scheduler_per_thread_each_with_its_own_loop(factory: LoopFactory) -
     for i, stats in results.items():
         epoch = epochs[i]
         assert epoch is not None and epoch % MS == 0  # align=True: in phase across threads
-        # a late last wake may serve a slot or two past the end (reported separately)
-        assert cycles - 10 <= stats.cycles + stats.skipped_slots <= cycles + 10, stats
+        # no slot past the end is ever served; slots before a late first dispatch (four
+        # loops contending for the GIL on two cores) are not counted, by the grid's rules
+        assert cycles // 2 <= stats.cycles + stats.skipped_slots <= cycles, stats
         assert stats.faults == 0
         assert abs(stats.drift_ns_per_cycle) < 5_000, stats
         assert stats.lateness.p50_ns < 2 * MS, stats
