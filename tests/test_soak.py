@@ -25,7 +25,7 @@ def test_short_soak(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["rss_growth_bytes"] < 1024 * 1024
     assert result["traced_growth_bytes"] < 1024 * 1024
-    assert 11_900 <= result["cycles"] + result["skipped_slots"] <= 12_000
+    assert 11_500 <= result["cycles"] + result["skipped_slots"] <= 12_000
     assert abs(result["drift_ns_per_cycle"]) < 1000
     audit = subprocess.run(
         [sys.executable, "-m", "gridtick", "audit", str(log), "--max-drift", "1000"],

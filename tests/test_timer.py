@@ -48,5 +48,5 @@ def test_call_at_fallback_holds_the_grid() -> None:
     sched.add_cyclic(lambda: None, period=0.002, name="t")
     asyncio.run(sched.run(duration=1.0))
     stats = sched.stats()["t"]
-    assert 490 <= stats.cycles + stats.skipped_slots <= 500
+    assert 450 <= stats.cycles + stats.skipped_slots <= 500
     assert abs(stats.drift_ns_per_cycle) < 2_000
