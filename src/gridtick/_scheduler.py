@@ -780,8 +780,6 @@ class Scheduler:
             # wake-to-start delay of this first run is not hidden from every later one.
             late_by = self._now() - nominal
             start = self._tnow()
-        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-        task.run_start = start
         context = task.context
         try:
             if task.is_coro:  # creating the coroutine runs none of its body
@@ -807,6 +805,8 @@ class Scheduler:
                 except StopIteration:
                     pass
                 else:  # suspended: it finishes in its own Task, and holds the barrier
+                    task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+                    task.run_start = start
                     task.group.open += 1
                     task.group.phase.append(task)
                     self._continue_in_task(task, coro, yielded)
@@ -817,7 +817,8 @@ class Scheduler:
             task.run_exc = exc
         except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
             task.run_exc = exc
-            task.run_end = self._tnow()
+            task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+            task.run_start, task.run_end = start, self._tnow()
             task.group.phase.append(task)
             raise
         end = self._tnow()
@@ -831,8 +832,9 @@ class Scheduler:
             and not self._want_records
         ):
             telemetry.push(start, end)  # the ordinary run: accounted later, in a batch
-        else:
-            task.run_end = end
+        else:  # accounted at the barrier: it keeps what it needs
+            task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+            task.run_start, task.run_end = start, end
             task.group.phase.append(task)
         return end
 
