@@ -176,11 +176,18 @@ class Histogram:
         else:
             self._min, self._max = first, last
         self._total += sum(ordered)
+        get = counts.get
         i = 0
         while i < n:
-            key, upper = _key_and_upper(ordered[i])
-            j = bisect_left(ordered, upper, i) if ordered[-1] >= upper else n
-            counts[key] = counts.get(key, 0) + j - i
+            value = ordered[i]
+            if value >= _EXACT:  # _key_and_upper, inlined for the common case
+                e = value.bit_length() - _SHIFT
+                top = value >> e
+                key, upper = (e << _SUB_BITS) + top, (top + 1) << e
+            else:
+                key, upper = _key_and_upper(value)
+            j = bisect_left(ordered, upper, i) if last >= upper else n
+            counts[key] = get(key, 0) + j - i
             i = j
 
     def counts(self) -> dict[int, int]:
