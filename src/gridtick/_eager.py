@@ -13,6 +13,10 @@ forwards ``cancel``/``uncancel``/``cancelling`` to the real Task. This is what
 ``Task(..., eager_start=True)`` does on 3.12+, on every supported version and
 at about two thirds of its cost (measured: 1.4 µs against 1.9 µs per no-op
 coroutine on the reference VM).
+
+The scheduler's submit takes the first step itself (``enter_task``,
+``context.run(coro.send, None)``, ``leave_task``: a few lines on its hot path);
+this module holds the pieces around it.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from asyncio.tasks import _enter_task, _leave_task
 from collections.abc import Callable, Coroutine, Generator
 from typing import Any
 
-__all__ = ["StandIn", "continue_in_task", "eager_start", "enter_task", "leave_task"]
+__all__ = ["StandIn", "continue_in_task", "enter_task", "leave_task"]
 
 _Coro = Coroutine[Any, Any, Any]
 
@@ -130,23 +134,3 @@ def continue_in_task(
     if stand_in._cancel_requested:
         task.cancel(stand_in._cancel_msg)
     return task
-
-
-def eager_start(
-    loop: asyncio.AbstractEventLoop,
-    coro: _Coro,
-    context: contextvars.Context,
-    stand_in: StandIn,
-) -> asyncio.Task[Any] | None:
-    """Run ``coro`` eagerly: ``None`` if it finished (raising what it raised), else a Task.
-
-    The scheduler inlines these few lines on its hot path; this is the reference.
-    """
-    enter_task(loop, stand_in)
-    try:
-        yielded = context.run(coro.send, None)
-    except StopIteration:
-        return None
-    finally:
-        leave_task(loop, stand_in)
-    return continue_in_task(loop, coro, yielded, context, stand_in)

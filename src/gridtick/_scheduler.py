@@ -58,7 +58,6 @@ from ._trigger import Trigger
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
 F = TypeVar("F", bound=Callable[..., Any])
-_FOREVER = FOREVER
 
 
 class DispatchMode(enum.Enum):
@@ -253,7 +252,7 @@ class Scheduler:
         self._stop_reason = "stopped"
         self._epoch_ns: int | None = None
         self._base_ns = 0
-        self._end_ns = _FOREVER
+        self._end_ns = FOREVER
         self._event_wake_scheduled = False
         self._queued_threadsafe: set[str] = set()
         self._threadsafe_lock = threading.Lock()
@@ -572,7 +571,7 @@ class Scheduler:
         if self._align and base:
             epoch = -(-epoch // base) * base
         self._epoch_ns = epoch
-        self._end_ns = _FOREVER if duration is None else epoch + duration
+        self._end_ns = FOREVER if duration is None else epoch + duration
 
         for task in self._tasks:
             # Each task runs in its own context, copied from run()'s and kept across runs.
@@ -926,7 +925,7 @@ class Scheduler:
             self._arm_legacy(group.cyclic[0])
         elif group.pending or (
             group.grid is not None
-            and (group.grid.next_deadline_ns() or _FOREVER)
+            and (group.grid.next_deadline_ns() or FOREVER)
             <= (now_tns if self._one_clock else self._now())
         ):
             self._call_soon(self._resume_group, group)  # ticks that came while it was open
@@ -1028,7 +1027,7 @@ class Scheduler:
         """Time until the next grid slot of any group (scheduling clock)."""
         deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
         nearest = min((d for d in deadlines if d is not None), default=None)
-        return _FOREVER if nearest is None else nearest - self._now()
+        return FOREVER if nearest is None else nearest - self._now()
 
     def _on_telemetry_anomaly(
         self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
