@@ -16,28 +16,10 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Mapping
 
 import gridtick
 
 PERIOD_S = 0.001  # 1 kHz
-
-
-def print_stats(stats: Mapping[str, gridtick.TaskStats]) -> None:
-    """One row per task: counts, lateness percentiles (µs), drift and exec time."""
-    header = (
-        f"{'task':<12} {'cycles':>7} {'skipped':>7} {'p50 µs':>8} {'p99 µs':>8} "
-        f"{'p99.9 µs':>9} {'max µs':>8} {'drift ns/cyc':>12} {'exec p99 µs':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for s in stats.values():
-        late = s.lateness
-        print(
-            f"{s.name:<12} {s.cycles:>7} {s.skipped_slots:>7} {late.p50_ns / 1e3:>8.1f} "
-            f"{late.p99_ns / 1e3:>8.1f} {late.p999_ns / 1e3:>9.1f} {late.max_ns / 1e3:>8.1f} "
-            f"{s.drift_ns_per_cycle:>12.3f} {s.exec_time.p99_ns / 1e3:>11.1f}"
-        )
 
 
 def main() -> None:
@@ -56,7 +38,7 @@ def main() -> None:
         signal_value = math.sin(2 * math.pi * 5.0 * t)
 
     stats = gridtick.run(sched, duration=args.duration, loop=args.loop)
-    print_stats(stats)
+    print(gridtick.format_stats(stats))
     print(f"last value: {signal_value:+.3f}")
 
 

@@ -41,7 +41,6 @@ import math
 import random
 import subprocess
 import sys
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -197,23 +196,6 @@ def json_logger(file: TextIO) -> Any:
     )
 
 
-def print_stats(stats: Mapping[str, gridtick.TaskStats]) -> None:
-    """One row per task: counts, lateness percentiles (µs), drift and exec time."""
-    header = (
-        f"{'task':<10} {'cycles':>7} {'skipped':>7} {'p50 µs':>8} {'p99 µs':>8} "
-        f"{'p99.9 µs':>9} {'max µs':>8} {'drift ns/cyc':>12} {'exec p99 µs':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for s in stats.values():
-        late = s.lateness
-        print(
-            f"{s.name:<10} {s.cycles:>7} {s.skipped_slots:>7} {late.p50_ns / 1e3:>8.1f} "
-            f"{late.p99_ns / 1e3:>8.1f} {late.p999_ns / 1e3:>9.1f} {late.max_ns / 1e3:>8.1f} "
-            f"{s.drift_ns_per_cycle:>12.3f} {s.exec_time.p99_ns / 1e3:>11.1f}"
-        )
-
-
 def audit(log: Path) -> int:
     """Run ``gridtick audit LOG`` if this gridtick build has it; its exit status, else 0."""
     if importlib.util.find_spec("gridtick._cli.audit") is None:
@@ -247,7 +229,7 @@ def main() -> int:
         f"tracking error: rms {robot.tracking_error_rms * 1e3:.2f} mm, "
         f"max {robot.error_max * 1e3:.2f} mm over {robot.error_count} control cycles"
     )
-    print_stats(stats)
+    print(gridtick.format_stats(stats))
     print(f"log: {args.log}")
     return audit(args.log)
 

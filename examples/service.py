@@ -27,7 +27,7 @@ import json
 import math
 import random
 import signal
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 
 import gridtick
 
@@ -167,23 +167,6 @@ async def serve(port: int, duration: float | None) -> dict[str, gridtick.TaskSta
     return sched.stats()
 
 
-def print_stats(stats: Mapping[str, gridtick.TaskStats]) -> None:
-    """One row per task: counts, lateness percentiles (µs), drift and exec time."""
-    header = (
-        f"{'task':<14} {'cycles':>7} {'skipped':>7} {'p50 µs':>8} {'p99 µs':>8} "
-        f"{'p99.9 µs':>9} {'max µs':>8} {'drift ns/cyc':>12} {'exec p99 µs':>11}"
-    )
-    print(header)
-    print("-" * len(header))
-    for s in stats.values():
-        late = s.lateness
-        print(
-            f"{s.name:<14} {s.cycles:>7} {s.skipped_slots:>7} {late.p50_ns / 1e3:>8.1f} "
-            f"{late.p99_ns / 1e3:>8.1f} {late.p999_ns / 1e3:>9.1f} {late.max_ns / 1e3:>8.1f} "
-            f"{s.drift_ns_per_cycle:>12.3f} {s.exec_time.p99_ns / 1e3:>11.1f}"
-        )
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--port", type=int, default=8080, help="0 picks a free port")
@@ -200,7 +183,7 @@ def main() -> None:
     with asyncio.Runner(loop_factory=loop_factory) as runner:
         stats = runner.run(serve(args.port, args.duration))
     print("stopped; final statistics:")
-    print_stats(stats)
+    print(gridtick.format_stats(stats))
 
 
 if __name__ == "__main__":

@@ -404,3 +404,19 @@ def test_percentile_since_measures_only_the_later_values() -> None:
     assert abs(p99 - 1_099_000) <= 1_099_000 * Histogram.MAX_RELATIVE_ERROR
     with pytest.raises(ValueError, match="empty"):
         h.percentile_since(h.counts(), 50)
+
+
+def test_format_stats_one_row_per_task() -> None:
+    """format_stats prints a header, a rule and one aligned row per task, lateness in µs."""
+    from gridtick import format_stats
+
+    summary = Summary(3, 20_000, 90_000, 40_000, 35_000, 80_000, 90_000, 90_000)
+    stats = {
+        name: TaskStats(name, 1_000_000, 3, 1, 0, 0, summary, Summary.empty(), summary, 0.5, 1)
+        for name in ("control", "planner")
+    }
+    lines = format_stats(stats).splitlines()
+    assert lines[0].split()[:3] == ["task", "cycles", "skipped"]
+    assert [line.split()[0] for line in lines[2:]] == ["control", "planner"]
+    assert lines[2].split()[1:6] == ["3", "1", "0", "35.0", "90.0"]
+    assert len({len(line) for line in lines}) == 1

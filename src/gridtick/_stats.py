@@ -39,11 +39,11 @@ from __future__ import annotations
 
 import operator
 from bisect import bisect_left
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import ClassVar
 
-__all__ = ["Histogram", "LinearFit", "Summary", "TaskStats"]
+__all__ = ["Histogram", "LinearFit", "Summary", "TaskStats", "format_stats"]
 
 _SUB_BITS = 6
 """log2 of the sub-buckets per power of two; relative error <= 2**-(_SUB_BITS + 1)."""
@@ -480,3 +480,26 @@ class TaskStats:
             "fault_state": self.fault_state,
             "consecutive_faults": self.consecutive_faults,
         }
+
+
+def format_stats(stats: Mapping[str, TaskStats]) -> str:
+    """A plain-text table of ``sched.stats()``: one row per task, lateness in µs.
+
+    Columns: cycles, skipped slots, faults, lateness p50/p99/p99.9/max, drift in
+    ns per cycle and the p99 execution time.
+    """
+    width = max([4, *(len(name) for name in stats)])
+    header = (
+        f"{'task':<{width}} {'cycles':>8} {'skipped':>7} {'faults':>6} {'p50 µs':>8} "
+        f"{'p99 µs':>8} {'p99.9 µs':>9} {'max µs':>9} {'drift ns/cyc':>12} {'exec p99 µs':>11}"
+    )
+    lines = [header, "-" * len(header)]
+    for name, s in stats.items():
+        late = s.lateness
+        lines.append(
+            f"{name:<{width}} {s.cycles:>8} {s.skipped_slots:>7} {s.faults:>6} "
+            f"{late.p50_ns / 1e3:>8.1f} {late.p99_ns / 1e3:>8.1f} {late.p999_ns / 1e3:>9.1f} "
+            f"{late.max_ns / 1e3:>9.1f} {s.drift_ns_per_cycle:>12.3f} "
+            f"{s.exec_time.p99_ns / 1e3:>11.1f}"
+        )
+    return "\n".join(lines)
