@@ -27,6 +27,7 @@ from hypothesis import strategies as st
 import gridtick
 from gridtick import CycleRecord, GridtickError
 from gridtick.testing import VirtualTime
+from helpers import NullLogger
 
 MS = 1_000_000
 BASES = (MS, MS // 2)
@@ -40,18 +41,6 @@ FUZZ = settings(
 
 class Boom(Exception):
     """A task body failing on purpose."""
-
-
-class NullLogger:
-    """A structlog-shaped logger that drops everything (keeps examples fast)."""
-
-    def bind(self, **_: object) -> NullLogger:
-        return self
-
-    def _drop(self, *_: object, **__: object) -> None:
-        pass
-
-    debug = info = warning = error = exception = _drop
 
 
 # ---------------------------------------------------------------------------- the model

@@ -9,17 +9,9 @@ import pytest
 
 import gridtick
 from gridtick import DispatchMode
+from helpers import loop_factories
 
 pytestmark = pytest.mark.realtime
-
-
-def loop_factories() -> list[object]:
-    factories: list[object] = [pytest.param(asyncio.new_event_loop, id="asyncio")]
-    try:
-        import uvloop
-    except ImportError:  # pragma: no cover - uvloop is in the dev extra
-        return factories
-    return [*factories, pytest.param(uvloop.new_event_loop, id="uvloop")]
 
 
 @pytest.mark.parametrize("factory", loop_factories())

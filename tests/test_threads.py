@@ -13,30 +13,9 @@ import pytest
 import gridtick
 from gridtick import CycleRecord
 from gridtick.testing import VirtualTime
+from helpers import LoopFactory, NullLogger, loop_factories
 
 MS = 1_000_000
-LoopFactory = Callable[[], asyncio.AbstractEventLoop]
-
-
-def loop_factories() -> list[object]:
-    factories: list[object] = [pytest.param(asyncio.new_event_loop, id="asyncio")]
-    try:
-        import uvloop
-    except ImportError:  # pragma: no cover - uvloop is in the dev extra
-        return factories
-    return [*factories, pytest.param(uvloop.new_event_loop, id="uvloop")]
-
-
-class NullLogger:
-    """A structlog-shaped logger that drops everything."""
-
-    def bind(self, **_: object) -> NullLogger:
-        return self
-
-    def _drop(self, *_: object, **__: object) -> None:
-        pass
-
-    debug = info = warning = error = exception = _drop
 
 
 async def noop() -> None:

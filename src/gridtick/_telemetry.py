@@ -212,22 +212,7 @@ class TaskTelemetry:
         ``nominal_ns`` is only used by event tasks (the trigger instant).
         """
         if self._starts:
-            self._replay()
-        return self._account(
-            start_ns, end_ns, skipped, late_by_ns, nominal_ns, faulted, want_record, overran
-        )
-
-    def _account(
-        self,
-        start_ns: int,
-        end_ns: int,
-        skipped: int,
-        late_by_ns: int | None,
-        nominal_ns: int,
-        faulted: bool,
-        want_record: bool,
-        overran: bool = False,
-    ) -> CycleRecord | None:
+            self._replay()  # the buffered runs come first: order matters to the account
         period = self.period_ns
         index = self.cycles
         if period:
@@ -288,7 +273,7 @@ class TaskTelemetry:
         )
 
     def _replay(self) -> None:
-        # The accounting of _account for a run of ordinary runs, in C-level maps: slots
+        # The accounting of record() for a run of ordinary runs, in C-level maps: slots
         # are consecutive, so nominal, lateness, exec and jitter are elementwise.
         starts, ends = self._starts, self._ends
         self._starts, self._ends = [], []
