@@ -7,6 +7,7 @@ import contextvars
 
 import pytest
 
+from gridtick import Cycle
 from gridtick.testing import VirtualTime
 
 pytestmark = pytest.mark.asyncio
@@ -92,3 +93,51 @@ async def test_plain_function_returning_a_coroutine_is_awaited() -> None:
     sched.add_cyclic(lambda: work(), period_ns=P, name="t")
     await vt.run(sched, 2 * P)
     assert runs == [1, 2, 1, 2]
+
+
+async def test_runs_that_finish_inline_suspend_and_raise_interleave() -> None:
+    """Each run is driven afresh whatever the previous one did: returned, suspended or raised."""
+    vt = VirtualTime()
+    plan = ["inline", "suspend", "raise", "inline", "raise", "raise", "suspend", "inline"]
+    done: list[tuple[int, str]] = []
+    cycles: list[int] = []
+
+    async def body(cycle: Cycle) -> None:
+        cycles.append(cycle.index)
+        what = plan[cycle.index]
+        if what == "raise":
+            raise RuntimeError(cycle.index)
+        if what == "suspend":
+            await asyncio.sleep(0)
+        done.append((cycle.index, what))
+
+    sched = vt.scheduler()
+    sched.add_cyclic(body, period_ns=P, name="t")
+    await vt.run(sched, len(plan) * P)
+    assert cycles == list(range(len(plan)))
+    assert done == [(i, w) for i, w in enumerate(plan) if w != "raise"]
+    stats = sched.stats()["t"]
+    assert (stats.cycles, stats.faults) == (len(plan), plan.count("raise"))
+
+
+async def test_a_fault_handler_takes_over_and_clear_fault_restores_the_body() -> None:
+    """A swapped body is what the next run drives, and swapping back drives the first again."""
+    vt = VirtualTime()
+    ran: list[str] = []
+
+    async def body() -> None:
+        ran.append("body")
+        if len(ran) == 1:
+            raise RuntimeError("first run fails")
+
+    async def handler() -> None:
+        ran.append("handler")
+
+    sched = vt.scheduler()
+    sched.add_cyclic(body, period_ns=P, name="t", on_fault=handler)
+    async with sched:
+        await vt.advance(3 * P)
+        sched.clear_fault("t")
+        await vt.advance(2 * P)
+        sched.stop()
+    assert ran == ["body", "handler", "handler", "body", "body"]

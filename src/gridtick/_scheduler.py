@@ -31,7 +31,15 @@ from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
 from ._clock import as_now_ns
-from ._eager import StandIn, continue_in_task, enter_task, leave_task
+from ._eager import (
+    RUN_DONE,
+    StandIn,
+    continue_in_task,
+    enter_task,
+    leave_task,
+    new_driver,
+    one_run,
+)
 from ._exceptions import (
     ConfigurationError,
     SchedulerStateError,
@@ -146,6 +154,7 @@ def _in_loop_thread(loop: asyncio.AbstractEventLoop) -> bool:
 
 def _use_body(task: Task, body: Body) -> None:
     task.fn, task.is_coro, task.takes_cycle = body.fn, body.is_coro, body.takes_cycle
+    task.driver = None  # the next run drives the new body
 
 
 class Scheduler:
@@ -781,11 +790,15 @@ class Scheduler:
             start = self._tnow()
         context = task.context
         try:
-            if task.is_coro:  # creating the coroutine runs none of its body
-                if task.takes_cycle:
-                    coro = task.fn(task.telemetry.peek(start, skipped, late_by, nominal))
-                else:
-                    coro = task.fn()
+            if task.is_coro:  # its driver calls the function (see _eager)
+                driver = task.driver
+                if driver is None:
+                    driver = task.driver = new_driver(task.fn, task.takes_cycle)
+                arg = (
+                    task.telemetry.peek(start, skipped, late_by, nominal)
+                    if task.takes_cycle
+                    else None
+                )
             else:  # a plain body runs here, in its task's context
                 if task.takes_cycle:
                     coro = context.run(
@@ -793,28 +806,30 @@ class Scheduler:
                     )
                 else:
                     coro = context.run(task.fn)
-                if coro is not None and not inspect.iscoroutine(coro):
-                    coro = None  # a plain result, ignored
-            if coro is not None:
+                # a coroutine it returned runs on; any other result is ignored
+                driver = one_run(coro) if inspect.iscoroutine(coro) else None
+                arg = None
+            if driver is not None:
                 # Eager start (see _eager): the first step here, under the task's stand-in.
                 loop, stand_in = self._loop, task.stand_in
                 enter_task(loop, stand_in)
                 try:
-                    yielded = context.run(coro.send, None)
-                except StopIteration:
-                    pass
-                else:  # suspended: it finishes in its own Task, and holds the barrier
-                    task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-                    task.run_start = start
-                    task.group.open += 1
-                    task.group.phase.append(task)
-                    self._continue_in_task(task, coro, yielded)
-                    return self._tnow()
+                    yielded = context.run(driver.send, arg)
                 finally:
                     leave_task(loop, stand_in)
+                if yielded is not RUN_DONE:  # suspended: it finishes in its own Task
+                    task.driver = None  # the Task owns this one now
+                    task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+                    task.run_start = start
+                    task.group.open += 1  # and holds the barrier
+                    task.group.phase.append(task)
+                    self._continue_in_task(task, driver, yielded)
+                    return self._tnow()
         except Exception as exc:  # recorded as a fault, logged at the barrier
+            task.driver = None  # a run that raised ended its driver
             task.run_exc = exc
         except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
+            task.driver = None
             task.run_exc = exc
             task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
             task.run_start, task.run_end = start, self._tnow()
@@ -837,8 +852,8 @@ class Scheduler:
             task.group.phase.append(task)
         return end
 
-    def _continue_in_task(self, task: Task, coro: Any, yielded: object) -> None:
-        run = continue_in_task(self._loop, coro, yielded, task.context, task.stand_in)
+    def _continue_in_task(self, task: Task, driver: Any, yielded: object) -> None:
+        run = continue_in_task(self._loop, driver, yielded, task.context, task.stand_in)
         task.stand_in = StandIn(task.name)  # the old one now forwards to `run`
         task.run_task = run
         run.add_done_callback(task.done_cb)  # type: ignore[arg-type]

@@ -225,6 +225,7 @@ class Task:
         "context",
         "disabled",
         "done_cb",
+        "driver",
         "fault_handler",
         "fault_policy",
         "fault_state",
@@ -292,6 +293,7 @@ class Task:
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start
         self.stand_in = StandIn(name)
+        self.driver: Any = None  # a coroutine task's driver (see _eager), made at its first run
         self.done_cb: Callable[[Any], None] | None = None
         self.pending = False  # event fired and not yet submitted
         self.fire_ns = 0
