@@ -37,10 +37,10 @@ points (10**7 cycles of nanosecond lateness lose nothing).
 
 from __future__ import annotations
 
-import operator
 from bisect import bisect_left
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from itertools import accumulate
 from typing import ClassVar
 
 __all__ = ["Histogram", "LinearFit", "Summary", "TaskStats", "format_stats"]
@@ -180,10 +180,12 @@ class Histogram:
         i = 0
         while i < n:
             value = ordered[i]
-            if value >= _EXACT:  # _key_and_upper, inlined for the common case
+            if value >= _EXACT:  # _key_and_upper, inlined for the common cases
                 e = value.bit_length() - _SHIFT
                 top = value >> e
                 key, upper = (e << _SUB_BITS) + top, (top + 1) << e
+            elif value >= 0:  # a bucket of its own
+                key, upper = value, value + 1
             else:
                 key, upper = _key_and_upper(value)
             j = bisect_left(ordered, upper, i) if last >= upper else n
@@ -411,8 +413,11 @@ class LinearFit:
         self._n += m
         self._sx += (x0 + x1 - 1) * m // 2
         self._sxx += _sum_squares(x1) - _sum_squares(x0)
-        self._sy += sum(ys)
-        self._sxy += sum(map(operator.mul, range(x0, x1), ys))
+        sy = sum(ys)
+        self._sy += sy
+        # sum((x0 + k) * y_k) = x0*sum(y) + sum(k * y_k), and sum(k * y_k) is the sum of
+        # the suffix sums less sum(y): additions in C instead of a multiply per point
+        self._sxy += x0 * sy + sum(accumulate(reversed(ys))) - sy
 
     @property
     def count(self) -> int:

@@ -285,8 +285,10 @@ class TaskTelemetry:
         lateness = list(map(operator.sub, starts, range(nominal0, nominal0 + n * period, period)))
         self._lat += lateness
         self._exe += map(operator.sub, ends, starts)
-        gaps = map(operator.sub, starts, itertools.chain((self._prev_start,), starts))
-        self._jit += map(abs, map(operator.sub, gaps, itertools.repeat(period, n)))
+        # jitter |start - prev_start - period| is the change in lateness (slots are
+        # consecutive); the previous run's lateness is taken against this grid too
+        previous = self._prev_start - (nominal0 - period)
+        self._jit += map(abs, map(operator.sub, lateness, itertools.chain((previous,), lateness)))
         low, high = min(lateness), max(lateness)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = self.cycles, slot0
