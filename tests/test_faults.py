@@ -166,15 +166,21 @@ async def test_event_task_and_legacy_runs_are_cancelled_too() -> None:
 
 
 @pytest.mark.asyncio
-async def test_budget_without_cancel_only_counts(virtual_time: VirtualTime) -> None:
+@pytest.mark.parametrize("coroutine", [False, True], ids=["plain", "coroutine"])
+async def test_budget_without_cancel_only_counts(
+    virtual_time: VirtualTime, coroutine: bool
+) -> None:
     """With a budget and the default policy, long runs finish and are counted as overruns."""
     vt = virtual_time
 
     def body() -> None:
         vt.consume(P // 2)
 
+    async def async_body() -> None:
+        vt.consume(P // 2)
+
     sched = vt.scheduler()
-    sched.add_cyclic(body, period_ns=P, name="t", budget_ns=P // 4)
+    sched.add_cyclic(async_body if coroutine else body, period_ns=P, name="t", budget_ns=P // 4)
     await vt.run(sched, 4 * P)
     stats = sched.stats()["t"]
     assert (stats.overruns, stats.skipped_slots) == (4, 0)

@@ -26,7 +26,8 @@ runs = st.lists(
 def test_push_and_fold_equal_immediate_records(
     sequence: list[tuple[int, int, int, bool]], fold_every: int
 ) -> None:
-    """Ordinary runs pushed and folded later give the same stats as recording each at once."""
+    """Ordinary runs pushed and folded later give the same stats, and the same ``Cycle``
+    to a run about to start, as recording each at once."""
     immediate = TaskTelemetry("t", P)
     buffered = TaskTelemetry("t", P)
     slot = 0
@@ -35,6 +36,10 @@ def test_push_and_fold_equal_immediate_records(
         start = slot * P + delay
         end = start + exec_ns
         late_by = delay % P
+        # what a run taking a Cycle would be given: the same with runs still buffered
+        assert buffered.peek(start, skipped, late_by, 0) == immediate.peek(
+            start, skipped, late_by, 0
+        )
         immediate.record(start, end, skipped, late_by, 0, faulted, False)
         ordinary = not skipped and not faulted and exec_ns <= P and buffered.anchored
         if ordinary:

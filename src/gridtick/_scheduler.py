@@ -747,8 +747,11 @@ class Scheduler:
         t = self._tnow()  # each run's end is the next one's start: one clock read per run
         if len(due) == 1:
             members, skipped, late_by, nominal = due[0]
-            for i in members:
-                t = submit(cyclic[i], skipped, late_by, nominal, t)
+            if skipped or self._want_records:
+                for i in members:
+                    t = submit(cyclic[i], skipped, late_by, nominal, t)
+            else:  # the common tick
+                t = self._submit_steady(cyclic, members, late_by, nominal, t)
         elif due:  # several lattices: submit in registration order
             for i, (_, skipped, late_by, nominal) in sorted(
                 (i, lattice) for lattice in due for i in lattice[0]
@@ -762,6 +765,50 @@ class Scheduler:
         group.open -= 1
         if not group.open:
             self._close_barrier(group, t)
+
+    def _submit_steady(
+        self, cyclic: list[Task], members: list[int], late_by: int, nominal: int, t: int
+    ) -> int:
+        """Submit the runs of one due lattice that reports no skip and wants no record.
+
+        ``_submit`` for a coroutine task in steady state (driven before, anchored,
+        in service, no fault streak), inlined: this is the loop every tick runs.
+        Any other task goes through ``_submit``; a run that raises, suspends or
+        overruns leaves through the same steps as there.
+        """
+        loop, tnow, submit = self._loop, self._tnow, self._submit
+        for i in members:
+            task = cyclic[i]
+            driver = task.driver
+            telemetry = task.telemetry
+            if (
+                driver is None
+                or task.disabled
+                or task.consecutive_faults
+                or not telemetry.anchored
+            ):
+                t = submit(task, 0, late_by, nominal, t)
+                continue
+            arg = telemetry.peek(t, 0, late_by, nominal) if task.takes_cycle else None
+            stand_in = task.stand_in
+            enter_task(loop, stand_in)
+            try:
+                yielded = task.context.run(driver.send, arg)
+            except BaseException as exc:
+                leave_task(loop, stand_in)
+                t = self._raised(task, exc, 0, late_by, nominal, t)
+                continue
+            leave_task(loop, stand_in)
+            if yielded is not RUN_DONE:
+                t = self._suspended(task, driver, yielded, 0, late_by, nominal, t)
+                continue
+            end = tnow()
+            if end - t <= telemetry.overrun_ns:
+                telemetry.push(t, end)
+            else:
+                self._to_barrier(task, 0, late_by, nominal, t, end)
+            t = end
+        return t
 
     def _submit(
         self, task: Task, skipped: int, late_by: int | None, nominal: int, start: int
@@ -789,6 +836,7 @@ class Scheduler:
             late_by = self._now() - nominal
             start = self._tnow()
         context = task.context
+        yielded: object = RUN_DONE
         try:
             if task.is_coro:  # its driver calls the function (see _eager)
                 driver = task.driver
@@ -817,40 +865,72 @@ class Scheduler:
                     yielded = context.run(driver.send, arg)
                 finally:
                     leave_task(loop, stand_in)
-                if yielded is not RUN_DONE:  # suspended: it finishes in its own Task
-                    task.driver = None  # the Task owns this one now
-                    task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-                    task.run_start = start
-                    task.group.open += 1  # and holds the barrier
-                    task.group.phase.append(task)
-                    self._continue_in_task(task, driver, yielded)
-                    return self._tnow()
-        except Exception as exc:  # recorded as a fault, logged at the barrier
-            task.driver = None  # a run that raised ended its driver
-            task.run_exc = exc
-        except BaseException as exc:  # KeyboardInterrupt, SystemExit: account, then propagate
-            task.driver = None
-            task.run_exc = exc
-            task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-            task.run_start, task.run_end = start, self._tnow()
-            task.group.phase.append(task)
-            raise
+        except BaseException as exc:
+            return self._raised(task, exc, skipped, late_by, nominal, start)
+        if yielded is not RUN_DONE:
+            return self._suspended(task, driver, yielded, skipped, late_by, nominal, start)
         end = self._tnow()
         telemetry = task.telemetry
         if (
-            task.run_exc is None
-            and not skipped
+            not skipped
             and end - start <= telemetry.overrun_ns  # no overrun (never for events)
             and telemetry.anchored
             and not task.consecutive_faults
             and not self._want_records
         ):
             telemetry.push(start, end)  # the ordinary run: accounted later, in a batch
-        else:  # accounted at the barrier: it keeps what it needs
-            task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-            task.run_start, task.run_end = start, end
-            task.group.phase.append(task)
+        else:
+            self._to_barrier(task, skipped, late_by, nominal, start, end)
         return end
+
+    def _to_barrier(
+        self, task: Task, skipped: int, late_by: int | None, nominal: int, start: int, end: int
+    ) -> None:
+        """A run to account at the barrier (not an ordinary one): it keeps what it needs."""
+        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+        task.run_start, task.run_end = start, end
+        task.group.phase.append(task)
+
+    def _raised(
+        self,
+        task: Task,
+        exc: BaseException,
+        skipped: int,
+        late_by: int | None,
+        nominal: int,
+        start: int,
+    ) -> int:
+        """A run that raised: a fault, accounted and logged at the barrier.
+
+        A ``BaseException`` that is not an ``Exception`` (KeyboardInterrupt,
+        SystemExit) is accounted the same way, then propagates.
+        """
+        task.driver = None  # a run that raised ended its driver
+        task.run_exc = exc
+        end = self._tnow()
+        self._to_barrier(task, skipped, late_by, nominal, start, end)
+        if not isinstance(exc, Exception):
+            raise exc
+        return end
+
+    def _suspended(
+        self,
+        task: Task,
+        driver: Any,
+        yielded: object,
+        skipped: int,
+        late_by: int | None,
+        nominal: int,
+        start: int,
+    ) -> int:
+        """A run that suspended in its eager step: it finishes in its own Task."""
+        task.driver = None  # the Task owns this one now
+        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
+        task.run_start = start
+        task.group.open += 1  # and holds the barrier until it is done
+        task.group.phase.append(task)
+        self._continue_in_task(task, driver, yielded)
+        return self._tnow()
 
     def _continue_in_task(self, task: Task, driver: Any, yielded: object) -> None:
         run = continue_in_task(self._loop, driver, yielded, task.context, task.stand_in)

@@ -366,19 +366,19 @@ class TaskTelemetry:
 
     def peek(self, start_ns: int, skipped: int, late_by_ns: int | None, nominal_ns: int) -> Cycle:
         """The ``Cycle`` of a run starting now with these arguments."""
-        if self._starts:
-            self._replay()
         period = self.period_ns
         if not period:  # event task: lateness is trigger-to-start latency
             return Cycle(
                 self.cycles, self.cycles, nominal_ns, start_ns, start_ns - nominal_ns, 0, 0
             )
+        buffered = len(self._starts)  # ordinary runs, one slot each, not yet accounted
         if self._epoch is None:
             epoch, slot = start_ns - (late_by_ns or 0), 0
         else:
-            epoch, slot = self._epoch, self._slot + 1 + skipped
+            epoch, slot = self._epoch, self._slot + buffered + 1 + skipped
         nominal = epoch + slot * period
-        return Cycle(self.cycles, slot, nominal, start_ns, start_ns - nominal, skipped, period)
+        index = self.cycles + buffered
+        return Cycle(index, slot, nominal, start_ns, start_ns - nominal, skipped, period)
 
     def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float] | None:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
