@@ -141,3 +141,64 @@ async def test_a_fault_handler_takes_over_and_clear_fault_restores_the_body() ->
         await vt.advance(2 * P)
         sched.stop()
     assert ran == ["body", "handler", "handler", "body", "body"]
+
+
+async def test_each_run_sees_its_own_name_and_cancel_state_in_one_pass() -> None:
+    """In one pass, current_task() is named after the run in progress; a cancel asked for
+    by a run that finished inline does not reach the next run, and runs that suspend
+    each finish in their own Task."""
+    vt = VirtualTime()
+    seen: list[tuple[str, str]] = []
+    outcomes: list[str] = []
+
+    async def a() -> None:
+        seen.append(("a", asyncio.current_task().get_name()))  # type: ignore[union-attr]
+        async with asyncio.timeout(10):  # suspends, and its Task is the one timed
+            await asyncio.sleep(0)
+        outcomes.append("a done")
+
+    async def b() -> None:
+        me = asyncio.current_task()
+        assert me is not None
+        seen.append(("b", me.get_name()))
+        me.cancel()  # asked for, then the run ends without suspending: nothing to cancel
+        me.uncancel()
+
+    async def c() -> None:
+        seen.append(("c", asyncio.current_task().get_name()))  # type: ignore[union-attr]
+        await asyncio.sleep(0)  # not cancelled by b's request
+        outcomes.append("c done")
+
+    sched = vt.scheduler()
+    for fn in (a, b, c):
+        sched.add_cyclic(fn, period_ns=P, name=fn.__name__)
+    await vt.run(sched, 2 * P)
+    assert seen == [("a", "a"), ("b", "b"), ("c", "c")] * 2
+    assert outcomes == ["a done", "c done"] * 2
+    assert all(s.faults == 0 for s in sched.stats().values())
+
+
+async def test_a_cancel_asked_for_in_the_prefix_cancels_the_run_once_it_suspends() -> None:
+    """current_task().cancel() before the first suspension cancels that run's Task, only."""
+    vt = VirtualTime()
+    outcomes: list[str] = []
+
+    async def quitter() -> None:
+        asyncio.current_task().cancel()  # type: ignore[union-attr]
+        try:
+            await asyncio.sleep(0)
+        except asyncio.CancelledError:
+            outcomes.append("cancelled")
+            raise
+
+    async def other() -> None:
+        await asyncio.sleep(0)
+        outcomes.append("other done")
+
+    sched = vt.scheduler()
+    sched.add_cyclic(quitter, period_ns=P, name="quitter")
+    sched.add_cyclic(other, period_ns=P, name="other")
+    await vt.run(sched, 2 * P + P // 2)
+    assert outcomes == ["cancelled", "other done"] * 2
+    assert sched.stats()["quitter"].faults == 2  # cancelled by someone else: a fault
+    assert sched.stats()["other"].faults == 0

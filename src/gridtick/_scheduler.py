@@ -272,6 +272,7 @@ class Scheduler:
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
         self._fold_budget_ns = 250_000
+        self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
 
     # ------------------------------------------------------------------ registration
 
@@ -744,24 +745,29 @@ class Scheduler:
         group.open = 1  # held until every submit is done, so no run closes the phase early
         cyclic = group.cyclic
         submit = self._submit
-        t = self._tnow()  # each run's end is the next one's start: one clock read per run
-        if len(due) == 1:
-            members, skipped, late_by, nominal = due[0]
-            if skipped or self._want_records:
-                for i in members:
+        loop = self._loop
+        enter_task(loop, self._stand_in)  # the current task of the pass (see _eager)
+        try:
+            t = self._tnow()  # each run's end is the next one's start: one clock read per run
+            if len(due) == 1:
+                members, skipped, late_by, nominal = due[0]
+                if skipped or self._want_records:
+                    for i in members:
+                        t = submit(cyclic[i], skipped, late_by, nominal, t)
+                else:  # the common tick
+                    t = self._submit_steady(cyclic, members, late_by, nominal, t)
+            elif due:  # several lattices: submit in registration order
+                for i, (_, skipped, late_by, nominal) in sorted(
+                    (i, lattice) for lattice in due for i in lattice[0]
+                ):
                     t = submit(cyclic[i], skipped, late_by, nominal, t)
-            else:  # the common tick
-                t = self._submit_steady(cyclic, members, late_by, nominal, t)
-        elif due:  # several lattices: submit in registration order
-            for i, (_, skipped, late_by, nominal) in sorted(
-                (i, lattice) for lattice in due for i in lattice[0]
-            ):
-                t = submit(cyclic[i], skipped, late_by, nominal, t)
-        if pending:
-            group.pending = []
-            for task in pending:
-                task.pending = False
-                t = submit(task, 0, None, task.fire_ns, t)
+            if pending:
+                group.pending = []
+                for task in pending:
+                    task.pending = False
+                    t = submit(task, 0, None, task.fire_ns, t)
+        finally:
+            leave_task(loop, self._stand_in)
         group.open -= 1
         if not group.open:
             self._close_barrier(group, t)
@@ -776,7 +782,8 @@ class Scheduler:
         Any other task goes through ``_submit``; a run that raises, suspends or
         overruns leaves through the same steps as there.
         """
-        loop, tnow, submit = self._loop, self._tnow, self._submit
+        tnow, submit = self._tnow, self._submit
+        stand_in = self._stand_in
         for i in members:
             task = cyclic[i]
             driver = task.driver
@@ -788,19 +795,18 @@ class Scheduler:
                 or not telemetry.anchored
             ):
                 t = submit(task, 0, late_by, nominal, t)
+                stand_in = self._stand_in  # a new one if that run suspended
                 continue
             arg = telemetry.peek(t, 0, late_by, nominal) if task.takes_cycle else None
-            stand_in = task.stand_in
-            enter_task(loop, stand_in)
+            stand_in.name, stand_in.cancel_requested = task.name, False
             try:
                 yielded = task.context.run(driver.send, arg)
             except BaseException as exc:
-                leave_task(loop, stand_in)
                 t = self._raised(task, exc, 0, late_by, nominal, t)
                 continue
-            leave_task(loop, stand_in)
             if yielded is not RUN_DONE:
                 t = self._suspended(task, driver, yielded, 0, late_by, nominal, t)
+                stand_in = self._stand_in
                 continue
             end = tnow()
             if end - t <= telemetry.overrun_ns:
@@ -857,14 +863,10 @@ class Scheduler:
                 # a coroutine it returned runs on; any other result is ignored
                 driver = one_run(coro) if inspect.iscoroutine(coro) else None
                 arg = None
-            if driver is not None:
-                # Eager start (see _eager): the first step here, under the task's stand-in.
-                loop, stand_in = self._loop, task.stand_in
-                enter_task(loop, stand_in)
-                try:
-                    yielded = context.run(driver.send, arg)
-                finally:
-                    leave_task(loop, stand_in)
+            if driver is not None:  # eager start (see _eager): the first step here
+                stand_in = self._stand_in
+                stand_in.name, stand_in.cancel_requested = task.name, False
+                yielded = context.run(driver.send, arg)
         except BaseException as exc:
             return self._raised(task, exc, skipped, late_by, nominal, start)
         if yielded is not RUN_DONE:
@@ -933,8 +935,12 @@ class Scheduler:
         return self._tnow()
 
     def _continue_in_task(self, task: Task, driver: Any, yielded: object) -> None:
-        run = continue_in_task(self._loop, driver, yielded, task.context, task.stand_in)
-        task.stand_in = StandIn(task.name)  # the old one now forwards to `run`
+        loop, stand_in = self._loop, self._stand_in
+        # The stand-in now forwards to the run's Task; the pass goes on under a new one.
+        leave_task(loop, stand_in)
+        run = continue_in_task(loop, driver, yielded, task.context, stand_in)
+        self._stand_in = StandIn()
+        enter_task(loop, self._stand_in)
         task.run_task = run
         run.add_done_callback(task.done_cb)  # type: ignore[arg-type]
         if task.cancel_overrun:
@@ -1176,7 +1182,12 @@ class Scheduler:
             return
         group = task.group
         group.open = 1
-        end = self._submit(task, 0, None, 0, self._tnow())
+        loop = self._loop
+        enter_task(loop, self._stand_in)  # a pass of one run (see _start_phase)
+        try:
+            end = self._submit(task, 0, None, 0, self._tnow())
+        finally:
+            leave_task(loop, self._stand_in)
         group.open -= 1
         if not group.open:
             self._close_barrier(group, end)

@@ -11,7 +11,6 @@ from datetime import timedelta
 from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
-from ._eager import StandIn
 from ._exceptions import ConfigurationError, SignatureError
 from ._telemetry import TaskTelemetry
 
@@ -249,7 +248,6 @@ class Task:
         "run_start",
         "run_task",
         "skipped",
-        "stand_in",
         "takes_cycle",
         "telemetry",
         "triggers",
@@ -292,7 +290,6 @@ class Task:
         self.fd: int | None = None
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start
-        self.stand_in = StandIn(name)
         self.driver: Any = None  # a coroutine task's driver (see _eager), made at its first run
         self.done_cb: Callable[[Any], None] | None = None
         self.pending = False  # event fired and not yet submitted
