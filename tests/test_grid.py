@@ -202,6 +202,34 @@ def test_every_slot_accounted(scenario: tuple[int, list[int], list[int], list[in
         assert served[i] + skipped[i] == (last[i] - start) // period + 1
 
 
+@settings(max_examples=300, deadline=None)
+@given(scenarios())
+def test_upcoming_phase_is_what_take_due_would_do(
+    scenario: tuple[int, list[int], list[int], list[int]],
+) -> None:
+    """Inside the upcoming window take_due_lattices returns exactly the announced phase,
+    and take_upcoming leaves the grid as that call does; outside it, the phase differs."""
+    epoch, periods, offsets, nows = scenario
+    general = GridTimer(epoch, periods, offsets)
+    planned = GridTimer(epoch, periods, offsets)
+    for now in nows:
+        upcoming = planned.upcoming
+        assert upcoming is not None and upcoming == general.upcoming
+        start, limit, members, skipped = upcoming
+        assert start == general.next_deadline_ns() and start <= limit
+        due = general.take_due_lattices(now)
+        if start <= now < limit:
+            assert due == [(members, skipped, now - start, start)]
+            planned.take_upcoming(now)
+        else:
+            assert due != [(members, skipped, now - start, start)]
+            assert planned.take_due_lattices(now) == due
+        assert [planned.next_of(i) for i in range(len(periods))] == [
+            general.next_of(i) for i in range(len(periods))
+        ]
+    assert planned.take_pending_skips() == general.take_pending_skips()
+
+
 def test_many_idle_tasks_only_due_returned() -> None:
     """With 10 000 tasks and one due, only that task comes back, tick after tick."""
     periods = [1000] + [10**9] * 9_999

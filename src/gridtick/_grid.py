@@ -22,6 +22,18 @@ from the first dispatch on, served + skipped slots account for every slot.
 The due set is found through a heap keyed by ``next``, so a call costs
 O(d log n) for d due tasks out of n, never a scan of every task. This module
 reads no clock and does no I/O: the caller passes ``now_ns``.
+
+The upcoming phase
+------------------
+Most wakes find one lattice due, stepping by one slot. ``upcoming`` says in
+advance which, and for which ``now``: ``(start, limit, members, skipped)``
+such that for every ``start <= now < limit``, ``take_due_lattices(now)`` would
+return exactly ``[(members, skipped, now - start, start)]``. (``start`` is the
+earliest next slot, ``limit`` the earlier of that lattice's following slot and
+any other lattice's next one; the window is empty when two are due together.)
+``take_upcoming(now)`` then makes the same change as that call, at a fraction
+of its cost. A dispatcher can so start the runs first and update the grid
+after them, keeping the grid's bookkeeping out of the wake-to-start path.
 """
 
 from __future__ import annotations
@@ -33,7 +45,10 @@ from typing import NamedTuple
 
 from ._exceptions import ConfigurationError
 
-__all__ = ["Due", "GridTimer", "base_period_ns"]
+__all__ = ["Due", "GridTimer", "Upcoming", "base_period_ns"]
+
+Upcoming = tuple[int, int, list[int], int]
+"""``(start, limit, members, skipped)``: see *The upcoming phase* above."""
 
 
 class Due(NamedTuple):
@@ -77,6 +92,7 @@ class GridTimer:
         "_periods",
         "_served",
         "_task_count",
+        "upcoming",
     )
 
     def __init__(
@@ -124,6 +140,9 @@ class GridTimer:
         self._served = [False] * len(self._members)
         self._heap = [(n, j) for j, n in enumerate(self._next)]
         heapq.heapify(self._heap)
+        self.upcoming: Upcoming | None = None
+        """The next phase, if the grid is not empty (see the module docstring)."""
+        self._plan()
 
     def __len__(self) -> int:
         return self._task_count
@@ -192,7 +211,35 @@ class GridTimer:
             nominal = nxt - period
             due.append((members[j], skipped, now_ns - nominal, nominal))
             heapq.heapreplace(heap, (nxt, j))
+        self._plan()
         return due
+
+    def take_upcoming(self, now_ns: int) -> None:
+        """What ``take_due_lattices(now_ns)`` does, for ``now_ns`` in the upcoming window.
+
+        The caller checks ``start <= now_ns < limit`` first; nothing is checked here.
+        """
+        heap = self._heap
+        start, j = heap[0]
+        nxt = start + self._periods[j]
+        self._next[j] = nxt
+        self._carry[j] = 0
+        self._served[j] = True
+        heapq.heapreplace(heap, (nxt, j))
+        self._plan()
+
+    def _plan(self) -> None:
+        heap = self._heap
+        if not heap:
+            return
+        start, j = heap[0]
+        limit = start + self._periods[j]
+        # the second earliest next slot of a binary heap is at index 1 or 2
+        if len(heap) > 1 and heap[1][0] < limit:
+            limit = heap[1][0]
+        if len(heap) > 2 and heap[2][0] < limit:
+            limit = heap[2][0]
+        self.upcoming = (start, limit, self._members[j], self._carry[j])
 
     def take_pending_skips(self) -> list[tuple[int, int]]:
         """``(task, skipped)`` for slots abandoned but not yet reported, and forget them.
@@ -203,4 +250,5 @@ class GridTimer:
             (i, carry) for j, carry in enumerate(self._carry) if carry for i in self._members[j]
         ]
         self._carry = [0] * len(self._carry)
+        self._plan()
         return sorted(pending)

@@ -738,10 +738,19 @@ class Scheduler:
 
     def _start_phase(self, group: _Group, now: int) -> None:
         grid = group.grid
-        due = grid.take_due_lattices(now) if grid is not None else ()
+        upcoming = grid.upcoming if grid is not None else None
+        planned = None  # the grid, if this is the phase it announced
+        if upcoming is not None and upcoming[0] <= now < upcoming[1]:
+            # Most wakes: the runs start first and the grid is updated after them,
+            # off the wake-to-start path (see _grid).
+            planned = grid
+            start, _, members, skipped = upcoming
+            due = None
+        else:
+            due = grid.take_due_lattices(now) if grid is not None else []
+            if not due and not group.pending:
+                return
         pending = group.pending
-        if not due and not pending:
-            return
         group.open = 1  # held until every submit is done, so no run closes the phase early
         cyclic = group.cyclic
         submit = self._submit
@@ -749,8 +758,11 @@ class Scheduler:
         enter_task(loop, self._stand_in)  # the current task of the pass (see _eager)
         try:
             t = self._tnow()  # each run's end is the next one's start: one clock read per run
-            if len(due) == 1:
-                members, skipped, late_by, nominal = due[0]
+            if due is None or len(due) == 1:
+                if due is None:
+                    late_by, nominal = now - start, start
+                else:
+                    members, skipped, late_by, nominal = due[0]
                 if skipped or self._want_records:
                     for i in members:
                         t = submit(cyclic[i], skipped, late_by, nominal, t)
@@ -767,6 +779,8 @@ class Scheduler:
                     task.pending = False
                     t = submit(task, 0, None, task.fire_ns, t)
         finally:
+            if planned is not None:
+                planned.take_upcoming(now)
             leave_task(loop, self._stand_in)
         group.open -= 1
         if not group.open:
@@ -1026,8 +1040,8 @@ class Scheduler:
             self._arm_legacy(group.cyclic[0])
         elif group.pending or (
             group.grid is not None
-            and (group.grid.next_deadline_ns() or FOREVER)
-            <= (now_tns if self._one_clock else self._now())
+            and group.grid.upcoming is not None
+            and group.grid.upcoming[0] <= (now_tns if self._one_clock else self._now())
         ):
             self._call_soon(self._resume_group, group)  # ticks that came while it was open
 
