@@ -708,17 +708,18 @@ class Scheduler:
             if not expirations:
                 return  # spurious, or already drained
             now = self._now()
-            self._ticks += expirations
-            if expirations > 1 or (
-                self._stall_ns and now - self._last_tick_ns() > self._stall_ns
-            ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
-                self._loop_stalled(expirations, now)
             if now < self._end_ns:  # _serve, inlined for the common tick
                 for group in self._grid_groups:
                     if not group.open:
                         self._start_phase(group, now)
             else:
                 self._serve(self._grid_groups, now)
+            # The wake is accounted after its runs started, off the wake-to-start path.
+            self._ticks += expirations
+            if expirations > 1 or (
+                self._stall_ns and now - self._last_tick_ns() > self._stall_ns
+            ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
+                self._loop_stalled(expirations, now)
         except Exception as exc:
             self._fail(exc)
 
@@ -991,6 +992,27 @@ class Scheduler:
         phase = group.phase
         if phase:  # the runs that waited for the barrier (usually none)
             group.phase = []
+            self._account(phase)
+        gc_idle = self._gc_idle
+        if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
+            self._fold_scheduled = True
+            self._call_soon(self._fold)
+        if now_tns >= self._events.next_window_ns and self._events.window_due(now_tns):
+            self._call_soon(self._flush_windows)
+        if self._state is not SchedulerState.RUNNING:
+            return
+        grid = group.grid
+        if group.legacy:
+            self._arm_legacy(group.cyclic[0])
+        elif group.pending or (
+            grid is not None
+            and grid.upcoming is not None
+            and grid.upcoming[0] <= (now_tns if self._one_clock else self._now())
+        ):
+            self._call_soon(self._resume_group, group)  # ticks that came while it was open
+
+    def _account(self, phase: list[Task]) -> None:
+        """Account the runs that waited for the barrier: records, faults, fd triggers."""
         want = self._want_records
         for task in phase:
             exc = task.run_exc
@@ -1028,22 +1050,6 @@ class Scheduler:
                 self._emit(record)
             if task.fd is not None and self._state is SchedulerState.RUNNING:
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)
-        gc_idle = self._gc_idle
-        if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
-            self._fold_scheduled = True
-            self._call_soon(self._fold)
-        if now_tns >= self._events.next_window_ns and self._events.window_due(now_tns):
-            self._call_soon(self._flush_windows)
-        if self._state is not SchedulerState.RUNNING:
-            return
-        if group.legacy:
-            self._arm_legacy(group.cyclic[0])
-        elif group.pending or (
-            group.grid is not None
-            and group.grid.upcoming is not None
-            and group.grid.upcoming[0] <= (now_tns if self._one_clock else self._now())
-        ):
-            self._call_soon(self._resume_group, group)  # ticks that came while it was open
 
     def _apply_fault_policy(self, task: Task, exc: BaseException) -> None:
         if task.fault_state == "faulted":
