@@ -145,6 +145,10 @@ def _apply_fault_options(task: Task, options: tuple[str, Body | None, int, int, 
     task.telemetry.overrun_ns = task.budget_ns or task.period_ns
 
 
+def _no_wake() -> int:
+    return 0
+
+
 def _in_loop_thread(loop: asyncio.AbstractEventLoop) -> bool:
     try:
         return asyncio.get_running_loop() is loop
@@ -253,6 +257,7 @@ class Scheduler:
         self._grid_groups: list[_Group] = []
         self._loop: Any = None  # the running loop, from run() on
         self._timer: MasterTimer | None = None
+        self._drain: Callable[[], int] = _no_wake  # the timer's drain while it runs
         self._relative: Any = None
         self._legacy_handles: dict[str, Any] = {}
         self._stopped: asyncio.Future[None] | None = None
@@ -610,6 +615,7 @@ class Scheduler:
 
         timer = timer_factory()
         self._timer = timer
+        self._drain = timer.drain
         if self._grid_groups:
             timer.start(loop, self._on_wake, epoch + base, base)
         elif duration is not None:
@@ -632,6 +638,7 @@ class Scheduler:
     def _close_wakes(self) -> None:
         """Remove every wake source from the loop (idempotent)."""
         timer, self._timer = self._timer, None
+        self._drain = _no_wake
         try:
             if timer is not None:
                 timer.close()
@@ -701,10 +708,7 @@ class Scheduler:
     def _on_wake(self) -> None:
         # The guard of _loop_callback, inlined: this runs once per tick.
         try:
-            timer = self._timer
-            if timer is None:
-                return
-            expirations = timer.drain()
+            expirations = self._drain()
             if not expirations:
                 return  # spurious, or already drained
             now = self._now()

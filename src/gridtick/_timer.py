@@ -47,6 +47,8 @@ __all__ = [
 ]
 
 _BYTEORDER = sys.byteorder
+_read = os.read
+_from_bytes = int.from_bytes
 _CLOCK_MONOTONIC = 1
 _TFD_TIMER_ABSTIME = 1
 _TFD_CLOEXEC = 0o2000000
@@ -190,10 +192,11 @@ class TimerFd:
 class TimerFdMaster:
     """GRID's wake source on Linux: one absolute timerfd watched with ``add_reader``."""
 
-    __slots__ = ("_loop", "_timer")
+    __slots__ = ("_fd", "_loop", "_timer")
 
     def __init__(self) -> None:
         self._timer: TimerFd | None = None
+        self._fd = -1  # the timer's fd while started, for drain
         self._loop: asyncio.AbstractEventLoop | None = None
 
     def start(
@@ -210,21 +213,22 @@ class TimerFdMaster:
         except BaseException:
             timer.close()
             raise
-        self._timer, self._loop = timer, loop
+        self._timer, self._fd, self._loop = timer, timer.fileno(), loop
 
     def drain(self) -> int:
-        # TimerFd.read_expirations inlined: this runs once per tick.
-        timer = self._timer
-        if timer is None:
+        # TimerFd.read_expirations inlined: this runs once per tick, first thing.
+        fd = self._fd
+        if fd < 0:
             return 0
         try:
-            return int.from_bytes(os.read(timer._fd, 8), _BYTEORDER)
+            return _from_bytes(_read(fd, 8), _BYTEORDER)
         except BlockingIOError:
             return 0
 
     def close(self) -> None:
         timer, loop = self._timer, self._loop
         self._timer = self._loop = None
+        self._fd = -1
         if timer is None:
             return
         try:
