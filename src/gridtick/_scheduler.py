@@ -750,34 +750,67 @@ class Scheduler:
             # off the wake-to-start path (see _grid).
             planned = grid
             start, _, members, skipped = upcoming
+            late_by, nominal = now - start, start
             due = None
         else:
             due = grid.take_due_lattices(now) if grid is not None else []
             if not due and not group.pending:
                 return
-        pending = group.pending
+            if len(due) == 1:
+                members, skipped, late_by, nominal = due[0]
+                due = None
         group.open = 1  # held until every submit is done, so no run closes the phase early
         cyclic = group.cyclic
-        submit = self._submit
-        loop = self._loop
-        enter_task(loop, self._stand_in)  # the current task of the pass (see _eager)
+        loop, tnow, submit = self._loop, self._tnow, self._submit
+        stand_in = self._stand_in
+        enter_task(loop, stand_in)  # the current task of the pass (see _eager)
         try:
-            t = self._tnow()  # each run's end is the next one's start: one clock read per run
-            if due is None or len(due) == 1:
-                if due is None:
-                    late_by, nominal = now - start, start
-                else:
-                    members, skipped, late_by, nominal = due[0]
-                if skipped or self._want_records:
-                    for i in members:
-                        t = submit(cyclic[i], skipped, late_by, nominal, t)
-                else:  # the common tick
-                    t = self._submit_steady(cyclic, members, late_by, nominal, t)
-            elif due:  # several lattices: submit in registration order
+            t = tnow()  # each run's end is the next one's start: one clock read per run
+            if due is not None:  # no lattice, or several: submit in registration order
                 for i, (_, skipped, late_by, nominal) in sorted(
                     (i, lattice) for lattice in due for i in lattice[0]
                 ):
                     t = submit(cyclic[i], skipped, late_by, nominal, t)
+            elif skipped or self._want_records:
+                for i in members:
+                    t = submit(cyclic[i], skipped, late_by, nominal, t)
+            else:
+                # The common tick: one lattice, no skip to report, no record wanted.
+                # _submit inlined for a coroutine task in steady state (driven before,
+                # anchored, in service, no fault streak); any other task goes through
+                # _submit, and a run that raises, suspends or overruns leaves through
+                # the same steps as there.
+                for i in members:
+                    task = cyclic[i]
+                    driver = task.driver
+                    telemetry = task.telemetry
+                    if (
+                        driver is None
+                        or task.disabled
+                        or task.consecutive_faults
+                        or not telemetry.anchored
+                    ):
+                        t = submit(task, 0, late_by, nominal, t)
+                        stand_in = self._stand_in  # a new one if that run suspended
+                        continue
+                    arg = telemetry.peek(t, 0, late_by, nominal) if task.takes_cycle else None
+                    stand_in.name, stand_in.cancel_requested = task.name, False
+                    try:
+                        yielded = task.context.run(driver.send, arg)
+                    except BaseException as exc:
+                        t = self._raised(task, exc, 0, late_by, nominal, t)
+                        continue
+                    if yielded is not RUN_DONE:
+                        t = self._suspended(task, driver, yielded, 0, late_by, nominal, t)
+                        stand_in = self._stand_in
+                        continue
+                    end = tnow()
+                    if end - t <= telemetry.overrun_ns:
+                        telemetry.push(t, end)
+                    else:
+                        self._to_barrier(task, 0, late_by, nominal, t, end)
+                    t = end
+            pending = group.pending
             if pending:
                 group.pending = []
                 for task in pending:
@@ -790,50 +823,6 @@ class Scheduler:
         group.open -= 1
         if not group.open:
             self._close_barrier(group, t)
-
-    def _submit_steady(
-        self, cyclic: list[Task], members: list[int], late_by: int, nominal: int, t: int
-    ) -> int:
-        """Submit the runs of one due lattice that reports no skip and wants no record.
-
-        ``_submit`` for a coroutine task in steady state (driven before, anchored,
-        in service, no fault streak), inlined: this is the loop every tick runs.
-        Any other task goes through ``_submit``; a run that raises, suspends or
-        overruns leaves through the same steps as there.
-        """
-        tnow, submit = self._tnow, self._submit
-        stand_in = self._stand_in
-        for i in members:
-            task = cyclic[i]
-            driver = task.driver
-            telemetry = task.telemetry
-            if (
-                driver is None
-                or task.disabled
-                or task.consecutive_faults
-                or not telemetry.anchored
-            ):
-                t = submit(task, 0, late_by, nominal, t)
-                stand_in = self._stand_in  # a new one if that run suspended
-                continue
-            arg = telemetry.peek(t, 0, late_by, nominal) if task.takes_cycle else None
-            stand_in.name, stand_in.cancel_requested = task.name, False
-            try:
-                yielded = task.context.run(driver.send, arg)
-            except BaseException as exc:
-                t = self._raised(task, exc, 0, late_by, nominal, t)
-                continue
-            if yielded is not RUN_DONE:
-                t = self._suspended(task, driver, yielded, 0, late_by, nominal, t)
-                stand_in = self._stand_in
-                continue
-            end = tnow()
-            if end - t <= telemetry.overrun_ns:
-                telemetry.push(t, end)
-            else:
-                self._to_barrier(task, 0, late_by, nominal, t, end)
-            t = end
-        return t
 
     def _submit(
         self, task: Task, skipped: int, late_by: int | None, nominal: int, start: int
