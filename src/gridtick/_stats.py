@@ -156,16 +156,18 @@ class Histogram:
         counts[key] = counts.get(key, 0) + 1
         self._total += value
 
-    def record_many(self, values: Iterable[int]) -> None:
+    def record_many(self, values: Iterable[int]) -> tuple[int, int, int] | None:
         """Count many values at once: the same result as ``record`` on each, cheaper.
 
         The batch is sorted (in C) and each touched bucket is counted with one
-        bisect, so the Python-level work is per bucket, not per value.
+        bisect, so the Python-level work is per bucket, not per value. Returns
+        the batch's ``(min, max, sum)`` (``None`` if it is empty), which come
+        for free here and which a caller summing the same values would redo.
         """
         ordered = sorted(values)
         n = len(ordered)
         if not n:
-            return
+            return None
         counts = self._counts
         first, last = ordered[0], ordered[-1]
         if counts:
@@ -175,7 +177,8 @@ class Histogram:
                 self._max = last
         else:
             self._min, self._max = first, last
-        self._total += sum(ordered)
+        total = sum(ordered)
+        self._total += total
         get = counts.get
         i = 0
         while i < n:
@@ -191,6 +194,7 @@ class Histogram:
             j = bisect_left(ordered, upper, i) if last >= upper else n
             counts[key] = get(key, 0) + j - i
             i = j
+        return first, last, total
 
     def counts(self) -> dict[int, int]:
         """A copy of the bucket counts, to measure a later interval with ``percentile_since``."""
@@ -404,8 +408,11 @@ class LinearFit:
         self._sxy += x * y
         self._sxx += x * x
 
-    def add_run(self, x0: int, ys: Sequence[int]) -> None:
-        """Add the points ``(x0 + k, ys[k])``: one call for a run of consecutive ``x``."""
+    def add_run(self, x0: int, ys: Sequence[int], sum_ys: int | None = None) -> None:
+        """Add the points ``(x0 + k, ys[k])``: one call for a run of consecutive ``x``.
+
+        ``sum_ys``: ``sum(ys)``, if the caller has it already.
+        """
         m = len(ys)
         if not m:
             return
@@ -413,7 +420,7 @@ class LinearFit:
         self._n += m
         self._sx += (x0 + x1 - 1) * m // 2
         self._sxx += _sum_squares(x1) - _sum_squares(x0)
-        sy = sum(ys)
+        sy = sum(ys) if sum_ys is None else sum_ys
         self._sy += sy
         # sum((x0 + k) * y_k) = x0*sum(y) + sum(k * y_k), and sum(k * y_k) is the sum of
         # the suffix sums less sum(y): additions in C instead of a multiply per point

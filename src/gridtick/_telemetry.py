@@ -162,10 +162,12 @@ class TaskTelemetry:
         self.jitter = Histogram()
         self.exec_time = Histogram()
         self.fit = LinearFit()
-        # the window: exact min/max/sum here; its p99 from the lateness histogram's
-        # counts minus their copy at the window's start
+        # the window: exact min/max/sum here, kept as its values go into the lateness
+        # histogram; its p99 from that histogram's counts minus their copy at the
+        # window's start
         self.w_base: dict[int, int] = {}
-        self.w_min = self.w_max = self.w_sum = 0
+        self.w_min: int | None = None  # None: no value folded in this window yet
+        self.w_max = self.w_sum = 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         self.w_first_index = self.w_first_slot = 0
         self._starts: list[int] = []  # ordinary runs, not yet accounted
@@ -241,12 +243,6 @@ class TaskTelemetry:
         self._exe.append(exec_ns)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = index, slot
-            self.w_min = self.w_max = lateness
-        elif lateness < self.w_min:
-            self.w_min = lateness
-        elif lateness > self.w_max:
-            self.w_max = lateness
-        self.w_sum += lateness
         self.w_cycles += 1
         overrun = overran or 0 < self.overrun_ns < exec_ns
         if skipped or overrun or faulted:
@@ -289,13 +285,8 @@ class TaskTelemetry:
         # consecutive); the previous run's lateness is taken against this grid too
         previous = self._prev_start - (nominal0 - period)
         self._jit += map(abs, map(operator.sub, lateness, itertools.chain((previous,), lateness)))
-        low, high = min(lateness), max(lateness)
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = self.cycles, slot0
-            self.w_min, self.w_max = low, high
-        else:
-            self.w_min, self.w_max = min(self.w_min, low), max(self.w_max, high)
-        self.w_sum += sum(lateness)
         self.w_cycles += n
         self.cycles += n
         self._slot = slot0 + n - 1
@@ -349,8 +340,13 @@ class TaskTelemetry:
             self._replay()
         lateness = self._lat
         if lateness and (everything or len(lateness) >= _HIST_BATCH):
-            self.lateness.record_many(lateness)
-            self.fit.add_run(self._fit_index0, lateness)
+            low, high, total = self.lateness.record_many(lateness) or (0, 0, 0)
+            if self.w_min is None:
+                self.w_min, self.w_max = low, high
+            else:
+                self.w_min, self.w_max = min(self.w_min, low), max(self.w_max, high)
+            self.w_sum += total
+            self.fit.add_run(self._fit_index0, lateness, total)
             self._fit_index0 += len(lateness)
             self._lat = []
             self.exec_time.record_many(self._exe)
@@ -410,6 +406,7 @@ class TaskTelemetry:
             return window
         p99 = self.lateness.percentile_since(self.w_base, 99)
         self.w_base = self.lateness.counts()
+        low, high = self.w_min or 0, self.w_max  # w_min is set: the runs were folded
         window = {
             "period_ns": self.period_ns,
             "cycles": self.w_cycles,
@@ -420,15 +417,15 @@ class TaskTelemetry:
             "skipped": self.w_skipped,
             "overruns": self.w_overruns,
             "faults": self.w_faults,
-            "lateness_min_ns": self.w_min,
+            "lateness_min_ns": low,
             "lateness_mean_ns": self.w_sum // self.w_cycles,
-            "lateness_max_ns": self.w_max,
-            "lateness_p99_ns": min(max(p99, self.w_min), self.w_max),
+            "lateness_max_ns": high,
+            "lateness_p99_ns": min(max(p99, low), high),
             "drift_ns_per_cycle": self.fit.slope(),
             "window_start_ns": start_ns,
             "window_end_ns": end_ns,
         }
-        self.w_sum = 0
+        self.w_min, self.w_sum = None, 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
         return window
 
