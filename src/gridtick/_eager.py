@@ -21,11 +21,13 @@ the task whose run is in progress, so ``asyncio.current_task()``,
 When a run suspends, its stand-in is bound to the real Task that finishes the
 run and forwards ``cancel``/``uncancel``/``cancelling`` to it; the pass goes on
 under a new one. So the stand-in is entered once per pass, not once per run
-(that saves about 300 ns per run on the reference VM), and the whole eager
-step costs a third of ``Task(..., eager_start=True)`` on 3.12+.
+(that saves about 300 ns per run on the reference VM).
 
-The scheduler's submit takes the step itself (``context.run(driver.send,
-arg)``: one line on its hot path); this module holds the pieces around it.
+The scheduler's submit takes the step itself: ``context.run(drive, arg)``,
+``drive`` being the driver's ``send``, bound once per driver (binding it per
+run costs a third of the step). A no-op run then costs about 330 ns on the
+reference VM, against 1 660 ns for ``Task(..., eager_start=True)`` on 3.12.
+This module holds the pieces around the step.
 """
 
 from __future__ import annotations

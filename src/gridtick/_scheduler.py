@@ -158,7 +158,7 @@ def _in_loop_thread(loop: asyncio.AbstractEventLoop) -> bool:
 
 def _use_body(task: Task, body: Body) -> None:
     task.fn, task.is_coro, task.takes_cycle = body.fn, body.is_coro, body.takes_cycle
-    task.driver = None  # the next run drives the new body
+    task.drive = None  # the next run drives the new body
 
 
 class Scheduler:
@@ -782,10 +782,10 @@ class Scheduler:
                 # the same steps as there.
                 for i in members:
                     task = cyclic[i]
-                    driver = task.driver
+                    drive = task.drive
                     telemetry = task.telemetry
                     if (
-                        driver is None
+                        drive is None
                         or task.disabled
                         or task.consecutive_faults
                         or not telemetry.anchored
@@ -796,12 +796,12 @@ class Scheduler:
                     arg = telemetry.peek(t, 0, late_by, nominal) if task.takes_cycle else None
                     stand_in.name, stand_in.cancel_requested = task.name, False
                     try:
-                        yielded = task.context.run(driver.send, arg)
+                        yielded = task.context.run(drive, arg)
                     except BaseException as exc:
                         t = self._raised(task, exc, 0, late_by, nominal, t)
                         continue
                     if yielded is not RUN_DONE:
-                        t = self._suspended(task, driver, yielded, 0, late_by, nominal, t)
+                        t = self._suspended(task, drive, yielded, 0, late_by, nominal, t)
                         stand_in = self._stand_in
                         continue
                     end = tnow()
@@ -853,9 +853,9 @@ class Scheduler:
         yielded: object = RUN_DONE
         try:
             if task.is_coro:  # its driver calls the function (see _eager)
-                driver = task.driver
-                if driver is None:
-                    driver = task.driver = new_driver(task.fn, task.takes_cycle)
+                drive = task.drive
+                if drive is None:
+                    drive = task.drive = new_driver(task.fn, task.takes_cycle).send
                 arg = (
                     task.telemetry.peek(start, skipped, late_by, nominal)
                     if task.takes_cycle
@@ -869,16 +869,16 @@ class Scheduler:
                 else:
                     coro = context.run(task.fn)
                 # a coroutine it returned runs on; any other result is ignored
-                driver = one_run(coro) if inspect.iscoroutine(coro) else None
+                drive = one_run(coro).send if inspect.iscoroutine(coro) else None
                 arg = None
-            if driver is not None:  # eager start (see _eager): the first step here
+            if drive is not None:  # eager start (see _eager): the first step here
                 stand_in = self._stand_in
                 stand_in.name, stand_in.cancel_requested = task.name, False
-                yielded = context.run(driver.send, arg)
+                yielded = context.run(drive, arg)
         except BaseException as exc:
             return self._raised(task, exc, skipped, late_by, nominal, start)
         if yielded is not RUN_DONE:
-            return self._suspended(task, driver, yielded, skipped, late_by, nominal, start)
+            return self._suspended(task, drive, yielded, skipped, late_by, nominal, start)
         end = self._tnow()
         telemetry = task.telemetry
         if (
@@ -915,7 +915,7 @@ class Scheduler:
         A ``BaseException`` that is not an ``Exception`` (KeyboardInterrupt,
         SystemExit) is accounted the same way, then propagates.
         """
-        task.driver = None  # a run that raised ended its driver
+        task.drive = None  # a run that raised ended its driver
         task.run_exc = exc
         end = self._tnow()
         self._to_barrier(task, skipped, late_by, nominal, start, end)
@@ -926,7 +926,7 @@ class Scheduler:
     def _suspended(
         self,
         task: Task,
-        driver: Any,
+        drive: Any,
         yielded: object,
         skipped: int,
         late_by: int | None,
@@ -934,12 +934,12 @@ class Scheduler:
         start: int,
     ) -> int:
         """A run that suspended in its eager step: it finishes in its own Task."""
-        task.driver = None  # the Task owns this one now
+        task.drive = None  # the Task owns its driver now
         task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
         task.run_start = start
         task.group.open += 1  # and holds the barrier until it is done
         task.group.phase.append(task)
-        self._continue_in_task(task, driver, yielded)
+        self._continue_in_task(task, drive.__self__, yielded)
         return self._tnow()
 
     def _continue_in_task(self, task: Task, driver: Any, yielded: object) -> None:

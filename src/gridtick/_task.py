@@ -224,7 +224,7 @@ class Task:
         "context",
         "disabled",
         "done_cb",
-        "driver",
+        "drive",
         "fault_handler",
         "fault_policy",
         "fault_state",
@@ -290,7 +290,9 @@ class Task:
         self.fd: int | None = None
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start
-        self.driver: Any = None  # a coroutine task's driver (see _eager), made at its first run
+        # A coroutine task's driver's bound send (see _eager), made at its first run:
+        # one call is one run. Bound once, as binding costs a third of the step.
+        self.drive: Any = None
         self.done_cb: Callable[[Any], None] | None = None
         self.pending = False  # event fired and not yet submitted
         self.fire_ns = 0
