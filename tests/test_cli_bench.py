@@ -95,6 +95,7 @@ def test_audit_missing_is_a_clear_error(
         (["--mode", "raw,raw"], "`--mode` must not repeat an entry"),
         (["--loop", "trio"], "`--loop` must be a comma-separated list of asyncio, uvloop"),
         (["--tasks", "0"], "`--tasks` must be >= 1 (got '0')"),
+        (["--rounds", "0"], "`--rounds` must be >= 1 (got '0')"),
         (["--tasks", "many"], "`--tasks` must be an integer (got 'many')"),
         (["--cpu", "-1"], "`--cpu` must be >= 0 (got '-1')"),
         (["--cpu", "4096"], "`--cpu` must be one of the CPUs this process may use"),
@@ -309,3 +310,55 @@ def test_grid_lateness_finds_the_served_points() -> None:
     stamps = [1_010, 2_010, 4_001, 4_020, 7_500, 8_010]  # run 3 stamped late; 5, 6 skipped
     assert list(grid_lateness(stamps, 0, 1000, follow_grid=True)) == [10, 10, 1001, 20, 500, 10]
     assert list(grid_lateness([1_010, 2_120], 0, 1000, follow_grid=False)) == [10, 120]
+
+
+def _fake_run(
+    round_: int, mode: str, loop: str, p50: int, p99: int, cpu: int
+) -> dict[str, object]:
+    return {
+        "round": round_,
+        "mode": mode,
+        "loop": loop,
+        "cycles": 1000,
+        "lateness_ns": {"p50": p50, "p99": p99, "p999": p99, "max": p99},
+        "drift_ns_per_cycle": 0.0,
+        "final_lateness_ns": p50,
+        "skipped_slots": 0,
+        "cpu_ns_per_cycle": cpu,
+    }
+
+
+def test_rounds_summary_takes_medians_and_per_round_ratios() -> None:
+    """Each figure is its median over the rounds; a ratio is the median of the rounds'
+    ratios to the raw run of the same round, not a ratio of medians."""
+    from gridtick._cli.bench import _summarize
+
+    runs = [
+        _fake_run(1, "grid", "asyncio", 30_000, 60_000, 40_000),
+        _fake_run(1, "raw", "asyncio", 20_000, 40_000, 20_000),
+        _fake_run(2, "grid", "asyncio", 50_000, 90_000, 44_000),
+        _fake_run(2, "raw", "asyncio", 40_000, 60_000, 21_000),
+        _fake_run(3, "grid", "asyncio", 33_000, 66_000, 41_000),
+        _fake_run(3, "raw", "asyncio", 30_000, 60_000, 22_000),
+    ]
+    grid, raw = _summarize(runs)
+    assert (grid["mode"], grid["rounds"], raw["mode"]) == ("grid", 3, "raw")
+    assert (grid["p50"], grid["p99"], grid["cpu"]) == (33_000, 66_000, 41_000)
+    assert grid["p50_ratio"] == pytest.approx(1.25)  # of 1.5, 1.25, 1.1
+    assert grid["p99_ratio"] == pytest.approx(1.5)  # of 1.5, 1.5, 1.1
+    assert raw["p50_ratio"] == raw["p99_ratio"] == 1.0
+
+
+@pytest.mark.realtime
+def test_rounds_are_interleaved(tmp_path: Path) -> None:
+    """--rounds N runs every (loop, mode) N times, round after round, each run tagged."""
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--mode", "raw", "--loop", "asyncio,uvloop", "--duration", "50ms"]
+    assert main([*argv, "--rounds", "2", "--json", str(out)]) == 0
+    runs = json.loads(out.read_text())["runs"]
+    assert [(r["round"], r["loop"]) for r in runs] == [
+        (1, "asyncio"),
+        (1, "uvloop"),
+        (2, "asyncio"),
+        (2, "uvloop"),
+    ]

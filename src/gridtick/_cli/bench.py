@@ -12,10 +12,11 @@ import argparse
 import importlib
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,10 +49,11 @@ class BenchPlan:
     gc: str = "auto"
     json_path: Path | None = None
     plot_path: Path | None = None
+    rounds: int = 1
     warnings: tuple[str, ...] = field(default=())
 
     def configs(self) -> list[WorkerConfig]:
-        """One worker per (loop, mode), loops outer: the interleaved run order."""
+        """One worker per (round, loop, mode), in that nesting: the interleaved run order."""
         return [
             WorkerConfig(
                 mode=mode,
@@ -65,6 +67,7 @@ class BenchPlan:
                 gc=self.gc,
                 series_points=_SERIES_POINTS if self.plot_path is not None else 0,
             )
+            for _ in range(self.rounds)
             for loop in self.loops
             for mode in self.modes
         ]
@@ -97,6 +100,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="1",
         help="no-op cyclic tasks of the same period in grid/legacy runs; lateness is task "
         "t0's, CPU is per tick (raw has no tasks: it is the bare wake)",
+    )
+    parser.add_argument(
+        "--rounds",
+        default="1",
+        help="repeat every run this many times, interleaved; the table then shows each "
+        "figure's median over the rounds, and each ratio's median over the rounds' ratios "
+        "(default 1; on a shared, noisy machine use 3 or more)",
     )
     parser.add_argument("--json", metavar="FILE", default=None, help="write the runs as JSON")
     parser.add_argument(
@@ -184,6 +194,7 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
                 "pip install 'gridtick[uvloop]'"
             )
     tasks = parse_positive_int(args.tasks, flag="--tasks")
+    rounds = parse_positive_int(args.rounds, flag="--rounds")
     cpu = None if args.cpu is None else _parse_cpu(args.cpu)
     fifo = None if args.fifo is None else _parse_fifo(args.fifo)
     slack_ns = None if args.slack == "kernel" else parse_duration_ns(args.slack, flag="--slack")
@@ -207,6 +218,7 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
         gc=args.gc,
         json_path=json_path,
         plot_path=plot_path,
+        rounds=rounds,
         warnings=tuple(warnings),
     )
 
@@ -317,6 +329,7 @@ def _run_all(plan: BenchPlan) -> list[dict[str, Any]]:
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
     configs = plan.configs()
+    per_round = len(configs) // plan.rounds
     run_s = plan.duration_ns / 1e9
     results: list[dict[str, Any]] = []
     progress = Progress(
@@ -337,7 +350,9 @@ def _run_all(plan: BenchPlan) -> list[dict[str, Any]]:
             def on_tick(elapsed: float, done_s: float = done_s) -> None:
                 progress.update(bar, completed=done_s + min(elapsed, run_s))
 
-            results.append(_run_worker(config, on_tick))
+            result = _run_worker(config, on_tick)
+            result["round"] = i // per_round + 1
+            results.append(result)
             progress.update(bar, completed=(i + 1) * run_s)
     return results
 
@@ -349,21 +364,67 @@ def _us(ns: float | None, fmt: str = ",.1f") -> str:
     return "—" if ns is None else format(ns / 1000, fmt)
 
 
-def _ratio(value: int | None, base: int | None) -> str:
-    if value is None or not base:
-        return "—"
-    return f"{value / base:.2f}x"
+def _ratio(ratio: float | None) -> str:
+    return "—" if ratio is None else f"{ratio:.2f}x"
+
+
+def _count(value: float | None) -> str:
+    return "—" if value is None else f"{value:g}"
+
+
+_ROW_FIGURES: tuple[tuple[str, Callable[[dict[str, Any]], Any]], ...] = (
+    ("cycles", lambda r: r["cycles"]),
+    ("p50", lambda r: r["lateness_ns"]["p50"]),
+    ("p99", lambda r: r["lateness_ns"]["p99"]),
+    ("p999", lambda r: r["lateness_ns"]["p999"]),
+    ("max", lambda r: r["lateness_ns"]["max"]),
+    ("drift", lambda r: r["drift_ns_per_cycle"]),
+    ("final", lambda r: r["final_lateness_ns"]),
+    ("skipped", lambda r: r["skipped_slots"]),
+    ("cpu", lambda r: r["cpu_ns_per_cycle"]),
+)
+
+
+def _median(values: Sequence[float | None]) -> float | None:
+    present = [v for v in values if v is not None]
+    return statistics.median(present) if present else None
+
+
+def _summarize(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (mode, loop) in run order: each figure's median over the rounds, and
+    the median over the rounds of the p50/p99 ratios to the same round's raw run."""
+    raw = {(r["round"], r["loop"]): r for r in runs if r["mode"] == "raw"}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in runs:
+        groups.setdefault((r["mode"], r["loop"]), []).append(r)
+    rows = []
+    for (mode, loop), members in groups.items():
+        row: dict[str, Any] = {"mode": mode, "loop": loop, "rounds": len(members)}
+        for name, get in _ROW_FIGURES:
+            row[name] = _median([get(r) for r in members])
+        for q in ("p50", "p99"):
+            ratios = []
+            for r in members:
+                base = raw.get((r["round"], loop))
+                value = r["lateness_ns"][q]
+                base_value = base["lateness_ns"][q] if base else None
+                if value is not None and base_value:
+                    ratios.append(value / base_value)
+            row[f"{q}_ratio"] = _median(ratios)
+        rows.append(row)
+    return rows
 
 
 def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
     from rich.table import Table
 
-    raw = {r["loop"]: r for r in runs if r["mode"] == "raw"}
     python = runs[0]["python"] if runs else sys.version.split()[0]
     title = (
         f"gridtick bench: period {format_ns(plan.period_ns)}, {format_ns(plan.duration_ns)} "
         f"per run, tasks {plan.tasks}, Python {python}"
     )
+    if plan.rounds > 1:
+        title += f", median of {plan.rounds} rounds"
     if plan.cpu is not None:
         title += f", CPU {plan.cpu}"
     if plan.fifo is not None:
@@ -372,10 +433,10 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         title += ", timer slack " + ("kernel" if plan.slack_ns is None else f"{plan.slack_ns} ns")
     if plan.gc != "auto":
         title += f", gc {plan.gc}"
-    table = Table(
-        title=title,
-        caption="lateness = start - grid point (µs); x raw = ratio to raw on the same loop",
-    )
+    caption = "lateness = start - grid point (µs); x raw = ratio to raw on the same loop"
+    if plan.rounds > 1:
+        caption += " in the same round"
+    table = Table(title=title, caption=caption)
     for header in ("mode", "loop"):
         table.add_column(header)
     for header in (
@@ -392,25 +453,22 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         "p99 x raw",
     ):
         table.add_column(header, justify="right")
-    for r in runs:
-        lat = r["lateness_ns"]
-        drift = r["drift_ns_per_cycle"]
-        base = raw.get(r["loop"])
-        base_lat = base["lateness_ns"] if base else {}
+    for row in _summarize(runs):
+        drift = row["drift"]
         table.add_row(
-            r["mode"],
-            r["loop"],
-            str(r["cycles"]),
-            _us(lat["p50"]),
-            _us(lat["p99"]),
-            _us(lat["p999"]),
-            _us(lat["max"]),
+            row["mode"],
+            row["loop"],
+            _count(row["cycles"]),
+            _us(row["p50"]),
+            _us(row["p99"]),
+            _us(row["p999"]),
+            _us(row["max"]),
             "—" if drift is None else f"{drift:+,.1f}",
-            _us(r["final_lateness_ns"]),
-            str(r["skipped_slots"]),
-            _us(r["cpu_ns_per_cycle"]),
-            _ratio(lat["p50"], base_lat.get("p50")),
-            _ratio(lat["p99"], base_lat.get("p99")),
+            _us(row["final"]),
+            _count(row["skipped"]),
+            _us(row["cpu"]),
+            _ratio(row["p50_ratio"]),
+            _ratio(row["p99_ratio"]),
         )
     return table
 
@@ -440,6 +498,8 @@ def _plot(plan: BenchPlan, path: Path, runs: Sequence[dict[str, Any]]) -> None:
     plt: Any = importlib.import_module("matplotlib.pyplot")
     fig, ax = plt.subplots(figsize=(11, 6), layout="constrained")
     for r in runs:
+        if r.get("round", 1) != 1:
+            continue  # one line per (mode, loop): the first round's
         series = r.get("series") or {"x": [], "y": []}
         ax.plot(
             series["x"],
