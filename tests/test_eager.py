@@ -169,11 +169,14 @@ async def test_each_run_sees_its_own_name_and_cancel_state_in_one_pass() -> None
         await asyncio.sleep(0)  # not cancelled by b's request
         outcomes.append("c done")
 
+    def d() -> None:  # a plain function sees the pass's stand-in, named after it
+        seen.append(("d", asyncio.current_task().get_name()))  # type: ignore[union-attr]
+
     sched = vt.scheduler()
-    for fn in (a, b, c):
+    for fn in (a, b, c, d):
         sched.add_cyclic(fn, period_ns=P, name=fn.__name__)
     await vt.run(sched, 2 * P)
-    assert seen == [("a", "a"), ("b", "b"), ("c", "c")] * 2
+    assert seen == [("a", "a"), ("b", "b"), ("c", "c"), ("d", "d")] * 2
     assert outcomes == ["a done", "c done"] * 2
     assert all(s.faults == 0 for s in sched.stats().values())
 

@@ -6,6 +6,13 @@ grid which tasks are due, snapshots that set and submits each task once;
 ``_close_barrier`` runs when the last of them has finished, records their
 telemetry, and hands anything that came due meanwhile to a fresh phase.
 
+The wake-to-start path is kept short, because code that runs once per
+millisecond runs with cold caches (about 50 ns per bytecode on the reference
+VM): when the wake falls in the grid's announced phase (``GridTimer.upcoming``,
+most wakes), its runs start before the grid is updated, and the tick is
+counted after them; an ordinary run goes into a telemetry buffer that is
+accounted in batches after the phase.
+
 Barrier semantics. A phase ends when every task submitted in it has finished.
 A task already submitted and not yet past its barrier is never submitted
 again: grid ticks that arrive while a group's barrier is open are drained and
@@ -588,12 +595,14 @@ class Scheduler:
         self._epoch_ns = epoch
         self._end_ns = FOREVER if duration is None else epoch + duration
 
+        # One bound method for all: per-task objects made here are what every full
+        # garbage collection traverses while the scheduler runs (10 000 tasks: many).
+        on_full, on_anomaly = self._fold_soon, self._on_telemetry_anomaly
         for task in self._tasks:
             # Each task runs in its own context, copied from run()'s and kept across runs.
             task.context = contextvars.copy_context()
-            task.done_cb = functools.partial(self._on_run_done, task)
-            task.telemetry.on_full = self._fold_soon
-            task.telemetry.on_anomaly = self._on_telemetry_anomaly
+            task.telemetry.on_full = on_full
+            task.telemetry.on_anomaly = on_anomaly
         self._want_records = self._on_cycle is not None or self._log_cycles
 
         legacy = self._mode is DispatchMode.LEGACY
@@ -851,6 +860,8 @@ class Scheduler:
             start = self._tnow()
         context = task.context
         yielded: object = RUN_DONE
+        stand_in = self._stand_in  # the pass's current task, named after this run's
+        stand_in.name, stand_in.cancel_requested = task.name, False
         try:
             if task.is_coro:  # its driver calls the function (see _eager)
                 drive = task.drive
@@ -872,8 +883,6 @@ class Scheduler:
                 drive = one_run(coro).send if inspect.iscoroutine(coro) else None
                 arg = None
             if drive is not None:  # eager start (see _eager): the first step here
-                stand_in = self._stand_in
-                stand_in.name, stand_in.cancel_requested = task.name, False
                 yielded = context.run(drive, arg)
         except BaseException as exc:
             return self._raised(task, exc, skipped, late_by, nominal, start)
@@ -950,7 +959,7 @@ class Scheduler:
         self._stand_in = StandIn()
         enter_task(loop, self._stand_in)
         task.run_task = run
-        run.add_done_callback(task.done_cb)  # type: ignore[arg-type]
+        run.add_done_callback(functools.partial(self._on_run_done, task))
         if task.cancel_overrun:
             self._watch_overrun(task)
 

@@ -223,7 +223,6 @@ class Task:
         "consecutive_faults",
         "context",
         "disabled",
-        "done_cb",
         "drive",
         "fault_handler",
         "fault_policy",
@@ -293,7 +292,6 @@ class Task:
         # A coroutine task's driver's bound send (see _eager), made at its first run:
         # one call is one run. Bound once, as binding costs a third of the step.
         self.drive: Any = None
-        self.done_cb: Callable[[Any], None] | None = None
         self.pending = False  # event fired and not yet submitted
         self.fire_ns = 0
         self.skipped = 0
