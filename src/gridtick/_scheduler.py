@@ -1138,7 +1138,9 @@ class Scheduler:
         to_fold = self._to_fold
         deadline = self._tnow() + self._fold_budget_ns
         while to_fold:
-            to_fold.popleft().fold_some()
+            telemetry = to_fold.popleft()
+            if telemetry.fold_some():  # another series to fill: in turn, after the others
+                to_fold.append(telemetry)
             if self._tnow() >= deadline:
                 break
         # what is left waits for the next phase to close (see _close_barrier)

@@ -329,31 +329,54 @@ class TaskTelemetry:
         """Account the buffered runs and move every value into the histograms and the fit."""
         self.fold_some(everything=True)
 
-    def fold_some(self, *, everything: bool = False) -> None:
-        """Account the buffered runs; fill the histograms once enough values piled up.
+    def fold_some(self, *, everything: bool = False) -> bool:
+        """Account the buffered runs; fill a histogram once enough values piled up.
 
         Histograms are filled in batches of ``_HIST_BATCH`` values (sorting is what
-        makes a batch cheap, and it pays only for large ones), or of all of them when
-        ``everything``: every query asks for that.
+        makes a batch cheap, and it pays only for large ones), one series per call, so
+        that no call blocks the loop for more than one series' batch (about 0.3 ms on
+        the reference VM); returns whether another series has a full batch waiting,
+        for a later call. With ``everything`` (every query asks for that) all values
+        go in at once and nothing is left.
         """
         if self._starts:
             self._replay()
+        if everything:
+            self._fill_lateness()
+            self._fill_exec()
+            self._fill_jitter()
+            return False
+        if len(self._lat) >= _HIST_BATCH:
+            self._fill_lateness()
+        elif len(self._exe) >= _HIST_BATCH:
+            self._fill_exec()
+        elif len(self._jit) >= _HIST_BATCH:
+            self._fill_jitter()
+        return len(self._exe) >= _HIST_BATCH or len(self._jit) >= _HIST_BATCH
+
+    def _fill_lateness(self) -> None:
         lateness = self._lat
-        if lateness and (everything or len(lateness) >= _HIST_BATCH):
-            low, high, total = self.lateness.record_many(lateness) or (0, 0, 0)
-            if self.w_min is None:
-                self.w_min, self.w_max = low, high
-            else:
-                self.w_min, self.w_max = min(self.w_min, low), max(self.w_max, high)
-            self.w_sum += total
-            self.fit.add_run(self._fit_index0, lateness, total)
-            self._fit_index0 += len(lateness)
-            self._lat = []
+        if not lateness:
+            return
+        low, high, total = self.lateness.record_many(lateness) or (0, 0, 0)
+        if self.w_min is None:
+            self.w_min, self.w_max = low, high
+        else:
+            self.w_min, self.w_max = min(self.w_min, low), max(self.w_max, high)
+        self.w_sum += total
+        self.fit.add_run(self._fit_index0, lateness, total)
+        self._fit_index0 += len(lateness)
+        self._lat = []
+
+    def _fill_exec(self) -> None:
+        if self._exe:
             self.exec_time.record_many(self._exe)
             self._exe = []
-            if self._jit:
-                self.jitter.record_many(self._jit)
-                self._jit = []
+
+    def _fill_jitter(self) -> None:
+        if self._jit:
+            self.jitter.record_many(self._jit)
+            self._jit = []
 
     @property
     def slot(self) -> int:
