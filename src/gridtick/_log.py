@@ -12,6 +12,7 @@ and in ``cycle_window`` carry the rest.
 
 from __future__ import annotations
 
+import collections
 import os
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -44,6 +45,9 @@ class EventLog:
         self._worst_stall_ns = 0
         self.window_start_ns = 0
         self.next_window_ns = FOREVER
+        # a window being summarized, task by task: its end and the tasks still to do
+        self._window_end_ns = 0
+        self._window_todo: collections.deque[TaskTelemetry] = collections.deque()
 
     def start(self, flush_soon: Callable[[], None]) -> None:
         """Bind the logger (so a ``structlog.configure()`` made earlier applies) and open
@@ -123,14 +127,39 @@ class EventLog:
         return True
 
     def flush_windows(self, telemetries: Iterable[TaskTelemetry]) -> None:
-        """One ``cycle_window`` per task with runs (or skips) since the last window."""
+        """One ``cycle_window`` per task with runs (or skips) since the last window, at once.
+
+        For the final account at stop: a window still being summarized is finished first.
+        """
         if not self.window_ns or self.log is None:
             return
-        end = self._tnow()
-        start = self.window_start_ns
-        for telemetry in telemetries:
+        if self._window_todo:
+            self.flush_windows_until((), FOREVER)  # the window in progress
+        self.flush_windows_until(telemetries, FOREVER)
+
+    def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
+        """Summarize the window that ended, task by task, until ``deadline_ns``.
+
+        The window ends when the first call is made (``telemetries`` is read then);
+        every task's summary carries that end, and counts the runs accounted by the
+        time its own summary is taken. Returns whether tasks are left, for a later call:
+        with many tasks, summarizing them all at once (folding and logging each) would
+        block the loop for milliseconds.
+        """
+        if not self.window_ns or self.log is None:
+            return False
+        todo = self._window_todo
+        if not todo:
+            self._window_end_ns = self._tnow()
+            todo.extend(telemetries)
+        start, end = self.window_start_ns, self._window_end_ns
+        while todo:
+            telemetry = todo.popleft()
             window = telemetry.take_window(start, end)
             if window is not None:
                 self.log.info("cycle_window", task=telemetry.name, **window)
+            if todo and self._tnow() >= deadline_ns:
+                return True
         self.window_start_ns = end
         self.next_window_ns = end + self.window_ns
+        return False

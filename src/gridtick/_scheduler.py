@@ -1000,7 +1000,7 @@ class Scheduler:
             self._fold_scheduled = True
             self._call_soon(self._fold)
         if now_tns >= self._events.next_window_ns and self._events.window_due(now_tns):
-            self._call_soon(self._flush_windows)
+            self._call_soon(self._flush_windows_soon)
         if self._state is not SchedulerState.RUNNING:
             return
         grid = group.grid
@@ -1276,5 +1276,16 @@ class Scheduler:
 
     @_loop_callback
     def _flush_windows(self) -> None:
+        # At stop: every window summary that is left, at once.
         if self._epoch_ns is not None:
             self._events.flush_windows(t.telemetry for t in self._tasks)
+
+    @_loop_callback
+    def _flush_windows_soon(self) -> None:
+        # While running: a fold budget's worth of tasks per loop pass, so summarizing
+        # many tasks never blocks a tick for long (ticks are served between passes).
+        if self._state is not SchedulerState.RUNNING:
+            return  # the final account at stop does what is left
+        deadline = self._tnow() + self._fold_budget_ns
+        if self._events.flush_windows_until((t.telemetry for t in self._tasks), deadline):
+            self._call_soon(self._flush_windows_soon)
