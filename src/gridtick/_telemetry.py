@@ -401,7 +401,10 @@ class TaskTelemetry:
 
     def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float] | None:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
-        self.fold()
+        # A window needs its lateness only: the other series wait for the background.
+        if self._starts:
+            self._replay()
+        self._fill_lateness()
         window: dict[str, int | float]
         if not self.w_cycles:
             if not self.w_skipped:
