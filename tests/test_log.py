@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 
 import structlog
 
@@ -12,21 +13,28 @@ from gridtick._telemetry import TaskTelemetry
 P = 1_000_000
 
 
+def _clock() -> Callable[[], int]:
+    """A telemetry clock that moves 100 ns per read."""
+    reads = itertools.count(0, 100)
+    return lambda: next(reads)
+
+
+def _ran_once(n: int) -> list[TaskTelemetry]:
+    telemetries = [TaskTelemetry(f"t{i}", P) for i in range(n)]
+    for telemetry in telemetries:
+        telemetry.record(P + 10, P + 20, 0, 10, 0, False, False)
+    return telemetries
+
+
 def test_window_summaries_are_taken_in_slices_each_task_once() -> None:
     """A budget of a few clock reads spreads one window's summaries over several passes:
     every task is summarized once, all with the window's end, and the next window is set
     only when the last one is done."""
-    reads = itertools.count(0, 100)  # the clock moves 100 ns per read
-
-    def tnow() -> int:
-        return next(reads)
-
+    tnow = _clock()
     with structlog.testing.capture_logs() as logs:
         log = EventLog(None, "s", 10_000, tnow)
         log.start(lambda: None)
-        telemetries = [TaskTelemetry(f"t{i}", P) for i in range(7)]
-        for telemetry in telemetries:
-            telemetry.record(P + 10, P + 20, 0, 10, 0, False, False)
+        telemetries = _ran_once(7)
         assert log.window_due(log.next_window_ns)  # what the scheduler asks after a phase
         passes, more = 0, True
         while more:
@@ -43,17 +51,11 @@ def test_window_summaries_are_taken_in_slices_each_task_once() -> None:
 
 def test_final_flush_finishes_the_window_in_progress_then_the_last() -> None:
     """At stop, a window half summarized is finished, then the last one is taken."""
-    reads = itertools.count(0, 100)
-
-    def tnow() -> int:
-        return next(reads)
-
+    tnow = _clock()
     with structlog.testing.capture_logs() as logs:
         log = EventLog(None, "s", 10_000, tnow)
         log.start(lambda: None)
-        telemetries = [TaskTelemetry(f"t{i}", P) for i in range(4)]
-        for telemetry in telemetries:
-            telemetry.record(P + 10, P + 20, 0, 10, 0, False, False)
+        telemetries = _ran_once(4)
         assert log.flush_windows_until(telemetries, 0)  # one task done, three left
         for telemetry in telemetries:  # runs after the window ended
             telemetry.record(2 * P + 10, 2 * P + 20, 0, 10, 0, False, False)

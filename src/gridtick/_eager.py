@@ -138,14 +138,10 @@ def new_driver(fn: Callable[..., Any], takes_cycle: bool) -> Driver:
 
 
 @types.coroutine
-def _once(coro: _Coro) -> Driver:
-    yield from coro
-    yield RUN_DONE
-
-
 def one_run(coro: _Coro) -> Driver:
     """A driver of one coroutine (a plain function returned it): ``send(None)`` runs it."""
-    return _once(coro)
+    yield from coro
+    yield RUN_DONE
 
 
 _NOTHING: Any = object()

@@ -944,10 +944,8 @@ class Scheduler:
     ) -> int:
         """A run that suspended in its eager step: it finishes in its own Task."""
         task.drive = None  # the Task owns its driver now
-        task.skipped, task.late_by, task.nominal = skipped, late_by, nominal
-        task.run_start = start
+        self._to_barrier(task, skipped, late_by, nominal, start, start)  # end: when done
         task.group.open += 1  # and holds the barrier until it is done
-        task.group.phase.append(task)
         self._continue_in_task(task, drive.__self__, yielded)
         return self._tnow()
 
