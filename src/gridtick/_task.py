@@ -15,7 +15,7 @@ from ._exceptions import ConfigurationError, SignatureError
 from ._telemetry import TaskTelemetry
 
 if TYPE_CHECKING:
-    from ._scheduler import _Group
+    from ._dispatch import Group
     from ._trigger import Trigger
 
 __all__ = [
@@ -260,7 +260,7 @@ class Task:
         takes_cycle: bool,
         period_ns: int,
         offset_ns: int,
-        group: _Group,
+        group: Group,
     ) -> None:
         self.fn = fn
         self.name = name

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from ._scheduler import Scheduler
+    from ._dispatch import Dispatcher
     from ._task import Task
 
 __all__ = ["Trigger"]
@@ -24,9 +24,9 @@ class Trigger:
 
     def __init__(self, name: str | None = None) -> None:
         self.name = name
-        self._targets: list[tuple[Scheduler, Task]] = []
+        self._targets: list[tuple[Dispatcher, Task]] = []
 
-    def _attach(self, scheduler: Scheduler, task: Task) -> None:
+    def _attach(self, scheduler: Dispatcher, task: Task) -> None:
         self._targets.append((scheduler, task))
 
     def fire(self) -> None:

@@ -1,0 +1,206 @@
+"""Off the hot path: telemetry folding, window summaries, log flushing, stall reports.
+
+The lowest layer of the scheduler (``Upkeep`` → ``Dispatcher`` → ``TaskSet`` →
+``Scheduler``, one file each). It declares the state every layer shares and
+does the work that must never sit inside a phase: full telemetry buffers are
+folded a bounded slice at a time after phases, window summaries are taken in
+slices between ticks, and deferred log events are flushed in idle time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import functools
+import threading
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from ._eager import StandIn
+from ._exceptions import TaskFailedError
+from ._log import FOREVER, EventLog
+from ._modes import SchedulerState
+from ._realtime import GcIdle, RealtimeSettings
+from ._telemetry import CycleRecord, TaskTelemetry
+from ._timer import MasterTimer
+
+if TYPE_CHECKING:
+    from ._dispatch import Group
+    from ._modes import DispatchMode
+    from ._task import Task
+
+__all__ = ["Upkeep", "loop_callback"]
+
+_Method = TypeVar("_Method", bound=Callable[..., None])
+
+
+def loop_callback(method: _Method) -> _Method:
+    """Guard a method the event loop calls: a dispatcher error fails the scheduler loudly.
+
+    Task errors never get here (they are recorded as faults); this catches bugs
+    and broken injected clocks, which would otherwise be printed once by the
+    loop and leave a barrier open forever.
+    """
+
+    @functools.wraps(method)
+    def guarded(self: Upkeep, *args: Any) -> None:
+        try:
+            method(self, *args)
+        except Exception as exc:
+            self._fail(exc)
+
+    return guarded  # type: ignore[return-value]
+
+
+class Upkeep:
+    """The scheduler's shared state, and its background work (see the module docstring)."""
+
+    # The state, set by Scheduler.__init__ (one object, one place that builds it).
+    name: str
+    _mode: DispatchMode
+    _now: Callable[[], int]
+    _tnow: Callable[[], int]
+    _one_clock: bool
+    _window_ns: int
+    _stop_timeout: float
+    _stall_ns: int
+    _realtime: RealtimeSettings
+    _gc_idle: GcIdle | None
+    _align: bool
+    _on_cycle: Callable[[CycleRecord], object] | None
+    _log_cycles: bool
+    _timer_factory: Callable[[], MasterTimer] | None
+    _relative_factory: Callable[[asyncio.AbstractEventLoop], Any]
+    _events: EventLog
+    _state: SchedulerState
+    _tasks: list[Task]
+    _by_name: dict[str, Task]
+    _kind_of: dict[int, str]
+    _groups: dict[str, Group]
+    _grid_groups: list[Group]
+    _loop: Any
+    _timer: MasterTimer | None
+    _drain: Callable[[], int]
+    _relative: Any
+    _legacy_handles: dict[str, Any]
+    _stopped: asyncio.Future[None] | None
+    _started: asyncio.Future[None] | None
+    _run_task: asyncio.Task[None] | None
+    _stop_reason: str
+    _epoch_ns: int | None
+    _base_ns: int
+    _end_ns: int
+    _event_wake_scheduled: bool
+    _queued_threadsafe: set[str]
+    _threadsafe_lock: threading.Lock
+    _want_records: bool
+    _failure: TaskFailedError | None
+    _ticks: int
+    _stalls: int
+    _to_fold: collections.deque[TaskTelemetry]
+    _fold_scheduled: bool
+    _fold_budget_ns: int
+    _stand_in: StandIn
+
+    # Provided by the layers above.
+    def stop(self) -> None:
+        raise NotImplementedError
+
+    def _fail(self, exc: BaseException) -> None:
+        raise NotImplementedError
+
+    def _close_wakes(self) -> None:
+        raise NotImplementedError
+
+    def _last_tick_ns(self) -> int:
+        """When the latest master-timer expiry was due."""
+        return (self._epoch_ns or 0) + self._ticks * self._base_ns
+
+    def _loop_stalled(self, expirations: int, now: int) -> None:
+        # The first tick of this wake was due at `first`; the loop was blocked since.
+        first = (self._epoch_ns or 0) + (self._ticks - expirations + 1) * self._base_ns
+        self._stalls += 1
+        self._events.loop_stalled(now - first, expirations - 1, self._stalls)
+
+    def _emit(self, record: CycleRecord) -> None:
+        if self._log_cycles:
+            self._events.defer("debug", "cycle", record._asdict())
+        on_cycle = self._on_cycle
+        if on_cycle is not None:
+            try:
+                on_cycle(record)
+            except Exception as exc:
+                task = self._by_name[record.task]
+                self._events.anomaly(task.name, "on_cycle_failed", error=repr(exc), exc_info=exc)
+
+    def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
+        assert self._loop is not None
+        self._loop.call_soon(callback, *args)
+
+    def _fold_soon(self, telemetry: TaskTelemetry) -> None:
+        # Full buffers are folded after a phase, a bounded slice at a time, so folding
+        # never sits inside a phase and never piles up into one long stall.
+        self._to_fold.append(telemetry)
+        if not self._fold_scheduled:
+            self._fold_scheduled = True
+            self._call_soon(self._fold)
+
+    @loop_callback
+    def _fold(self) -> None:
+        self._fold_scheduled = False
+        to_fold = self._to_fold
+        deadline = self._tnow() + self._fold_budget_ns
+        while to_fold:
+            telemetry = to_fold.popleft()
+            if telemetry.fold_some():  # another series to fill: in turn, after the others
+                to_fold.append(telemetry)
+            if self._tnow() >= deadline:
+                break
+        # what is left waits for the next phase to close (see _close_barrier)
+        gc_idle = self._gc_idle
+        if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
+            gc_idle.collect()
+
+    def _idle_ns(self) -> int:
+        """Time until the next grid slot of any group (scheduling clock)."""
+        deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
+        nearest = min((d for d in deadlines if d is not None), default=None)
+        return FOREVER if nearest is None else nearest - self._now()
+
+    def _on_telemetry_anomaly(
+        self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
+    ) -> None:
+        name = telemetry.name
+        if skipped:
+            self._events.anomaly(name, "slot_skipped", index=index, skipped=skipped, slot=slot)
+        if overrun_ns:
+            self._events.anomaly(
+                name,
+                "task_overrun",
+                index=index,
+                exec_ns=overrun_ns,
+                period_ns=telemetry.period_ns,
+                limit_ns=telemetry.overrun_ns,  # the budget, or the period
+            )
+
+    # ------------------------------------------------------------------ logging, off the hot path
+
+    @loop_callback
+    def _flush_log(self) -> None:
+        self._events.flush()
+
+    @loop_callback
+    def _flush_windows(self) -> None:
+        # At stop: every window summary that is left, at once.
+        if self._epoch_ns is not None:
+            self._events.flush_windows(t.telemetry for t in self._tasks)
+
+    @loop_callback
+    def _flush_windows_soon(self) -> None:
+        # While running: a fold budget's worth of tasks per loop pass, so summarizing
+        # many tasks never blocks a tick for long (ticks are served between passes).
+        if self._state is not SchedulerState.RUNNING:
+            return  # the final account at stop does what is left
+        deadline = self._tnow() + self._fold_budget_ns
+        if self._events.flush_windows_until((t.telemetry for t in self._tasks), deadline):
+            self._call_soon(self._flush_windows_soon)
