@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gridtick import ConfigurationError, Due, GridTimer
+from gridtick._grid import GcdSet
 
 P = 1000
 
@@ -337,3 +338,22 @@ def test_changes_match_the_per_task_model(
     for t in model.done:
         for start, end, count, period in t.segments:
             assert count == (end - start) // period + 1
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.booleans(), st.sampled_from([6, 10, 15, 35, 100, 1000, 7]))))
+def test_gcd_set_matches_the_gcd_of_what_is_in_it(changes: list[tuple[bool, int]]) -> None:
+    """Adds and removes in any order: the kept gcd is always the gcd of the multiset."""
+    import math
+
+    gcds = GcdSet()
+    held: list[int] = []
+    for add, value in changes:
+        if add or value not in held:
+            gcds.add(value)
+            held.append(value)
+        else:
+            gcds.remove(value)
+            held.remove(value)
+        assert gcds.gcd == math.gcd(*held)
+        assert len(gcds) == len(held)
