@@ -69,7 +69,7 @@ def snapshot(sched: gridtick.Scheduler) -> tuple[Any, ...]:
 def test_bad_period_offset_name(kwargs: dict[str, Any], message: str) -> None:
     """Bad periods, offsets, names and groups raise ConfigurationError; nothing registered."""
     sched = gridtick.Scheduler()
-    sched.add_cyclic(noop, period_ns=2000, name="existing")
+    sched.add_cyclic(noop, period_ns=2_000_000, name="existing")
     before = snapshot(sched)
     with pytest.raises(ConfigurationError, match=message) as info:
         sched.add_cyclic(noop, **kwargs)
@@ -109,7 +109,7 @@ def test_bad_callables(fn: Any, message: str) -> None:
     sched = gridtick.Scheduler()
     before = snapshot(sched)
     with pytest.raises(SignatureError, match=message) as info:
-        sched.add_cyclic(fn, period_ns=1000)
+        sched.add_cyclic(fn, period_ns=1_000_000)
     assert isinstance(info.value, TypeError)
     assert snapshot(sched) == before
 
@@ -119,7 +119,7 @@ def test_coroutine_object_instead_of_function() -> None:
     sched = gridtick.Scheduler()
     coro = noop()
     with pytest.raises(SignatureError, match=r"not a coroutine object .* without calling it"):
-        sched.add_cyclic(coro, period_ns=1000)
+        sched.add_cyclic(coro, period_ns=1_000_000)
     coro.close()
     assert sched.task_names == []
 
@@ -127,17 +127,17 @@ def test_coroutine_object_instead_of_function() -> None:
 def test_duplicate_name() -> None:
     """A second task with the same name is refused and the first one stays."""
     sched = gridtick.Scheduler()
-    sched.add_cyclic(noop, period_ns=1000, name="t")
+    sched.add_cyclic(noop, period_ns=1_000_000, name="t")
     with pytest.raises(ConfigurationError, match=r"^`name` must be unique .*'t' is already"):
-        sched.add_cyclic(lambda: None, period_ns=5000, name="t")
+        sched.add_cyclic(lambda: None, period_ns=5_000_000, name="t")
     assert sched.task_names == ["t"]
-    assert sched.base_period_ns == 1000
+    assert sched.base_period_ns == 1_000_000
 
 
 def test_cyclic_and_event_at_once() -> None:
     """The same function cannot be both cyclic and event-triggered."""
     sched = gridtick.Scheduler()
-    sched.add_cyclic(noop, period_ns=1000, name="a")
+    sched.add_cyclic(noop, period_ns=1_000_000, name="a")
     with pytest.raises(ConfigurationError, match=r"already registered as a cyclic task"):
         sched.add_event(noop, gridtick.Trigger(), name="b")
     assert sched.task_names == ["a"]
@@ -175,15 +175,15 @@ def test_accepted_forms() -> None:
     sched.add_cyclic(noop, period=0.001, name="float")
     sched.add_cyclic(noop, period=1, name="int")
     sched.add_cyclic(noop, period=timedelta(milliseconds=2), offset=timedelta(microseconds=500))
-    sched.add_cyclic(functools.partial(two_args, 1), period_ns=1000, name="partial")
+    sched.add_cyclic(functools.partial(two_args, 1), period_ns=1_000_000, name="partial")
 
     class Body:
         async def __call__(self) -> None:
             pass
 
-    sched.add_cyclic(Body(), period_ns=1000, name="callable")
+    sched.add_cyclic(Body(), period_ns=1_000_000, name="callable")
 
-    @sched.cyclic(period_ns=4000)
+    @sched.cyclic(period_ns=4_000_000)
     def decorated(cycle: gridtick.Cycle) -> None:
         pass
 
@@ -200,25 +200,26 @@ def test_accepted_forms() -> None:
         "decorated",
         "on_event",
     ]
-    assert sched.base_period_ns == 1000  # gcd of 1 ms, 1 s, 2 ms, 0.5 ms, 1 µs and 4 µs
+    assert sched.base_period_ns == 500_000  # gcd of 1 ms, 1 s, 2 ms, 0.5 ms, 1 ms and 4 ms
 
 
 @pytest.mark.asyncio
-async def test_no_registration_while_running_or_closed() -> None:
-    """Adding tasks to a running or closed scheduler raises SchedulerStateError."""
+async def test_no_registration_once_closed() -> None:
+    """Adding to a running scheduler works; to a closed one raises SchedulerStateError."""
     from gridtick.testing import VirtualTime
 
     vt = VirtualTime()
     sched = vt.scheduler()
     sched.add_cyclic(noop, period_ns=1_000_000, name="t")
     async with sched:
-        with pytest.raises(
-            SchedulerStateError, match=r"before the scheduler runs \(state is running"
-        ):
-            sched.add_cyclic(noop, period_ns=1_000_000, name="u")
-    with pytest.raises(SchedulerStateError, match=r"state is closed"):
         sched.add_cyclic(noop, period_ns=1_000_000, name="u")
-    assert sched.task_names == ["t"]
+    with pytest.raises(
+        SchedulerStateError,
+        match=r"^tasks can only be changed while the scheduler is created or running "
+        r"\(state is closed\)$",
+    ):
+        sched.add_cyclic(noop, period_ns=1_000_000, name="v")
+    assert sched.task_names == ["t", "u"]
 
 
 @pytest.mark.parametrize(

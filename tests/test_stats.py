@@ -323,7 +323,7 @@ def test_slope_matches_references(points: list[tuple[int, int]]) -> None:
 
 
 def test_task_stats_fields_in_order() -> None:
-    """TaskStats has the fixed fields in the documented order, then the fault state."""
+    """TaskStats has the fixed fields in the documented order, the fault state, the live set's."""
     assert [f.name for f in dataclasses.fields(TaskStats)] == [
         "name",
         "period_ns",
@@ -338,6 +338,9 @@ def test_task_stats_fields_in_order() -> None:
         "last_lateness_ns",
         "fault_state",
         "consecutive_faults",
+        "paused_slots",
+        "segment",
+        "paused",
     ]
 
 

@@ -71,7 +71,7 @@ class Group:
     def __init__(self, name: str, *, legacy: bool = False) -> None:
         self.name = name
         self.legacy = legacy
-        self.cyclic: list[Task] = []
+        self.cyclic: dict[int, Task] = {}  # by grid index (registration order before start)
         self.grid: GridTimer | None = None
         self.open = 0  # suspended runs of the current phase still in flight, + the submit guard
         self.phase: list[Task] = []
@@ -114,6 +114,9 @@ class Dispatcher(Upkeep):
                 self._loop_stalled(expirations, now)
         except Exception as exc:
             self._fail(exc)
+
+    def _after_barrier(self, task: Task) -> None:
+        raise NotImplementedError  # the live task set's (see _live)
 
     def _fail(self, exc: BaseException) -> None:
         """An error in the dispatcher itself (not in a task): stop and raise it from run()."""
@@ -224,6 +227,10 @@ class Dispatcher(Upkeep):
         every other run waits in ``group.phase`` to be accounted at the barrier.
         """
         if task.disabled:
+            if task.held:  # removed (from another thread, not applied yet) or paused
+                if task.removed and task.period_ns:
+                    task.pending_skips += 1 + skipped  # accounted when the removal applies
+                return start
             if task.fault_state == "disabled":
                 # Out of service: this slot (and any abandoned before it) is skipped,
                 # reported with the task's next run like a skip-realign's.
@@ -232,6 +239,9 @@ class Dispatcher(Upkeep):
                 return start
             skipped += task.pending_skips  # back in service: hand the skips over
             task.pending_skips, task.disabled = 0, False
+            if task.pending_paused:  # resumed: its grid moves on by the paused slots first
+                task.telemetry.add_paused(task.pending_paused)
+                task.pending_paused = 0
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
@@ -351,6 +361,8 @@ class Dispatcher(Upkeep):
             task.run_exc = run.exception()
         elif task.cancelling:  # cancelled for its overrun: counted as one, not a fault
             task.overran = True
+        elif task.removed:  # cancelled by remove(cancel=True): recorded, not a fault
+            pass
         elif self._state is SchedulerState.RUNNING:  # cancelled by someone else: a fault
             task.run_exc = asyncio.CancelledError()
         # else cancelled by our own shutdown: recorded, not a fault
@@ -372,6 +384,9 @@ class Dispatcher(Upkeep):
         if phase:  # the runs that waited for the barrier (usually none)
             group.phase = []
             self._account(phase)
+            for task in phase:
+                if task.removal is not None or task.waiting_change is not None:
+                    self._after_barrier(task)  # a removal or re-timing that waited for it
         gc_idle = self._gc_idle
         if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
             self._fold_scheduled = True
@@ -382,7 +397,9 @@ class Dispatcher(Upkeep):
             return
         grid = group.grid
         if group.legacy:
-            self._arm_legacy(group.cyclic[0])
+            task = group.cyclic[0]
+            if not task.held:
+                self._arm_legacy(task)
         elif group.pending or (
             grid is not None
             and grid.upcoming is not None
@@ -427,7 +444,7 @@ class Dispatcher(Upkeep):
                 task.consecutive_faults = 0
             if record is not None:
                 self._emit(record)
-            if task.fd is not None and self._state is SchedulerState.RUNNING:
+            if task.fd is not None and not task.held and self._state is SchedulerState.RUNNING:
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)
 
     def _apply_fault_policy(self, task: Task, exc: BaseException) -> None:
@@ -502,7 +519,7 @@ class Dispatcher(Upkeep):
     # ------------------------------------------------------------------ LEGACY
 
     def _arm_legacy(self, task: Task) -> None:
-        self._legacy_handles[task.name] = self._relative.call_later(
+        self._legacy_handles[task] = self._relative.call_later(
             task.period_ns, functools.partial(self._on_legacy_wake, task)
         )
 
@@ -525,8 +542,8 @@ class Dispatcher(Upkeep):
     # ------------------------------------------------------------------ events
 
     def _fire(self, task: Task) -> None:
-        if task.pending:
-            return  # merged with a fire not yet served
+        if task.pending or task.held:
+            return  # merged with a fire not yet served, or paused, or removed
         task.pending = True
         task.fire_ns = self._tnow()
         if self._state is not SchedulerState.RUNNING:

@@ -195,6 +195,13 @@ class GridTimer:
     def is_paused(self, task: int) -> bool:
         return task in self._paused
 
+    def paused_slots(self, task: int, now_ns: int) -> int:
+        """The slots a paused task has missed so far (0 if it is not paused)."""
+        paused = self._paused.get(task)
+        if paused is None:
+            return 0
+        return paused.count_until(self.first_slot(paused.period, paused.offset, now_ns))
+
     def next_deadline_ns(self) -> int | None:
         """The earliest next slot of any task; ``None`` for an empty grid."""
         return self._heap[0][0] if self._heap else None

@@ -137,6 +137,14 @@ class EventLog:
             self.flush_windows_until((), FOREVER)  # the window in progress
         self.flush_windows_until(telemetries, FOREVER)
 
+    def flush_window_of(self, telemetry: TaskTelemetry) -> None:
+        """One task's ``cycle_window`` up to now, at once (its segment or its life ends)."""
+        if not self.window_ns or self.log is None:
+            return
+        window = telemetry.take_window(self.window_start_ns, self._tnow())
+        if window is not None:
+            self.log.info("cycle_window", task=telemetry.name, **window)
+
     def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
         """Summarize the window that ended, task by task, until ``deadline_ns``.
 

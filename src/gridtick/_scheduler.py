@@ -18,8 +18,6 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextvars
-import dataclasses
-import functools
 import threading
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -28,7 +26,8 @@ from ._clock import as_now_ns
 from ._dispatch import Group, RelativeTimer, no_wake
 from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
-from ._grid import GridTimer, base_period_ns
+from ._grid import GcdSet, GridTimer
+from ._live import _NEVER_NS
 from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
 from ._realtime import GcIdle, RealtimeSettings
@@ -36,7 +35,7 @@ from ._stats import TaskStats
 from ._task import Task, exact_ns, to_ns
 from ._taskset import TaskSet, in_loop_thread
 from ._telemetry import CycleRecord, TaskTelemetry
-from ._timer import MasterTimer, default_master_timer
+from ._timer import MasterTimer
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
@@ -70,6 +69,9 @@ class Scheduler(TaskSet):
       (needs privileges: ``RealtimeError`` otherwise); ``cpus``: CPUs to pin it
       to; ``gc="idle"``: no automatic garbage collection inside phases, young
       collections after them instead. All undone at stop.
+    * ``min_base_period`` (seconds or ``timedelta``) / ``min_base_period_ns``: the
+      finest base period the set may reach (default 100 µs); a task or re-timing
+      that would make the gcd of all periods and offsets finer is refused.
     * ``timer``: factory of the master timer (default: timerfd, or absolute
       ``call_at`` where timerfd is missing); ``relative_timer``: factory of
       LEGACY's relative timer, given the loop.
@@ -98,6 +100,8 @@ class Scheduler(TaskSet):
         gc: str = "auto",
         timer: Callable[[], MasterTimer] | None = None,
         relative_timer: Callable[[asyncio.AbstractEventLoop], Any] | None = None,
+        min_base_period: object = None,
+        min_base_period_ns: int | None = None,
     ) -> None:
         if not isinstance(mode, DispatchMode):
             raise ConfigurationError(
@@ -107,6 +111,18 @@ class Scheduler(TaskSet):
             raise SignatureError(f"`on_cycle` must be callable (got {on_cycle!r})")
         if not isinstance(name, str) or not name:
             raise ConfigurationError(f"`name` must be a non-empty str (got {name!r})")
+        if min_base_period is not None and min_base_period_ns is not None:
+            raise ConfigurationError(
+                "give at most one of `min_base_period` and `min_base_period_ns` (both were given)"
+            )
+        if min_base_period_ns is not None:
+            self._min_base_ns = exact_ns(
+                min_base_period_ns, "min_base_period_ns", allow_zero=False
+            )
+        elif min_base_period is not None:
+            self._min_base_ns = to_ns(min_base_period, "min_base_period")
+        else:
+            self._min_base_ns = 100_000
         self._mode = mode
         self._now: Callable[[], int] = as_now_ns(clock, "clock")  # type: ignore[assignment]
         self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
@@ -130,16 +146,20 @@ class Scheduler(TaskSet):
         self._events = EventLog(logger, name, self._window_ns, self._tnow)
 
         self._state = SchedulerState.CREATED
-        self._tasks: list[Task] = []
-        self._by_name: dict[str, Task] = {}
-        self._kind_of: dict[int, str] = {}  # id(fn) -> "cyclic" | "event"
+        self._by_name: dict[str, Task] = {}  # the registry, in registration order
+        self._kind_of: dict[int, tuple[str, int]] = {}
+        self._lock = threading.Lock()
+        self._gcd = GcdSet()
+        self._live_gcd = GcdSet()
+        self._registered = 0
+        self._removing: set[Task] = set()
         self._groups: dict[str, Group] = {}
         self._grid_groups: list[Group] = []
         self._loop: Any = None  # the running loop, from run() on
         self._timer: MasterTimer | None = None
         self._drain: Callable[[], int] = no_wake  # the timer's drain while it runs
         self._relative: Any = None
-        self._legacy_handles: dict[str, Any] = {}
+        self._legacy_handles: dict[Task, Any] = {}
         self._stopped: asyncio.Future[None] | None = None
         self._started: asyncio.Future[None] | None = None
         self._run_task: asyncio.Task[None] | None = None
@@ -152,7 +172,8 @@ class Scheduler(TaskSet):
         self._threadsafe_lock = threading.Lock()
         self._want_records = False
         self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
-        self._ticks = 0  # master timer expirations so far
+        self._ticks = 0  # master timer expirations since it was armed
+        self._tick_origin_ns = 0
         self._stalls = 0  # wakes that found merged ticks
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
@@ -178,33 +199,35 @@ class Scheduler(TaskSet):
 
     @property
     def base_period_ns(self) -> int:
-        """The master timer's period: gcd of all periods and non-zero offsets."""
-        values = [t.period_ns for t in self._tasks if t.period_ns]
-        values += [t.offset_ns for t in self._tasks if t.offset_ns]
-        return base_period_ns(values)
+        """The master timer's period: gcd of all periods and non-zero offsets of the set."""
+        return self._gcd.gcd
+
+    @property
+    def min_base_period_ns(self) -> int:
+        """The finest base period the task set may reach."""
+        return self._min_base_ns
 
     @property
     def task_names(self) -> list[str]:
-        return [t.name for t in self._tasks]
+        return list(self._by_name)
 
     def stats(self) -> dict[str, TaskStats]:
-        """A frozen snapshot of every task's statistics, by task name."""
-        return {t.name: self._task_stats(t) for t in self._tasks}
+        """A frozen snapshot of every task's statistics, by task name.
 
-    @staticmethod
-    def _task_stats(task: Task) -> TaskStats:
-        stats = task.telemetry.stats(task.fault_state or "ok", task.consecutive_faults)
-        if task.pending_skips:  # skipped while disabled, reported with its next run
-            stats = dataclasses.replace(
-                stats, skipped_slots=stats.skipped_slots + task.pending_skips
-            )
-        return stats
+        Removed tasks are not in it (their final statistics are in the future
+        ``remove`` returned); a re-added name shows its new task.
+        """
+        return {t.name: self._task_stats(t) for t in self._task_list()}
+
+    def _task_list(self) -> list[Task]:
+        return list(self._by_name.values())  # a copy: another thread may change the set
 
     def __repr__(self) -> str:
-        cycles = sum(t.telemetry.cycles for t in self._tasks)
+        tasks = self._task_list()
+        cycles = sum(t.telemetry.cycles for t in tasks)
         return (
             f"<Scheduler {self.name!r} {self._state.value} mode={self._mode.value} "
-            f"tasks={len(self._tasks)} base_period_ns={self.base_period_ns} cycles={cycles}>"
+            f"tasks={len(tasks)} base_period_ns={self.base_period_ns} cycles={cycles}>"
         )
 
     # ------------------------------------------------------------------ lifecycle
@@ -233,10 +256,11 @@ class Scheduler(TaskSet):
         loop = asyncio.get_running_loop()
         self._loop = loop
         self._stopped = loop.create_future()
-        self._state = SchedulerState.RUNNING
         cancelled = False
         try:
-            self._start(loop, duration_value)
+            with self._lock:  # a task added from another thread now joins at start or live
+                self._state = SchedulerState.RUNNING
+                self._start(loop, duration_value)
             if self._started is not None and not self._started.done():
                 self._started.set_result(None)
             await self._stopped
@@ -286,7 +310,6 @@ class Scheduler(TaskSet):
 
     def _start(self, loop: asyncio.AbstractEventLoop, duration: int | None) -> None:
         self._events.start(lambda: self._call_soon(self._flush_log))
-        timer_factory = self._timer_factory or functools.partial(default_master_timer, self._now)
         self._realtime.apply()
         if self._gc_idle is not None:
             self._gc_idle.start()
@@ -298,11 +321,12 @@ class Scheduler(TaskSet):
             epoch = -(-epoch // base) * base
         self._epoch_ns = epoch
         self._end_ns = FOREVER if duration is None else epoch + duration
+        tasks = self._task_list()
 
         # One bound method for all: per-task objects made here are what every full
         # garbage collection traverses while the scheduler runs (10 000 tasks: many).
         on_full, on_anomaly = self._fold_soon, self._on_telemetry_anomaly
-        for task in self._tasks:
+        for task in tasks:
             # Each task runs in its own context, copied from run()'s and kept across runs.
             task.context = contextvars.copy_context()
             task.telemetry.on_full = on_full
@@ -311,30 +335,42 @@ class Scheduler(TaskSet):
 
         legacy = self._mode is DispatchMode.LEGACY
         for group in self._groups.values():
-            if group.cyclic and not legacy:
-                for i, task in enumerate(group.cyclic):
-                    task.grid_index = i
+            cyclic = list(group.cyclic.values())  # in registration order
+            group.cyclic = dict(enumerate(cyclic))  # by grid index from now on
+            for i, task in enumerate(cyclic):
+                task.grid_index = i
+                self._live_gcd.add(task.period_ns)
+                if task.offset_ns:
+                    self._live_gcd.add(task.offset_ns)
+            if cyclic and not legacy:
                 group.grid = GridTimer(
-                    epoch, [t.period_ns for t in group.cyclic], [t.offset_ns for t in group.cyclic]
+                    epoch, [t.period_ns for t in cyclic], [t.offset_ns for t in cyclic]
                 )
+                for task in cyclic:
+                    if task.paused:  # paused before the start
+                        group.grid.pause(task.grid_index, epoch)
                 self._grid_groups.append(group)
         self._relative = self._relative_factory(loop)  # LEGACY's wakes, overrun cancels
         if legacy:
             for group in list(self._groups.values()):
-                for task in group.cyclic:
+                for task in group.cyclic.values():
                     task.group = Group(f"legacy:{task.name}", legacy=True)
-                    task.group.cyclic.append(task)
-                    self._arm_legacy(task)
+                    task.group.cyclic[0] = task
+                    if not task.paused:
+                        self._arm_legacy(task)
 
-        timer = timer_factory()
+        timer = self._new_timer()
         self._timer = timer
         self._drain = timer.drain
+        # The master timer always runs, so tasks added later only re-arm it (see _live).
+        self._tick_origin_ns = epoch
         if self._grid_groups:
             timer.start(loop, self._on_wake, epoch + base, base)
-        elif duration is not None:
-            timer.start(loop, self._on_wake, self._end_ns, 0)
-        for task in self._tasks:
-            if task.fd is not None:
+        else:
+            self._base_ns = 0
+            timer.start(loop, self._on_wake, min(self._end_ns, _NEVER_NS), 0)
+        for task in tasks:
+            if task.fd is not None and not task.paused:
                 loop.add_reader(task.fd, self._on_fd_ready, task)
             if task.pending:  # fired before the start
                 task.pending = False
@@ -343,8 +379,8 @@ class Scheduler(TaskSet):
             "scheduler_started",
             mode=self._mode.value,
             epoch_ns=epoch,
-            base_period_ns=base,
-            tasks=len(self._tasks),
+            base_period_ns=self._base_ns,
+            tasks=len(tasks),
             loop=type(loop).__module__.split(".")[0],
         )
 
@@ -361,7 +397,7 @@ class Scheduler(TaskSet):
             self._legacy_handles.clear()
             loop = self._loop
             if loop is not None and not loop.is_closed():
-                for task in self._tasks:
+                for task in self._task_list():
                     if task.fd is not None:
                         loop.remove_reader(task.fd)
 
@@ -369,8 +405,9 @@ class Scheduler(TaskSet):
         if self._state is SchedulerState.RUNNING:
             self._state = SchedulerState.STOPPING
         self._close_wakes()
+        tasks = [*self._task_list(), *self._removing]
         try:
-            runs = [t.run_task for t in self._tasks if t.run_task is not None]
+            runs = [t.run_task for t in tasks if t.run_task is not None]
             if runs:
                 _, late = await asyncio.wait(runs, timeout=self._stop_timeout)
                 for run in late:
@@ -379,41 +416,47 @@ class Scheduler(TaskSet):
                     await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
         finally:
-            for task in self._tasks:  # overrun watches still armed (runs are done now)
+            for task in tasks:  # overrun watches still armed (runs are done now)
                 if task.cancel_handle is not None:
                     task.cancel_handle.cancel()
                     task.cancel_handle = None
-            for group in {t.group for t in self._tasks}:
+            for group in {t.group for t in tasks}:
                 if group.phase:  # left open by a KeyboardInterrupt/SystemExit in a body
                     self._close_barrier(group, self._tnow())
+            for task in list(self._removing):  # removals whose last run never ended
+                self._removed(task)
             self._realtime.restore()
             if self._gc_idle is not None:
                 self._gc_idle.stop()
             self._account_pending_skips()
             self._flush_windows()
             self._flush_log()
-            if self._state is not SchedulerState.FAILED:
-                self._state = SchedulerState.CLOSED
+            with self._lock:
+                if self._state is not SchedulerState.FAILED:
+                    self._state = SchedulerState.CLOSED
+            tasks = self._task_list()
             self._events.log.info(  # bound: _start binds it before anything can fail
                 "scheduler_stopped",
                 reason=self._stop_reason if not cancelled else "cancelled",
-                cycles=sum(t.telemetry.cycles for t in self._tasks),
-                skipped=sum(t.telemetry.skipped for t in self._tasks),
-                faults=sum(t.telemetry.faults for t in self._tasks),
-                overruns=sum(t.telemetry.overruns for t in self._tasks),
+                cycles=sum(t.telemetry.cycles for t in tasks),
+                skipped=sum(t.telemetry.skipped for t in tasks),
+                faults=sum(t.telemetry.faults for t in tasks),
+                overruns=sum(t.telemetry.overruns for t in tasks),
                 loop_stalls=self._stalls,
             )
 
     def _account_pending_skips(self) -> None:
         # Slots abandoned just before the last run are normally reported on the next
-        # dispatch; at stop there is none, so they go into the final account here.
+        # dispatch; at stop there is none, so they go into the final account here, with
+        # the slots of a pause still going on.
+        now = self._now()
         for group in self._grid_groups:
-            if group.grid is not None:
-                for i, skipped in group.grid.take_pending_skips():
+            grid = group.grid
+            if grid is not None:
+                for i, skipped in grid.take_pending_skips():
                     group.cyclic[i].telemetry.add_skipped(skipped)
-        for task in self._tasks:  # slots skipped while disabled, not yet reported
-            if task.pending_skips:
-                task.telemetry.add_skipped(task.pending_skips)
-                task.pending_skips = 0
-
-    # ------------------------------------------------------------------ the dispatch pass
+                for i, task in group.cyclic.items():
+                    if task.paused and i in grid:
+                        self._account_left(task, *grid.remove(i, now))
+        for task in self._task_list():  # slots skipped while disabled, not yet reported
+            self._account_left(task)

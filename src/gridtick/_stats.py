@@ -474,6 +474,13 @@ class TaskStats:
     """``"ok"``, ``"faulted"`` (its fault handler runs in its place) or ``"disabled"``."""
     consecutive_faults: int = 0
     """Faults of the task's own body since its last clean run (count)."""
+    paused_slots: int = 0
+    """Grid slots missed while the task was paused (count; never in ``skipped_slots``)."""
+    segment: int = 0
+    """The task's lattice: 0 for its first, +1 per ``reschedule`` (lateness, jitter and
+    drift are of the current segment; the counts are cumulative)."""
+    paused: bool = False
+    """Whether the task is paused now."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts of ints, floats, str and None (JSON-serialisable)."""
@@ -491,6 +498,9 @@ class TaskStats:
             "last_lateness_ns": self.last_lateness_ns,
             "fault_state": self.fault_state,
             "consecutive_faults": self.consecutive_faults,
+            "paused_slots": self.paused_slots,
+            "segment": self.segment,
+            "paused": self.paused,
         }
 
 

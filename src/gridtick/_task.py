@@ -232,6 +232,7 @@ class Task:
         "fn",
         "grid_index",
         "group",
+        "held",
         "is_coro",
         "late_by",
         "max_faults",
@@ -239,9 +240,13 @@ class Task:
         "nominal",
         "offset_ns",
         "overran",
+        "paused",
         "pending",
+        "pending_paused",
         "pending_skips",
         "period_ns",
+        "removal",
+        "removed",
         "run_end",
         "run_exc",
         "run_start",
@@ -250,6 +255,8 @@ class Task:
         "takes_cycle",
         "telemetry",
         "triggers",
+        "waiting_change",
+        "want",
     )
 
     def __init__(
@@ -286,6 +293,16 @@ class Task:
         self.cancel_handle: Any = None  # the timer that will cancel it
         self.overran = False  # ... and it was: account it as an overrun
         self.pending_skips = 0  # slots skipped while disabled, reported with the next run
+        # The live task set (see _live): the lattice the registry holds, whether the task
+        # is out of service (paused or removed: never submitted), its paused slots to
+        # hand to its next run, and what waits for its run in flight to finish.
+        self.want = (period_ns, offset_ns)
+        self.held = False
+        self.paused = False
+        self.removed = False
+        self.pending_paused = 0
+        self.removal: Any = None  # the future remove() returned, until it resolves
+        self.waiting_change: tuple[int, int] | None = None  # a reschedule after the run
         self.fd: int | None = None
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start

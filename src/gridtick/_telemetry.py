@@ -123,7 +123,9 @@ class TaskTelemetry:
         "on_full",
         "overrun_ns",
         "overruns",
+        "paused",
         "period_ns",
+        "segment",
         "skipped",
         "w_base",
         "w_cycles",
@@ -133,6 +135,7 @@ class TaskTelemetry:
         "w_max",
         "w_min",
         "w_overruns",
+        "w_paused",
         "w_skipped",
         "w_sum",
     )
@@ -157,6 +160,8 @@ class TaskTelemetry:
         self._slot = -1
         self._prev_start: int | None = None
         self.cycles = self.skipped = self.overruns = self.faults = 0
+        self.paused = 0  # slots missed while paused (never in skipped)
+        self.segment = 0  # +1 per re-timing: the grid is anchored afresh
         self.last_lateness: int | None = None
         self.lateness = Histogram()
         self.jitter = Histogram()
@@ -168,7 +173,7 @@ class TaskTelemetry:
         self.w_base: dict[int, int] = {}
         self.w_min: int | None = None  # None: no value folded in this window yet
         self.w_max = self.w_sum = 0
-        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
+        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
         self.w_first_index = self.w_first_slot = 0
         self._starts: list[int] = []  # ordinary runs, not yet accounted
         self._ends: list[int] = []
@@ -320,6 +325,40 @@ class TaskTelemetry:
         self.w_skipped += skipped
         self._slot += skipped
 
+    def add_paused(self, paused: int) -> None:
+        """Account slots missed while paused; the task's grid moves on by as many slots.
+
+        Given before the first run after a resume (or as a final account), so the
+        slot index, lateness and jitter of later runs stay on the task's own grid.
+        """
+        if not paused:
+            return
+        self.fold()
+        self.paused += paused
+        self.w_paused += paused
+        if self.anchored:
+            self._slot += paused
+            assert self._prev_start is not None
+            # jitter is the change in lateness: the previous run, moved to this grid slot
+            self._prev_start += paused * self.period_ns
+
+    def new_segment(self, period_ns: int, overrun_ns: int) -> None:
+        """A new lattice (re-timing): lateness, jitter and drift start afresh; counts go on.
+
+        Take the old segment's window first: the next one starts at the new anchor.
+        """
+        self.fold()
+        self.period_ns, self.overrun_ns = period_ns, overrun_ns
+        self.segment += 1
+        self._epoch = self._prev_start = None
+        self.anchored = False
+        self._slot = -1
+        self.last_lateness = None
+        self.lateness, self.jitter = Histogram(), Histogram()
+        self.fit.reset()
+        self._fit_index0 = 0
+        self.w_base = {}
+
     @property
     def pending(self) -> int:
         """Runs not yet folded into the histograms."""
@@ -407,7 +446,7 @@ class TaskTelemetry:
         self._fill_lateness()
         window: dict[str, int | float]
         if not self.w_cycles:
-            if not self.w_skipped:
+            if not self.w_skipped and not self.w_paused:
                 return None
             # no run since the last window, only the final account of skipped slots
             window = {
@@ -415,9 +454,11 @@ class TaskTelemetry:
                 "cycles": 0,
                 "first_index": self.cycles,
                 "last_index": self.cycles - 1,
-                "first_slot": self.slot - self.w_skipped + 1,
+                "first_slot": self.slot - self.w_skipped - self.w_paused + 1,
                 "last_slot": self.slot,
                 "skipped": self.w_skipped,
+                "paused": self.w_paused,
+                "segment": self.segment,
                 "overruns": 0,
                 "faults": 0,
                 "lateness_min_ns": 0,
@@ -428,7 +469,7 @@ class TaskTelemetry:
                 "window_start_ns": start_ns,
                 "window_end_ns": end_ns,
             }
-            self.w_skipped = 0
+            self.w_skipped = self.w_paused = 0
             return window
         p99 = self.lateness.percentile_since(self.w_base, 99)
         self.w_base = self.lateness.counts()
@@ -441,6 +482,8 @@ class TaskTelemetry:
             "first_slot": self.w_first_slot,
             "last_slot": self.slot,
             "skipped": self.w_skipped,
+            "paused": self.w_paused,
+            "segment": self.segment,
             "overruns": self.w_overruns,
             "faults": self.w_faults,
             "lateness_min_ns": low,
@@ -452,11 +495,21 @@ class TaskTelemetry:
             "window_end_ns": end_ns,
         }
         self.w_min, self.w_sum = None, 0
-        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = 0
+        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
         return window
 
-    def stats(self, fault_state: str = "ok", consecutive_faults: int = 0) -> TaskStats:
-        """A frozen snapshot of everything recorded so far."""
+    def stats(
+        self,
+        fault_state: str = "ok",
+        consecutive_faults: int = 0,
+        *,
+        paused_slots: int = 0,
+        paused: bool = False,
+    ) -> TaskStats:
+        """A frozen snapshot of everything recorded so far.
+
+        ``paused_slots``: paused slots not accounted here yet (a pause in progress).
+        """
         self.fold()
         return TaskStats(
             name=self.name,
@@ -472,4 +525,7 @@ class TaskTelemetry:
             last_lateness_ns=self.last_lateness,
             fault_state=fault_state,
             consecutive_faults=consecutive_faults,
+            paused_slots=self.paused + paused_slots,
+            segment=self.segment,
+            paused=paused,
         )

@@ -70,6 +70,10 @@ class MasterTimer(Protocol):
     def drain(self) -> int:
         """Consume and return the expirations since the last drain (0 = spurious)."""
 
+    def rearm(self, first_ns: int, interval_ns: int) -> None:
+        """Arm afresh (as ``start``, on the same loop and callback); pending expirations
+        are dropped. A timer without it is replaced by a new one when the base changes."""
+
     def close(self) -> None:
         """Stop waking; idempotent."""
 
@@ -215,6 +219,11 @@ class TimerFdMaster:
             raise
         self._timer, self._fd, self._loop = timer, timer.fileno(), loop
 
+    def rearm(self, first_ns: int, interval_ns: int) -> None:
+        # timerfd_settime resets the expiration count: nothing pending survives it.
+        assert self._timer is not None
+        self._timer.arm_absolute(first_ns, interval_ns)
+
     def drain(self) -> int:
         # TimerFd.read_expirations inlined: this runs once per tick, first thing.
         fd = self._fd
@@ -267,6 +276,10 @@ class ClockedMaster:
         self._first, self._interval, self._consumed = first_ns, interval_ns, 0
         self._armed()
 
+    def rearm(self, first_ns: int, interval_ns: int) -> None:
+        self._first, self._interval, self._consumed = first_ns, interval_ns, 0
+        self._armed()
+
     def _armed(self) -> None:
         raise NotImplementedError
 
@@ -305,6 +318,8 @@ class CallAtMaster(ClockedMaster):
         self._handle: asyncio.TimerHandle | None = None
 
     def _armed(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
         self._arm(self._first)
 
     def _arm(self, target_ns: int) -> None:

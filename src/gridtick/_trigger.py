@@ -29,6 +29,9 @@ class Trigger:
     def _attach(self, scheduler: Dispatcher, task: Task) -> None:
         self._targets.append((scheduler, task))
 
+    def _detach(self, scheduler: Dispatcher, task: Task) -> None:
+        self._targets = [(s, t) for s, t in self._targets if s is not scheduler or t is not task]
+
     def fire(self) -> None:
         """Wake the attached tasks (call from the event loop's thread)."""
         for scheduler, task in self._targets:

@@ -73,16 +73,15 @@ class Upkeep:
     _relative_factory: Callable[[asyncio.AbstractEventLoop], Any]
     _events: EventLog
     _state: SchedulerState
-    _tasks: list[Task]
     _by_name: dict[str, Task]
-    _kind_of: dict[int, str]
+    _kind_of: dict[int, tuple[str, int]]  # id(fn) -> (kind, tasks with that fn)
     _groups: dict[str, Group]
     _grid_groups: list[Group]
     _loop: Any
     _timer: MasterTimer | None
     _drain: Callable[[], int]
     _relative: Any
-    _legacy_handles: dict[str, Any]
+    _legacy_handles: dict[Task, Any]
     _stopped: asyncio.Future[None] | None
     _started: asyncio.Future[None] | None
     _run_task: asyncio.Task[None] | None
@@ -95,7 +94,8 @@ class Upkeep:
     _threadsafe_lock: threading.Lock
     _want_records: bool
     _failure: TaskFailedError | None
-    _ticks: int
+    _ticks: int  # master timer expirations since it was armed
+    _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
     _stalls: int
     _to_fold: collections.deque[TaskTelemetry]
     _fold_scheduled: bool
@@ -114,11 +114,11 @@ class Upkeep:
 
     def _last_tick_ns(self) -> int:
         """When the latest master-timer expiry was due."""
-        return (self._epoch_ns or 0) + self._ticks * self._base_ns
+        return self._tick_origin_ns + self._ticks * self._base_ns
 
     def _loop_stalled(self, expirations: int, now: int) -> None:
         # The first tick of this wake was due at `first`; the loop was blocked since.
-        first = (self._epoch_ns or 0) + (self._ticks - expirations + 1) * self._base_ns
+        first = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
         self._stalls += 1
         self._events.loop_stalled(now - first, expirations - 1, self._stalls)
 
@@ -193,7 +193,7 @@ class Upkeep:
     def _flush_windows(self) -> None:
         # At stop: every window summary that is left, at once.
         if self._epoch_ns is not None:
-            self._events.flush_windows(t.telemetry for t in self._tasks)
+            self._events.flush_windows(t.telemetry for t in list(self._by_name.values()))
 
     @loop_callback
     def _flush_windows_soon(self) -> None:
@@ -202,5 +202,6 @@ class Upkeep:
         if self._state is not SchedulerState.RUNNING:
             return  # the final account at stop does what is left
         deadline = self._tnow() + self._fold_budget_ns
-        if self._events.flush_windows_until((t.telemetry for t in self._tasks), deadline):
+        telemetries = [t.telemetry for t in list(self._by_name.values())]
+        if self._events.flush_windows_until(telemetries, deadline):
             self._call_soon(self._flush_windows_soon)

@@ -57,32 +57,38 @@ class VirtualMasterTimer(ClockedMaster):
     def __init__(self, vt: VirtualTime) -> None:
         super().__init__(vt.clock.now_ns)
         self._vt = vt
+        self._arming = 0  # deliveries scheduled under an earlier arming are dropped
         self.wakes = 0
         """Readiness events delivered so far."""
+        self.armings: list[tuple[int, int]] = []
+        """Every ``(first_ns, interval_ns)`` the timer was armed with, in order."""
 
     def _armed(self) -> None:
+        self._arming += 1
+        self.armings.append((self._first, self._interval))
         self._schedule_delivery()
 
     def _schedule_delivery(self) -> None:
         if self._interval == 0 and self._consumed:
             return  # one-shot, already served
         expiry = self._first + self._consumed * self._interval
-        self._vt._at(expiry + self._vt._latency(expiry), self._deliver)
+        arming = self._arming
+        self._vt._at(expiry + self._vt._latency(expiry), lambda: self._deliver(arming))
 
-    def _deliver(self) -> None:
-        if self._on_wake is None or self._loop is None:
+    def _deliver(self, arming: int) -> None:
+        if self._on_wake is None or self._loop is None or arming != self._arming:
             return
         if self._expired_by(self._now_ns()) > self._consumed:
             self.wakes += 1
-            self._loop.call_soon(self._wake_and_rearm)
+            self._loop.call_soon(self._wake_and_rearm, arming)
         else:
             self._schedule_delivery()
 
-    def _wake_and_rearm(self) -> None:
-        if self._on_wake is None:
+    def _wake_and_rearm(self, arming: int) -> None:
+        if self._on_wake is None or arming != self._arming:
             return
         self._on_wake()
-        if self._on_wake is not None:
+        if self._on_wake is not None and arming == self._arming:
             self._schedule_delivery()
 
 

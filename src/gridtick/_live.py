@@ -1,0 +1,338 @@
+"""The live task set, on the loop: changes applied between dispatch passes.
+
+``TaskSet`` (the public calls) validates a change in the caller's thread and
+hands it here; ``LiveSet`` applies it on the scheduler's loop, never inside a
+dispatch pass (a change asked for by a body runs right after its pass), so a
+pass always sees the set it started with. The rules:
+
+* **Phase.** Every task keeps the scheduler's epoch. A task added, resumed or
+  re-timed at ``now`` runs from the first slot of its lattice strictly after
+  ``now`` (a re-timing waits for a run in flight: it applies at the barrier).
+* **Removal.** A removed task is marked out of service at once (even from
+  another thread) and never submitted again; its future resolves with its
+  final statistics once a run in flight has finished or, with ``cancel=True``,
+  was cancelled (a cancellation asked for by ``remove`` is not a fault).
+* **Pause.** A paused task leaves the grid; the slots it misses are counted
+  in closed form at ``resume`` and handed to its next run as paused slots, so
+  its telemetry stays on its own grid (no new segment, no burst).
+* **Re-timing** starts a new telemetry segment: the old segment's window is
+  logged, lateness, jitter and drift start afresh, counts go on.
+* **The master timer follows the set.** When the base period changes it is
+  re-armed, absolute, on the same epoch, at the new base's next boundary; a
+  slot already due is served at once (never waits for that boundary).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+from ._dispatch import Dispatcher, Group
+from ._grid import GcdSet, GridTimer
+from ._log import FOREVER
+from ._modes import DispatchMode, SchedulerState
+from ._stats import TaskStats
+from ._task import Task
+from ._timer import MasterTimer, default_master_timer
+from ._upkeep import loop_callback
+
+__all__ = ["LiveSet", "in_loop_thread"]
+
+_NEVER_NS = 1 << 62  # an absolute expiry no monotonic clock reaches (timerfd accepts it)
+
+Future = asyncio.Future[TaskStats] | concurrent.futures.Future[TaskStats]
+
+
+def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
+    if loop is None:
+        return False
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False
+
+
+class LiveSet(Dispatcher):
+    """Applies changes of the task set on the loop (see the module docstring)."""
+
+    _live_gcd: GcdSet  # periods and non-zero offsets of the tasks on the loop's grids
+    _removing: set[Task]  # removed, their futures not resolved yet
+
+    # -- handing a change to the loop
+
+    def _on_loop(self, change: Callable[..., None], *args: Any) -> bool:
+        """Apply ``change(*args)`` on the loop; False if the loop is gone."""
+        loop = self._loop
+        if in_loop_thread(loop):
+            current: object = asyncio.current_task(loop)
+            if current is self._stand_in:  # inside a pass: right after it
+                loop.call_soon(self._apply, change, args)
+            else:
+                change(*args)
+            return True
+        try:
+            loop.call_soon_threadsafe(self._apply, change, args)
+        except RuntimeError:  # the loop is closed
+            return False
+        return True
+
+    @loop_callback
+    def _apply(self, change: Callable[..., None], args: tuple[Any, ...]) -> None:
+        change(*args)
+
+    # -- the changes
+
+    def _join_live(self, task: Task) -> None:
+        if self._state is not SchedulerState.RUNNING:
+            return  # stopped meanwhile: registered, never runs
+        group = self._groups.setdefault(task.group.name, task.group)
+        task.group = group
+        task.telemetry.on_full = self._fold_soon
+        task.telemetry.on_anomaly = self._on_telemetry_anomaly
+        fields: dict[str, Any] = {"task": task.name, "group": group.name}
+        if not task.period_ns:
+            fields.update(kind="event", period_ns=0, offset_ns=0)
+            if task.fd is not None:
+                self._loop.add_reader(task.fd, self._on_fd_ready, task)
+            if task.pending:
+                task.pending = False
+                self._fire(task)
+        elif self._mode is DispatchMode.LEGACY:
+            task.group = Group(f"legacy:{task.name}", legacy=True)
+            task.group.cyclic[0] = task
+            self._arm_legacy(task)
+            fields.update(kind="cyclic", period_ns=task.period_ns, offset_ns=task.offset_ns)
+        else:
+            grid = self._grid_of(group)
+            task.grid_index = grid.add(task.period_ns, task.offset_ns, after_ns=self._now())
+            group.cyclic[task.grid_index] = task
+            self._lattice_in(task.period_ns, task.offset_ns)
+            fields.update(
+                kind="cyclic",
+                period_ns=task.period_ns,
+                offset_ns=task.offset_ns,
+                first_slot_ns=grid.next_of(task.grid_index),
+            )
+        self._events.log.info("task_added", **fields)
+
+    def _leave_live(self, task: Task, cancel: bool, future: Future) -> None:
+        self._removing.add(task)
+        task.removal = future
+        if self._state is not SchedulerState.RUNNING:
+            self._removed(task)  # the scheduler's own account is final
+            return
+        at = self._now()
+        group = task.group
+        if task.period_ns:
+            handle = self._legacy_handles.pop(task, None)
+            if handle is not None:
+                handle.cancel()
+            grid = group.grid
+            if grid is not None and task.grid_index in grid:
+                skipped, paused = grid.remove(task.grid_index, at)
+                del group.cyclic[task.grid_index]
+                self._lattice_out(task.period_ns, task.offset_ns)
+                self._account_left(task, skipped, paused)
+        else:
+            for trigger in task.triggers:
+                trigger._detach(self, task)
+            if task.fd is not None and not task.paused:
+                self._loop.remove_reader(task.fd)
+            if task in group.pending:
+                group.pending.remove(task)
+        if task.run_task is not None and cancel:
+            task.run_task.cancel()
+        if task not in group.phase:  # else its run is accounted at the barrier first
+            self._removed(task, at)
+
+    def _removed(self, task: Task, at: int | None = None) -> None:
+        """The removed task's last run is accounted: its final window, stats, event."""
+        self._removing.discard(task)
+        future, task.removal = task.removal, None
+        self._account_left(task)
+        self._events.flush_window_of(task.telemetry)
+        stats = self._task_stats(task)
+        self._events.log.info(
+            "task_removed",
+            task=task.name,
+            at_ns=self._now() if at is None else at,
+            cycles=stats.cycles,
+            skipped_slots=stats.skipped_slots,
+            paused_slots=stats.paused_slots,
+        )
+        if future is not None and not future.done():
+            future.set_result(stats)
+
+    def _pause_live(self, task: Task) -> None:
+        if task.paused or task.removed or self._state is not SchedulerState.RUNNING:
+            return
+        at = self._now()
+        task.paused = task.held = task.disabled = True
+        first = None
+        grid = task.group.grid
+        if task.period_ns:
+            handle = self._legacy_handles.pop(task, None)
+            if handle is not None:
+                handle.cancel()
+            if grid is not None and task.grid_index in grid:
+                task.pending_skips += grid.pause(task.grid_index, at)
+                first = grid.next_of(task.grid_index)
+        elif task.fd is not None:
+            self._loop.remove_reader(task.fd)
+        self._events.log.info("task_paused", task=task.name, at_ns=at, first_slot_ns=first)
+
+    def _resume_live(self, task: Task) -> None:
+        if not task.paused or task.removed or self._state is not SchedulerState.RUNNING:
+            return
+        at = self._now()
+        task.paused = task.held = False
+        paused, first = 0, None
+        grid = task.group.grid
+        if task.period_ns:
+            if task.group.legacy:
+                if task.run_task is None:
+                    self._arm_legacy(task)
+            elif grid is not None and task.grid_index in grid:
+                paused = grid.resume(task.grid_index, at)
+                first = grid.next_of(task.grid_index)
+                task.pending_paused += paused
+        elif task.fd is not None:
+            self._loop.add_reader(task.fd, self._on_fd_ready, task)
+        # the next run hands the skipped and paused slots over (see Dispatcher._submit)
+        task.disabled = (
+            task.fault_state == "disabled" or bool(task.pending_skips) or bool(task.pending_paused)
+        )
+        self._events.log.info(
+            "task_resumed", task=task.name, at_ns=at, first_slot_ns=first, paused_slots=paused
+        )
+
+    def _retime_live(self, task: Task, period: int, offset: int) -> None:
+        if task.removed or self._state is not SchedulerState.RUNNING:
+            return
+        if task in task.group.phase:  # a run in flight: the new lattice starts after it
+            task.waiting_change = (period, offset)
+            return
+        task.waiting_change = None
+        at = self._now()
+        old_period, old_offset = task.period_ns, task.offset_ns
+        self._events.flush_window_of(task.telemetry)  # the old segment's last window
+        first = None
+        grid = task.group.grid
+        skipped = paused = 0
+        if task.group.legacy:
+            handle = self._legacy_handles.pop(task, None)
+            if handle is not None:
+                handle.cancel()
+        elif grid is not None:
+            skipped, paused = grid.retime(task.grid_index, period, offset, after_ns=at)
+            first = grid.next_of(task.grid_index)
+            self._lattice_out(old_period, old_offset)
+            self._lattice_in(period, offset)
+        self._account_left(task, skipped, paused)
+        task.period_ns, task.offset_ns = period, offset
+        task.telemetry.new_segment(period, task.budget_ns or period)
+        if task.group.legacy and not task.paused:
+            self._arm_legacy(task)
+        self._events.log.info(
+            "task_rescheduled",
+            task=task.name,
+            period_ns=period,
+            offset_ns=offset,
+            first_slot_ns=first,
+            segment=task.telemetry.segment,
+            old_period_ns=old_period,
+            old_offset_ns=old_offset,
+        )
+
+    def _after_barrier(self, task: Task) -> None:
+        """A run that waited for its barrier is accounted: what waited for it, now."""
+        if task.removal is not None:
+            self._removed(task)
+        elif task.waiting_change is not None:
+            self._retime_live(task, *task.waiting_change)
+
+    # -- helpers
+
+    def _account_left(self, task: Task, skipped: int = 0, paused: int = 0) -> None:
+        """Slots a task will not report with a run any more: into its account now."""
+        skipped += task.pending_skips
+        paused += task.pending_paused
+        task.pending_skips = task.pending_paused = 0
+        if skipped:
+            task.telemetry.add_skipped(skipped)
+        task.telemetry.add_paused(paused)
+
+    def _task_stats(self, task: Task) -> TaskStats:
+        paused = task.pending_paused
+        grid = task.group.grid
+        if task.paused and grid is not None and task.grid_index in grid:
+            paused += grid.paused_slots(task.grid_index, self._now())
+        stats = task.telemetry.stats(
+            task.fault_state or "ok",
+            task.consecutive_faults,
+            paused_slots=paused,
+            paused=task.paused,
+        )
+        if task.pending_skips:  # skipped while disabled, reported with its next run
+            stats = dataclasses.replace(
+                stats, skipped_slots=stats.skipped_slots + task.pending_skips
+            )
+        return stats
+
+    def _new_timer(self) -> MasterTimer:
+        factory = self._timer_factory or functools.partial(default_master_timer, self._now)
+        return factory()
+
+    def _grid_of(self, group: Group) -> GridTimer:
+        if group.grid is None:
+            assert self._epoch_ns is not None
+            group.grid = GridTimer(self._epoch_ns, [])
+            self._grid_groups.append(group)
+        return group.grid
+
+    def _lattice_in(self, period: int, offset: int) -> None:
+        self._live_gcd.add(period)
+        if offset:
+            self._live_gcd.add(offset)
+        self._follow_base()
+
+    def _lattice_out(self, period: int, offset: int) -> None:
+        self._live_gcd.remove(period)
+        if offset:
+            self._live_gcd.remove(offset)
+        self._follow_base()
+
+    def _follow_base(self) -> None:
+        """Re-arm the master timer when the base period changed (absolute, same epoch)."""
+        base = self._live_gcd.gcd
+        if base == self._base_ns or self._epoch_ns is None:
+            return
+        self._base_ns = base
+        self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000) if base else 250_000
+        epoch, now = self._epoch_ns, self._now()
+        if base:
+            first, interval = epoch + (max(now - epoch, 0) // base + 1) * base, base
+        else:
+            first, interval = (self._end_ns if self._end_ns < FOREVER else _NEVER_NS), 0
+        self._tick_origin_ns, self._ticks = first - base, 0
+        timer = self._timer
+        rearm = getattr(timer, "rearm", None)
+        if rearm is not None:
+            rearm(first, interval)
+        else:  # a timer that cannot re-arm: a fresh one from the factory
+            if timer is not None:
+                timer.close()
+            timer = self._new_timer()
+            timer.start(self._loop, self._on_wake, first, interval)
+            self._timer, self._drain = timer, timer.drain
+        # A slot already due (the old timer's wake was dropped): serve it now.
+        for group in self._grid_groups:
+            grid = group.grid
+            if grid is not None and not group.open:
+                deadline = grid.next_deadline_ns()
+                if deadline is not None and deadline <= now:
+                    self._call_soon(self._resume_group, group)
