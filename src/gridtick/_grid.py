@@ -370,6 +370,13 @@ class GridTimer:
                 del joins[key]
         self._free.append(j)
 
+    def shrink(self) -> None:
+        """Copy the per-task tables: a dict keeps its size after deletions, a copy does not."""
+        self._lattice_of = dict(self._lattice_of)
+        self._paused = dict(self._paused)
+        self._members = [dict(m) for m in self._members]
+        self._plan()
+
     def _compact(self) -> None:
         """Renumber the lattices once most slots are free, so churn leaves nothing behind."""
         free = self._free
@@ -587,6 +594,10 @@ class GcdSet:
         self._free.append(leaf)
         if self._size > 8 and len(self._leaf) < self._size // 4:
             self._resize(self._size // 2)
+
+    def shrink(self) -> None:
+        """Copy the tables (see ``GridTimer.shrink``)."""
+        self._count, self._leaf = dict(self._count), dict(self._leaf)
 
     def _set(self, leaf: int, value: int) -> None:
         tree = self._tree

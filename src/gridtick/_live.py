@@ -28,6 +28,7 @@ import asyncio
 import concurrent.futures
 import dataclasses
 import functools
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -60,6 +61,9 @@ class LiveSet(Dispatcher):
     """Applies changes of the task set on the loop (see the module docstring)."""
 
     _live_gcd: GcdSet  # periods and non-zero offsets of the tasks on the loop's grids
+    _removals: int  # since the tables were last shrunk
+    _lock: threading.Lock  # the registry's: names, kinds, the base period of the set
+    _gcd: GcdSet  # periods and non-zero offsets of every registered cyclic task
     _removing: set[Task]  # removed, their futures not resolved yet
 
     # -- handing a change to the loop
@@ -117,7 +121,7 @@ class LiveSet(Dispatcher):
                 offset_ns=task.offset_ns,
                 first_slot_ns=grid.next_of(task.grid_index),
             )
-        self._events.log.info("task_added", **fields)
+        self._events.defer("info", "task_added", fields)
 
     def _leave_live(self, task: Task, cancel: bool, future: Future) -> None:
         self._removing.add(task)
@@ -156,16 +160,37 @@ class LiveSet(Dispatcher):
         self._account_left(task)
         self._events.flush_window_of(task.telemetry)
         stats = self._task_stats(task)
-        self._events.log.info(
+        self._events.defer(
+            "info",
             "task_removed",
-            task=task.name,
-            at_ns=self._now() if at is None else at,
-            cycles=stats.cycles,
-            skipped_slots=stats.skipped_slots,
-            paused_slots=stats.paused_slots,
+            {
+                "task": task.name,
+                "at_ns": self._now() if at is None else at,
+                "cycles": stats.cycles,
+                "skipped_slots": stats.skipped_slots,
+                "paused_slots": stats.paused_slots,
+            },
         )
         if future is not None and not future.done():
             future.set_result(stats)
+        self._events.forget(task.name)
+        self._removals += 1
+        if self._removals >= 1024 and self._removals >= len(self._by_name):
+            self._shrink()
+
+    def _shrink(self) -> None:
+        """After many removals: copy the tables, so memory returns to what the set needs."""
+        self._removals = 0
+        with self._lock:
+            self._by_name = dict(self._by_name)
+            self._kind_of = dict(self._kind_of)
+            self._gcd.shrink()
+        self._live_gcd.shrink()
+        self._events.shrink()
+        for group in self._groups.values():
+            group.cyclic = dict(group.cyclic)
+            if group.grid is not None:
+                group.grid.shrink()
 
     def _pause_live(self, task: Task) -> None:
         if task.paused or task.removed or self._state is not SchedulerState.RUNNING:
@@ -183,7 +208,9 @@ class LiveSet(Dispatcher):
                 first = grid.next_of(task.grid_index)
         elif task.fd is not None:
             self._loop.remove_reader(task.fd)
-        self._events.log.info("task_paused", task=task.name, at_ns=at, first_slot_ns=first)
+        self._events.defer(
+            "info", "task_paused", {"task": task.name, "at_ns": at, "first_slot_ns": first}
+        )
 
     def _resume_live(self, task: Task) -> None:
         if not task.paused or task.removed or self._state is not SchedulerState.RUNNING:
@@ -206,8 +233,10 @@ class LiveSet(Dispatcher):
         task.disabled = (
             task.fault_state == "disabled" or bool(task.pending_skips) or bool(task.pending_paused)
         )
-        self._events.log.info(
-            "task_resumed", task=task.name, at_ns=at, first_slot_ns=first, paused_slots=paused
+        self._events.defer(
+            "info",
+            "task_resumed",
+            {"task": task.name, "at_ns": at, "first_slot_ns": first, "paused_slots": paused},
         )
 
     def _retime_live(self, task: Task, period: int, offset: int) -> None:
@@ -237,15 +266,18 @@ class LiveSet(Dispatcher):
         task.telemetry.new_segment(period, task.budget_ns or period)
         if task.group.legacy and not task.paused:
             self._arm_legacy(task)
-        self._events.log.info(
+        self._events.defer(
+            "info",
             "task_rescheduled",
-            task=task.name,
-            period_ns=period,
-            offset_ns=offset,
-            first_slot_ns=first,
-            segment=task.telemetry.segment,
-            old_period_ns=old_period,
-            old_offset_ns=old_offset,
+            {
+                "task": task.name,
+                "period_ns": period,
+                "offset_ns": offset,
+                "first_slot_ns": first,
+                "segment": task.telemetry.segment,
+                "old_period_ns": old_period,
+                "old_offset_ns": old_offset,
+            },
         )
 
     def _after_barrier(self, task: Task) -> None:

@@ -88,6 +88,15 @@ class EventLog:
         self._last_logged[key] = now
         return False
 
+    def forget(self, task: str) -> None:
+        """A task is gone: drop its throttle state (a re-added name starts afresh)."""
+        for event in ("slot_skipped", "task_overrun", "task_failed", "on_cycle_failed"):
+            self._last_logged.pop((task, event), None)
+
+    def shrink(self) -> None:
+        """Copy the throttle table: a dict keeps its size after deletions, a copy does not."""
+        self._last_logged = dict(self._last_logged)
+
     def anomaly(self, task: str, event: str, **fields: Any) -> None:
         """``slot_skipped``, ``task_overrun``, ...: the first per task and interval."""
         if not self._throttled((task, event)):
@@ -143,6 +152,7 @@ class EventLog:
             return
         window = telemetry.take_window(self.window_start_ns, self._tnow())
         if window is not None:
+            self.flush()  # events queued before it come first
             self.log.info("cycle_window", task=telemetry.name, **window)
 
     def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
@@ -156,6 +166,8 @@ class EventLog:
         """
         if not self.window_ns or self.log is None:
             return False
+        if self._queue:
+            self.flush()  # events queued before the windows come first
         todo = self._window_todo
         if not todo:
             self._window_end_ns = self._tnow()

@@ -153,6 +153,7 @@ class Scheduler(TaskSet):
         self._live_gcd = GcdSet()
         self._registered = 0
         self._removing: set[Task] = set()
+        self._removals = 0
         self._groups: dict[str, Group] = {}
         self._grid_groups: list[Group] = []
         self._loop: Any = None  # the running loop, from run() on

@@ -6,6 +6,8 @@ import contextvars
 import functools
 import inspect
 import numbers
+import types
+import weakref
 from collections.abc import Callable
 from datetime import timedelta
 from fractions import Fraction
@@ -159,8 +161,24 @@ def resolve_fault_options(
     return policy, handler, max_faults, limit, on_overrun == "cancel"
 
 
+_inspected: weakref.WeakKeyDictionary[Any, tuple[bool, bool, str]] = weakref.WeakKeyDictionary()
+
+
 def inspect_callable(fn: object) -> tuple[bool, bool, str]:
-    """(is_coroutine_function, takes_cycle, default_name) of a task body, or a clear error."""
+    """(is_coroutine_function, takes_cycle, default_name) of a task body, or a clear error.
+
+    Remembered per plain function (a service adding many tasks of one body pays
+    for ``inspect.signature`` once).
+    """
+    if type(fn) is types.FunctionType:
+        known = _inspected.get(fn)
+        if known is None:
+            known = _inspected[fn] = _inspect_callable(fn)
+        return known
+    return _inspect_callable(fn)
+
+
+def _inspect_callable(fn: object) -> tuple[bool, bool, str]:
     if inspect.iscoroutine(fn):
         raise SignatureError(
             f"`fn` must be a function or coroutine function, not a coroutine object (got {fn!r}); "

@@ -12,13 +12,11 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextvars
-import threading
 from collections.abc import Callable
 from typing import Any, TypeVar
 
 from ._dispatch import Group, use_body
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
-from ._grid import GcdSet
 from ._live import Future, LiveSet, in_loop_thread
 from ._modes import SchedulerState
 from ._task import Body, Task, inspect_callable, resolve_fault_options, resolve_period
@@ -38,8 +36,6 @@ def _apply_fault_options(task: Task, options: tuple[str, Body | None, int, int, 
 class TaskSet(LiveSet):
     """Registration of cyclic and event tasks, and its changes, with every check first."""
 
-    _lock: threading.Lock  # the registry's: names, kinds, the base period of the set
-    _gcd: GcdSet  # periods and non-zero offsets of every registered cyclic task
     _min_base_ns: int
     _registered: int  # registrations so far (the order of tasks before start)
 
