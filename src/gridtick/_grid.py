@@ -484,9 +484,10 @@ class GridTimer:
 
     def _plan(self) -> None:
         heap = self._heap
-        alive, nexts = self._alive, self._next
-        while heap and (not alive[heap[0][1]] or nexts[heap[0][1]] != heap[0][0]):
-            heapq.heappop(heap)  # the top entry is always live
+        if len(heap) > len(self._alive) - len(self._free):  # stale entries: keep none on top
+            alive, nexts = self._alive, self._next
+            while heap and (not alive[heap[0][1]] or nexts[heap[0][1]] != heap[0][0]):
+                heapq.heappop(heap)
         if not heap:
             self.upcoming = None
             return
