@@ -20,7 +20,7 @@ from ._grid import Due, GridTimer, base_period_ns
 from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
-from ._stats import Summary, TaskStats, format_stats
+from ._stats import Summary, TaskStats, WakeStats, format_stats
 from ._telemetry import Cycle, CycleRecord
 from ._timer import MasterTimer, timerfd_available
 from ._trigger import Trigger
@@ -48,6 +48,7 @@ __all__ = [
     "TaskStats",
     "TimerError",
     "Trigger",
+    "WakeStats",
     "__version__",
     "base_period_ns",
     "format_stats",

@@ -32,6 +32,7 @@ import inspect
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from ._congestion import split_wake
 from ._eager import (
     RUN_DONE,
     StandIn,
@@ -108,6 +109,20 @@ class Dispatcher(Upkeep):
                 self._serve(self._grid_groups, now)
             # The wake is accounted after its runs started, off the wake-to-start path.
             self._ticks += expirations
+            probe = self._probe
+            if probe is not None and self._base_ns:  # why it was late (see _congestion)
+                # late since the first tick this wake drained: merged ticks count in full
+                expiry = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
+                late = now - expiry
+                if late >= 0:
+                    host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
+                    self._wake_late.append(late)
+                    self._wake_host.append(host)
+                    if late - host > host and late - host >= self._congestion_ns:
+                        self._loop_congested(late, host)
+                    if len(self._wake_late) >= 256 and not self._fold_scheduled:
+                        self._fold_scheduled = True
+                        self._call_soon(self._fold)
             if expirations > 1 or (
                 self._stall_ns and now - self._last_tick_ns() > self._stall_ns
             ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold

@@ -111,6 +111,15 @@ class EventLog:
                 {"task": task, "index": index, "error": repr(exc), "exc_info": exc},
             )
 
+    def loop_congested(self, loop_ns: int, host_ns: int, congested: int) -> None:
+        """A wake that waited mostly behind other callbacks: the first per interval."""
+        if not self._throttled(("", "loop_congested")):
+            self.defer(
+                "warning",
+                "loop_congested",
+                {"loop_ns": loop_ns, "host_ns": host_ns, "congested_wakes": congested},
+            )
+
     def loop_stalled(self, blocked_ns: int, missed_ticks: int, stalls: int) -> None:
         """The loop was blocked past a tick. A stall longer than the last one logged is
         logged even inside the interval: the worst must not hide behind a small one."""

@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from ._clock import as_now_ns
+from ._congestion import SelectProbe
 from ._dispatch import Group, RelativeTimer, no_wake
 from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
@@ -31,7 +32,7 @@ from ._live import _NEVER_NS
 from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
 from ._realtime import GcIdle, RealtimeSettings
-from ._stats import TaskStats
+from ._stats import Histogram, TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
 from ._taskset import TaskSet, in_loop_thread
 from ._telemetry import CycleRecord, TaskTelemetry
@@ -72,6 +73,9 @@ class Scheduler(TaskSet):
     * ``min_base_period`` (seconds or ``timedelta``) / ``min_base_period_ns``: the
       finest base period the set may reach (default 100 µs); a task or re-timing
       that would make the gcd of all periods and offsets finer is refused.
+    * ``congestion_threshold``: seconds; a wake later than this mostly because the
+      loop was busy with other callbacks logs ``loop_congested`` (default: a
+      quarter of the base period, at least 50 µs). See ``wake_stats()``.
     * ``timer``: factory of the master timer (default: timerfd, or absolute
       ``call_at`` where timerfd is missing); ``relative_timer``: factory of
       LEGACY's relative timer, given the loop.
@@ -102,6 +106,7 @@ class Scheduler(TaskSet):
         relative_timer: Callable[[asyncio.AbstractEventLoop], Any] | None = None,
         min_base_period: object = None,
         min_base_period_ns: int | None = None,
+        congestion_threshold: object = None,
     ) -> None:
         if not isinstance(mode, DispatchMode):
             raise ConfigurationError(
@@ -180,6 +185,17 @@ class Scheduler(TaskSet):
         self._fold_scheduled = False
         self._fold_budget_ns = 250_000
         self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
+        self._probe: SelectProbe | None = None
+        self._wake_late: list[int] = []
+        self._wake_host: list[int] = []
+        self._wake_hists = (Histogram(), Histogram(), Histogram())
+        self._congested = 0
+        self._congestion_ns = (
+            0
+            if congestion_threshold is None
+            else to_ns(congestion_threshold, "congestion_threshold")
+        )
+        self._default_clock = clock is None
 
     # ------------------------------------------------------------------ registration
 
@@ -219,6 +235,20 @@ class Scheduler(TaskSet):
         ``remove`` returned); a re-added name shows its new task.
         """
         return {t.name: self._task_stats(t) for t in self._task_list()}
+
+    def wake_stats(self) -> WakeStats:
+        """The master timer's wakes: lateness and, on asyncio, its host and loop parts."""
+        self._fold_wakes()
+        lateness, host, loop = (h.summary() for h in self._wake_hists)
+        split = self._probe is not None or bool(host.count)
+        return WakeStats(
+            wakes=lateness.count,
+            lateness=lateness,
+            host=host if split else None,
+            loop=loop if split else None,
+            congested_wakes=self._congested,
+            split=split,
+        )
 
     def _task_list(self) -> list[Task]:
         return list(self._by_name.values())  # a copy: another thread may change the set
@@ -317,6 +347,10 @@ class Scheduler(TaskSet):
         self._base_ns = base = self.base_period_ns
         # a quarter of the base period per fold slice, within [50 µs, 1 ms]
         self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
+        if not self._congestion_ns:
+            self._congestion_ns = max(base // 4, 50_000)
+        if self._default_clock:  # the split needs the selector's instants on our clock
+            self._probe = SelectProbe.install(loop, self._now)
         epoch = self._now()  # sampled once, before arming, so no tick lands just before a slot
         if self._align and base:
             epoch = -(-epoch // base) * base
@@ -389,6 +423,9 @@ class Scheduler(TaskSet):
         """Remove every wake source from the loop (idempotent)."""
         timer, self._timer = self._timer, None
         self._drain = no_wake
+        probe, self._probe = self._probe, None
+        if probe is not None:
+            probe.remove()
         try:
             if timer is not None:
                 timer.close()
@@ -444,6 +481,7 @@ class Scheduler(TaskSet):
                 faults=sum(t.telemetry.faults for t in tasks),
                 overruns=sum(t.telemetry.overruns for t in tasks),
                 loop_stalls=self._stalls,
+                congested_wakes=self._congested,
             )
 
     def _account_pending_skips(self) -> None:

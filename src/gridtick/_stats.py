@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from itertools import accumulate
 from typing import ClassVar
 
-__all__ = ["Histogram", "LinearFit", "Summary", "TaskStats", "format_stats"]
+__all__ = ["Histogram", "LinearFit", "Summary", "TaskStats", "WakeStats", "format_stats"]
 
 _SUB_BITS = 6
 """log2 of the sub-buckets per power of two; relative error <= 2**-(_SUB_BITS + 1)."""
@@ -501,6 +501,41 @@ class TaskStats:
             "paused_slots": self.paused_slots,
             "segment": self.segment,
             "paused": self.paused,
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class WakeStats:
+    """Frozen statistics of the master timer's wakes (``Scheduler.wake_stats()``).
+
+    A wake's lateness is ``now - expiry`` of the latest tick it drained; where the
+    split is available (the standard asyncio loop) it is the sum of ``host``
+    (expiry to the selector's return: the kernel's wake latency) and ``loop``
+    (the time the tick waited behind other callbacks of the event loop).
+    """
+
+    wakes: int
+    """Master-timer wakes measured (count)."""
+    lateness: Summary
+    """Wake lateness, ns: ``now - expiry`` at the wake."""
+    host: Summary | None
+    """Its part owed to the host, ns; ``None`` where the split is not available."""
+    loop: Summary | None
+    """Its part owed to the event loop's other callbacks, ns; ``None`` likewise."""
+    congested_wakes: int
+    """Wakes whose loop part dominated (above the host part and the threshold) (count)."""
+    split: bool
+    """Whether the host/loop split is measured on this loop (asyncio: yes, uvloop: no)."""
+
+    def to_dict(self) -> dict[str, object]:
+        """Nested plain dicts (JSON-serialisable)."""
+        return {
+            "wakes": self.wakes,
+            "lateness": self.lateness.to_dict(),
+            "host": None if self.host is None else self.host.to_dict(),
+            "loop": None if self.loop is None else self.loop.to_dict(),
+            "congested_wakes": self.congested_wakes,
+            "split": self.split,
         }
 
 

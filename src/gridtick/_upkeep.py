@@ -16,11 +16,13 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from ._congestion import SelectProbe
 from ._eager import StandIn
 from ._exceptions import TaskFailedError
 from ._log import FOREVER, EventLog
 from ._modes import SchedulerState
 from ._realtime import GcIdle, RealtimeSettings
+from ._stats import Histogram
 from ._telemetry import CycleRecord, TaskTelemetry
 from ._timer import MasterTimer
 
@@ -101,6 +103,13 @@ class Upkeep:
     _fold_scheduled: bool
     _fold_budget_ns: int
     _stand_in: StandIn
+    # wakes (see _congestion): buffered lateness and host part, folded off the hot path
+    _probe: SelectProbe | None
+    _wake_late: list[int]
+    _wake_host: list[int]
+    _wake_hists: tuple[Histogram, Histogram, Histogram]  # lateness, host, loop
+    _congested: int
+    _congestion_ns: int
 
     # Provided by the layers above.
     def stop(self) -> None:
@@ -115,6 +124,21 @@ class Upkeep:
     def _last_tick_ns(self) -> int:
         """When the latest master-timer expiry was due."""
         return self._tick_origin_ns + self._ticks * self._base_ns
+
+    def _fold_wakes(self) -> None:
+        late, host = self._wake_late, self._wake_host
+        if not late:
+            return
+        self._wake_late, self._wake_host = [], []
+        lateness, host_hist, loop_hist = self._wake_hists
+        lateness.record_many(late)
+        if host:
+            host_hist.record_many(host)
+            loop_hist.record_many([a - b for a, b in zip(late, host, strict=True)])
+
+    def _loop_congested(self, late: int, host: int) -> None:
+        self._congested += 1
+        self._events.loop_congested(late - host, host, self._congested)
 
     def _loop_stalled(self, expirations: int, now: int) -> None:
         # The first tick of this wake was due at `first`; the loop was blocked since.
@@ -148,6 +172,8 @@ class Upkeep:
     @loop_callback
     def _fold(self) -> None:
         self._fold_scheduled = False
+        if len(self._wake_late) >= 256:
+            self._fold_wakes()
         to_fold = self._to_fold
         deadline = self._tnow() + self._fold_budget_ns
         while to_fold:

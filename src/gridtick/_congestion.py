@@ -1,0 +1,76 @@
+"""Why a wake was late: the host's wake latency apart from the loop's congestion.
+
+A master-timer wake is late by ``now - expiry`` (the first expiry it drains:
+when ticks were merged, the lateness counts from the first of them). Two things make it so, and a
+user needs to know which: the **host** (the kernel waking the thread after the
+timer expired: idle states, other processes, a vCPU preempted) and the
+**loop** (the event loop was busy with other callbacks, and the tick waited
+behind them). On the standard asyncio loop both can be seen exactly from the
+selector call that delivered the wake: a probe stamps each ``select()`` call
+and return (two clock reads per loop iteration, no syscall), and
+
+    host = return - max(call, expiry)       (clamped to [0, late])
+    loop = late - host
+
+so a tick that expired while the loop was in ``select`` owes ``return -
+expiry`` to the host and the callbacks run ahead of it in that iteration to
+the loop; a tick that expired while the loop was busy owes the whole wait
+until the next ``select`` (and the callbacks after it) to the loop.
+
+Limits. uvloop (libuv) exposes no hook around its poll: there the split is not
+available and only the wake's total lateness is kept. A loop whose selector
+is not ``selectors``-based likewise. The split is per wake (the master timer
+wakes once per tick for every task); a task's own lateness adds its place in
+the dispatch pass, which is neither.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import selectors
+from collections.abc import Callable
+from typing import Any
+
+__all__ = ["SelectProbe", "split_wake"]
+
+
+class SelectProbe:
+    """Stamps every ``select()`` of an asyncio selector loop (see the module docstring)."""
+
+    __slots__ = ("_now", "_selector", "call_ns", "return_ns")
+
+    def __init__(self, selector: selectors.BaseSelector, now: Callable[[], int]) -> None:
+        self._selector = selector
+        self._now = now
+        self.call_ns = self.return_ns = 0
+        select = selector.select
+
+        def stamped(timeout: float | None = None) -> Any:
+            self.call_ns = now()
+            try:
+                return select(timeout)
+            finally:
+                self.return_ns = now()
+
+        selector.select = stamped  # type: ignore[method-assign]
+
+    @classmethod
+    def install(
+        cls, loop: asyncio.AbstractEventLoop, now: Callable[[], int]
+    ) -> SelectProbe | None:
+        """A probe on ``loop``'s selector, or ``None`` where none can be installed (uvloop)."""
+        selector = getattr(loop, "_selector", None)
+        if not isinstance(selector, selectors.BaseSelector) or "select" in vars(selector):
+            return None  # not a selector loop, or already probed
+        return cls(selector, now)
+
+    def remove(self) -> None:
+        vars(self._selector).pop("select", None)
+
+
+def split_wake(late_ns: int, expiry_ns: int, call_ns: int, return_ns: int) -> int:
+    """The host's part of a wake ``late_ns`` late (the loop's part is the rest)."""
+    host = return_ns - (call_ns if call_ns > expiry_ns else expiry_ns)
+    if host < 0:
+        return 0
+    return late_ns if host > late_ns else host

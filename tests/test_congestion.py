@@ -1,0 +1,79 @@
+"""Why a wake was late: the host/loop split of the master timer's wakes."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+import uvloop
+from structlog.testing import capture_logs
+
+import gridtick
+from gridtick._congestion import split_wake
+
+P = 1_000_000
+
+
+@pytest.mark.parametrize(
+    ("late", "expiry", "call", "ret", "host"),
+    [
+        (300, 1000, 500, 1100, 100),  # in select at expiry: 100 host, 200 behind callbacks
+        (300, 1000, 1200, 1210, 10),  # busy at expiry: only the select itself is the host's
+        (50, 1000, 900, 1050, 50),  # nothing ran ahead of the tick: all host
+        (50, 1000, 900, 1200, 50),  # clock reads straddling: clamped to the lateness
+        (50, 1000, 1100, 1090, 0),  # never negative
+    ],
+)
+def test_split_wake(late: int, expiry: int, call: int, ret: int, host: int) -> None:
+    """The host's part is from the later of expiry and select call to its return."""
+    assert split_wake(late, expiry, call, ret) == host
+
+
+@pytest.mark.realtime
+def test_busy_loop_is_reported_as_loop_congestion() -> None:
+    """Callbacks blocking the loop for 2 ms make wakes late by the loop, not the host."""
+
+    async def main() -> tuple[gridtick.WakeStats, list[dict[str, object]]]:
+        sched = gridtick.Scheduler(congestion_threshold=0.0005)
+        sched.add_cyclic(lambda: None, period_ns=P, name="t")
+        loop = asyncio.get_running_loop()
+
+        def hog() -> None:
+            end = time.monotonic() + 0.002
+            while time.monotonic() < end:
+                pass
+            handles.append(loop.call_later(0.005, hog))
+
+        handles: list[asyncio.TimerHandle] = []
+        with capture_logs() as logs:
+            async with sched:
+                hog()
+                await asyncio.sleep(0.3)
+                handles[-1].cancel()
+        return sched.wake_stats(), logs
+
+    stats, logs = asyncio.run(main())
+    assert stats.split and stats.host is not None and stats.loop is not None
+    assert stats.wakes >= 20  # fewer than ticks: a 2 ms hog merges them
+    assert stats.congested_wakes >= 2  # one wake in three or so waits behind a hog
+    assert stats.loop.max_ns >= 1_000_000
+    congested = [e for e in logs if e["event"] == "loop_congested"]
+    assert congested and int(congested[0]["loop_ns"]) > int(congested[0]["host_ns"])  # type: ignore[call-overload]
+    stopped = next(e for e in logs if e["event"] == "scheduler_stopped")
+    assert stopped["congested_wakes"] == stats.congested_wakes
+
+
+@pytest.mark.realtime
+def test_uvloop_has_no_split() -> None:
+    """On uvloop the wakes' lateness is kept, the host/loop split is not available."""
+
+    async def main() -> gridtick.WakeStats:
+        sched = gridtick.Scheduler()
+        sched.add_cyclic(lambda: None, period_ns=P, name="t")
+        async with sched:
+            await asyncio.sleep(0.05)
+        return sched.wake_stats()
+
+    stats = uvloop.run(main())
+    assert (stats.split, stats.host, stats.loop, stats.wakes) == (False, None, None, 0)
