@@ -11,12 +11,15 @@ from ._clock import Clock, MonotonicClock
 from ._exceptions import (
     ConfigurationError,
     GridtickError,
+    ImageError,
+    ImageFieldError,
     SchedulerStateError,
     SignatureError,
     TaskFailedError,
     TimerError,
 )
 from ._grid import Due, GridTimer, base_period_ns
+from ._image import ImageSide, ProcessImage
 from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
@@ -36,8 +39,12 @@ __all__ = [
     "Due",
     "GridTimer",
     "GridtickError",
+    "ImageError",
+    "ImageFieldError",
+    "ImageSide",
     "MasterTimer",
     "MonotonicClock",
+    "ProcessImage",
     "RealtimeError",
     "Scheduler",
     "SchedulerState",

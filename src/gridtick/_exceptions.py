@@ -9,6 +9,8 @@ from __future__ import annotations
 __all__ = [
     "ConfigurationError",
     "GridtickError",
+    "ImageError",
+    "ImageFieldError",
     "SchedulerStateError",
     "SignatureError",
     "TaskFailedError",
@@ -29,6 +31,21 @@ class ConfigurationError(GridtickError, ValueError):
 
 class SignatureError(ConfigurationError, TypeError):
     """A callable or trigger of the wrong kind was given."""
+
+
+class ImageFieldError(ConfigurationError, TypeError):
+    """A process image write named an unknown field or a value its type rejects.
+
+    Nothing was written: the side's snapshot is as it was.
+    """
+
+
+class ImageError(GridtickError, RuntimeError):
+    """A process image cannot do this now.
+
+    It is closed, its segment is gone or holds another layout, or another writer
+    holds the side.
+    """
 
 
 class SchedulerStateError(GridtickError, RuntimeError):
