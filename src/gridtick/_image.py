@@ -33,7 +33,7 @@ forever. Here a reader only retries when the writer
 made progress during its read, and a writer that died anywhere in a write
 leaves one complete copy that readers are directed to; the next writer's claim
 copies it over the other one and evens the counter. The price is a second
-``memcpy`` and counter store per write (0.1-0.3 µs measured on that VM).
+``memcpy`` and counter store per write (up to 0.2 µs measured on that VM).
 
 Memory-ordering assumptions. The counter and payload accesses are separate C
 calls (a memoryview item store or load for the counter, ``memcpy`` or
