@@ -2,16 +2,16 @@
 
 ``async with sched:`` starts the scheduler inside the service's own main
 coroutine and stops it on the way out, so cyclic tasks and ordinary asyncio
-code (here a tiny HTTP/1.1 server built on ``asyncio.start_server``) share one
-event loop. A 1 kHz "sensor filter" smooths a noisy simulated signal; the
-server reports on it while it runs:
+code (here an ``aiohttp.web`` server) share one event loop. A 1 kHz "sensor
+filter" smooths a noisy simulated signal; the server reports on it while it
+runs:
 
 * ``GET /``      the current filtered value, as text;
 * ``GET /stats`` live ``sched.stats()`` as JSON (``TaskStats.to_dict()`` per task).
 
 Ctrl-C (SIGINT) or SIGTERM stops the service cleanly and prints a summary.
 
-Run::
+Needs aiohttp (``pip install 'gridtick[web]'``). Run::
 
     python examples/service.py                   # port 8080, until Ctrl-C
     python examples/service.py --port 0          # any free port (printed)
@@ -29,10 +29,12 @@ import random
 import signal
 from collections.abc import Callable
 
+from aiohttp import web  # optional dependency: pip install 'gridtick[web]'
+
 import gridtick
 
 HOST = "127.0.0.1"
-REQUEST_TIMEOUT_S = 5.0  # a client that sends nothing cannot hold up the shutdown
+SHUTDOWN_TIMEOUT_S = 2.0  # requests still being answered at shutdown get this long
 
 
 class SensorFilter:
@@ -62,81 +64,28 @@ class SensorFilter:
         self.samples += 1
 
 
-def http_response(status: str, body: str, content_type: str = "text/plain") -> bytes:
-    """A complete HTTP/1.1 response that closes the connection."""
-    data = body.encode()
-    head = (
-        f"HTTP/1.1 {status}\r\n"
-        f"Content-Type: {content_type}; charset=utf-8\r\n"
-        f"Content-Length: {len(data)}\r\n"
-        "Connection: close\r\n\r\n"
-    )
-    return head.encode("latin-1") + data
+def stats_body(sched: gridtick.Scheduler) -> dict[str, object]:
+    """Live ``sched.stats()`` as plain JSON-ready dicts, one per task."""
+    return {name: s.to_dict() for name, s in sched.stats().items()}
 
 
-def route(method: str, path: str, sched: gridtick.Scheduler, sensor: SensorFilter) -> bytes:
-    """The response to one request."""
-    if method != "GET":
-        return http_response("405 Method Not Allowed", "only GET is supported\n")
-    if path == "/stats":
-        stats = {name: s.to_dict() for name, s in sched.stats().items()}
-        return http_response("200 OK", json.dumps(stats, indent=2) + "\n", "application/json")
-    if path == "/":
+def make_app(sched: gridtick.Scheduler, sensor: SensorFilter) -> web.Application:
+    """The HTTP API: ``GET /`` and ``GET /stats`` (aiohttp answers 404/405 for the rest)."""
+
+    async def index(request: web.Request) -> web.Response:
         text = (
             f"sensor filter: {sensor.value:.3f} (raw {sensor.raw:.3f}, "
             f"{sensor.samples} samples)\nGET /stats for the timing statistics\n"
         )
-        return http_response("200 OK", text)
-    return http_response("404 Not Found", f"no such path: {path}\n")
+        return web.Response(text=text)
 
+    async def stats(request: web.Request) -> web.Response:
+        body = json.dumps(stats_body(sched), indent=2) + "\n"
+        return web.Response(text=body, content_type="application/json")
 
-class HttpApi:
-    """Minimal HTTP/1.1 (one request per connection, no body) over asyncio streams."""
-
-    def __init__(self, sched: gridtick.Scheduler, sensor: SensorFilter) -> None:
-        self.sched = sched
-        self.sensor = sensor
-        self._connections: set[asyncio.StreamWriter] = set()
-        self._closing = False
-
-    async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        """The ``asyncio.start_server`` callback: serve one request, then close."""
-        self._connections.add(writer)
-        try:
-            response = None if self._closing else await self.respond(reader)
-            if response is not None:
-                writer.write(response)
-                await writer.drain()
-        except ConnectionError:
-            pass  # the client went away
-        finally:
-            self._connections.discard(writer)
-            writer.close()
-
-    async def respond(self, reader: asyncio.StreamReader) -> bytes | None:
-        """Read one request and build its response (None: closed before a request)."""
-        try:
-            async with asyncio.timeout(REQUEST_TIMEOUT_S):
-                request_line = await reader.readline()
-                while await reader.readline() not in (b"\r\n", b"\n", b""):
-                    pass  # the headers are not needed here
-        except TimeoutError:
-            return http_response("408 Request Timeout", "request timed out\n")
-        except ValueError:  # a line longer than the stream's limit
-            return http_response("431 Request Header Fields Too Large", "line too long\n")
-        if not request_line:
-            return None  # the client (or our shutdown) closed the connection
-        try:
-            method, target, _version = request_line.decode("latin-1").split(" ", 2)
-        except ValueError:
-            return http_response("400 Bad Request", "malformed request line\n")
-        return route(method, target.split("?", 1)[0], self.sched, self.sensor)
-
-    def close(self) -> None:
-        """Drop open connections (and any accepted later), so shutdown need not wait."""
-        self._closing = True
-        for writer in self._connections:
-            writer.close()
+    app = web.Application()
+    app.add_routes([web.get("/", index), web.get("/stats", stats)])
+    return app
 
 
 async def serve(port: int, duration: float | None) -> dict[str, gridtick.TaskStats]:
@@ -144,7 +93,9 @@ async def serve(port: int, duration: float | None) -> dict[str, gridtick.TaskSta
     sensor = SensorFilter()
     sched = gridtick.Scheduler(name="service")
     sched.add_cyclic(sensor.update, period=0.001, name="sensor_filter")
-    api = HttpApi(sched, sensor)
+    runner = web.AppRunner(
+        make_app(sched, sensor), access_log=None, shutdown_timeout=SHUTDOWN_TIMEOUT_S
+    )
 
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -152,17 +103,19 @@ async def serve(port: int, duration: float | None) -> dict[str, gridtick.TaskSta
         loop.add_signal_handler(sig, stop.set)
 
     async with sched:  # the scheduler now ticks in the background of this coroutine
-        server = await asyncio.start_server(api.handle, HOST, port)
-        async with server:
-            bound = server.sockets[0].getsockname()[1]
+        await runner.setup()
+        try:
+            site = web.TCPSite(runner, HOST, port)
+            await site.start()
+            bound = runner.addresses[0][1]
             print(f"listening on http://{HOST}:{bound}/ (Ctrl-C to stop)", flush=True)
             try:
                 async with asyncio.timeout(duration):
                     await stop.wait()
             except TimeoutError:
                 pass  # --duration elapsed
-            server.close()  # stop accepting, then drop idle clients
-            api.close()
+        finally:
+            await runner.cleanup()  # stop accepting, close idle connections
     # Leaving ``async with sched`` stopped the scheduler; its stats stay readable.
     return sched.stats()
 

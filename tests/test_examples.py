@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import importlib.util
 import json
 import os
@@ -12,10 +13,10 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
+import aiohttp
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -70,11 +71,11 @@ def read_until(proc: subprocess.Popen[bytes], pattern: str, timeout: float) -> r
     raise AssertionError(f"{pattern!r} not printed within {timeout} s; output so far:\n{seen}")
 
 
-def http_get(url: str) -> tuple[int, str, bytes]:
-    """GET ``url`` directly (no proxy from the environment): status, content type, body."""
-    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
-    with opener.open(url, timeout=5) as response:
-        return response.status, response.headers.get_content_type(), response.read()
+async def http_get(url: str) -> tuple[int, str, bytes]:
+    """GET ``url`` with aiohttp (no proxy from the environment): status, content type, body."""
+    timeout = aiohttp.ClientTimeout(total=5)
+    async with aiohttp.ClientSession(timeout=timeout) as http, http.get(url) as response:
+        return response.status, response.content_type, await response.read()
 
 
 @pytest.mark.parametrize("loop", LOOPS)
@@ -100,12 +101,12 @@ def test_service(tmp_path: Path, loop: str) -> None:
     try:
         port = int(read_until(proc, r"listening on http://127\.0\.0\.1:(\d+)/", 10.0)[1])
         time.sleep(0.2)  # let the 1 kHz task run a while
-        status, content_type, body = http_get(f"http://127.0.0.1:{port}/stats")
+        status, content_type, body = asyncio.run(http_get(f"http://127.0.0.1:{port}/stats"))
         assert (status, content_type) == (200, "application/json")
         stats: dict[str, Any] = json.loads(body)
         assert stats["sensor_filter"]["cycles"] > 0
         assert stats["sensor_filter"]["period_ns"] == 1_000_000
-        status, _, body = http_get(f"http://127.0.0.1:{port}/")
+        status, _, body = asyncio.run(http_get(f"http://127.0.0.1:{port}/"))
         assert status == 200
         assert b"sensor filter:" in body
 
