@@ -5,9 +5,7 @@ from __future__ import annotations
 import asyncio
 import importlib.util
 import json
-import os
 import re
-import select
 import signal
 import socket
 import subprocess
@@ -18,6 +16,8 @@ from typing import Any
 
 import aiohttp
 import pytest
+
+from helpers import read_until
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TIMEOUT_S = 20.0  # generous: only reached if an example hangs
@@ -52,23 +52,6 @@ def stats_row(out: str, task: str) -> list[str]:
         if cells and cells[0] == task:
             return cells
     raise AssertionError(f"no statistics row for {task!r} in:\n{out}")
-
-
-def read_until(proc: subprocess.Popen[bytes], pattern: str, timeout: float) -> re.Match[str]:
-    """Read ``proc``'s stdout until ``pattern`` matches, without blocking past ``timeout``."""
-    assert proc.stdout is not None
-    fd = proc.stdout.fileno()
-    seen = ""
-    deadline = time.monotonic() + timeout
-    while (remaining := deadline - time.monotonic()) > 0:
-        ready, _, _ = select.select([fd], [], [], remaining)
-        chunk = os.read(fd, 4096) if ready else b""
-        if not chunk:
-            break
-        seen += chunk.decode(errors="replace")
-        if match := re.search(pattern, seen):
-            return match
-    raise AssertionError(f"{pattern!r} not printed within {timeout} s; output so far:\n{seen}")
 
 
 async def http_get(url: str) -> tuple[int, str, bytes]:
