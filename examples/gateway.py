@@ -43,7 +43,6 @@ import re
 import signal
 import time
 from collections.abc import Awaitable, Callable
-from fractions import Fraction
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -51,7 +50,6 @@ import structlog
 from aiohttp import web  # optional dependency: pip install 'gridtick[web]'
 
 import gridtick
-from gridtick._cli._units import parse_duration_ns  # the CLI's exact "20ms" parser
 
 HOST = "127.0.0.1"
 CONTROL_PERIOD_S = 0.001
@@ -163,10 +161,11 @@ class ApiError(Exception):
 
 
 def period_arguments(value: object) -> dict[str, Any]:
-    """A JSON ``period`` as gridtick arguments: seconds (a number) or a string with a unit."""
-    if isinstance(value, str):  # exact: gridtick takes any real number of seconds
-        return {"period": Fraction(parse_duration_ns(value, flag="period"), 1_000_000_000)}
-    return {"period": value}  # gridtick validates it (a positive number of seconds)
+    """A JSON ``period`` as gridtick arguments: seconds (a number) or a string with a unit.
+
+    gridtick takes both as they are ("20ms" exactly) and validates them.
+    """
+    return {"period": value}
 
 
 class Gateway:

@@ -29,8 +29,11 @@ def snapshot(sched: gridtick.Scheduler) -> tuple[Any, ...]:
         ({"period": math.nan}, r"^`period` must be a finite number \(got nan\)$"),
         ({"period": math.inf}, r"^`period` must be a finite number \(got inf\)$"),
         ({"period": 1e-12}, r"^`period` must be at least 1 ns \(got 1e-12 s, sub-nanosecond\)$"),
-        ({"period": "1ms"}, r"^`period` must be seconds \(int or float\) or a timedelta"),
-        ({"period": True}, r"^`period` must be seconds \(int or float\) or a timedelta"),
+        ({"period": "fast"}, r"^`period` must be a number with an optional unit"),
+        ({"period": "2Ms"}, r"^`period` has an unknown unit 'Ms'"),
+        ({"period": "-1ms"}, r"^`period` must be positive \(got '-1ms'\)$"),
+        ({"period": "1.5ns"}, r"^`period` must be a whole number of nanoseconds"),
+        ({"period": True}, r"^`period` must be seconds \(int or float\), a timedelta or text"),
         (
             {"period": timedelta(0)},
             r"^`period` must be positive \(got datetime\.timedelta\(0\)\)$",
@@ -167,6 +170,16 @@ def test_bad_trigger(trigger: object) -> None:
     with pytest.raises(SignatureError, match=r"^`trigger` must be a gridtick\.Trigger"):
         sched.add_event(noop, trigger)
     assert sched.task_names == []
+
+
+def test_period_with_units() -> None:
+    """Text with a unit is exact: "1.5ms" is 1 500 000 ns, "250us" 250 000 ns, "0ms" is 0."""
+    sched = gridtick.Scheduler()
+    sched.add_cyclic(noop, period="1.5ms", offset="500us", name="a")
+    sched.add_cyclic(noop, period="250us", offset="0ms", name="b")
+    stats = sched.stats()
+    assert (stats["a"].period_ns, stats["b"].period_ns) == (1_500_000, 250_000)
+    assert sched.base_period_ns == 250_000  # gcd(1.5 ms, 250 µs, 500 µs)
 
 
 def test_accepted_forms() -> None:

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from ._exceptions import ConfigurationError, SignatureError
 from ._telemetry import TaskTelemetry
+from ._units import parse_duration_text
 
 if TYPE_CHECKING:
     from ._dispatch import Group
@@ -38,8 +39,11 @@ MAX_NS = 2**63 - 1
 
 
 def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
-    """Seconds (int, float, any Real) or ``timedelta`` as exact integer nanoseconds."""
-    if isinstance(value, timedelta):
+    """Seconds (int, float, any Real), a ``timedelta`` or text with a unit (``"20ms"``)
+    as exact integer nanoseconds."""
+    if isinstance(value, str):
+        ns = parse_duration_text(value, argument=argument, allow_zero=allow_zero)
+    elif isinstance(value, timedelta):
         ns = ((value.days * 86_400 + value.seconds) * 1_000_000 + value.microseconds) * 1000
     elif isinstance(value, numbers.Integral) and not isinstance(value, bool):
         ns = int(value) * _NS_PER_S  # exact, never through a float
@@ -60,7 +64,8 @@ def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
             ns = -1  # a negative value is refused as negative, however small
     else:
         raise ConfigurationError(
-            f"`{argument}` must be seconds (int or float) or a timedelta (got {value!r})"
+            f"`{argument}` must be seconds (int or float), a timedelta or text with a unit "
+            f"such as '20ms' (got {value!r})"
         )
     _check_ns_value(ns, argument, value, allow_zero=allow_zero)
     return ns

@@ -57,7 +57,8 @@ class TaskSet(LiveSet):
     ) -> Callable[..., Any]:
         """Register ``fn`` to run every period on the grid; returns ``fn``.
 
-        ``period``/``offset`` are seconds (int, float) or ``timedelta``;
+        ``period``/``offset`` are seconds (int, float), ``timedelta`` or text
+        with a unit (``"20ms"``, ``"250us"``, exact);
         ``period_ns``/``offset_ns`` exact ints. Exactly one period form, at most
         one offset form (default 0, ``0 <= offset < period``). ``fn`` is an
         ``async def`` or a plain function (run inline in the dispatch pass),

@@ -8,10 +8,10 @@ rejected rather than rounded, like a sub-nanosecond period in the library.
 
 from __future__ import annotations
 
-import re
 from fractions import Fraction
 
 from .._exceptions import ConfigurationError
+from .._units import UNITS_NS, parse_duration_text
 
 __all__ = ["UNITS_NS", "UsageError", "format_ns", "parse_duration_ns", "parse_positive_int"]
 
@@ -20,45 +20,9 @@ class UsageError(ConfigurationError):
     """A command-line value was rejected; the message names the flag, value and rule."""
 
 
-UNITS_NS: dict[str, int] = {
-    "ns": 1,
-    "us": 1_000,
-    "µs": 1_000,  # U+00B5 MICRO SIGN
-    "μs": 1_000,  # U+03BC GREEK SMALL LETTER MU (what many keyboards type)
-    "ms": 1_000_000,
-    "s": 1_000_000_000,
-}
-
-_DURATION = re.compile(
-    r"(?P<number>[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?)\s*(?P<unit>[a-zµμ]*)",
-    re.IGNORECASE,
-)
-_NON_FINITE = {"nan", "+nan", "-nan", "inf", "+inf", "-inf", "infinity", "+infinity", "-infinity"}
-_UNIT_LIST = "ns, us, µs, ms or s"
-
-
 def parse_duration_ns(text: str, *, flag: str) -> int:
     """``text`` as a positive whole number of nanoseconds; ``UsageError`` naming ``flag``."""
-    value = text.strip()
-    match = _DURATION.fullmatch(value)
-    if match is None:
-        if value.lower() in _NON_FINITE:
-            raise UsageError(f"`{flag}` must be finite (got {text!r})")
-        raise UsageError(
-            f"`{flag}` must be a number with an optional unit {_UNIT_LIST}, "
-            f"plain numbers are seconds (got {text!r})"
-        )
-    unit = match["unit"]
-    # Units are case-sensitive where it matters (ms vs Ms); only accept the exact spellings.
-    scale = UNITS_NS.get(unit) if unit else UNITS_NS["s"]
-    if scale is None:
-        raise UsageError(f"`{flag}` has an unknown unit {unit!r}; use {_UNIT_LIST} (got {text!r})")
-    ns = Fraction(match["number"]) * scale
-    if ns <= 0:
-        raise UsageError(f"`{flag}` must be positive (got {text!r})")
-    if ns.denominator != 1:
-        raise UsageError(f"`{flag}` must be a whole number of nanoseconds (got {text!r})")
-    return int(ns)
+    return parse_duration_text(text, argument=flag, error=UsageError)
 
 
 def parse_positive_int(
