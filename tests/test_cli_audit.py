@@ -2,195 +2,27 @@
 
 from __future__ import annotations
 
-import argparse
-import gzip
 import json
 import sys
-import tempfile
-from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
-from hypothesis import strategies as st
 
-from gridtick._cli import _logscan, audit
-
-PERIOD = 1_000_000
-EPOCH = 10_000_000_000
-
-
-# --- log builders -----------------------------------------------------------------------------
-
-
-def cycles(
-    task: str,
-    n: int,
-    *,
-    pid: int = 100,
-    scheduler: str = "main",
-    lateness: Callable[[int], int] = lambda i: 50_000 + (i * 7919) % 20_000,
-    skips: dict[int, int] | None = None,
-    faults: Iterable[int] = (),
-    overruns: Iterable[int] = (),
-    first: int = 0,
-    first_slot: int | None = None,
-) -> list[dict[str, Any]]:
-    """``cycle`` events of one task, as the scheduler logs them (event first)."""
-    skips = skips or {}
-    fault_set, overrun_set = set(faults), set(overruns)
-    out: list[dict[str, Any]] = []
-    slot = first if first_slot is None else first_slot
-    for index in range(first, first + n):
-        skipped = skips.get(index, 0)
-        if index != first:
-            slot += 1 + skipped
-        nominal = EPOCH + slot * PERIOD
-        late = lateness(index)
-        exec_ns = PERIOD + 5 if index in overrun_set else 20_000
-        out.append(
-            {
-                "event": "cycle",
-                "scheduler": scheduler,
-                "pid": pid,
-                "task": task,
-                "index": index,
-                "slot": slot,
-                "nominal_ns": nominal,
-                "start_ns": nominal + late,
-                "end_ns": nominal + late + exec_ns,
-                "lateness_ns": late,
-                "actual_period_ns": None if index == first else PERIOD,
-                "jitter_ns": None if index == first else 1_000,
-                "exec_ns": exec_ns,
-                "skipped": skipped,
-                "faulted": index in fault_set,
-                "overrun": index in overrun_set,
-                "level": "debug",
-            }
-        )
-    return out
-
-
-def windows(cycle_events: Sequence[dict[str, Any]], every: int = 100) -> list[dict[str, Any]]:
-    """The ``cycle_window`` summaries the scheduler would log for these cycles."""
-    out: list[dict[str, Any]] = []
-    sx = sy = sxy = sxx = n = 0
-    for start in range(0, len(cycle_events), every):
-        chunk = cycle_events[start : start + every]
-        lat = sorted(c["lateness_ns"] for c in chunk)
-        for c in chunk:
-            n += 1
-            sx += c["index"]
-            sy += c["lateness_ns"]
-            sxy += c["index"] * c["lateness_ns"]
-            sxx += c["index"] ** 2
-        den = n * sxx - sx * sx
-        first, last = chunk[0], chunk[-1]
-        out.append(
-            {
-                "event": "cycle_window",
-                "scheduler": first["scheduler"],
-                "pid": first["pid"],
-                "task": first["task"],
-                "period_ns": PERIOD,
-                "cycles": len(chunk),
-                "first_index": first["index"],
-                "last_index": last["index"],
-                "first_slot": first["slot"],
-                "last_slot": last["slot"],
-                "skipped": sum(c["skipped"] for c in chunk),
-                "overruns": sum(c["overrun"] for c in chunk),
-                "faults": sum(c["faulted"] for c in chunk),
-                "lateness_min_ns": lat[0],
-                "lateness_mean_ns": sum(lat) // len(lat),
-                "lateness_max_ns": lat[-1],
-                "lateness_p99_ns": lat[max(0, -(-99 * len(lat) // 100) - 1)],
-                "drift_ns_per_cycle": (n * sxy - sx * sy) / den if den else 0.0,
-                "window_start_ns": 0,
-                "window_end_ns": 1,
-                "level": "info",
-            }
-        )
-    return out
-
-
-def started(mode: str = "grid", *, pid: int = 100, scheduler: str = "main") -> dict[str, Any]:
-    """A ``scheduler_started`` event."""
-    return {
-        "event": "scheduler_started",
-        "scheduler": scheduler,
-        "pid": pid,
-        "mode": mode,
-        "epoch_ns": EPOCH,
-        "base_period_ns": PERIOD,
-        "tasks": 1,
-        "loop": "asyncio",
-    }
-
-
-def stopped(*, pid: int = 100, scheduler: str = "main") -> dict[str, Any]:
-    """A ``scheduler_stopped`` event."""
-    return {
-        "event": "scheduler_stopped",
-        "scheduler": scheduler,
-        "pid": pid,
-        "reason": "stop",
-        "cycles": 0,
-    }
-
-
-def interleave(*streams: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Round-robin merge, like several tasks logging into one file."""
-    out: list[dict[str, Any]] = []
-    for i in range(max(map(len, streams))):
-        out.extend(s[i] for s in streams if i < len(s))
-    return out
-
-
-def write(path: Path, events: Iterable[dict[str, Any] | str]) -> Path:
-    """One JSON line per event (strings are written verbatim)."""
-    with open(path, "w", encoding="utf-8") as f:
-        for e in events:
-            f.write((e if isinstance(e, str) else json.dumps(e)) + "\n")
-    return path
-
-
-def grid_log(path: Path, n: int = 300, **kw: Any) -> Path:
-    """A clean GRID run of two tasks: lifecycle, cycle events and windows."""
-    a, b = cycles("control", n, **kw), cycles("io", n, lateness=lambda i: 70_000 + i % 9)
-    return write(path, [started(), *interleave(a, b), *windows(a), *windows(b), stopped()])
-
-
-def run_audit(*argv: object) -> int:
-    """Build the subcommand's parser, parse ``argv`` and run it, like the CLI would."""
-    parser = argparse.ArgumentParser(prog="gridtick audit")
-    audit.add_arguments(parser)
-    return audit.run(parser.parse_args([str(a) for a in argv]))
-
-
-def report(capsys: pytest.CaptureFixture[str], *argv: object) -> tuple[int, dict[str, Any]]:
-    """Run with ``--json -`` and return (exit code, parsed document)."""
-    code = run_audit(*argv, "--json", "-")
-    return code, json.loads(capsys.readouterr().out)
-
-
-def one_error(capsys: pytest.CaptureFixture[str]) -> str:
-    """The single stderr line of an exit-2 run (and no traceback)."""
-    err = capsys.readouterr().err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return lines[0]
-
-
-def task_of(doc: dict[str, Any], name: str, pid: int = 100) -> dict[str, Any]:
-    """The JSON entry of one task."""
-    tasks: list[dict[str, Any]] = doc["tasks"]
-    (entry,) = [t for t in tasks if t["task"] == name and t["pid"] == pid]
-    return entry
-
+from auditlogs import (
+    PERIOD,
+    cycles,
+    grid_log,
+    interleave,
+    one_error,
+    report,
+    run_audit,
+    started,
+    stopped,
+    task_of,
+    windows,
+    write,
+)
+from gridtick._cli import _logscan
 
 # --- verdicts ---------------------------------------------------------------------------------
 
@@ -222,6 +54,7 @@ def test_clean_grid_log_figures(tmp_path: Path, capsys: pytest.CaptureFixture[st
         "status": "ok",
         "run": 300,
         "skipped": 2,
+        "paused": 0,
         "elapsed": 302,
         "breaks": 0,
         "problem": None,
@@ -525,144 +358,6 @@ def test_same_file_twice_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "is the same file as" in one_error(capsys)
 
 
-# --- unreadable input -------------------------------------------------------------------------
-
-
-def test_corrupt_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Bad JSON at line 17 exits 2 with one line naming the file and ':17'."""
-    lines: list[dict[str, Any] | str] = list(cycles("control", 30))
-    lines[16] = json.dumps(lines[16])[:-20]  # a line cut short, as by a crash mid-write
-    log = write(tmp_path / "corrupt.log", lines)
-    assert run_audit(log) == 2
-    msg = one_error(capsys)
-    assert f"{log}:17: not valid JSON" in msg
-
-
-def test_text_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A non-blank line that is not JSON at all is unreadable input too."""
-    log = write(tmp_path / "t.log", [*cycles("control", 5), "hello world"])
-    assert run_audit(log) == 2
-    assert f"{log}:6: not valid JSON: Expecting value (column 1)" in one_error(capsys)
-
-
-def test_missing_file_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A missing file exits 2 naming it."""
-    good = grid_log(tmp_path / "g.log")
-    assert run_audit(good, tmp_path / "nope.log") == 2
-    assert f"{tmp_path / 'nope.log'}: cannot open: No such file or directory" in one_error(capsys)
-
-
-def test_directory_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A directory is not a log."""
-    assert run_audit(tmp_path) == 2
-    assert "cannot open" in one_error(capsys)
-
-
-@pytest.mark.parametrize(
-    ("field", "value", "rule"),
-    [
-        ("lateness_ns", "12", 'cycle event: "lateness_ns" must be an integer (got "12")'),
-        ("index", 3.0, 'cycle event: "index" must be an integer (got 3.0)'),
-        ("faulted", 0, 'cycle event: "faulted" must be true or false (got 0)'),
-        ("skipped", True, 'cycle event: "skipped" must be an integer >= 0 (got true)'),
-        ("skipped", -1, 'cycle event: "skipped" must be an integer >= 0 (got -1)'),
-        ("pid", None, 'cycle event: "pid" must be an integer (got null)'),
-        ("lateness_ns", 1 << 70, 'cycle event: "lateness_ns" must be within the int64 range'),
-        ("index", -(1 << 64), 'cycle event: "index" must be within the int64 range'),
-    ],
-)
-def test_ill_typed_field_exit_2(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str, value: Any, rule: str
-) -> None:
-    """A gridtick event with a field of the wrong type exits 2 naming file, line and field."""
-    events = cycles("control", 10)
-    events[6][field] = value
-    log = write(tmp_path / "typed.log", events)
-    assert run_audit(log) == 2
-    assert one_error(capsys).startswith(f"gridtick audit: error: {log}:7: {rule}")
-
-
-def test_missing_field_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A gridtick event without one of its fields exits 2."""
-    w = windows(cycles("control", 100))
-    del w[0]["last_slot"]
-    log = write(tmp_path / "m.log", [started(), *w])
-    assert run_audit(log) == 2
-    assert f'{log}:2: cycle_window event has no "last_slot" field' in one_error(capsys)
-
-
-def test_infinite_drift_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """NaN is not JSON, and a drift that parses as infinity is refused."""
-    w = windows(cycles("control", 100))
-    w[0]["drift_ns_per_cycle"] = 12.5
-    line = json.dumps(w[0]).replace('"drift_ns_per_cycle": 12.5', '"drift_ns_per_cycle": 1e999')
-    assert run_audit(write(tmp_path / "i.log", [line])) == 2
-    assert "drift_ns_per_cycle" in one_error(capsys)
-    assert run_audit(write(tmp_path / "n.log", [json.dumps({**w[0], "x": float("nan")})])) == 2
-    assert "NaN is not valid JSON" in one_error(capsys)
-
-
-def test_empty_log_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """An empty log, one of other apps' events or of lifecycle events only: exit 2."""
-    empty = tmp_path / "empty.log"
-    empty.write_text("")
-    assert run_audit(empty) == 2
-    assert f"no gridtick events found in {empty}" in one_error(capsys)
-    other = write(tmp_path / "other.log", [{"event": "http_request", "path": "/"}, "", "[1, 2]"])
-    assert run_audit(other) == 2
-    assert "no gridtick events found" in one_error(capsys)
-    lifecycle = write(tmp_path / "lifecycle.log", [started(), stopped()])
-    assert run_audit(lifecycle) == 2
-    assert f"no task events found in {lifecycle}" in one_error(capsys)
-
-
-def test_invalid_utf8_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Bytes that are not UTF-8 are unreadable input, with the line number."""
-    log = grid_log(tmp_path / "u.log")
-    with open(log, "ab") as f:
-        f.write(b'{"event": "cycle", "task": "\xff"}\n')
-    assert run_audit(log) == 2
-    assert "not valid UTF-8" in one_error(capsys)
-
-
-def test_other_lines_are_ignored(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """Blank lines, JSON non-objects, other events and indented lines do not disturb the audit."""
-    events: list[dict[str, Any] | str] = [
-        "",
-        "   ",
-        "[1, 2, 3]",
-        '"just a string"',
-        json.dumps({"event": "http_request", "status": 200}),
-        json.dumps({"message": "no event key"}),
-        json.dumps({"event": 42}),
-        json.dumps({"event": ["cycle"]}),
-    ]
-    events += [f"  {json.dumps(e)}  " for e in cycles("control", 20)]
-    code, doc = report(capsys, write(tmp_path / "mixed.log", events))
-    assert code == 0
-    assert task_of(doc, "control")["cycles"] == 20
-    assert doc["events"] == 20 and doc["lines"] == len(events)
-
-
-def test_gzip_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A gzipped log audits like the plain one."""
-    plain = grid_log(tmp_path / "g.log")
-    packed = tmp_path / "g.log.gz"
-    packed.write_bytes(gzip.compress(plain.read_bytes()))
-    _, doc_plain = report(capsys, plain)
-    code, doc_gz = report(capsys, packed)
-    assert code == 0
-    assert doc_gz["tasks"] == doc_plain["tasks"]
-
-
-def test_truncated_gzip_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """A gzip stream cut short is unreadable input."""
-    packed = tmp_path / "g.log.gz"
-    packed.write_bytes(gzip.compress(grid_log(tmp_path / "g.log").read_bytes())[:-40])
-    assert run_audit(packed) == 2
-    assert f"{packed}:" in one_error(capsys)
-
-
 # --- outputs ----------------------------------------------------------------------------------
 
 
@@ -696,15 +391,20 @@ def test_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "pid",
         "scheduler",
         "task",
+        "instance",
         "mode",
         "period_ns",
         "source",
         "cycles",
         "skipped",
+        "paused_slots",
+        "segments",
+        "removed",
         "overruns",
         "faults",
         "lateness_ns",
         "drift_ns_per_cycle",
+        "drift_segment",
         "verdict",
         "slot_accounting",
         "anomaly_events",
@@ -716,6 +416,7 @@ def test_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "status",
         "run",
         "skipped",
+        "paused",
         "elapsed",
         "breaks",
         "problem",
@@ -746,7 +447,16 @@ def test_violation_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     code, doc = report(capsys, write(tmp_path / "v.log", events))
     assert code == 1 and doc["ok"] is False and doc["exit_code"] == 1
     (v,) = doc["violations"]
-    assert set(v) == {"pid", "scheduler", "task", "check", "value", "limit", "message"}
+    assert set(v) == {
+        "pid",
+        "scheduler",
+        "task",
+        "instance",
+        "check",
+        "value",
+        "limit",
+        "message",
+    }
     assert (v["pid"], v["scheduler"], v["task"], v["check"]) == (100, "main", "t", "max_drift")
     assert task_of(doc, "t")["ok"] is False
 
@@ -852,112 +562,3 @@ def test_real_scheduler_log(
         assert control["skipped"] > 0 and control["verdict"] == "bounded"
     else:
         assert {v["check"] for v in doc["violations"]} == {"max_drift"}
-
-
-# --- parallel scan ----------------------------------------------------------------------------
-
-
-def test_parallel_scan_matches_sequential(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """Splitting a file across worker processes gives exactly the sequential report."""
-    log = grid_log(tmp_path / "g.log", n=2000, skips={700: 3}, faults=[1500])
-    _, sequential = report(capsys, log, "--jobs", "1")
-    monkeypatch.setattr(_logscan, "PARALLEL_MIN_BYTES", 1)
-    code, parallel = report(capsys, log, "--jobs", "3")
-    assert code == 0
-    assert parallel == sequential
-
-
-def test_parallel_scan_reports_absolute_lines(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A break or a bad line in a later chunk is reported with its line in the whole file."""
-    events: list[dict[str, Any] | str] = list(cycles("control", 3000))
-    del events[2500]
-    log = write(tmp_path / "late.log", events)
-    monkeypatch.setattr(_logscan, "PARALLEL_MIN_BYTES", 1)
-    code, doc = report(capsys, log, "--jobs", "2")
-    assert code == 1
-    assert task_of(doc, "control")["slot_accounting"]["problem"].startswith(f"{log}:2501:")
-    events[2700] = "{oops"
-    write(log, events)
-    assert run_audit(log, "--jobs", "2") == 2
-    assert f"{log}:2701: not valid JSON" in one_error(capsys)
-
-
-# --- never a traceback ------------------------------------------------------------------------
-
-_EVENT_NAMES = sorted(_logscan._SPECS)
-_json_scalars = (
-    st.none()
-    | st.booleans()
-    | st.integers()
-    | st.integers(min_value=-3, max_value=3)
-    | st.floats()
-    | st.text(max_size=8)
-)
-_json_values = st.recursive(
-    _json_scalars,
-    lambda inner: (
-        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner, max_size=3)
-    ),
-    max_leaves=6,
-)
-
-
-@st.composite
-def _event_line(draw: st.DrawFn) -> str:
-    """A JSON line shaped like a gridtick event: all fields right, or one wrong or missing."""
-    name = draw(st.sampled_from(_EVENT_NAMES))
-    spec = _logscan._SPECS[name]
-    spoiled = draw(st.integers(0, 4 * len(spec)))  # mostly past the end: nothing spoiled
-    obj: dict[str, Any] = {"event": name}
-    for i, (key, kind) in enumerate(spec):
-        if i == spoiled:
-            if draw(st.booleans()):
-                obj[key] = draw(_json_values)
-            continue  # missing
-        if kind == _logscan._STR:
-            obj[key] = draw(st.sampled_from(["main", "t", "[red]", "\ud800"]))
-        elif kind == _logscan._BOOL:
-            obj[key] = draw(st.booleans())
-        elif kind == _logscan._FLOAT:
-            obj[key] = draw(st.floats(allow_nan=False, allow_infinity=False))
-        elif kind == _logscan._INT_OR_NULL:
-            obj[key] = draw(st.none() | st.integers(0, 5))
-        elif kind == _logscan._COUNT:
-            obj[key] = draw(st.integers(0, 5))
-        else:
-            obj[key] = draw(st.integers(-2, 5) | st.integers())
-    text = json.dumps(obj)
-    if draw(st.integers(0, 49)) == 0:
-        text = text[: draw(st.integers(0, len(text)))]
-    return text
-
-
-_json_lines = st.one_of(*[_event_line()] * 8, _json_values.map(json.dumps), st.just(""))
-_lines = st.lists(_json_lines, max_size=25) | st.lists(_json_lines | st.text(max_size=30))
-
-
-def _audit_bytes(data: bytes, *argv: str) -> int:
-    with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "fuzz.log"
-        path.write_bytes(data)
-        return run_audit(path, *argv)
-
-
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.binary(max_size=300))
-def test_random_bytes_never_raise(data: bytes) -> None:
-    """Arbitrary bytes end in exit 0, 1 or 2, never an exception."""
-    assert _audit_bytes(data) in (0, 1, 2)
-
-
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(_lines, st.sampled_from([(), ("--max-p99", "1us", "--max-faults", "0")]))
-def test_random_json_lines_never_raise(lines: list[str], argv: tuple[str, ...]) -> None:
-    """Event-shaped, truncated and random JSON lines end in exit 0, 1 or 2, never raise."""
-    code = _audit_bytes("\n".join(lines).encode("utf-8", "surrogatepass"), *argv)
-    event(f"exit {code}")
-    assert code in (0, 1, 2)

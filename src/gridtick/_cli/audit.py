@@ -1,13 +1,16 @@
 """``gridtick audit LOG [LOG...]``: check the timing gridtick schedulers logged, as a CI gate.
 
 Reads structlog JSON lines (plain or gzip, several files and processes merged,
-in the order given) and reports per task ``(pid, scheduler, task)``: cycles,
-skipped slots, overruns, faults, lateness (p50/p99/p99.9/max), the drift slope
-with a verdict, and whether every grid slot is accounted for. The precise
-source is the task's per-cycle ``cycle`` events; without them its
-``cycle_window`` summaries (p99 is then the max of the windows' p99, an upper
-bound, and the drift the last window's cumulative slope). Line rules and
-continuity checks: see ``_logscan``.
+in the order given) and reports per task instance ``(pid, scheduler, task,
+instance)`` (a name added again after its ``task_removed`` is a new instance):
+cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
+(p50/p99/p99.9/max), the drift slope with a verdict, and whether every grid slot
+of each segment is accounted for. The precise source is the task's per-cycle
+``cycle`` events; without them its ``cycle_window`` summaries (p99 is then the
+max of the windows' p99, an upper bound, and a segment's drift its last window's
+cumulative slope). Drift is per segment (a re-time starts a new lattice), the
+worst segment's is reported. Line rules: ``_logschema``; continuity: ``_logacc``;
+figures: ``_auditreport``.
 
 Exit status: 0 every task within the thresholds; 1 a threshold exceeded, a
 task drifting or its slot accounting violated (each printed: task, check, value
@@ -25,20 +28,22 @@ GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio),
      "files": [str], "lines": int, "events": int,
      "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
                     "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null},
-     "tasks": [{"pid": int, "scheduler": str, "task": str,
+     "tasks": [{"pid": int, "scheduler": str, "task": str, "instance": int,
                 "mode": "grid"|"legacy"|null, "period_ns": int|null,
-                "source": "cycles"|"windows"|"anomalies",
-                "cycles": int|null, "skipped": int, "overruns": int, "faults": int,
+                "source": "cycles"|"windows"|"anomalies"|"lifecycle",
+                "cycles": int|null, "skipped": int, "paused_slots": int,
+                "segments": int, "removed": bool, "overruns": int, "faults": int,
                 "lateness_ns": {"min": int, "mean": int, "p50": int|null, "p99": int,
                                 "p999": int|null, "max": int, "p99_upper_bound": bool} | null,
-                "drift_ns_per_cycle": float|null, "verdict": "bounded"|"drifting"|"n/a",
+                "drift_ns_per_cycle": float|null, "drift_segment": int|null,
+                "verdict": "bounded"|"drifting"|"n/a",
                 "slot_accounting": {"status": "ok"|"violated"|"n/a", "run": int|null,
-                                    "skipped": int|null, "elapsed": int|null,
-                                    "breaks": int, "problem": str|null},
+                                    "skipped": int|null, "paused": int|null,
+                                    "elapsed": int|null, "breaks": int, "problem": str|null},
                 "anomaly_events": {"slot_skipped": int, "task_overrun": int,
                                    "task_failed": int, "last_error": str|null},
                 "ok": bool}],
-     "violations": [{"pid": int, "scheduler": str, "task": str,
+     "violations": [{"pid": int, "scheduler": str, "task": str, "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
@@ -46,7 +51,8 @@ GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio),
 
 All ``*_ns`` are integer nanoseconds. With source ``anomalies`` (only
 ``slot_skipped``/``task_overrun``/``task_failed`` seen) the counts are lower
-bounds from those throttled events.
+bounds from those throttled events; with ``lifecycle`` (only live-set events
+seen) they are ``task_removed``'s final totals, if any.
 """
 
 from __future__ import annotations
@@ -62,16 +68,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from ._logscan import (
-    AnomalyAcc,
-    CycleAcc,
-    Decimator,
-    LogInputError,
-    Partial,
-    WindowAcc,
-    default_jobs,
-    scan,
+from ._auditreport import (
+    Accounting,
+    AnomalyEvents,
+    Lateness,
+    TaskReport,
+    Violation,
 )
+from ._auditreport import reports as _reports
+from ._logscan import Decimator, LogInputError, Partial, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
 __all__ = [
@@ -128,102 +133,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 @dataclass(frozen=True, slots=True)
-class Lateness:
-    """Lateness of one task's cycles, ns, signed (positive = late)."""
-
-    min_ns: int
-    """Smallest, exact."""
-    mean_ns: int
-    """Mean, rounded to an int."""
-    p50_ns: int | None
-    """Median (cycle events only; within 0.78 %)."""
-    p99_ns: int
-    """99th percentile; from windows only, the max of their p99 (an upper bound)."""
-    p999_ns: int | None
-    """99.9th percentile (cycle events only)."""
-    max_ns: int
-    """Largest, exact."""
-    p99_upper_bound: bool
-    """``p99_ns`` is an upper bound, not an estimate."""
-
-
-@dataclass(frozen=True, slots=True)
-class Accounting:
-    """Whether every grid slot of a task is accounted for: run + skipped = elapsed."""
-
-    status: str
-    """``"ok"``, ``"violated"`` or ``"n/a"`` (no cycle or window data)."""
-    run: int | None
-    """Cycles run in the observed span (count)."""
-    skipped: int | None
-    """Slots skipped inside the observed span (count)."""
-    elapsed: int | None
-    """``last_slot - first_slot + 1`` (slots)."""
-    breaks: int
-    """Continuity breaks found (count): gaps, slot jumps, windows that do not follow on."""
-    problem: str | None
-    """The first break seen, ``file:line: what``."""
-
-
-@dataclass(frozen=True, slots=True)
-class AnomalyEvents:
-    """The (throttled, informative) anomaly events logged for one task."""
-
-    slot_skipped: int
-    """``slot_skipped`` events (count)."""
-    task_overrun: int
-    """``task_overrun`` events (count)."""
-    task_failed: int
-    """``task_failed`` events (count)."""
-    last_error: str | None
-    """Last line of the latest failure's exception text."""
-
-
-@dataclass(frozen=True, slots=True)
-class TaskReport:
-    """Everything the audit concluded about one task."""
-
-    pid: int
-    scheduler: str
-    task: str
-    mode: str | None
-    """``grid``/``legacy`` from ``scheduler_started``, if logged."""
-    period_ns: int | None
-    """From ``cycle_window`` (ns), if logged."""
-    source: str
-    """``cycles``, ``windows`` or ``anomalies``: where the figures come from."""
-    cycles: int | None
-    skipped: int
-    overruns: int
-    faults: int
-    lateness: Lateness | None
-    drift_ns_per_cycle: float | None
-    """Least-squares slope of lateness over cycle index, ns/cycle."""
-    verdict: str
-    """``bounded``, ``drifting`` or ``n/a``."""
-    accounting: Accounting
-    anomalies: AnomalyEvents
-
-    @property
-    def label(self) -> str:
-        """``task (scheduler main, pid 42)``."""
-        return f"{self.task} (scheduler {self.scheduler}, pid {self.pid})"
-
-
-@dataclass(frozen=True, slots=True)
-class Violation:
-    """One failed check of one task."""
-
-    report: TaskReport
-    check: str
-    """``max_drift``, ``max_p99``, ``max_skipped``, ``max_faults``, ``max_overruns``
-    or ``slot_accounting``."""
-    value: int | float
-    limit: int | float
-    message: str
-
-
-@dataclass(frozen=True, slots=True)
 class _Options:
     logs: tuple[str, ...]
     tasks: frozenset[str] | None
@@ -235,160 +144,6 @@ class _Options:
     json_path: str | None
     plot_path: Path | None
     jobs: int
-
-
-def _where(at: tuple[str, int] | None, text: str) -> str:
-    return text if at is None else f"{at[0]}:{at[1]}: {text}"
-
-
-def _from_cycles(c: CycleAcc, w: WindowAcc | None) -> tuple[Lateness, int, Accounting]:
-    """Lateness, skipped slots and accounting from cycle events (windows cross-checked)."""
-    h = c.hist
-    lateness = Lateness(
-        min_ns=h.min,
-        mean_ns=(2 * c.sy + c.n) // (2 * c.n),
-        p50_ns=h.percentile(50),
-        p99_ns=h.percentile(99),
-        p999_ns=h.percentile(99.9),
-        max_ns=h.max,
-        p99_upper_bound=False,
-    )
-    # Slots skipped after the last run have no cycle event: at stop the scheduler puts
-    # them in the final account, which only cycle_window shows (its last_slot moves on).
-    trailing = 0
-    if w is not None and w.last_index == c.last_index and w.last_slot > c.last_slot:
-        trailing = w.last_slot - c.last_slot
-    # The first record's skip (when the log starts mid-run) lies before first_slot.
-    skipped = c.skipped - c.first_skipped + trailing
-    elapsed = c.last_slot + trailing - c.first_slot + 1
-    problems = _Problems()
-    problems.add(c.gaps, _where(c.problem_at, c.problem or ""))
-    if c.first_index == 0 and c.first_skipped:
-        text = f"the first cycle reports skipped {c.first_skipped} (a first cycle never skips)"
-        problems.add(1, _where(c.first_at, text))
-    if w is not None:
-        _window_problems(w, problems)
-        if w.first_index == c.first_index == 0 and w.last_index == c.last_index:
-            # Both cover the whole run: their totals must agree exactly.
-            names = ("cycles", "skipped", "overruns", "faults", "last_slot")
-            ours = (c.n, c.skipped + trailing, c.overruns, c.faults, c.last_slot + trailing)
-            theirs = (w.cycles, w.skipped, w.overruns, w.faults, w.last_slot)
-            diff = [
-                f"{n} {a} vs {b}" for n, a, b in zip(names, ours, theirs, strict=True) if a != b
-            ]
-            if diff:
-                problems.add(
-                    1, "cycle events and cycle_window summaries disagree: " + ", ".join(diff)
-                )
-    return lateness, c.skipped + trailing, problems.accounting(c.n, skipped, elapsed)
-
-
-class _Problems:
-    """Accounting breaks found so far: how many, and the first one's text."""
-
-    def __init__(self) -> None:
-        self.count = 0
-        self.first: str | None = None
-
-    def add(self, count: int, text: str) -> None:
-        if count:
-            self.count += count
-            self.first = self.first or text
-
-    def accounting(self, run: int, skipped: int, elapsed: int) -> Accounting:
-        ok = not self.count and run + skipped == elapsed
-        return Accounting(
-            "ok" if ok else "violated", run, skipped, elapsed, self.count, self.first
-        )
-
-
-def _window_problems(w: WindowAcc, problems: _Problems) -> None:
-    problems.add(w.problems, _where(w.problem_at, w.problem or ""))
-    # Slots the first window's first record skipped, implied by the window's identity:
-    # never negative, and 0 when that record is the task's very first.
-    s0 = w.first_slot - 1 - w.first_prev_slot
-    if s0 < 0 or (w.first_index == 0 and s0):
-        text = (
-            f"the first cycle_window accounts for slots from {w.first_prev_slot + 1}, "
-            f"but its first slot is {w.first_slot}"
-        )
-        problems.add(1, _where(w.first_at, text))
-
-
-def _from_windows(w: WindowAcc) -> tuple[Lateness | None, Accounting]:
-    lateness = None
-    if w.lmin is not None and w.lmax is not None and w.p99max is not None and w.cycles:
-        lateness = Lateness(
-            min_ns=w.lmin,
-            mean_ns=(2 * w.mean_sum + w.cycles) // (2 * w.cycles),
-            p50_ns=None,
-            p99_ns=w.p99max,
-            p999_ns=None,
-            max_ns=w.lmax,
-            p99_upper_bound=True,
-        )
-    problems = _Problems()
-    _window_problems(w, problems)
-    # A log starting mid-run: its first record's skip lies before first_slot.
-    skipped = w.skipped - max(0, w.first_slot - 1 - w.first_prev_slot)
-    return lateness, problems.accounting(w.cycles, skipped, w.last_slot - w.first_slot + 1)
-
-
-def _reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
-    keys = sorted(set(scanned.cycles) | set(scanned.windows) | set(scanned.anomalies))
-    out = []
-    for key in keys:
-        pid, scheduler, task = key
-        c = scanned.cycles.get(key)
-        w = scanned.windows.get(key)
-        a = scanned.anomalies.get(key) or AnomalyAcc()
-        drift: float | None
-        lateness: Lateness | None
-        counts: tuple[int | None, int, int, int]
-        if c is not None:
-            source = "cycles"
-            lateness, skipped, accounting = _from_cycles(c, w)
-            counts = (c.n, skipped, c.overruns, c.faults)
-            drift = c.slope()
-        elif w is not None:
-            source = "windows"
-            counts = (w.cycles, w.skipped, w.overruns, w.faults)
-            lateness, accounting = _from_windows(w)
-            drift = w.drift
-        else:  # lower bounds from the throttled anomaly events
-            source = "anomalies"
-            counts = (None, a.slots_reported_skipped, a.task_overrun, a.task_failed)
-            lateness, accounting = None, Accounting("n/a", None, None, None, 0, None)
-            drift = None
-        if drift is None:
-            verdict = "n/a"
-        elif abs(drift) > max_drift:
-            verdict = "drifting"
-        else:
-            verdict = "bounded"
-        cycles, skipped, overruns, faults = counts
-        out.append(
-            TaskReport(
-                pid=pid,
-                scheduler=scheduler,
-                task=task,
-                mode=scanned.modes.get((pid, scheduler)),
-                period_ns=None if w is None else w.period_ns,
-                source=source,
-                cycles=cycles,
-                skipped=skipped,
-                overruns=overruns,
-                faults=faults,
-                lateness=lateness,
-                drift_ns_per_cycle=drift,
-                verdict=verdict,
-                accounting=accounting,
-                anomalies=AnomalyEvents(
-                    a.slot_skipped, a.task_overrun, a.task_failed, a.last_error
-                ),
-            )
-        )
-    return out
 
 
 def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
@@ -432,22 +187,16 @@ def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
         acc = r.accounting
         if acc.status == "violated":
             text = "slot accounting violated"
+            accounted = (acc.run or 0) + (acc.skipped or 0) + (acc.paused or 0)
             if acc.run is not None and acc.skipped is not None and acc.elapsed is not None:
+                paused = f" + paused {acc.paused}" if acc.paused else ""
                 text += (
-                    f": run {acc.run} + skipped {acc.skipped} = {acc.run + acc.skipped}, "
+                    f": run {acc.run} + skipped {acc.skipped}{paused} = {accounted}, "
                     f"elapsed {acc.elapsed} slots"
                 )
             if acc.problem is not None:
                 text += f"; {acc.breaks} break(s), the first at {acc.problem}"
-            out.append(
-                Violation(
-                    r,
-                    "slot_accounting",
-                    (acc.run or 0) + (acc.skipped or 0),
-                    acc.elapsed or 0,
-                    text,
-                )
-            )
+            out.append(Violation(r, "slot_accounting", accounted, acc.elapsed or 0, text))
     return out
 
 
@@ -541,6 +290,8 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         ("source", "left"),
         ("cycles", "right"),
         ("skipped", "right"),
+        ("paused", "right"),
+        ("segs", "right"),
         ("overruns", "right"),
         ("faults", "right"),
         ("p50", "right"),
@@ -558,15 +309,18 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         drift = _drift(r.drift_ns_per_cycle)
         verdict_style = {"bounded": "green", "drifting": "bold red"}.get(r.verdict, "")
         slots = {"ok": "ok", "violated": "VIOLATED"}.get(r.accounting.status, "n/a")
+        name = r.task + (f" #{r.instance}" if r.instance else "") + " (removed)" * r.removed
         table.add_row(
             # Text(), not str: names come from the log and must not be read as markup.
-            Text(r.task, style="bold red" if i in failed else ""),
+            Text(name, style="bold red" if i in failed else ""),
             Text(r.scheduler),
             str(r.pid),
             Text(r.mode or "—"),
             r.source,
             "—" if r.cycles is None else f"{r.cycles:,}",
             f"{r.skipped:,}",
+            f"{r.paused_slots:,}",
+            str(r.segments),
             f"{r.overruns:,}",
             f"{r.faults:,}",
             _us(None if lat is None else lat.p50_ns),
@@ -588,11 +342,15 @@ def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
         "pid": r.pid,
         "scheduler": r.scheduler,
         "task": r.task,
+        "instance": r.instance,
         "mode": r.mode,
         "period_ns": r.period_ns,
         "source": r.source,
         "cycles": r.cycles,
         "skipped": r.skipped,
+        "paused_slots": r.paused_slots,
+        "segments": r.segments,
+        "removed": r.removed,
         "overruns": r.overruns,
         "faults": r.faults,
         "lateness_ns": None
@@ -607,11 +365,13 @@ def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
             "p99_upper_bound": lat.p99_upper_bound,
         },
         "drift_ns_per_cycle": r.drift_ns_per_cycle,
+        "drift_segment": r.drift_segment,
         "verdict": r.verdict,
         "slot_accounting": {
             "status": acc.status,
             "run": acc.run,
             "skipped": acc.skipped,
+            "paused": acc.paused,
             "elapsed": acc.elapsed,
             "breaks": acc.breaks,
             "problem": acc.problem,
@@ -648,6 +408,7 @@ def _document(
                 "pid": v.report.pid,
                 "scheduler": v.report.scheduler,
                 "task": v.report.task,
+                "instance": v.report.instance,
                 "check": v.check,
                 "value": v.value,
                 "limit": v.limit,
@@ -672,7 +433,7 @@ def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
         layout="constrained",
     )
     for ax, r in zip(axes[:, 0], reports, strict=True):
-        key = (r.pid, r.scheduler, r.task)
+        key = (r.pid, r.scheduler, r.task, r.instance)
         c, w = scanned.cycles.get(key), scanned.windows.get(key)
         if c is not None and c.plot is not None:
             xs, los, his = c.plot.series()

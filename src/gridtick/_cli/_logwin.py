@@ -1,0 +1,241 @@
+"""What one task instance's ``cycle_window`` summaries add up to, segment by segment.
+
+The rules (``_logacc`` states the whole model): inside a segment each window
+starts at the index after the previous one and ``last_slot - prev.last_slot ==
+cycles + skipped + paused``; at a new segment (``segment`` increases) only the
+index must follow on, and the slot check restarts as at an instance's first
+window. Windows without ``paused``/``segment`` (0.1 logs) read as 0.
+"""
+
+from __future__ import annotations
+
+from ._logacc import Decimator
+from ._logschema import Where
+
+__all__ = ["WinSeg", "WindowAcc"]
+
+
+class WinSeg:
+    """One segment of a task instance's ``cycle_window`` summaries."""
+
+    __slots__ = (
+        "cycles",
+        "drift",
+        "first_at",
+        "first_index",
+        "first_paused",
+        "first_prev_slot",
+        "first_slot",
+        "last_index",
+        "last_slot",
+        "number",
+        "opens",
+        "paused",
+        "skipped",
+    )
+
+    def __init__(
+        self,
+        number: int,
+        opens: bool,
+        at: Where,
+        first_index: int,
+        first_slot: int,
+        prev_slot: int,
+        paused: int,
+    ) -> None:
+        self.number, self.opens, self.first_at = number, opens, at
+        """``opens``: the first window holds the segment's first record (not a log
+        starting mid-run)."""
+        self.first_index, self.first_slot = first_index, first_slot
+        # The slot before the first window's first record, implied by the window's
+        # identity: first_slot - 1 when that record skipped nothing and no slot was
+        # paused before it (the first record of an instance or segment never skips).
+        self.first_prev_slot = prev_slot
+        self.first_paused = paused
+        self.last_index, self.last_slot = first_index - 1, prev_slot
+        self.cycles = self.skipped = self.paused = 0
+        self.drift = 0.0
+        """The last window's ``drift_ns_per_cycle``: cumulative over the segment."""
+
+
+class WindowAcc:
+    """What one task instance's ``cycle_window`` summaries add up to."""
+
+    __slots__ = (
+        "cycles",
+        "faults",
+        "lmax",
+        "lmin",
+        "mean_sum",
+        "n",
+        "overruns",
+        "p99max",
+        "paused",
+        "period_ns",
+        "plot_max",
+        "plot_p99",
+        "problem",
+        "problem_at",
+        "problems",
+        "segs",
+        "skipped",
+    )
+
+    def __init__(self, plot: bool) -> None:
+        self.segs: list[WinSeg] = []
+        self.n = self.cycles = self.skipped = self.paused = self.overruns = self.faults = 0
+        self.lmin: int | None = None
+        self.lmax: int | None = None
+        self.p99max: int | None = None
+        self.mean_sum = 0
+        self.period_ns = 0
+        self.problems = 0
+        self.problem: str | None = None
+        self.problem_at: Where | None = None
+        self.plot_max = Decimator() if plot else None
+        self.plot_p99 = Decimator() if plot else None
+
+    @property
+    def first_index(self) -> int:
+        """First run index covered."""
+        return self.segs[0].first_index
+
+    @property
+    def last_index(self) -> int:
+        """Last run index covered."""
+        return self.segs[-1].last_index
+
+    @property
+    def last_slot(self) -> int:
+        """Last slot accounted, on the last segment's lattice."""
+        return self.segs[-1].last_slot
+
+    def problem_seen(self, at: Where, text: str) -> None:
+        """Record an accounting problem (keeps the first one's text)."""
+        self.problems += 1
+        if self.problem is None:
+            self.problem, self.problem_at = text, at
+
+    def _seam(self, at: Where, number: int, first_index: int, prev_slot: int) -> bool:
+        """Check a window (or a later chunk) starting after our last one; True if it
+        continues our last segment, False if it starts another."""
+        seg = self.segs[-1]
+        if first_index != seg.last_index + 1:
+            self.problem_seen(
+                at,
+                f"cycle_window starts at index {first_index}, expected {seg.last_index + 1} "
+                f"(the previous window ended at index {seg.last_index})",
+            )
+        elif number == seg.number and prev_slot != seg.last_slot:
+            self.problem_seen(
+                at,
+                f"cycle_window slots do not follow on: the previous window ended at slot "
+                f"{seg.last_slot}, this one accounts from slot {prev_slot + 1}",
+            )
+        if number < seg.number:
+            self.problem_seen(at, f"cycle_window of segment {number} follows segment {seg.number}")
+        return number == seg.number
+
+    def add(
+        self,
+        at: Where,
+        fields: tuple[int, ...],
+        lateness: tuple[int, int, int, int],
+        drift: float,
+    ) -> None:
+        """One window: ``fields`` = (segment, first_index, last_index, first_slot,
+        last_slot, cycles, skipped, paused, overruns, faults, period_ns),
+        ``lateness`` = (min, mean, max, p99)."""
+        (segment, first_index, last_index, first_slot, last_slot, cycles, skipped, paused) = (
+            fields[:8]
+        )
+        prev_slot = last_slot - cycles - skipped - paused
+        if not self.segs or not self._seam(at, segment, first_index, prev_slot):
+            opens = first_index == 0 or (bool(self.segs) and segment > self.segs[-1].number)
+            self.segs.append(
+                WinSeg(segment, opens, at, first_index, first_slot, prev_slot, paused)
+            )
+        seg = self.segs[-1]
+        if cycles != last_index - first_index + 1:
+            self.problem_seen(
+                at,
+                f"cycle_window covers index {first_index}..{last_index} "
+                f"but counts {cycles} cycles",
+            )
+        elif prev_slot >= first_slot:
+            also = f" + {paused} paused" if paused else ""
+            self.problem_seen(
+                at,
+                f"cycle_window spans slots {first_slot}..{last_slot} "
+                f"but accounts for {cycles} cycles + {skipped} skipped{also}",
+            )
+        if cycles:  # a window of no cycle (skipped or paused slots only) has 0 lateness
+            lmin, lmean, lmax, p99 = lateness
+            if self.plot_max is not None and self.plot_p99 is not None:
+                self.plot_max.add(self.n, lmax)
+                self.plot_p99.add(self.n, p99)
+            self.mean_sum += lmean * cycles
+            self.lmin = _opt_min(self.lmin, lmin)
+            self.lmax = _opt_max(self.lmax, lmax)
+            self.p99max = _opt_max(self.p99max, p99)
+        self.n += 1
+        seg.last_index, seg.last_slot = last_index, last_slot
+        seg.cycles += cycles
+        seg.skipped += skipped
+        seg.paused += paused
+        seg.drift = drift
+        self.cycles += cycles
+        self.skipped += skipped
+        self.paused += paused
+        self.overruns += fields[8]
+        self.faults += fields[9]
+        self.period_ns = fields[10]
+
+    def extend(self, later: WindowAcc) -> None:
+        """Fold in ``later``, the same instance's next windows, checking the seam."""
+        first, rest = later.segs[0], later.segs[1:]
+        if self._seam(first.first_at, first.number, first.first_index, first.first_prev_slot):
+            seg = self.segs[-1]
+            seg.last_index, seg.last_slot = first.last_index, first.last_slot
+            seg.cycles += first.cycles
+            seg.skipped += first.skipped
+            seg.paused += first.paused
+            seg.drift = first.drift
+        else:
+            first.opens = first.opens or first.number > self.segs[-1].number
+            rest = later.segs
+        self.segs += rest
+        if later.problem is not None and later.problem_at is not None:
+            self.problem_seen(later.problem_at, later.problem)
+            self.problems += later.problems - 1
+        self.n += later.n
+        self.cycles += later.cycles
+        self.skipped += later.skipped
+        self.paused += later.paused
+        self.overruns += later.overruns
+        self.faults += later.faults
+        self.mean_sum += later.mean_sum
+        self.lmin = _opt_min(self.lmin, later.lmin)
+        self.lmax = _opt_max(self.lmax, later.lmax)
+        self.p99max = _opt_max(self.p99max, later.p99max)
+        self.period_ns = later.period_ns
+        if self.plot_max is not None and later.plot_max is not None:
+            self.plot_max.extend(later.plot_max)
+        if self.plot_p99 is not None and later.plot_p99 is not None:
+            self.plot_p99.extend(later.plot_p99)
+
+    def relocate(self, path: str, offset: int) -> None:
+        """Shift every stored line number by ``offset``."""
+        for s in self.segs:
+            s.first_at = (path, s.first_at[1] + offset)
+        if self.problem_at is not None:
+            self.problem_at = (path, self.problem_at[1] + offset)
+
+
+def _opt_min(a: int | None, b: int | None) -> int | None:
+    return b if a is None else a if b is None else min(a, b)
+
+
+def _opt_max(a: int | None, b: int | None) -> int | None:
+    return b if a is None else a if b is None else max(a, b)
