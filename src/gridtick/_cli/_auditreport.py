@@ -267,12 +267,15 @@ def _from_cycles(c: CycleAcc, w: WindowAcc | None, v: LiveAcc | None, instance: 
     problems.add(c.gaps, _where(c.problem_at, c.problem or ""))
     for i, (seg, number) in enumerate(zip(segs, numbers, strict=True)):
         if seg.opens and seg.first_skipped:
+            k = seg.first_skipped
             if i == 0 and c.first_index == 0:
-                what = "the first cycle reports skipped {} (a first cycle never skips)"
+                text = f"the first cycle reports skipped {k} (a first cycle never skips)"
             else:
-                what = f"the first cycle of segment {number} reports skipped {{}} (the first "
-                what += "cycle of a segment never skips)"
-            problems.add(1, _where(seg.first_at, what.format(seg.first_skipped)))
+                text = (
+                    f"the first cycle of segment {number} reports skipped {k} "
+                    "(the first cycle of a segment never skips)"
+                )
+            problems.add(1, _where(seg.first_at, text))
     if c.first_index == 0:
         _removed_problems(problems, v, "cycle events", (run,))
     if w is not None:
@@ -355,6 +358,24 @@ def _from_windows(w: WindowAcc, v: LiveAcc | None, instance: int) -> _Figures:
     )
 
 
+def _from_events(
+    a: AnomalyAcc | None, v: LiveAcc | None
+) -> tuple[str, _Figures, tuple[int | None, int, int]]:
+    """Neither cycles nor windows: the throttled anomaly events (lower bounds), else the
+    live-set events (``task_removed``'s final totals, if removed)."""
+    na = Accounting("n/a", None, None, None, None, 0, None)
+    segments = 1 if v is None else 1 + v.rescheduled
+    paused = 0 if v is None else v.resumed_paused
+    if a is not None or v is None:
+        a = a or AnomalyAcc()
+        f = _Figures(None, a.slots_reported_skipped, paused, na, None, None, segments)
+        return "anomalies", f, (None, a.task_overrun, a.task_failed)
+    if v.removed is None:
+        return "lifecycle", _Figures(None, 0, paused, na, None, None, segments), (None, 0, 0)
+    ran, skipped, paused = v.removed
+    return "lifecycle", _Figures(None, skipped, paused, na, None, None, segments), (ran, 0, 0)
+
+
 def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
     """One report per task instance seen, in ``(pid, scheduler, task, instance)`` order."""
     keys = sorted(
@@ -377,23 +398,7 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
             f = _from_windows(w, v, instance)
             counts = (w.cycles, w.overruns, w.faults)
         else:
-            na = Accounting("n/a", None, None, None, None, 0, None)
-            segments = 1 if v is None else 1 + v.rescheduled
-            if key in scanned.anomalies or v is None:  # lower bounds: throttled events
-                source = "anomalies"
-                f = _Figures(None, a.slots_reported_skipped, 0, na, None, None, segments)
-                counts = (None, a.task_overrun, a.task_failed)
-            else:  # only pause/resume/reschedule/remove: the final totals, if removed
-                source = "lifecycle"
-                if v.removed is not None:
-                    ran, skipped, paused = v.removed
-                    f = _Figures(None, skipped, paused, na, None, None, segments)
-                    counts = (ran, 0, 0)
-                else:
-                    f = _Figures(None, 0, v.resumed_paused, na, None, None, segments)
-                    counts = (None, 0, 0)
-        if source == "anomalies" and v is not None:
-            f = f._replace(paused=v.resumed_paused)
+            source, f, counts = _from_events(a if key in scanned.anomalies else None, v)
         if f.drift is None:
             verdict = "n/a"
         elif abs(f.drift) > max_drift:

@@ -42,7 +42,6 @@ from ._logacc import (
     SEGMENT,
     AnomalyAcc,
     CycleAcc,
-    CycleSeg,
     Decimator,
     LiveAcc,
     NeedSequential,
@@ -60,19 +59,17 @@ from ._logschema import (
     not_json,
     optional,
 )
-from ._logwin import WindowAcc, WinSeg
+from ._logwin import WindowAcc
 
 __all__ = [
     "PARALLEL_MIN_BYTES",
     "AnomalyAcc",
     "CycleAcc",
-    "CycleSeg",
     "Decimator",
     "LiveAcc",
     "LogInputError",
     "Partial",
     "TaskKey",
-    "WinSeg",
     "WindowAcc",
     "default_jobs",
     "merge",
@@ -179,52 +176,17 @@ class Partial:
 
 
 def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
-    (
-        scheduler,
-        pid,
-        task,
-        period_ns,
-        cycles,
-        first_index,
-        last_index,
-        first_slot,
-        last_slot,
-        skipped,
-        overruns,
-        faults,
-        lmin,
-        lmean,
-        lmax,
-        p99,
-        drift,
-        _ws,
-        _we,
-    ) = checked("cycle_window", obj, *at)
+    values = checked("cycle_window", obj, *at)
     paused, segment = optional("cycle_window", obj, *at)
+    scheduler, pid, task = values[:3]
+    drift = obj["drift_ns_per_cycle"]
     if type(drift) is float and not math.isfinite(drift):  # 1e999 parses as inf
         raise LogInputError(*at, f'cycle_window event: "drift_ns_per_cycle" is {drift}')
     key = part.key(pid, scheduler, task)
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    w.add(
-        at,
-        (
-            segment,
-            first_index,
-            last_index,
-            first_slot,
-            last_slot,
-            cycles,
-            skipped,
-            paused,
-            overruns,
-            faults,
-            period_ns,
-        ),
-        (lmin, lmean, lmax, p99),
-        float(drift),
-    )
+    w.add(at, values, paused, segment)
 
 
 def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:

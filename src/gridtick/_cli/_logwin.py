@@ -9,6 +9,8 @@ window. Windows without ``paused``/``segment`` (0.1 logs) read as 0.
 
 from __future__ import annotations
 
+from typing import Any
+
 from ._logacc import Decimator
 from ._logschema import Where
 
@@ -137,19 +139,29 @@ class WindowAcc:
             self.problem_seen(at, f"cycle_window of segment {number} follows segment {seg.number}")
         return number == seg.number
 
-    def add(
-        self,
-        at: Where,
-        fields: tuple[int, ...],
-        lateness: tuple[int, int, int, int],
-        drift: float,
-    ) -> None:
-        """One window: ``fields`` = (segment, first_index, last_index, first_slot,
-        last_slot, cycles, skipped, paused, overruns, faults, period_ns),
-        ``lateness`` = (min, mean, max, p99)."""
-        (segment, first_index, last_index, first_slot, last_slot, cycles, skipped, paused) = (
-            fields[:8]
-        )
+    def add(self, at: Where, values: tuple[Any, ...], paused: int, segment: int) -> None:
+        """One window: ``values`` are its fields in spec order (``_logschema``), checked."""
+        (
+            _scheduler,
+            _pid,
+            _task,
+            period_ns,
+            cycles,
+            first_index,
+            last_index,
+            first_slot,
+            last_slot,
+            skipped,
+            overruns,
+            faults,
+            lmin,
+            lmean,
+            lmax,
+            p99,
+            drift,
+            _ws,
+            _we,
+        ) = values
         prev_slot = last_slot - cycles - skipped - paused
         if not self.segs or not self._seam(at, segment, first_index, prev_slot):
             opens = first_index == 0 or (bool(self.segs) and segment > self.segs[-1].number)
@@ -171,7 +183,6 @@ class WindowAcc:
                 f"but accounts for {cycles} cycles + {skipped} skipped{also}",
             )
         if cycles:  # a window of no cycle (skipped or paused slots only) has 0 lateness
-            lmin, lmean, lmax, p99 = lateness
             if self.plot_max is not None and self.plot_p99 is not None:
                 self.plot_max.add(self.n, lmax)
                 self.plot_p99.add(self.n, p99)
@@ -184,13 +195,13 @@ class WindowAcc:
         seg.cycles += cycles
         seg.skipped += skipped
         seg.paused += paused
-        seg.drift = drift
+        seg.drift = float(drift)
         self.cycles += cycles
         self.skipped += skipped
         self.paused += paused
-        self.overruns += fields[8]
-        self.faults += fields[9]
-        self.period_ns = fields[10]
+        self.overruns += overruns
+        self.faults += faults
+        self.period_ns = period_ns
 
     def extend(self, later: WindowAcc) -> None:
         """Fold in ``later``, the same instance's next windows, checking the seam."""
