@@ -7,9 +7,12 @@ Real timer, each case in a fresh subprocess, rounds interleaved:
 * ``cost``     10 000 tasks registered and running (2 000 of period 2 s at offsets
                0..1 999 ms, 8 000 of period 20 s): the time one ``add_cyclic`` and one
                ``remove`` take on the loop, 1 000 of each, median and p99
-* ``quiet``    a 1 kHz control task alone: its p99 lateness and skipped slots
-* ``churn``    the same, plus 1 000 adds and 1 000 removes per second (a task of a
-               random period in 5..50 ms added and the oldest removed, every 1 ms)
+* ``quiet``    a 1 kHz control task beside 20 pollers of random periods in 5..50 ms,
+               registered once: the control task's p99 lateness and skipped slots
+* ``churn``    the same, but the pollers are replaced at 1 000 adds and 1 000 removes
+               per second (a 1 kHz task half-way between the control task's slots adds
+               a poller and removes the oldest; in ``quiet`` it does nothing): so the
+               difference is the cost of the changes, not of the pollers' runs
 
 then, in this process, memory: tracemalloc's traced size on a running scheduler
 before, and after, adding and removing 10 000 tasks (after a collection).
@@ -82,37 +85,35 @@ async def case_cost() -> dict[str, Any]:
     }
 
 
-async def case_control(churn: bool, duration: float) -> dict[str, Any]:
+async def case_control(churn: bool, duration: float, gc_mode: str) -> dict[str, Any]:
     import gridtick
 
-    sched = gridtick.Scheduler(logger=_null_logger(), log_window=None)
+    sched = gridtick.Scheduler(logger=_null_logger(), log_window=None, gc=gc_mode)
     sched.add_cyclic(noop, period_ns=P, name="control")
-    names: list[str] = []
+    rng = random.Random(2)
+    names = [f"s{k}" for k in range(20)]
+    for name in names:
+        sched.add_cyclic(noop, period_ns=rng.randint(5, 50) * P, name=name)
     changes = 0
+    added = 0
 
-    async def churner() -> None:
-        # 1 000 adds and 1 000 removes per second, whatever the loop's timer resolution
-        nonlocal changes
-        rng = random.Random(1)
-        k = 0
-        t0 = time.monotonic()
-        while True:
-            await asyncio.sleep(0.001)
-            while k < (time.monotonic() - t0) * 1000:
-                name = f"p{k}"
-                k += 1
-                sched.add_cyclic(noop, period_ns=rng.randint(5, 50) * P, name=name)
-                names.append(name)
-                changes += 1
-                if len(names) > 20:
-                    sched.remove(names.pop(0))
-                    changes += 1
+    def changer() -> None:
+        # Half-way between the control task's slots, every 1 ms: one poller added and
+        # the oldest removed (churn), or nothing (quiet). The changes a body asks for are
+        # applied right after its pass, so they are spread as evenly as requests would be.
+        nonlocal changes, added
+        if not churn:
+            return
+        name = f"p{added}"
+        added += 1
+        sched.add_cyclic(noop, period_ns=rng.randint(5, 50) * P, name=name)
+        names.append(name)
+        sched.remove(names.pop(0))
+        changes += 2
 
+    sched.add_cyclic(changer, period_ns=P, offset_ns=P // 2, name="changer", group="changes")
     async with sched:
-        task = asyncio.get_running_loop().create_task(churner()) if churn else None
         await asyncio.sleep(duration)
-        if task is not None:
-            task.cancel()
     stats = sched.stats()["control"]
     return {
         "case": "churn" if churn else "quiet",
@@ -157,6 +158,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--duration", type=float, default=3.0)
     parser.add_argument("--loop", default="asyncio", choices=["asyncio", "uvloop"])
+    parser.add_argument("--gc", default="auto", choices=["auto", "idle"], help="Scheduler(gc=)")
     parser.add_argument("--case", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.case:
@@ -167,7 +169,7 @@ def main() -> None:
         if args.case == "cost":
             result = asyncio.run(case_cost())
         else:
-            result = asyncio.run(case_control(args.case == "churn", args.duration))
+            result = asyncio.run(case_control(args.case == "churn", args.duration, args.gc))
         print(json.dumps(result))
         return
     results: dict[str, list[dict[str, Any]]] = {}
@@ -176,7 +178,7 @@ def main() -> None:
         for name in order:
             proc = subprocess.run(
                 [sys.executable, __file__, "--case", name, "--loop", args.loop,
-                 "--duration", str(args.duration)],
+                 "--duration", str(args.duration), "--gc", args.gc],
                 capture_output=True, text=True, check=True,
             )  # fmt: skip
             results.setdefault(name, []).append(json.loads(proc.stdout))
@@ -186,7 +188,7 @@ def main() -> None:
     for key in ("add_p50_us", "add_p99_us", "remove_p50_us", "remove_p99_us"):
         values = [c[key] for c in cost]
         print(f"  {key:14s} {med(values):7.1f}   rounds {' '.join(f'{v:.1f}' for v in values)}")
-    print(f"1 kHz control task, {args.duration:g} s per run ({args.loop}):")
+    print(f"1 kHz control task, {args.duration:g} s per run ({args.loop}, gc={args.gc}):")
     for name in ("quiet", "churn"):
         rows = results[name]
         p99 = [x["p99_us"] for x in rows]

@@ -229,11 +229,6 @@ def test_gateway_live_task_set(live_run: tuple[dict[str, Any], str, Path]) -> No
 
 
 @pytest.mark.realtime
-@pytest.mark.xfail(
-    strict=True,
-    reason="`gridtick audit` does not account live changes (segments, pauses, re-added "
-    "names) yet; remove this marker when it does",
-)
 def test_gateway_log_passes_audit(live_run: tuple[dict[str, Any], str, Path]) -> None:
     """`gridtick audit` of the gateway's log: exit 0, every slot of every task accounted."""
     _, _, log = live_run
