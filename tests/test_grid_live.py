@@ -357,3 +357,33 @@ def test_gcd_set_matches_the_gcd_of_what_is_in_it(changes: list[tuple[bool, int]
             held.remove(value)
         assert gcds.gcd == math.gcd(*held)
         assert len(gcds) == len(held)
+
+
+@settings(max_examples=200, deadline=None)
+@given(live_scenarios())
+def test_stale_heap_entries_are_counted_exactly(
+    scenario: tuple[list[int], list[int], list[tuple[object, ...]]],
+) -> None:
+    """After any sequence of changes the grid knows how many heap entries are stale."""
+    periods, offsets, steps = scenario
+    grid = GridTimer(0, periods, offsets)
+    now = 0
+    for step in steps:
+        now += int(step[1])  # type: ignore[call-overload]
+        live = sorted(i for i in range(grid._next_task) if i in grid)
+        target = live[int(step[2]) % len(live)] if live else None  # type: ignore[call-overload]
+        if step[0] == "tick":
+            grid.take_due(now)
+        elif step[0] == "add":
+            grid.add(int(step[3]), int(step[4]), after_ns=now)  # type: ignore[call-overload]
+        elif target is not None and step[0] == "remove":
+            grid.remove(target, now)
+        elif target is not None and step[0] == "pause":
+            grid.pause(target, now)
+        elif target is not None and step[0] == "resume":
+            grid.resume(target, now)
+        elif target is not None:
+            grid.retime(target, int(step[3]), int(step[4]), after_ns=now)  # type: ignore[call-overload]
+        # every live lattice has one entry; the others are stale (a freed lattice reused at
+        # once can have a twin entry that looks live until the first of them is served)
+        assert grid._stale == len(grid._heap) - (len(grid._alive) - len(grid._free))

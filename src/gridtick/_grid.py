@@ -120,6 +120,7 @@ class GridTimer:
         "_paused",
         "_periods",
         "_served",
+        "_stale",
         "upcoming",
     )
 
@@ -158,6 +159,7 @@ class GridTimer:
         self._paused: dict[int, _Paused] = {}
         self._next_task = 0
         self._heap: list[tuple[int, int]] = []
+        self._stale = 0  # heap entries of freed lattices, dropped when they surface
         self.upcoming: Upcoming | None = None
         """The next phase, if the grid is not empty (see the module docstring)."""
         for period, offset in zip(periods, offsets, strict=True):
@@ -362,6 +364,7 @@ class GridTimer:
     def _kill(self, j: int) -> None:
         # The heap entry stays until it surfaces (see _plan): removing it is a scan.
         self._alive[j] = False
+        self._stale += 1
         self._members[j] = {}
         self._carry[j] = 0
         key = (self._periods[j], self._offsets[j])
@@ -398,6 +401,7 @@ class GridTimer:
         self._fresh = {key: new_of[j] for key, j in self._fresh.items()}
         self._heap = [(n, k) for k, n in enumerate(self._next)]
         heapq.heapify(self._heap)
+        self._stale = 0
 
     # -- the dispatcher's calls
 
@@ -428,6 +432,7 @@ class GridTimer:
             key_next, j = heap[0]
             if not alive[j] or nexts[j] != key_next:
                 heapq.heappop(heap)  # a freed lattice's (or a merged one's) old entry
+                self._stale -= 1
                 continue
             period = periods[j]
             skipped = carry[j]
@@ -444,7 +449,8 @@ class GridTimer:
             nominal = nxt - period
             due.append((members[j], skipped, now_ns - nominal, nominal))
             if self._merged(j, nxt):
-                heapq.heappop(heap)
+                heapq.heappop(heap)  # its entry goes now, not as a stale one
+                self._stale -= 1
             else:
                 heapq.heapreplace(heap, (nxt, j))
         self._plan()
@@ -484,10 +490,11 @@ class GridTimer:
 
     def _plan(self) -> None:
         heap = self._heap
-        if len(heap) > len(self._alive) - len(self._free):  # stale entries: keep none on top
+        if self._stale:  # keep none on top
             alive, nexts = self._alive, self._next
             while heap and (not alive[heap[0][1]] or nexts[heap[0][1]] != heap[0][0]):
                 heapq.heappop(heap)
+                self._stale -= 1
         if not heap:
             self.upcoming = None
             return
