@@ -22,6 +22,7 @@ from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
 from ._stats import Summary, TaskStats, format_stats
 from ._telemetry import Cycle, CycleRecord
+from ._thread import ThreadRun
 from ._timer import MasterTimer, timerfd_available
 from ._trigger import Trigger
 
@@ -46,6 +47,7 @@ __all__ = [
     "Summary",
     "TaskFailedError",
     "TaskStats",
+    "ThreadRun",
     "TimerError",
     "Trigger",
     "__version__",

@@ -35,7 +35,7 @@ import functools
 import inspect
 import threading
 from collections.abc import Callable, Iterable
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from ._clock import as_now_ns
 from ._eager import (
@@ -69,6 +69,9 @@ from ._task import (
 from ._telemetry import CycleRecord, TaskTelemetry
 from ._timer import MasterTimer, default_master_timer
 from ._trigger import Trigger
+
+if TYPE_CHECKING:
+    from ._thread import ThreadRun
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
@@ -486,6 +489,12 @@ class Scheduler:
     def stats(self) -> dict[str, TaskStats]:
         """A frozen snapshot of every task's statistics, by task name."""
         return {t.name: self._task_stats(t) for t in self._tasks}
+
+    def run_in_thread(self, **options: Any) -> ThreadRun:
+        """Run on a new event loop in a dedicated thread (see ``gridtick.ThreadRun``)."""
+        from ._thread import run_in_thread
+
+        return run_in_thread(self, **options)
 
     @staticmethod
     def _task_stats(task: Task) -> TaskStats:
