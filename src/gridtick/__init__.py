@@ -15,6 +15,7 @@ from ._exceptions import (
     SignatureError,
     TaskFailedError,
     TimerError,
+    WorkerFailedError,
 )
 from ._grid import Due, GridTimer, base_period_ns
 from ._realtime import RealtimeError
@@ -25,6 +26,7 @@ from ._telemetry import Cycle, CycleRecord
 from ._thread import ThreadRun
 from ._timer import MasterTimer, timerfd_available
 from ._trigger import Trigger
+from ._worker import Worker
 
 __version__ = "0.1.0"
 
@@ -50,6 +52,8 @@ __all__ = [
     "ThreadRun",
     "TimerError",
     "Trigger",
+    "Worker",
+    "WorkerFailedError",
     "__version__",
     "base_period_ns",
     "format_stats",

@@ -13,6 +13,7 @@ __all__ = [
     "SignatureError",
     "TaskFailedError",
     "TimerError",
+    "WorkerFailedError",
 ]
 
 
@@ -41,3 +42,22 @@ class TaskFailedError(GridtickError, RuntimeError):
 
 class TimerError(GridtickError, OSError):
     """The master timer could not be created, armed or read."""
+
+
+class WorkerFailedError(GridtickError, RuntimeError):
+    """A ``gridtick.Worker``'s process failed: its build or run raised, or it died.
+
+    ``traceback`` is the child's traceback text (``None`` if it died without
+    one, e.g. killed by a signal), also attached as a note so that it shows
+    under the parent's own traceback; ``exitcode`` is the process's exit
+    status (negative: the signal that ended it).
+    """
+
+    def __init__(
+        self, message: str, *, traceback: str | None = None, exitcode: int | None = None
+    ) -> None:
+        super().__init__(message)
+        self.traceback = traceback
+        self.exitcode = exitcode
+        if traceback:
+            self.add_note(f"Traceback in the worker process:\n{traceback.rstrip()}")

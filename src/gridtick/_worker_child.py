@@ -1,0 +1,341 @@
+"""The child side of ``gridtick.Worker``, and the wire format both sides share.
+
+The child is started with the ``spawn`` method (a fresh interpreter: the parent
+has an event loop and threads, which ``fork`` would copy half-alive). It gets
+two one-way pipes: *status* (child -> parent) and *control* (parent -> child).
+
+Start-up, in order: bind its life to the parent (``PR_SET_PDEATHSIG`` =
+SIGKILL, then check the parent is still the one that started it), ignore
+SIGINT (a Ctrl-C reaches the whole process group; the parent decides), send
+structlog events over the pipe, attach the image, import the target, build the
+scheduler, apply priority and CPUs to the thread that will run it, start it.
+The first message is the outcome: ``started`` or ``failed``, so the parent's
+``start()`` knows it before it returns.
+
+Messages on *status* (pickled tuples):
+
+* ``("started", pid, stats)``: dispatching; the first statistics snapshot.
+* ``("stats", taken_ns, stats)``: every ``stats_interval`` while running.
+* ``("log", level, event_dict)``: one structlog event (exceptions rendered
+  to text, values that do not pickle sent as their ``repr``).
+* ``("failed", kind, message, traceback_text)``: ``kind`` is the family of
+  the error, for the parent to raise the matching one (``realtime``,
+  ``configuration``, ``signature``, ``state``, ``error``); before ``started``
+  it is a failed start.
+* ``("stopped", stats, stream_cpu_ns, snapshots, process_cpu_ns)``: a clean
+  end, with the CPU time the statistics stream took and the process's in all.
+
+Statistics travel in a compact form (tuples of the fields, ``encode_stats``):
+building and pickling the frozen objects costs several times more.
+
+On *control*: ``("stop",)``. End of file on it means the parent is gone (the
+watchdog beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import dataclasses
+import importlib
+import os
+import pickle
+import signal
+import sys
+import threading
+import time
+import traceback
+import typing
+from collections.abc import Mapping, MutableMapping
+from multiprocessing.connection import Connection
+from typing import Any
+
+import structlog
+
+from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from ._realtime import RealtimeError, RealtimeSettings
+from ._stats import Summary, TaskStats
+
+__all__ = ["ChildConfig", "child_main", "decode_stats", "encode_stats"]
+
+_PR_SET_PDEATHSIG = 1
+
+# ---------------------------------------------------------------------- wire format
+
+_FIELDS = [f.name for f in dataclasses.fields(TaskStats)]
+_HINTS = typing.get_type_hints(TaskStats)
+_SUMMARY_AT = frozenset(i for i, name in enumerate(_FIELDS) if _HINTS[name] is Summary)
+_SUMMARY_FIELDS = [f.name for f in dataclasses.fields(Summary)]
+
+Encoded = list[tuple[Any, ...]]
+
+
+def encode_stats(stats: Mapping[str, TaskStats]) -> Encoded:
+    """``{name: TaskStats}`` as a list of plain tuples (fields in declaration order)."""
+    out = []
+    for s in stats.values():
+        row = []
+        for i, name in enumerate(_FIELDS):
+            value = getattr(s, name)
+            if i in _SUMMARY_AT:
+                value = tuple(getattr(value, f) for f in _SUMMARY_FIELDS)
+            row.append(value)
+        out.append(tuple(row))
+    return out
+
+
+def decode_stats(rows: Encoded) -> dict[str, TaskStats]:
+    """The inverse of ``encode_stats``."""
+    result = {}
+    for row in rows:
+        values: list[Any] = [Summary(*v) if i in _SUMMARY_AT else v for i, v in enumerate(row)]
+        stats = TaskStats(*values)
+        result[stats.name] = stats
+    return result
+
+
+# ---------------------------------------------------------------------- the child
+
+
+@dataclasses.dataclass(frozen=True)
+class ChildConfig:
+    """What the child needs, pickled by the parent (so a failure to pickle shows there)."""
+
+    name: str
+    target: str
+    image: bytes  # pickled apart, so that attaching it in the child is a reported step
+    kwargs: bytes
+    priority: int | None
+    cpus: tuple[int, ...] | None
+    loop: str
+    duration_ns: int | None
+    stats_interval_ns: int | None
+    parent_pid: int
+    death_signal: bool = True
+
+
+class _Sender:
+    """The status pipe, shared by the loop thread and any thread that logs."""
+
+    def __init__(self, conn: Connection) -> None:
+        self._conn = conn
+        self._lock = threading.Lock()
+        self.broken = False
+
+    def send(self, message: tuple[Any, ...]) -> None:
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        with self._lock:
+            if self.broken:
+                return
+            try:
+                self._conn.send_bytes(data)
+            except OSError:  # the parent is gone; the watchdog stops us
+                self.broken = True
+
+
+def _plain(value: object) -> object:
+    if value is None or type(value) in (str, int, float, bool):
+        return value
+    try:
+        pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception:
+        return repr(value)
+    return value
+
+
+class _Forward:
+    """The last structlog processor in the child: hand the event to the parent."""
+
+    def __init__(self, sender: _Sender) -> None:
+        self._sender = sender
+
+    def __call__(self, logger: object, method: str, event_dict: MutableMapping[str, Any]) -> Any:
+        level = event_dict.pop("level", method)
+        fields = {str(k): _plain(v) for k, v in event_dict.items()}
+        self._sender.send(("log", level, fields))
+        raise structlog.DropEvent
+
+
+def _configure_logging(sender: _Sender) -> None:
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.format_exc_info,
+            _Forward(sender),
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(0),
+        logger_factory=structlog.ReturnLoggerFactory(),
+        cache_logger_on_first_use=False,
+    )
+
+
+def _bind_to_parent(parent_pid: int) -> None:
+    """SIGKILL when the thread that started us ends; and exit if the parent is gone."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the pipe watchdog alone
+        pass
+    if os.getppid() != parent_pid:  # the parent died before prctl: nobody to serve
+        os._exit(0)
+
+
+def _kind(exc: BaseException) -> str:
+    if isinstance(exc, RealtimeError):
+        return "realtime"
+    if isinstance(exc, SignatureError):
+        return "signature"
+    if isinstance(exc, ConfigurationError):
+        return "configuration"
+    return "error"
+
+
+class _Failure(Exception):
+    """A start-up step failed; ``kind`` and ``message`` say how to report it."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.message = message
+
+
+def _build(config: ChildConfig) -> tuple[Any, object]:
+    """The image (attached) and the scheduler the target builds with it."""
+    from ._scheduler import Scheduler, SchedulerState
+
+    try:
+        image = pickle.loads(config.image)
+    except Exception as exc:
+        raise _Failure(
+            "configuration",
+            f"`image` could not be attached in the worker process: {type(exc).__name__}: {exc}",
+        ) from exc
+    kwargs = pickle.loads(config.kwargs)
+
+    module_name, _, attr = config.target.partition(":")
+    try:
+        obj: Any = importlib.import_module(module_name)
+        for part in attr.split("."):
+            obj = getattr(obj, part)
+    except Exception as exc:
+        raise _Failure(
+            "configuration",
+            f"`target` {config.target!r} could not be imported in the worker process: "
+            f"{type(exc).__name__}: {exc}",
+        ) from exc
+    if not callable(obj):
+        raise _Failure(
+            "signature", f"`target` {config.target!r} must be callable (got {type(obj).__name__})"
+        )
+    try:
+        sched = obj(image, **kwargs)
+    except Exception as exc:
+        kind = _kind(exc)  # a ConfigurationError of the build's own is raised as one
+        raise _Failure(
+            kind,
+            str(exc)
+            if kind != "error"
+            else f"`target` {config.target!r} raised {exc!r} while building the scheduler",
+        ) from exc
+    if not isinstance(sched, Scheduler):
+        raise _Failure(
+            "signature",
+            f"`target` {config.target!r} must return a gridtick.Scheduler "
+            f"(got {type(sched).__name__})",
+        )
+    if sched.state is not SchedulerState.CREATED:
+        raise _Failure(
+            "state",
+            f"`target` {config.target!r} must return a scheduler that has not run yet "
+            f"(state is {sched.state.value})",
+        )
+    return sched, image
+
+
+async def _serve(
+    sched: Any, config: ChildConfig, sender: _Sender, control: Connection, cpu: list[int]
+) -> None:
+    from ._thread import start_dispatch
+
+    loop = asyncio.get_running_loop()
+    run = await start_dispatch(sched, duration_ns=config.duration_ns)
+    sender.send(("started", os.getpid(), encode_stats(sched.stats())))
+
+    def on_control() -> None:
+        try:
+            message = control.recv()
+        except (EOFError, OSError):  # the parent is gone
+            loop.remove_reader(control.fileno())
+            sched.stop()
+            return
+        if message == ("stop",):
+            sched.stop()
+
+    loop.add_reader(control.fileno(), on_control)
+    loop.add_signal_handler(signal.SIGTERM, sched.stop)
+    streamer = None
+    if config.stats_interval_ns:
+        streamer = loop.create_task(_stream(sched, config.stats_interval_ns / 1e9, sender, cpu))
+    try:
+        await run
+    finally:
+        if streamer is not None:
+            streamer.cancel()
+        loop.remove_reader(control.fileno())
+        loop.remove_signal_handler(signal.SIGTERM)
+
+
+async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) -> None:
+    """Send a statistics snapshot every ``interval`` s; ``cpu``: [CPU ns spent, snapshots]."""
+    clock = time.thread_time_ns
+    while True:
+        await asyncio.sleep(interval)
+        t0 = clock()
+        sender.send(("stats", time.monotonic_ns(), encode_stats(sched.stats())))
+        cpu[0] += clock() - t0
+        cpu[1] += 1
+
+
+def child_main(payload: bytes, status: Connection, control: Connection) -> None:
+    """The worker process's entry point (``multiprocessing.Process`` target)."""
+    config: ChildConfig = pickle.loads(payload)
+    if config.death_signal:
+        _bind_to_parent(config.parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    sender = _Sender(status)
+    _configure_logging(sender)
+    cpu = [0, 0]  # CPU ns spent streaming statistics, snapshots sent
+    image: object = None
+    try:
+        try:
+            sched, image = _build(config)
+            RealtimeSettings(None, config.priority, config.cpus).apply()
+        except RealtimeError as exc:
+            raise _Failure("realtime", str(exc)) from exc
+        except ConfigurationError as exc:
+            raise _Failure(_kind(exc), str(exc)) from exc
+        from ._runner import loop_factory
+
+        with asyncio.Runner(loop_factory=loop_factory(config.loop)) as runner:
+            runner.run(_serve(sched, config, sender, control, cpu))
+        final = encode_stats(sched.stats())
+        sender.send(("stopped", final, cpu[0], cpu[1], time.process_time_ns()))
+    except BaseException as exc:
+        cause: BaseException | None = exc
+        if isinstance(exc, _Failure):  # our own check: only the cause's traceback tells more
+            kind, message, cause = exc.kind, exc.message, exc.__cause__
+        else:
+            kind = "state" if isinstance(exc, SchedulerStateError) else _kind(exc)
+            message = f"{type(exc).__name__}: {exc}"
+        text = "".join(traceback.format_exception(cause)) if cause is not None else ""
+        sender.send(("failed", kind, message, text))
+        status.close()
+        sys.exit(1)
+    finally:
+        close = getattr(image, "close", None)
+        if callable(close):
+            with contextlib.suppress(Exception):  # best effort: the parent owns the segment
+                close()
+    status.close()
