@@ -308,7 +308,8 @@ def run_harness(body: str, *, interrupt: bool) -> subprocess.CompletedProcess[st
         while time.monotonic() < deadline:
             line = proc.stdout.readline()
             lines.append(line)
-            if line.strip() == "ready" or not line:
+            # the run's thread logs too: "ready" may share its line with an event
+            if "ready" in line or not line:
                 break
         time.sleep(0.1)
         proc.send_signal(signal.SIGINT)

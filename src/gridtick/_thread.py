@@ -110,6 +110,7 @@ class ThreadRun:
         self._waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]] = []
         self._entered = False
         self._stop_requested = False
+        self._dispatched = False  # the start succeeded (a later failure is join()'s)
 
     # ------------------------------------------------------------------ start
 
@@ -141,7 +142,7 @@ class ThreadRun:
                 thread.join()
             _SWITCH.release(id(self))
             raise
-        if self._error is not None:  # the start failed: the thread is ending
+        if self._error is not None and not self._dispatched:  # the start failed
             thread.join()
             raise self._error
         atexit.register(self._at_exit)
@@ -173,6 +174,7 @@ class ThreadRun:
                     self._loop = asyncio.get_running_loop()
                     if self._stop_requested:  # asked before the loop was known
                         sched.stop()
+                self._dispatched = True
                 self._started.set()
             await run
         finally:
