@@ -2,9 +2,9 @@
 
 Interleaved rounds of the same child (one 1 ms task, asyncio loop) with the
 statistics stream on (``stats_interval``, default 50 ms) and off (``None``):
-the child's total CPU time per second of run, and the CPU the stream itself
-measured (``stats_stream_cpu_ns`` of ``worker_stopped``). Prints medians and
-the spread over rounds.
+the child's CPU time per second of dispatch (start-up excluded), and the CPU the stream itself
+measured (``stats_stream_cpu_ns`` of ``worker_stopped``), and the task's p99
+lateness. Prints medians and the spread over rounds.
 
     python benchmarks/worker_stats_cost.py [--rounds 5] [--seconds 4] [--tasks 1]
 """
@@ -54,7 +54,7 @@ async def one(interval: float | None, seconds: float, tasks: int) -> dict[str, A
     )
     await worker.start()
     await worker.wait()
-    return log.stopped[-1]
+    return {**log.stopped[-1], "p99_ns": worker.stats()["t0"].lateness.p99_ns}
 
 
 async def main() -> None:
@@ -67,15 +67,20 @@ async def main() -> None:
     on: list[float] = []
     off: list[float] = []
     stream: list[float] = []
+    p99_on: list[float] = []
+    p99_off: list[float] = []
     for _ in range(args.rounds):
         a = await one(args.interval, args.seconds, args.tasks)
         b = await one(None, args.seconds, args.tasks)
-        on.append(a["cpu_ns"] / args.seconds / 1e7)  # % of a core
-        off.append(b["cpu_ns"] / args.seconds / 1e7)
+        on.append(a["run_cpu_ns"] / args.seconds / 1e7)  # % of a core
+        off.append(b["run_cpu_ns"] / args.seconds / 1e7)
         stream.append(a["stats_stream_cpu_ns"] / args.seconds / 1e7)
+        p99_on.append(a["p99_ns"] / 1e3)
+        p99_off.append(b["p99_ns"] / 1e3)
         print(
             f"round: on {on[-1]:.2f} %  off {off[-1]:.2f} %  stream itself {stream[-1]:.2f} % "
-            f"({a['stats_snapshots']} snapshots)"
+            f"({a['stats_snapshots']} snapshots); lateness p99 on {p99_on[-1]:.0f} µs, "
+            f"off {p99_off[-1]:.0f} µs"
         )
     diffs = [x - y for x, y in zip(on, off, strict=True)]
     print(
@@ -84,7 +89,10 @@ async def main() -> None:
         f"  stream on  {statistics.median(on):.2f} [{min(on):.2f}, {max(on):.2f}]\n"
         f"  stream off {statistics.median(off):.2f} [{min(off):.2f}, {max(off):.2f}]\n"
         f"  on - off   {statistics.median(diffs):.2f} [{min(diffs):.2f}, {max(diffs):.2f}]\n"
-        f"  stream itself {statistics.median(stream):.2f} [{min(stream):.2f}, {max(stream):.2f}]"
+        f"  stream itself {statistics.median(stream):.2f} [{min(stream):.2f}, {max(stream):.2f}]\n"
+        f"t0 lateness p99, µs: stream on {statistics.median(p99_on):.0f} "
+        f"[{min(p99_on):.0f}, {max(p99_on):.0f}], off {statistics.median(p99_off):.0f} "
+        f"[{min(p99_off):.0f}, {max(p99_off):.0f}]"
     )
 
 

@@ -7,13 +7,14 @@ import json
 import multiprocessing
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 import structlog
@@ -558,7 +559,7 @@ structlog.configure(processors=[structlog.processors.JSONRenderer()])
 import gridtick
 async def main():
     async with gridtick.Worker("worker_targets:ticking") as worker:
-        print("ready", worker.pid, flush=True)
+        print("ready=%d" % worker.pid, flush=True)
         await asyncio.sleep(60)
 if __name__ == "__main__":
     try:
@@ -580,15 +581,59 @@ def test_ctrl_c_to_the_process_group_stops_the_worker_cleanly() -> None:
     ) as service:
         assert service.stdout is not None
         line = service.stdout.readline()
-        while line and not line.startswith("ready"):
+        while line and "ready=" not in line:  # events from the worker share stdout
             line = service.stdout.readline()
-        child = int(line.split()[1])
+        child = int(re.search(r"ready=(\d+)", line).group(1))  # type: ignore[union-attr]
         time.sleep(0.2)
         os.killpg(service.pid, signal.SIGINT)
         out, _ = service.communicate(timeout=20)
     assert service.returncode == 0 and "interrupted" in out
-    events = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
+    events = [json.loads(x) for x in out.splitlines() if x.startswith("{") and x.endswith("}")]
     stopped = [e for e in events if e["event"] == "scheduler_stopped"]
     assert stopped and stopped[0]["pid"] == child and stopped[0]["reason"] == "stopped"
     assert [e["exitcode"] for e in events if e["event"] == "worker_stopped"] == [0]
     assert gone(child)
+
+
+@pytest.mark.asyncio
+async def test_stats_stream_is_sliced_and_kept_within_its_cpu_budget() -> None:
+    """With costly snapshots the stream yields between tasks and stretches its interval."""
+    from gridtick._worker_child import _stream
+
+    order: list[str] = []
+
+    class Costly:
+        """Ten tasks whose statistics cost 1 ms of CPU each (more than a slice)."""
+
+        task_names: ClassVar[list[str]] = [f"t{i}" for i in range(10)]
+
+        def _stats_of(self, names: list[str]) -> dict[str, gridtick.TaskStats]:
+            order.append("stats")
+            end = time.thread_time_ns() + MS
+            while time.thread_time_ns() < end:
+                pass
+            return {}
+
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[tuple[Any, ...]] = []
+
+        def send(self, message: tuple[Any, ...]) -> None:
+            self.sent.append(message)
+
+    async def ticker() -> None:
+        while True:
+            await asyncio.sleep(0)
+            if order and order[-1] == "stats":
+                order.append("tick")
+
+    sink, cpu = Sink(), [0, 0, 0]
+    stream = asyncio.ensure_future(_stream(Costly(), 0.01, sink, cpu))  # type: ignore[arg-type]
+    tick = asyncio.ensure_future(ticker())
+    await asyncio.sleep(0.6)
+    stream.cancel()
+    tick.cancel()
+    await asyncio.gather(stream, tick, return_exceptions=True)
+    assert len(sink.sent) == 1  # ~10 ms of CPU a snapshot: the next one waits ~1 s, not 10 ms
+    assert cpu[1] == 1 and 10 * MS <= cpu[0] < 30 * MS
+    assert order == ["stats", "tick"] * 10  # one task per loop pass, the loop runs between

@@ -496,6 +496,10 @@ class Scheduler:
 
         return run_in_thread(self, **options)
 
+    def _stats_of(self, names: Iterable[str]) -> dict[str, TaskStats]:
+        """``stats()`` of some tasks (unknown names left out), for a Worker's sliced stream."""
+        return {n: self._task_stats(self._by_name[n]) for n in names if n in self._by_name}
+
     @staticmethod
     def _task_stats(task: Task) -> TaskStats:
         stats = task.telemetry.stats(task.fault_state or "ok", task.consecutive_faults)

@@ -95,7 +95,7 @@ class _Outcome:
         self.killed = ""  # why the supervisor killed it, if it did
         self.exitcode: int | None = None
         self.pid: int | None = None
-        self.cpu = (0, 0, 0)  # stats stream CPU ns, snapshots, process CPU ns
+        self.cpu = (0, 0, 0)  # stats stream CPU ns, snapshots, CPU ns while dispatching
 
 
 class Worker:
@@ -429,7 +429,7 @@ class Worker:
                         reason=outcome.killed or ("stopped" if outcome.clean else "killed"),
                         stats_stream_cpu_ns=outcome.cpu[0],
                         stats_snapshots=outcome.cpu[1],
-                        cpu_ns=outcome.cpu[2],
+                        run_cpu_ns=outcome.cpu[2],
                     )
                     return
                 failure = self._run_error(outcome)

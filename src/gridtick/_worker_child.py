@@ -22,8 +22,9 @@ Messages on *status* (pickled tuples):
   the error, for the parent to raise the matching one (``realtime``,
   ``configuration``, ``signature``, ``state``, ``error``); before ``started``
   it is a failed start.
-* ``("stopped", stats, stream_cpu_ns, snapshots, process_cpu_ns)``: a clean
-  end, with the CPU time the statistics stream took and the process's in all.
+* ``("stopped", stats, stream_cpu_ns, snapshots, run_cpu_ns)``: a clean end,
+  with the CPU time the statistics stream took, and the process's CPU time from
+  the start of dispatch to its end.
 
 Statistics travel in a compact form (tuples of the fields, ``encode_stats``):
 building and pickling the frozen objects costs several times more.
@@ -261,6 +262,7 @@ async def _serve(
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)
+    cpu[2] = time.process_time_ns()
     sender.send(("started", os.getpid(), encode_stats(sched.stats())))
 
     def on_control() -> None:
@@ -287,15 +289,49 @@ async def _serve(
         loop.remove_signal_handler(signal.SIGTERM)
 
 
+_STREAM_BUDGET = 0.01
+"""Share of a core the statistics stream may use on average: with many tasks (a
+snapshot costs ~0.5 ms per task with cold caches) snapshots come less often."""
+_SLICE_NS = 200_000
+"""CPU time a snapshot may take in one loop pass before it lets the ticks through."""
+
+
 async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) -> None:
-    """Send a statistics snapshot every ``interval`` s; ``cpu``: [CPU ns spent, snapshots]."""
+    """Send a statistics snapshot every ``interval`` s, counting its CPU time in ``cpu``.
+
+    A snapshot is taken task by task, in slices of ``_SLICE_NS`` with a loop pass
+    between them, so a scheduler with many tasks is never blocked for long; the
+    interval stretches so that the stream stays within ``_STREAM_BUDGET``.
+    """
     clock = time.thread_time_ns
+    stats_of = getattr(sched, "_stats_of", None)
+    wait = interval
     while True:
-        await asyncio.sleep(interval)
+        await asyncio.sleep(wait)
+        spent = 0
+        snapshot: dict[str, TaskStats] = {}
+        if stats_of is None:  # no sliced form: the whole set at once
+            t0 = clock()
+            snapshot = sched.stats()
+            spent = clock() - t0
+        else:
+            names = sched.task_names
+            i = 0
+            while i < len(names):
+                t0 = end = clock()
+                while i < len(names) and end - t0 < _SLICE_NS:
+                    snapshot.update(stats_of(names[i : i + 1]))
+                    i += 1
+                    end = clock()
+                spent += end - t0
+                if i < len(names):
+                    await asyncio.sleep(0)  # the ticks due meanwhile go first
         t0 = clock()
-        sender.send(("stats", time.monotonic_ns(), encode_stats(sched.stats())))
-        cpu[0] += clock() - t0
+        sender.send(("stats", time.monotonic_ns(), encode_stats(snapshot)))
+        spent += clock() - t0
+        cpu[0] += spent
         cpu[1] += 1
+        wait = max(interval, spent / 1e9 / _STREAM_BUDGET)
 
 
 def child_main(payload: bytes, status: Connection, control: Connection) -> None:
@@ -306,7 +342,7 @@ def child_main(payload: bytes, status: Connection, control: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     sender = _Sender(status)
     _configure_logging(sender)
-    cpu = [0, 0]  # CPU ns spent streaming statistics, snapshots sent
+    cpu = [0, 0, 0]  # CPU ns spent streaming statistics, snapshots sent, CPU ns at start
     image: object = None
     try:
         try:
@@ -321,7 +357,7 @@ def child_main(payload: bytes, status: Connection, control: Connection) -> None:
         with asyncio.Runner(loop_factory=loop_factory(config.loop)) as runner:
             runner.run(_serve(sched, config, sender, control, cpu))
         final = encode_stats(sched.stats())
-        sender.send(("stopped", final, cpu[0], cpu[1], time.process_time_ns()))
+        sender.send(("stopped", final, cpu[0], cpu[1], time.process_time_ns() - cpu[2]))
     except BaseException as exc:
         cause: BaseException | None = exc
         if isinstance(exc, _Failure):  # our own check: only the cause's traceback tells more
