@@ -11,6 +11,8 @@ from ._clock import Clock, MonotonicClock
 from ._exceptions import (
     ConfigurationError,
     GridtickError,
+    ImageError,
+    ImageFieldError,
     SchedulerStateError,
     SignatureError,
     TaskFailedError,
@@ -18,6 +20,7 @@ from ._exceptions import (
     WorkerFailedError,
 )
 from ._grid import Due, GridTimer, base_period_ns
+from ._image import ImageSide, ProcessImage
 from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
@@ -39,8 +42,12 @@ __all__ = [
     "Due",
     "GridTimer",
     "GridtickError",
+    "ImageError",
+    "ImageFieldError",
+    "ImageSide",
     "MasterTimer",
     "MonotonicClock",
+    "ProcessImage",
     "RealtimeError",
     "Scheduler",
     "SchedulerState",
