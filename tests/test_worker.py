@@ -387,6 +387,10 @@ def test_bad_arguments_are_refused_before_anything_starts() -> None:
             r"\(TypeError: cannot pickle '_thread.lock' object\) \(got <unlocked _thread.lock",
         ),
     ]
+    closed = gridtick.ProcessImage(inputs={"x": float}, outputs={"y": float})
+    closed.close()
+    with pytest.raises(gridtick.ImageError, match=r"^cannot pickle .*: it is closed$"):
+        gridtick.Worker("worker_targets:ticking", image=closed)
     for options, message in cases:
         args = {"target": "worker_targets:ticking", **options}
         target = args.pop("target")
@@ -637,3 +641,54 @@ async def test_stats_stream_is_sliced_and_kept_within_its_cpu_budget() -> None:
     assert len(sink.sent) == 1  # ~10 ms of CPU a snapshot: the next one waits ~1 s, not 10 ms
     assert cpu[1] == 1 and 10 * MS <= cpu[0] < 30 * MS
     assert order == ["stats", "tick"] * 10  # one task per loop pass, the loop runs between
+
+
+async def wait_until(condition: Any, timeout: float = 10.0) -> None:
+    """Poll ``condition()`` on the running loop until true (fail after ``timeout`` s)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        await asyncio.sleep(0.005)
+
+
+@pytest.mark.asyncio
+async def test_process_image_inputs_to_child_outputs_to_parent() -> None:
+    """The parent writes inputs, the child's task reads them and writes outputs back."""
+    image = gridtick.ProcessImage(
+        inputs={"setpoint": float}, outputs={"measured": float, "count": int, "pid": int}
+    )
+    image.inputs.write(setpoint=1.5)
+    async with gridtick.Worker("worker_targets:image_loop", image=image, logger=NullLogger()) as w:
+        await wait_until(lambda: image.outputs.read()["measured"] == 3.0)
+        assert image.outputs.read()["pid"] == w.pid
+        image.inputs.write(setpoint=-4.25)
+        await wait_until(lambda: image.outputs.read()["measured"] == -8.5)
+        count = image.outputs.read()["count"]
+        await wait_until(lambda: image.outputs.read()["count"] > count)
+    assert image.outputs.read()["measured"] == -8.5  # the segment outlives the child
+    assert os.path.exists(f"/dev/shm/{image.name}")
+    image.close()
+    assert not os.path.exists(f"/dev/shm/{image.name}")  # nothing left behind
+
+
+@pytest.mark.asyncio
+async def test_restarted_child_claims_the_image_outputs_again() -> None:
+    """A child killed mid-run drops its writer claim; the restarted one writes outputs."""
+    with gridtick.ProcessImage(
+        inputs={"setpoint": float}, outputs={"measured": float, "count": int, "pid": int}
+    ) as image:
+        image.inputs.write(setpoint=1.0)
+        worker = gridtick.Worker(
+            "worker_targets:image_loop",
+            image=image,
+            kwargs={"die_after": 20},
+            restart="on-failure",
+            backoff=0.01,
+            logger=NullLogger(),
+        )
+        async with worker:
+            first = worker.pid
+            await wait_until(lambda: worker.restarts == 1 and worker.pid != first)
+            await wait_until(lambda: image.outputs.read()["pid"] == worker.pid)
+            assert image.outputs.read()["measured"] == 2.0
+        assert worker.failed is None

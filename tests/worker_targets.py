@@ -142,3 +142,25 @@ def blocking(image: object) -> gridtick.Scheduler:
 
     sched.add_cyclic(body, period_ns=MS, name="t")
     return sched
+
+
+def image_loop(image: Any, *, die_after: int | None = None) -> gridtick.Scheduler:
+    """A 1 ms task reading ``setpoint`` from the image and writing ``measured``, ``count``.
+
+    With ``die_after``, the first child SIGKILLs itself on that run (if ``count`` shows
+    no earlier child got that far).
+    """
+    sched = gridtick.Scheduler(name="child", log_window=None)
+    runs = [0]
+    inputs, outputs = image.inputs, image.outputs
+    first = outputs.snapshot().count == 0
+
+    def body() -> None:
+        runs[0] += 1
+        setpoint = inputs.snapshot().setpoint
+        outputs.write(measured=2 * setpoint, count=runs[0], pid=os.getpid())
+        if die_after is not None and first and runs[0] == die_after:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    sched.add_cyclic(body, period_ns=MS, name="t")
+    return sched

@@ -45,6 +45,7 @@ import structlog
 
 from ._exceptions import (
     ConfigurationError,
+    GridtickError,
     SchedulerStateError,
     SignatureError,
     WorkerFailedError,
@@ -72,6 +73,8 @@ _START_ERRORS: dict[str, type[Exception]] = {
 def _pickled(value: object, argument: str) -> bytes:
     try:
         return pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+    except GridtickError:  # the value's own clear refusal (a closed ProcessImage)
+        raise
     except Exception as exc:
         raise ConfigurationError(
             f"`{argument}` must be picklable to be sent to the worker process "
