@@ -12,6 +12,7 @@ import textwrap
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import pytest
 
@@ -36,23 +37,25 @@ def run_threads() -> list[threading.Thread]:
     return [t for t in threading.enumerate() if t.name.startswith("gridtick:")]
 
 
-def test_runs_on_its_own_loop_and_thread() -> None:
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+def test_runs_on_its_own_loop_and_thread(loop: Literal["asyncio", "uvloop"]) -> None:
     """Tasks run in the run's thread on a loop of its own; join() returns the final stats."""
-    seen: set[tuple[int, int]] = set()
+    seen: set[tuple[int, str]] = set()
     sched = gridtick.Scheduler(logger=NullLogger(), log_window=None)
 
     def body() -> None:
-        seen.add((threading.get_ident(), id(asyncio.get_running_loop())))
+        seen.add((threading.get_ident(), type(asyncio.get_running_loop()).__module__))
 
     sched.add_cyclic(body, period_ns=MS, name="t")
-    with sched.run_in_thread(loop="asyncio") as run:
+    with sched.run_in_thread(loop=loop) as run:
         assert run.running
         assert sched.state is gridtick.SchedulerState.RUNNING
         time.sleep(0.1)
     final = run.join()
     assert len(seen) == 1
-    ((ident, _),) = seen
+    ((ident, module),) = seen
     assert ident != threading.get_ident()
+    assert module.split(".")[0] == loop
     assert final["t"].cycles >= 20
     assert final == sched.stats()
     assert not run.running and run_threads() == []

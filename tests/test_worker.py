@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import pytest
 import structlog
@@ -92,10 +92,11 @@ def nothing_left() -> None:
 
 
 @pytest.mark.asyncio
-async def test_runs_in_a_child_and_streams_fresh_stats() -> None:
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+async def test_runs_in_a_child_and_streams_fresh_stats(loop: Literal["asyncio", "uvloop"]) -> None:
     """The child dispatches; stats() is a fresh snapshot; stop() ends it cleanly and reaps it."""
     log = Capture()
-    worker = gridtick.Worker("worker_targets:ticking", kwargs={"tasks": 2}, logger=log)
+    worker = gridtick.Worker("worker_targets:ticking", kwargs={"tasks": 2}, logger=log, loop=loop)
     assert worker.stats() == {} and worker.state is SchedulerState.CREATED
     async with worker:
         assert worker.state is SchedulerState.RUNNING
@@ -119,6 +120,8 @@ async def test_runs_in_a_child_and_streams_fresh_stats() -> None:
     assert len(stopped) == 1 and stopped[0]["exitcode"] == 0
     assert stopped[0]["reason"] == "stopped" and stopped[0]["worker_pid"] == pid
     assert stopped[0]["stats_snapshots"] >= 3
+    started = log.named("scheduler_started")
+    assert [s["loop"] for s in started] == [loop]
 
 
 @pytest.mark.asyncio
