@@ -1,7 +1,7 @@
 """What streaming statistics costs a ``gridtick.Worker``'s child at 1 kHz.
 
 Interleaved rounds of the same child (one 1 ms task, asyncio loop) with the
-statistics stream on (``stats_interval``, default 50 ms) and off (``None``):
+statistics stream on (``stats_interval``, default 100 ms) and off (``None``):
 the child's CPU time per second of dispatch (start-up excluded), and the CPU the stream itself
 measured (``stats_stream_cpu_ns`` of ``worker_stopped``), and the task's p99
 lateness. Prints medians and the spread over rounds.
@@ -62,7 +62,7 @@ async def main() -> None:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--seconds", type=float, default=4.0)
     parser.add_argument("--tasks", type=int, default=1)
-    parser.add_argument("--interval", type=float, default=0.05)
+    parser.add_argument("--interval", type=float, default=0.1)
     args = parser.parse_args()
     on: list[float] = []
     off: list[float] = []

@@ -625,7 +625,11 @@ class Worker:
             except ValueError:
                 how = f"was killed by signal {-code}"
         else:
-            how = f"exited with code {code} without reporting"
+            how = (
+                f"exited with code {code} without reporting (see its stderr; a script "
+                "that starts workers must guard its entry point with "
+                '`if __name__ == "__main__":`, as the child imports it)'
+            )
         return f"worker {self.name!r} (pid {out.pid}) {how}", None
 
     def _start_error(self, out: _Outcome) -> Exception:

@@ -301,11 +301,13 @@ async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) 
 
     A snapshot is taken task by task, in slices of ``_SLICE_NS`` with a loop pass
     between them, so a scheduler with many tasks is never blocked for long; the
-    interval stretches so that the stream stays within ``_STREAM_BUDGET``.
+    interval stretches so that the stream stays within ``_STREAM_BUDGET`` on average
+    (a moving average of the cost, so one slow snapshot does not delay the next).
     """
     clock = time.thread_time_ns
     stats_of = getattr(sched, "_stats_of", None)
     wait = interval
+    cost = 0.0  # moving average of a snapshot's CPU time, s
     while True:
         await asyncio.sleep(wait)
         spent = 0
@@ -331,7 +333,8 @@ async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) 
         spent += clock() - t0
         cpu[0] += spent
         cpu[1] += 1
-        wait = max(interval, spent / 1e9 / _STREAM_BUDGET)
+        cost = spent / 1e9 if cpu[1] == 1 else 0.9 * cost + 0.1 * spent / 1e9
+        wait = max(interval, cost / _STREAM_BUDGET)
 
 
 def child_main(payload: bytes, status: Connection, control: Connection) -> None:
