@@ -695,3 +695,26 @@ async def test_restarted_child_claims_the_image_outputs_again() -> None:
             await wait_until(lambda: image.outputs.read()["pid"] == worker.pid)
             assert image.outputs.read()["measured"] == 2.0
         assert worker.failed is None
+
+
+def test_worker_left_running_is_stopped_cleanly_at_exit() -> None:
+    """A worker its owner never stopped is stopped (not killed) when the interpreter exits."""
+    code = f"""
+import sys, time
+sys.path.insert(0, {str(TESTS)!r})
+import structlog
+structlog.configure(processors=[structlog.processors.JSONRenderer()])
+import gridtick
+if __name__ == "__main__":
+    gridtick.Worker("worker_targets:ticking").start_sync()
+    time.sleep(0.2)
+"""
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    events = [json.loads(x) for x in result.stdout.splitlines() if x.startswith("{")]
+    (stopped,) = [e for e in events if e["event"] == "worker_stopped"]
+    assert (stopped["reason"], stopped["exitcode"]) == ("stopped", 0)
+    assert gone(stopped["worker_pid"])

@@ -155,11 +155,11 @@ class ThreadRun:
             if self._error is None:
                 self._error = exc
         finally:
-            with self._lock:
-                self._loop = None
-                waiters, self._waiters = self._waiters, []
             _SWITCH.release(id(self))
-            self._done.set()
+            with self._lock:  # with the lock: a wait() either sees it done or is woken
+                self._loop = None
+                self._done.set()
+                waiters, self._waiters = self._waiters, []
             self._started.set()  # a start that failed wakes the caller too
             for loop, future in waiters:
                 with contextlib.suppress(RuntimeError):  # a closed loop: nobody waits
