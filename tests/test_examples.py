@@ -2,21 +2,22 @@
 
 from __future__ import annotations
 
+import asyncio
 import importlib.util
 import json
-import os
 import re
-import select
 import signal
 import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
+import aiohttp
 import pytest
+
+from helpers import read_until
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TIMEOUT_S = 20.0  # generous: only reached if an example hangs
@@ -53,28 +54,11 @@ def stats_row(out: str, task: str) -> list[str]:
     raise AssertionError(f"no statistics row for {task!r} in:\n{out}")
 
 
-def read_until(proc: subprocess.Popen[bytes], pattern: str, timeout: float) -> re.Match[str]:
-    """Read ``proc``'s stdout until ``pattern`` matches, without blocking past ``timeout``."""
-    assert proc.stdout is not None
-    fd = proc.stdout.fileno()
-    seen = ""
-    deadline = time.monotonic() + timeout
-    while (remaining := deadline - time.monotonic()) > 0:
-        ready, _, _ = select.select([fd], [], [], remaining)
-        chunk = os.read(fd, 4096) if ready else b""
-        if not chunk:
-            break
-        seen += chunk.decode(errors="replace")
-        if match := re.search(pattern, seen):
-            return match
-    raise AssertionError(f"{pattern!r} not printed within {timeout} s; output so far:\n{seen}")
-
-
-def http_get(url: str) -> tuple[int, str, bytes]:
-    """GET ``url`` directly (no proxy from the environment): status, content type, body."""
-    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
-    with opener.open(url, timeout=5) as response:
-        return response.status, response.headers.get_content_type(), response.read()
+async def http_get(url: str) -> tuple[int, str, bytes]:
+    """GET ``url`` with aiohttp (no proxy from the environment): status, content type, body."""
+    timeout = aiohttp.ClientTimeout(total=5)
+    async with aiohttp.ClientSession(timeout=timeout) as http, http.get(url) as response:
+        return response.status, response.content_type, await response.read()
 
 
 @pytest.mark.parametrize("loop", LOOPS)
@@ -100,12 +84,12 @@ def test_service(tmp_path: Path, loop: str) -> None:
     try:
         port = int(read_until(proc, r"listening on http://127\.0\.0\.1:(\d+)/", 10.0)[1])
         time.sleep(0.2)  # let the 1 kHz task run a while
-        status, content_type, body = http_get(f"http://127.0.0.1:{port}/stats")
+        status, content_type, body = asyncio.run(http_get(f"http://127.0.0.1:{port}/stats"))
         assert (status, content_type) == (200, "application/json")
         stats: dict[str, Any] = json.loads(body)
         assert stats["sensor_filter"]["cycles"] > 0
         assert stats["sensor_filter"]["period_ns"] == 1_000_000
-        status, _, body = http_get(f"http://127.0.0.1:{port}/")
+        status, _, body = asyncio.run(http_get(f"http://127.0.0.1:{port}/"))
         assert status == 200
         assert b"sensor filter:" in body
 

@@ -88,6 +88,15 @@ class EventLog:
         self._last_logged[key] = now
         return False
 
+    def forget(self, task: str) -> None:
+        """A task is gone: drop its throttle state (a re-added name starts afresh)."""
+        for event in ("slot_skipped", "task_overrun", "task_failed", "on_cycle_failed"):
+            self._last_logged.pop((task, event), None)
+
+    def shrink(self) -> None:
+        """Copy the throttle table: a dict keeps its size after deletions, a copy does not."""
+        self._last_logged = dict(self._last_logged)
+
     def anomaly(self, task: str, event: str, **fields: Any) -> None:
         """``slot_skipped``, ``task_overrun``, ...: the first per task and interval."""
         if not self._throttled((task, event)):
@@ -100,6 +109,15 @@ class EventLog:
                 "error",
                 "task_failed",
                 {"task": task, "index": index, "error": repr(exc), "exc_info": exc},
+            )
+
+    def loop_congested(self, loop_ns: int, host_ns: int, congested: int) -> None:
+        """A wake that waited mostly behind other callbacks: the first per interval."""
+        if not self._throttled(("", "loop_congested")):
+            self.defer(
+                "warning",
+                "loop_congested",
+                {"loop_ns": loop_ns, "host_ns": host_ns, "congested_wakes": congested},
             )
 
     def loop_stalled(self, blocked_ns: int, missed_ticks: int, stalls: int) -> None:
@@ -137,6 +155,15 @@ class EventLog:
             self.flush_windows_until((), FOREVER)  # the window in progress
         self.flush_windows_until(telemetries, FOREVER)
 
+    def flush_window_of(self, telemetry: TaskTelemetry) -> None:
+        """One task's ``cycle_window`` up to now, at once (its segment or its life ends)."""
+        if not self.window_ns or self.log is None:
+            return
+        window = telemetry.take_window(self.window_start_ns, self._tnow())
+        if window is not None:
+            self.flush()  # events queued before it come first
+            self.log.info("cycle_window", task=telemetry.name, **window)
+
     def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
         """Summarize the window that ended, task by task, until ``deadline_ns``.
 
@@ -148,6 +175,8 @@ class EventLog:
         """
         if not self.window_ns or self.log is None:
             return False
+        if self._queue:
+            self.flush()  # events queued before the windows come first
         todo = self._window_todo
         if not todo:
             self._window_end_ns = self._tnow()

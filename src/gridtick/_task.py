@@ -6,6 +6,8 @@ import contextvars
 import functools
 import inspect
 import numbers
+import types
+import weakref
 from collections.abc import Callable
 from datetime import timedelta
 from fractions import Fraction
@@ -13,9 +15,10 @@ from typing import TYPE_CHECKING, Any
 
 from ._exceptions import ConfigurationError, SignatureError
 from ._telemetry import TaskTelemetry
+from ._units import parse_duration_text
 
 if TYPE_CHECKING:
-    from ._scheduler import _Group
+    from ._dispatch import Group
     from ._trigger import Trigger
 
 __all__ = [
@@ -36,8 +39,11 @@ MAX_NS = 2**63 - 1
 
 
 def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
-    """Seconds (int, float, any Real) or ``timedelta`` as exact integer nanoseconds."""
-    if isinstance(value, timedelta):
+    """Seconds (int, float, any Real), a ``timedelta`` or text with a unit (``"20ms"``)
+    as exact integer nanoseconds."""
+    if isinstance(value, str):
+        ns = parse_duration_text(value, argument=argument, allow_zero=allow_zero)
+    elif isinstance(value, timedelta):
         ns = ((value.days * 86_400 + value.seconds) * 1_000_000 + value.microseconds) * 1000
     elif isinstance(value, numbers.Integral) and not isinstance(value, bool):
         ns = int(value) * _NS_PER_S  # exact, never through a float
@@ -58,7 +64,8 @@ def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
             ns = -1  # a negative value is refused as negative, however small
     else:
         raise ConfigurationError(
-            f"`{argument}` must be seconds (int or float) or a timedelta (got {value!r})"
+            f"`{argument}` must be seconds (int or float), a timedelta or text with a unit "
+            f"such as '20ms' (got {value!r})"
         )
     _check_ns_value(ns, argument, value, allow_zero=allow_zero)
     return ns
@@ -159,8 +166,24 @@ def resolve_fault_options(
     return policy, handler, max_faults, limit, on_overrun == "cancel"
 
 
+_inspected: weakref.WeakKeyDictionary[Any, tuple[bool, bool, str]] = weakref.WeakKeyDictionary()
+
+
 def inspect_callable(fn: object) -> tuple[bool, bool, str]:
-    """(is_coroutine_function, takes_cycle, default_name) of a task body, or a clear error."""
+    """(is_coroutine_function, takes_cycle, default_name) of a task body, or a clear error.
+
+    Remembered per plain function (a service adding many tasks of one body pays
+    for ``inspect.signature`` once).
+    """
+    if type(fn) is types.FunctionType:
+        known = _inspected.get(fn)
+        if known is None:
+            known = _inspected[fn] = _inspect_callable(fn)
+        return known
+    return _inspect_callable(fn)
+
+
+def _inspect_callable(fn: object) -> tuple[bool, bool, str]:
     if inspect.iscoroutine(fn):
         raise SignatureError(
             f"`fn` must be a function or coroutine function, not a coroutine object (got {fn!r}); "
@@ -232,6 +255,7 @@ class Task:
         "fn",
         "grid_index",
         "group",
+        "held",
         "is_coro",
         "late_by",
         "max_faults",
@@ -239,9 +263,13 @@ class Task:
         "nominal",
         "offset_ns",
         "overran",
+        "paused",
         "pending",
+        "pending_paused",
         "pending_skips",
         "period_ns",
+        "removal",
+        "removed",
         "run_end",
         "run_exc",
         "run_start",
@@ -250,6 +278,8 @@ class Task:
         "takes_cycle",
         "telemetry",
         "triggers",
+        "waiting_change",
+        "want",
     )
 
     def __init__(
@@ -260,7 +290,7 @@ class Task:
         takes_cycle: bool,
         period_ns: int,
         offset_ns: int,
-        group: _Group,
+        group: Group,
     ) -> None:
         self.fn = fn
         self.name = name
@@ -286,6 +316,16 @@ class Task:
         self.cancel_handle: Any = None  # the timer that will cancel it
         self.overran = False  # ... and it was: account it as an overrun
         self.pending_skips = 0  # slots skipped while disabled, reported with the next run
+        # The live task set (see _live): the lattice the registry holds, whether the task
+        # is out of service (paused or removed: never submitted), its paused slots to
+        # hand to its next run, and what waits for its run in flight to finish.
+        self.want = (period_ns, offset_ns)
+        self.held = False
+        self.paused = False
+        self.removed = False
+        self.pending_paused = 0
+        self.removal: Any = None  # the future remove() returned, until it resolves
+        self.waiting_change: tuple[int, int] | None = None  # a reschedule after the run
         self.fd: int | None = None
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start
