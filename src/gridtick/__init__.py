@@ -17,6 +17,7 @@ from ._exceptions import (
     SignatureError,
     TaskFailedError,
     TimerError,
+    WorkerFailedError,
 )
 from ._grid import Due, GridTimer, base_period_ns
 from ._image import ImageSide, ProcessImage
@@ -25,8 +26,10 @@ from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
 from ._stats import Summary, TaskStats, WakeStats, format_stats
 from ._telemetry import Cycle, CycleRecord
+from ._thread import ThreadRun
 from ._timer import MasterTimer, timerfd_available
 from ._trigger import Trigger
+from ._worker import Worker
 
 __version__ = "0.1.0"
 
@@ -53,9 +56,12 @@ __all__ = [
     "Summary",
     "TaskFailedError",
     "TaskStats",
+    "ThreadRun",
     "TimerError",
     "Trigger",
     "WakeStats",
+    "Worker",
+    "WorkerFailedError",
     "__version__",
     "base_period_ns",
     "format_stats",

@@ -20,7 +20,7 @@ import collections
 import contextvars
 import threading
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ._clock import as_now_ns
 from ._congestion import SelectProbe
@@ -37,6 +37,9 @@ from ._task import Task, exact_ns, to_ns
 from ._taskset import TaskSet, in_loop_thread
 from ._telemetry import CycleRecord, TaskTelemetry
 from ._timer import MasterTimer
+
+if TYPE_CHECKING:
+    from ._thread import ThreadRun
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
@@ -249,6 +252,16 @@ class Scheduler(TaskSet):
             congested_wakes=self._congested,
             split=split,
         )
+
+    def run_in_thread(self, **options: Any) -> ThreadRun:
+        """Run on a new event loop in a dedicated thread (see ``gridtick.ThreadRun``)."""
+        from ._thread import run_in_thread
+
+        return run_in_thread(self, **options)
+
+    def _stats_of(self, names: Iterable[str]) -> dict[str, TaskStats]:
+        """``stats()`` of some tasks (unknown names left out), for a Worker's sliced stream."""
+        return {n: self._task_stats(self._by_name[n]) for n in names if n in self._by_name}
 
     def _task_list(self) -> list[Task]:
         return list(self._by_name.values())  # a copy: another thread may change the set
