@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import importlib.util
 import json
 import os
@@ -11,11 +12,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
 from typing import Any
 
+import aiohttp
 import pytest
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -152,3 +155,119 @@ def test_robot_loop(tmp_path: Path) -> None:
         "scheduler_started",
         "scheduler_stopped",
     ]
+
+
+def fifo_permitted() -> bool:
+    """Whether this process may put a thread under SCHED_FIFO (tried in a throwaway thread)."""
+    allowed: list[bool] = []
+
+    def attempt() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except OSError:
+            allowed.append(False)
+        else:
+            allowed.append(True)
+
+    thread = threading.Thread(target=attempt)
+    thread.start()
+    thread.join()
+    return allowed == [True]
+
+
+def process_gone(pid: int) -> bool:
+    """No such process, or only a zombie (reaped by whoever its parent is now)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+async def drive_robot_cell(base: str) -> dict[str, Any]:
+    """Move the setpoint over HTTP and watch the measurement follow; what was seen."""
+    async with aiohttp.ClientSession() as http:
+        async with http.get(f"{base}/state") as r:
+            before = await r.json()
+        async with http.put(f"{base}/setpoint", json={"setpoint": 1.0}) as r:
+            assert r.status == 200, await r.text()
+            assert await r.json() == {"setpoint": 1.0, "mode": "track"}
+        async with http.put(f"{base}/setpoint", json={"setpoint": "high"}) as r:
+            refused = (r.status, (await r.json())["error"])
+        async with http.get(f"{base}/setpoint") as r:
+            setpoint = await r.json()
+        deadline = time.monotonic() + 10.0
+        while True:
+            async with http.get(f"{base}/state") as r:
+                after = await r.json()
+            if abs(after["position"] - 1.0) < 0.01 or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.05)
+        async with http.get(f"{base}/stats") as r:
+            stats = (r.status, r.content_type, await r.json())
+    return {
+        "before": before,
+        "after": after,
+        "refused": refused,
+        "setpoint": setpoint,
+        "stats": stats,
+    }
+
+
+def test_robot_cell(tmp_path: Path) -> None:
+    """robot_cell.py: a PUT setpoint is reached by the worker; one log audits; nothing left."""
+    log = tmp_path / "cell.jsonl"
+    cmd = [sys.executable, str(EXAMPLES / "robot_cell.py"), "--port", "0", "--log", str(log)]
+    if fifo_permitted():
+        cmd += ["--priority", "50"]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0
+    )
+    try:
+        match = read_until(
+            proc,
+            r"worker pid (\d+), image (/dev/shm/\S+)\nlistening on http://127\.0\.0\.1:(\d+)/",
+            30.0,
+        )
+        child, segment, port = int(match[1]), Path(match[2]), int(match[3])
+        assert segment.exists()
+        seen = asyncio.run(drive_robot_cell(f"http://127.0.0.1:{port}"))
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err.decode()
+    assert b"Traceback" not in err
+
+    assert abs(seen["before"]["position"]) < 1e-6  # at rest on setpoint 0 before the PUT
+    assert seen["before"]["cycles"] > 0
+    assert abs(seen["after"]["position"] - 1.0) < 0.01, seen["after"]
+    assert seen["after"]["cycles"] > seen["before"]["cycles"]
+    assert seen["refused"] == (400, "`setpoint` must be a number in rad (got 'high')")
+    assert seen["setpoint"] == {"setpoint": 1.0, "mode": "track"}
+    status, content_type, stats = seen["stats"]
+    assert (status, content_type) == (200, "application/json")
+    assert stats["controller"]["period_ns"] == 1_000_000
+    assert stats["controller"]["cycles"] > 0
+    assert int(stats_row(out.decode(), "controller")[1]) >= stats["controller"]["cycles"]
+
+    deadline = time.monotonic() + 5.0
+    while not process_gone(child) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert process_gone(child)
+    assert not segment.exists()
+    events = [json.loads(line) for line in log.read_text().splitlines()]
+    pids = {e["event"]: e["pid"] for e in events}
+    assert pids["worker_started"] == proc.pid  # the parent's events ...
+    assert pids["setpoint_changed"] == proc.pid
+    assert pids["cycle_window"] == child  # ... and the worker's, in one log
+    audit = subprocess.run(
+        [sys.executable, "-m", "gridtick", "audit", str(log)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert audit.returncode == 0, audit.stdout + audit.stderr
+    assert "controller" in audit.stdout
