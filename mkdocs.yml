@@ -10,6 +10,7 @@ nav:
   - Concepts: concepts.md
   - How-to:
       - Embed in an asyncio service: howto/service.md
+      - "Under load: shared loop, thread or process": howto/under-load.md
       - A robot loop with barrier groups: howto/robot-loop.md
       - Faults, overruns and shutdown: howto/faults.md
       - Structured logs and audit: howto/audit.md
