@@ -7,13 +7,14 @@ import json
 import multiprocessing
 import os
 import pickle
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import pytest
 import structlog
@@ -91,10 +92,11 @@ def nothing_left() -> None:
 
 
 @pytest.mark.asyncio
-async def test_runs_in_a_child_and_streams_fresh_stats() -> None:
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+async def test_runs_in_a_child_and_streams_fresh_stats(loop: Literal["asyncio", "uvloop"]) -> None:
     """The child dispatches; stats() is a fresh snapshot; stop() ends it cleanly and reaps it."""
     log = Capture()
-    worker = gridtick.Worker("worker_targets:ticking", kwargs={"tasks": 2}, logger=log)
+    worker = gridtick.Worker("worker_targets:ticking", kwargs={"tasks": 2}, logger=log, loop=loop)
     assert worker.stats() == {} and worker.state is SchedulerState.CREATED
     async with worker:
         assert worker.state is SchedulerState.RUNNING
@@ -118,6 +120,8 @@ async def test_runs_in_a_child_and_streams_fresh_stats() -> None:
     assert len(stopped) == 1 and stopped[0]["exitcode"] == 0
     assert stopped[0]["reason"] == "stopped" and stopped[0]["worker_pid"] == pid
     assert stopped[0]["stats_snapshots"] >= 3
+    started = log.named("scheduler_started")
+    assert [s["loop"] for s in started] == [loop]
 
 
 @pytest.mark.asyncio
@@ -386,6 +390,10 @@ def test_bad_arguments_are_refused_before_anything_starts() -> None:
             r"\(TypeError: cannot pickle '_thread.lock' object\) \(got <unlocked _thread.lock",
         ),
     ]
+    closed = gridtick.ProcessImage(inputs={"x": float}, outputs={"y": float})
+    closed.close()
+    with pytest.raises(gridtick.ImageError, match=r"^cannot pickle .*: it is closed$"):
+        gridtick.Worker("worker_targets:ticking", image=closed)
     for options, message in cases:
         args = {"target": "worker_targets:ticking", **options}
         target = args.pop("target")
@@ -558,7 +566,7 @@ structlog.configure(processors=[structlog.processors.JSONRenderer()])
 import gridtick
 async def main():
     async with gridtick.Worker("worker_targets:ticking") as worker:
-        print("ready", worker.pid, flush=True)
+        print("ready=%d" % worker.pid, flush=True)
         await asyncio.sleep(60)
 if __name__ == "__main__":
     try:
@@ -580,15 +588,110 @@ def test_ctrl_c_to_the_process_group_stops_the_worker_cleanly() -> None:
     ) as service:
         assert service.stdout is not None
         line = service.stdout.readline()
-        while line and not line.startswith("ready"):
+        while line and "ready=" not in line:  # events from the worker share stdout
             line = service.stdout.readline()
-        child = int(line.split()[1])
+        child = int(re.search(r"ready=(\d+)", line).group(1))  # type: ignore[union-attr]
         time.sleep(0.2)
         os.killpg(service.pid, signal.SIGINT)
         out, _ = service.communicate(timeout=20)
     assert service.returncode == 0 and "interrupted" in out
-    events = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
+    events = [json.loads(x) for x in out.splitlines() if x.startswith("{") and x.endswith("}")]
     stopped = [e for e in events if e["event"] == "scheduler_stopped"]
     assert stopped and stopped[0]["pid"] == child and stopped[0]["reason"] == "stopped"
     assert [e["exitcode"] for e in events if e["event"] == "worker_stopped"] == [0]
     assert gone(child)
+
+
+@pytest.mark.asyncio
+async def test_stats_stream_is_sliced_and_kept_within_its_cpu_budget() -> None:
+    """With costly snapshots the stream yields between tasks and stretches its interval."""
+    from gridtick._worker_child import _stream
+
+    order: list[str] = []
+
+    class Costly:
+        """Ten tasks whose statistics cost 1 ms of CPU each (more than a slice)."""
+
+        task_names: ClassVar[list[str]] = [f"t{i}" for i in range(10)]
+
+        def _stats_of(self, names: list[str]) -> dict[str, gridtick.TaskStats]:
+            order.append("stats")
+            end = time.thread_time_ns() + MS
+            while time.thread_time_ns() < end:
+                pass
+            return {}
+
+    class Sink:
+        def __init__(self) -> None:
+            self.sent: list[tuple[Any, ...]] = []
+
+        def send(self, message: tuple[Any, ...]) -> None:
+            self.sent.append(message)
+
+    async def ticker() -> None:
+        while True:
+            await asyncio.sleep(0)
+            if order and order[-1] == "stats":
+                order.append("tick")
+
+    sink, cpu = Sink(), [0, 0, 0]
+    stream = asyncio.ensure_future(_stream(Costly(), 0.01, sink, cpu))  # type: ignore[arg-type]
+    tick = asyncio.ensure_future(ticker())
+    await asyncio.sleep(0.6)
+    stream.cancel()
+    tick.cancel()
+    await asyncio.gather(stream, tick, return_exceptions=True)
+    assert len(sink.sent) == 1  # ~10 ms of CPU a snapshot: the next one waits ~1 s, not 10 ms
+    assert cpu[1] == 1 and 10 * MS <= cpu[0] < 30 * MS
+    assert order == ["stats", "tick"] * 10  # one task per loop pass, the loop runs between
+
+
+async def wait_until(condition: Any, timeout: float = 10.0) -> None:
+    """Poll ``condition()`` on the running loop until true (fail after ``timeout`` s)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        await asyncio.sleep(0.005)
+
+
+@pytest.mark.asyncio
+async def test_process_image_inputs_to_child_outputs_to_parent() -> None:
+    """The parent writes inputs, the child's task reads them and writes outputs back."""
+    image = gridtick.ProcessImage(
+        inputs={"setpoint": float}, outputs={"measured": float, "count": int, "pid": int}
+    )
+    image.inputs.write(setpoint=1.5)
+    async with gridtick.Worker("worker_targets:image_loop", image=image, logger=NullLogger()) as w:
+        await wait_until(lambda: image.outputs.read()["measured"] == 3.0)
+        assert image.outputs.read()["pid"] == w.pid
+        image.inputs.write(setpoint=-4.25)
+        await wait_until(lambda: image.outputs.read()["measured"] == -8.5)
+        count = image.outputs.read()["count"]
+        await wait_until(lambda: image.outputs.read()["count"] > count)
+    assert image.outputs.read()["measured"] == -8.5  # the segment outlives the child
+    assert os.path.exists(f"/dev/shm/{image.name}")
+    image.close()
+    assert not os.path.exists(f"/dev/shm/{image.name}")  # nothing left behind
+
+
+@pytest.mark.asyncio
+async def test_restarted_child_claims_the_image_outputs_again() -> None:
+    """A child killed mid-run drops its writer claim; the restarted one writes outputs."""
+    with gridtick.ProcessImage(
+        inputs={"setpoint": float}, outputs={"measured": float, "count": int, "pid": int}
+    ) as image:
+        image.inputs.write(setpoint=1.0)
+        worker = gridtick.Worker(
+            "worker_targets:image_loop",
+            image=image,
+            kwargs={"die_after": 20},
+            restart="on-failure",
+            backoff=0.01,
+            logger=NullLogger(),
+        )
+        async with worker:
+            first = worker.pid
+            await wait_until(lambda: worker.restarts == 1 and worker.pid != first)
+            await wait_until(lambda: image.outputs.read()["pid"] == worker.pid)
+            assert image.outputs.read()["measured"] == 2.0
+        assert worker.failed is None

@@ -45,6 +45,7 @@ import structlog
 
 from ._exceptions import (
     ConfigurationError,
+    GridtickError,
     SchedulerStateError,
     SignatureError,
     WorkerFailedError,
@@ -72,6 +73,8 @@ _START_ERRORS: dict[str, type[Exception]] = {
 def _pickled(value: object, argument: str) -> bytes:
     try:
         return pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+    except GridtickError:  # the value's own clear refusal (a closed ProcessImage)
+        raise
     except Exception as exc:
         raise ConfigurationError(
             f"`{argument}` must be picklable to be sent to the worker process "
@@ -95,7 +98,7 @@ class _Outcome:
         self.killed = ""  # why the supervisor killed it, if it did
         self.exitcode: int | None = None
         self.pid: int | None = None
-        self.cpu = (0, 0, 0)  # stats stream CPU ns, snapshots, process CPU ns
+        self.cpu = (0, 0, 0)  # stats stream CPU ns, snapshots, CPU ns while dispatching
 
 
 class Worker:
@@ -429,7 +432,7 @@ class Worker:
                         reason=outcome.killed or ("stopped" if outcome.clean else "killed"),
                         stats_stream_cpu_ns=outcome.cpu[0],
                         stats_snapshots=outcome.cpu[1],
-                        cpu_ns=outcome.cpu[2],
+                        run_cpu_ns=outcome.cpu[2],
                     )
                     return
                 failure = self._run_error(outcome)
