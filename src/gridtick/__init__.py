@@ -24,7 +24,7 @@ from ._image import ImageSide, ProcessImage
 from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
-from ._stats import Summary, TaskStats, format_stats
+from ._stats import Summary, TaskStats, WakeStats, format_stats
 from ._telemetry import Cycle, CycleRecord
 from ._thread import ThreadRun
 from ._timer import MasterTimer, timerfd_available
@@ -59,6 +59,7 @@ __all__ = [
     "ThreadRun",
     "TimerError",
     "Trigger",
+    "WakeStats",
     "Worker",
     "WorkerFailedError",
     "__version__",
