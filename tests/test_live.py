@@ -324,3 +324,14 @@ async def test_a_body_removing_another_task_in_its_pass() -> None:
     await vt.advance(3 * P)
     await sched.__aexit__(None, None, None)
     assert ran == ["first", "first", "first"]
+
+
+async def test_scheduler_stopped_counts_buffered_runs() -> None:
+    """scheduler_stopped's cycles include runs still buffered (no window flushed them)."""
+    vt = VirtualTime()
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    with capture_logs() as logs:
+        await vt.run(sched, 20 * P)
+    stopped = next(e for e in logs if e["event"] == "scheduler_stopped")
+    assert stopped["cycles"] == sched.stats()["t"].cycles == 20

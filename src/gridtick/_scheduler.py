@@ -268,7 +268,7 @@ class Scheduler(TaskSet):
 
     def __repr__(self) -> str:
         tasks = self._task_list()
-        cycles = sum(t.telemetry.cycles for t in tasks)
+        cycles = sum(t.telemetry.runs for t in tasks)
         return (
             f"<Scheduler {self.name!r} {self._state.value} mode={self._mode.value} "
             f"tasks={len(tasks)} base_period_ns={self.base_period_ns} cycles={cycles}>"
@@ -489,7 +489,7 @@ class Scheduler(TaskSet):
             self._events.log.info(  # bound: _start binds it before anything can fail
                 "scheduler_stopped",
                 reason=self._stop_reason if not cancelled else "cancelled",
-                cycles=sum(t.telemetry.cycles for t in tasks),
+                cycles=sum(t.telemetry.runs for t in tasks),
                 skipped=sum(t.telemetry.skipped for t in tasks),
                 faults=sum(t.telemetry.faults for t in tasks),
                 overruns=sum(t.telemetry.overruns for t in tasks),

@@ -360,6 +360,11 @@ class TaskTelemetry:
         self.w_base = {}
 
     @property
+    def runs(self) -> int:
+        """Runs so far, the buffered ones included (``cycles`` counts accounted runs)."""
+        return self.cycles + len(self._starts)
+
+    @property
     def pending(self) -> int:
         """Runs not yet folded into the histograms."""
         return len(self._starts) + len(self._lat)
