@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import pytest
 from structlog.testing import capture_logs
@@ -189,8 +192,9 @@ async def test_reschedule_of_a_paused_task_keeps_it_paused() -> None:
     await sched.__aexit__(None, None, None)
     assert runs.at["t"] == [1, 2, 8, 10]
     stats = sched.stats()["t"]
-    # old lattice: 3 ms paused; new lattice: 4 and 6 ms paused; runs at 8 and 10
-    assert (stats.paused_slots, stats.skipped_slots, stats.cycles) == (1 + 2, 0, 4)
+    # old lattice: 3 ms paused; the new segment's 4 and 6 ms come before its first run
+    # (at 8 ms), so like skips before a first run they do not count
+    assert (stats.paused_slots, stats.skipped_slots, stats.cycles, stats.segment) == (1, 0, 4, 1)
 
 
 async def test_events_logged_with_first_slots() -> None:
@@ -335,3 +339,45 @@ async def test_scheduler_stopped_counts_buffered_runs() -> None:
         await vt.run(sched, 20 * P)
     stopped = next(e for e in logs if e["event"] == "scheduler_stopped")
     assert stopped["cycles"] == sched.stats()["t"].cycles == 20
+
+
+@pytest.mark.parametrize("log_cycles", [False, True])
+async def test_every_live_change_passes_the_audit(tmp_path: Path, log_cycles: bool) -> None:
+    """A real log of adds, pauses (before and after a re-timing), re-timings, removal and
+    re-adding, with windows and per-run events: `gridtick audit` accounts every slot."""
+    import structlog
+
+    log = tmp_path / "live.jsonl"
+    with open(log, "w", encoding="utf-8") as f:
+        logger = structlog.wrap_logger(
+            structlog.WriteLogger(f),
+            processors=[structlog.processors.add_log_level, structlog.processors.JSONRenderer()],
+        )
+        vt = VirtualTime(wake_latency_ns=lambda e: 1_500_000 if e // P % 37 == 0 else 20_000)
+        sched = vt.scheduler(logger=logger, log_window=0.01, log_cycles=log_cycles)
+        sched.add_cyclic(lambda: None, period_ns=P, name="control")
+        await started(vt, sched)
+        epoch = sched.epoch_ns or 0
+        steps = [
+            (5, lambda: sched.add_cyclic(lambda: None, period="2ms", name="a")),
+            (30, lambda: sched.pause("a")),
+            (45, lambda: sched.reschedule("a", period="3ms")),  # paused: stays paused
+            (60, lambda: sched.resume("a")),
+            (90, lambda: sched.reschedule("a", period="5ms", offset="1ms")),
+            (120, lambda: sched.remove("a")),
+            (121, lambda: sched.add_cyclic(lambda: None, period="4ms", name="a")),
+            (150, lambda: sched.pause("a")),
+            (170, lambda: sched.resume("a")),
+        ]
+        for at_ms, change in steps:
+            await vt.advance_to(epoch + at_ms * P + P // 3)
+            change()
+        await vt.advance_to(epoch + 200 * P)
+        await sched.__aexit__(None, None, None)
+    audit = subprocess.run(
+        [sys.executable, "-m", "gridtick", "audit", str(log), "--max-drift", "1e9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert audit.returncode == 0, audit.stdout + audit.stderr

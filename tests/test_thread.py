@@ -284,7 +284,9 @@ async def test_async_context_and_stop_from_the_service_loop() -> None:
 
 
 HARNESS = """
-import asyncio, os, sys, time
+import asyncio, os, signal, sys, time
+# Ctrl-C as in a terminal, even when this test runs where SIGINT is ignored (a background job)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import structlog
 structlog.configure(processors=[structlog.processors.JSONRenderer()])
 import gridtick

@@ -104,8 +104,8 @@ async def test_runs_in_a_child_and_streams_fresh_stats(loop: Literal["asyncio", 
         assert pid is not None and pid != os.getpid()
         ages, cycles = [], []
         await asyncio.sleep(0.15)
-        for _ in range(5):
-            await asyncio.sleep(0.07)
+        for _ in range(8):  # about 1 s: several snapshots even when load stretches them
+            await asyncio.sleep(0.1)
             ages.append(time.monotonic_ns() - worker.stats_ns)
             cycles.append(worker.stats()["t0"].cycles)
     assert set(worker.stats()) == {"t0", "t1"}
@@ -559,7 +559,9 @@ def test_structlog_untouched_in_the_parent() -> None:
 
 
 SERVICE = """
-import asyncio, sys
+import asyncio, signal, sys
+# Ctrl-C as in a terminal, even when this test runs where SIGINT is ignored (a background job)
+signal.signal(signal.SIGINT, signal.default_int_handler)
 sys.path.insert(0, {tests!r})
 import structlog
 structlog.configure(processors=[structlog.processors.JSONRenderer()])

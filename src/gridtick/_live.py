@@ -299,9 +299,14 @@ class LiveSet(Dispatcher):
         task.telemetry.add_paused(paused)
 
     def _task_stats(self, task: Task) -> TaskStats:
-        paused = task.pending_paused
+        paused = task.pending_paused if task.telemetry.anchored else 0
         grid = task.group.grid
-        if task.paused and grid is not None and task.grid_index in grid:
+        if (
+            task.paused
+            and task.telemetry.anchored
+            and grid is not None
+            and task.grid_index in grid
+        ):
             paused += grid.paused_slots(task.grid_index, self._now())
         stats = task.telemetry.stats(
             task.fault_state or "ok",

@@ -330,17 +330,17 @@ class TaskTelemetry:
 
         Given before the first run after a resume (or as a final account), so the
         slot index, lateness and jitter of later runs stay on the task's own grid.
+        Slots paused before the segment's first run do not count, as skips do not.
         """
-        if not paused:
+        if not paused or not self.anchored:
             return
         self.fold()
         self.paused += paused
         self.w_paused += paused
-        if self.anchored:
-            self._slot += paused
-            assert self._prev_start is not None
-            # jitter is the change in lateness: the previous run, moved to this grid slot
-            self._prev_start += paused * self.period_ns
+        self._slot += paused
+        assert self._prev_start is not None
+        # jitter is the change in lateness: the previous run, moved to this grid slot
+        self._prev_start += paused * self.period_ns
 
     def new_segment(self, period_ns: int, overrun_ns: int) -> None:
         """A new lattice (re-timing): lateness, jitter and drift start afresh; counts go on.
