@@ -33,7 +33,8 @@ from collections.abc import Callable
 from typing import Any
 
 from ._dispatch import Dispatcher, Group
-from ._grid import GcdSet, GridTimer
+from ._gcdset import GcdSet
+from ._grid import GridTimer
 from ._log import FOREVER
 from ._modes import DispatchMode, SchedulerState
 from ._stats import TaskStats

@@ -27,7 +27,8 @@ from ._congestion import SelectProbe
 from ._dispatch import Group, RelativeTimer, no_wake
 from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
-from ._grid import GcdSet, GridTimer
+from ._gcdset import GcdSet
+from ._grid import GridTimer
 from ._live import _NEVER_NS
 from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
