@@ -1,7 +1,7 @@
 """Instructions per tick of the real dispatcher, for a load-independent A/B.
 
-    valgrind --tool=callgrind --callgrind-out-file=/dev/null python benchmarks/dispatch_ir.py one 1000
-    valgrind --tool=callgrind --callgrind-out-file=/dev/null python benchmarks/dispatch_ir.py one 6000
+    valgrind --tool=callgrind python benchmarks/dispatch_ir.py one 1000
+    valgrind --tool=callgrind python benchmarks/dispatch_ir.py one 6000
 
 (instructions per tick = the difference of the two totals / 5 000; ``fanout`` for 100
 tasks due per tick). N ticks are driven synchronously from loop callbacks, as timerfd
