@@ -118,6 +118,11 @@ async def _measure_raw(period_ns: int, duration_ns: int) -> _Measured:
         # Stamp after the read: an expiry between a stamp and the read would count a
         # grid point later than `now` and show as negative lateness.
         now = time.monotonic_ns()
+        if done.done():
+            return
+        # Ticks merged past the end: the last slot of the run is served, late, not a later
+        # one (as the scheduler does), so every run accounts for exactly `slots` slots.
+        n = min(n, slots - k)
         k += n
         skipped += n - 1  # merged ticks: grid points that passed unserved
         lateness.append(now - (epoch + k * period_ns))
