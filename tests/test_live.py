@@ -381,3 +381,35 @@ async def test_every_live_change_passes_the_audit(tmp_path: Path, log_cycles: bo
         timeout=60,
     )
     assert audit.returncode == 0, audit.stdout + audit.stderr
+
+
+async def test_fd_event_task_added_and_removed_live() -> None:
+    """An fd-triggered task added while running runs when its fd is readable; removed, the
+    fd is no longer watched (its data stays unread)."""
+    import socket
+
+    vt = VirtualTime()
+    sched = vt.scheduler()
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    got: list[bytes] = []
+    try:
+        await started(vt, sched)
+        sched.add_event(lambda: got.append(a.recv(16)), a, name="reader")
+        b.send(b"one")
+        for _ in range(20):
+            await vt.settle()
+            if got:
+                break
+        assert got == [b"one"]
+        await sched.remove("reader")  # type: ignore[misc]
+        b.send(b"two")
+        for _ in range(20):
+            await vt.settle()
+        await sched.__aexit__(None, None, None)
+        assert got == [b"one"]
+        assert a.recv(16) == b"two"
+    finally:
+        a.close()
+        b.close()
