@@ -341,6 +341,7 @@ def test_task_stats_fields_in_order() -> None:
         "paused_slots",
         "segment",
         "paused",
+        "drift_ci_ns_per_cycle",
     ]
 
 
@@ -364,6 +365,7 @@ def test_task_stats_to_dict_is_json() -> None:
     assert d["lateness"] == stats.lateness.to_dict()
     assert d["exec_time"] == dict.fromkeys(SUMMARY_FIELDS, 0)
     assert (d["drift_ns_per_cycle"], d["last_lateness_ns"]) == (0.25, None)
+    assert d["drift_ci_ns_per_cycle"] is None  # too few cycles for an interval
 
 
 @settings(max_examples=300, deadline=None)
@@ -418,8 +420,10 @@ def test_format_stats_one_row_per_task() -> None:
         name: TaskStats(name, 1_000_000, 3, 1, 0, 0, summary, Summary.empty(), summary, 0.5, 1)
         for name in ("control", "planner")
     }
+    stats["planner"] = dataclasses.replace(stats["planner"], drift_ci_ns_per_cycle=12.5)
     lines = format_stats(stats).splitlines()
     assert lines[0].split()[:3] == ["task", "cycles", "skipped"]
     assert [line.split()[0] for line in lines[2:]] == ["control", "planner"]
     assert lines[2].split()[1:6] == ["3", "1", "0", "35.0", "90.0"]
+    assert [line.split()[-3:-1] for line in lines[2:]] == [["0.500", "—"], ["0.500", "12.500"]]
     assert len({len(line) for line in lines}) == 1

@@ -481,6 +481,9 @@ class TaskStats:
     drift are of the current segment; the counts are cumulative)."""
     paused: bool = False
     """Whether the task is paused now."""
+    drift_ci_ns_per_cycle: float | None = None
+    """Half-width of a 95 % interval around ``drift_ns_per_cycle``, ns per cycle, from a
+    robust fit one stall cannot tilt (``gridtick._drift``); ``None`` below 20 cycles."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts of ints, floats, str and None (JSON-serialisable)."""
@@ -495,6 +498,7 @@ class TaskStats:
             "jitter": self.jitter.to_dict(),
             "exec_time": self.exec_time.to_dict(),
             "drift_ns_per_cycle": self.drift_ns_per_cycle,
+            "drift_ci_ns_per_cycle": self.drift_ci_ns_per_cycle,
             "last_lateness_ns": self.last_lateness_ns,
             "fault_state": self.fault_state,
             "consecutive_faults": self.consecutive_faults,
@@ -543,20 +547,23 @@ def format_stats(stats: Mapping[str, TaskStats]) -> str:
     """A plain-text table of ``sched.stats()``: one row per task, lateness in µs.
 
     Columns: cycles, skipped slots, faults, lateness p50/p99/p99.9/max, drift in
-    ns per cycle and the p99 execution time.
+    ns per cycle with the half-width of its 95 % interval (``—`` below 20 cycles) and
+    the p99 execution time.
     """
     width = max([4, *(len(name) for name in stats)])
     header = (
         f"{'task':<{width}} {'cycles':>8} {'skipped':>7} {'faults':>6} {'p50 µs':>8} "
-        f"{'p99 µs':>8} {'p99.9 µs':>9} {'max µs':>9} {'drift ns/cyc':>12} {'exec p99 µs':>11}"
+        f"{'p99 µs':>8} {'p99.9 µs':>9} {'max µs':>9} {'drift ns/cyc':>12} {'± 95 %':>10} "
+        f"{'exec p99 µs':>11}"
     )
     lines = [header, "-" * len(header)]
     for name, s in stats.items():
         late = s.lateness
+        ci = "—" if s.drift_ci_ns_per_cycle is None else f"{s.drift_ci_ns_per_cycle:.3f}"
         lines.append(
             f"{name:<{width}} {s.cycles:>8} {s.skipped_slots:>7} {s.faults:>6} "
             f"{late.p50_ns / 1e3:>8.1f} {late.p99_ns / 1e3:>8.1f} {late.p999_ns / 1e3:>9.1f} "
-            f"{late.max_ns / 1e3:>9.1f} {s.drift_ns_per_cycle:>12.3f} "
+            f"{late.max_ns / 1e3:>9.1f} {s.drift_ns_per_cycle:>12.3f} {ci:>10} "
             f"{s.exec_time.p99_ns / 1e3:>11.1f}"
         )
     return "\n".join(lines)

@@ -18,6 +18,7 @@ import operator
 from collections.abc import Callable
 from typing import NamedTuple
 
+from ._drift import MedianBlocks, drift_ci
 from ._stats import Histogram, LinearFit, TaskStats
 
 __all__ = ["Cycle", "CycleRecord", "TaskTelemetry"]
@@ -111,6 +112,7 @@ class TaskTelemetry:
         "_slot",
         "_starts",
         "anchored",
+        "blocks",
         "cycles",
         "exec_time",
         "faults",
@@ -167,6 +169,7 @@ class TaskTelemetry:
         self.jitter = Histogram()
         self.exec_time = Histogram()
         self.fit = LinearFit()
+        self.blocks = MedianBlocks()  # the drift's interval (x: the run index)
         # the window: exact min/max/sum here, kept as its values go into the lateness
         # histogram; its p99 from that histogram's counts minus their copy at the
         # window's start
@@ -356,6 +359,7 @@ class TaskTelemetry:
         self.last_lateness = None
         self.lateness, self.jitter = Histogram(), Histogram()
         self.fit.reset()
+        self.blocks = MedianBlocks()
         self._fit_index0 = 0
         self.w_base = {}
 
@@ -405,6 +409,7 @@ class TaskTelemetry:
         self.w_sum += total
         self.fit.add_run(self._fit_index0, lateness, total)
         self._fit_index0 += len(lateness)
+        self.blocks.add_run(self.cycles - len(lateness), lateness)
         self._lat = []
 
     def _fill_exec(self) -> None:
@@ -438,13 +443,13 @@ class TaskTelemetry:
         index = self.cycles + buffered
         return Cycle(index, slot, nominal, start_ns, start_ns - nominal, skipped, period)
 
-    def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float] | None:
+    def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float | None] | None:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
         # A window needs its lateness only: the other series wait for the background.
         if self._starts:
             self._replay()
         self._fill_lateness()
-        window: dict[str, int | float]
+        window: dict[str, int | float | None]
         if not self.w_cycles:
             if not self.w_skipped and not self.w_paused:
                 return None
@@ -465,7 +470,7 @@ class TaskTelemetry:
                 "lateness_mean_ns": 0,
                 "lateness_max_ns": 0,
                 "lateness_p99_ns": 0,
-                "drift_ns_per_cycle": self.fit.slope(),
+                **self._drift(),
                 "window_start_ns": start_ns,
                 "window_end_ns": end_ns,
             }
@@ -490,13 +495,18 @@ class TaskTelemetry:
             "lateness_mean_ns": self.w_sum // self.w_cycles,
             "lateness_max_ns": high,
             "lateness_p99_ns": min(max(p99, low), high),
-            "drift_ns_per_cycle": self.fit.slope(),
+            **self._drift(),
             "window_start_ns": start_ns,
             "window_end_ns": end_ns,
         }
         self.w_min, self.w_sum = None, 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
         return window
+
+    def _drift(self) -> dict[str, float | None]:
+        """The segment's drift fields: the least-squares slope and its interval's half-width."""
+        slope = self.fit.slope()
+        return {"drift_ns_per_cycle": slope, "drift_ci_ns_per_cycle": drift_ci(slope, self.blocks)}
 
     def stats(
         self,
@@ -511,6 +521,7 @@ class TaskTelemetry:
         ``paused_slots``: paused slots not accounted here yet (a pause in progress).
         """
         self.fold()
+        slope = self.fit.slope()
         return TaskStats(
             name=self.name,
             period_ns=self.period_ns,
@@ -521,7 +532,8 @@ class TaskTelemetry:
             lateness=self.lateness.summary(),
             jitter=self.jitter.summary(),
             exec_time=self.exec_time.summary(),
-            drift_ns_per_cycle=self.fit.slope(),
+            drift_ns_per_cycle=slope,
+            drift_ci_ns_per_cycle=drift_ci(slope, self.blocks),
             last_lateness_ns=self.last_lateness,
             fault_state=fault_state,
             consecutive_faults=consecutive_faults,
