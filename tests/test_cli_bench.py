@@ -22,6 +22,7 @@ RUN_KEYS = {
     "cycles",
     "lateness_ns",
     "drift_ns_per_cycle",
+    "drift_ci_ns_per_cycle",
     "final_lateness_ns",
     "skipped_slots",
     "cpu_ns_per_cycle",
@@ -212,6 +213,7 @@ def test_summarize_nearest_rank() -> None:
     assert s["lateness_ns"] == {"p50": 500, "p99": 990, "p999": 999, "max": 1000}
     assert s["final_lateness_ns"] == 1
     assert s["drift_ns_per_cycle"] == pytest.approx(-1.0)
+    assert s["drift_ci_ns_per_cycle"] == 0.0  # a straight line: no uncertainty
 
 
 def test_summarize_empty() -> None:
@@ -220,6 +222,7 @@ def test_summarize_empty() -> None:
     assert s["cycles"] == 0
     assert s["lateness_ns"]["p50"] is None
     assert s["final_lateness_ns"] is None
+    assert s["drift_ns_per_cycle"] is s["drift_ci_ns_per_cycle"] is None
 
 
 def test_downsample_keeps_spikes() -> None:
@@ -301,6 +304,10 @@ def test_grid_vs_legacy(tmp_path: Path) -> None:
         assert r["lateness_ns"]["p50"] >= r["stats"]["lateness"]["p50_ns"] * 0.9  # same order
     assert abs(grid["drift_ns_per_cycle"]) < 5_000
     assert legacy["drift_ns_per_cycle"] > grid["drift_ns_per_cycle"] + 5_000
+    # the interval: GRID's holds no drift beyond the audit's default, LEGACY's lies beyond it
+    assert abs(grid["drift_ns_per_cycle"]) - grid["drift_ci_ns_per_cycle"] <= 1000
+    assert legacy["drift_ns_per_cycle"] - legacy["drift_ci_ns_per_cycle"] > 1000
+    assert "drift_ci_ns_per_cycle" in grid["stats"]
 
 
 def test_grid_lateness_finds_the_served_points() -> None:

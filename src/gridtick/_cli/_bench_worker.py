@@ -31,6 +31,7 @@ import structlog
 
 import gridtick
 
+from .._drift import MedianBlocks, drift_ci
 from .._realtime import set_timer_slack_ns
 from .._stats import LinearFit
 from .._timer import TimerFd
@@ -245,13 +246,15 @@ def _run(loop: str, coro: Callable[[], Coroutine[Any, Any, _Measured]]) -> _Meas
 
 
 def summarize(lateness: Sequence[int]) -> dict[str, Any]:
-    """Exact nearest-rank p50/p99/p99.9/max, least-squares drift and final lateness."""
+    """Exact nearest-rank p50/p99/p99.9/max, least-squares drift with the half-width of its
+    95 % interval (``gridtick._drift``, as in ``TaskStats``) and final lateness."""
     n = len(lateness)
     if not n:
         return {
             "cycles": 0,
             "lateness_ns": {"p50": None, "p99": None, "p999": None, "max": None},
             "drift_ns_per_cycle": None,
+            "drift_ci_ns_per_cycle": None,
             "final_lateness_ns": None,
         }
     ordered = sorted(lateness)
@@ -260,8 +263,9 @@ def summarize(lateness: Sequence[int]) -> dict[str, Any]:
         return ordered[max(1, -(-n * num // den)) - 1]
 
     fit = LinearFit()
-    for i, value in enumerate(lateness):
-        fit.add(i, value)
+    fit.add_run(0, lateness)
+    blocks = MedianBlocks()
+    blocks.add_run(0, lateness)
     return {
         "cycles": n,
         "lateness_ns": {
@@ -271,6 +275,7 @@ def summarize(lateness: Sequence[int]) -> dict[str, Any]:
             "max": ordered[-1],
         },
         "drift_ns_per_cycle": fit.slope(),
+        "drift_ci_ns_per_cycle": drift_ci(fit.slope(), blocks),
         "final_lateness_ns": lateness[-1],
     }
 

@@ -379,6 +379,7 @@ _ROW_FIGURES: tuple[tuple[str, Callable[[dict[str, Any]], Any]], ...] = (
     ("p999", lambda r: r["lateness_ns"]["p999"]),
     ("max", lambda r: r["lateness_ns"]["max"]),
     ("drift", lambda r: r["drift_ns_per_cycle"]),
+    ("drift_ci", lambda r: r.get("drift_ci_ns_per_cycle")),
     ("final", lambda r: r["final_lateness_ns"]),
     ("skipped", lambda r: r["skipped_slots"]),
     ("cpu", lambda r: r["cpu_ns_per_cycle"]),
@@ -445,7 +446,7 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         "p99 µs",
         "p99.9 µs",
         "max µs",
-        "drift ns/cyc",
+        "drift ± 95 % ns/cyc",
         "final µs",
         "skipped",
         "CPU µs/cyc",
@@ -454,7 +455,10 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
     ):
         table.add_column(header, justify="right")
     for row in _summarize(runs):
-        drift = row["drift"]
+        drift, ci = row["drift"], row["drift_ci"]
+        shown = "—" if drift is None else f"{drift:+,.1f}"
+        if drift is not None and ci is not None:
+            shown += f" ± {ci:,.0f}"
         table.add_row(
             row["mode"],
             row["loop"],
@@ -463,7 +467,7 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
             _us(row["p99"]),
             _us(row["p999"]),
             _us(row["max"]),
-            "—" if drift is None else f"{drift:+,.1f}",
+            shown,
             _us(row["final"]),
             _count(row["skipped"]),
             _us(row["cpu"]),
