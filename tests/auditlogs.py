@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from gridtick._cli import audit
+from gridtick._drift import MedianBlocks, drift_ci
 
 PERIOD = 1_000_000
 EPOCH = 10_000_000_000
@@ -76,17 +77,20 @@ def windows(
     *,
     segment: int | None = None,
     lead_paused: int = 0,
+    with_ci: bool = False,
 ) -> list[dict[str, Any]]:
     """The ``cycle_window`` summaries the scheduler would log for these cycles.
 
     With ``segment`` (0.2 logs) each carries ``segment`` and ``paused``: the slots
     between two runs that ``skipped`` does not explain, plus ``lead_paused`` (slots
     paused before the first run) in the first window. Without, the 0.1 format.
-    The drift is cumulative over ``cycle_events`` (one segment's, for 0.2 logs).
+    The drift is cumulative over ``cycle_events`` (one segment's, for 0.2 logs);
+    ``with_ci`` adds its interval, ``drift_ci_ns_per_cycle``, as the scheduler does.
     """
     out: list[dict[str, Any]] = []
     prev_slot: int | None = None
     sx = sy = sxy = sxx = n = 0
+    blocks = MedianBlocks()
     for start in range(0, len(cycle_events), every):
         chunk = cycle_events[start : start + every]
         lat = sorted(c["lateness_ns"] for c in chunk)
@@ -96,7 +100,10 @@ def windows(
             sy += c["lateness_ns"]
             sxy += c["index"] * c["lateness_ns"]
             sxx += c["index"] ** 2
+        blocks.add_run(chunk[0]["index"], [c["lateness_ns"] for c in chunk])
         den = n * sxx - sx * sx
+        slope = (n * sxy - sx * sy) / den if den else 0.0
+        extra_ci = {"drift_ci_ns_per_cycle": drift_ci(slope, blocks)} if with_ci else {}
         first, last = chunk[0], chunk[-1]
         paused = lead_paused if prev_slot is None else 0
         for c in chunk:
@@ -123,7 +130,8 @@ def windows(
                 "lateness_mean_ns": sum(lat) // len(lat),
                 "lateness_max_ns": lat[-1],
                 "lateness_p99_ns": lat[max(0, -(-99 * len(lat) // 100) - 1)],
-                "drift_ns_per_cycle": (n * sxy - sx * sy) / den if den else 0.0,
+                "drift_ns_per_cycle": slope,
+                **extra_ci,
                 "window_start_ns": 0,
                 "window_end_ns": 1,
                 **extra,

@@ -69,7 +69,8 @@ def test_legacy_drift_fails(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
     assert code == 1
     (fail,) = [line for line in out.splitlines() if line.startswith("FAIL")]
     assert "legacy_loop" in fail
-    assert "drift +150000.0 ns/cycle exceeds --max-drift 1000 ns/cycle" in fail
+    # exact: a straight line has a zero-width interval
+    assert "drift +150000.0 ± 0.0 ns/cycle exceeds --max-drift 1000 ns/cycle, the whole" in fail
     assert "drifting" in out
 
 
@@ -404,6 +405,7 @@ def test_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "faults",
         "lateness_ns",
         "drift_ns_per_cycle",
+        "drift_ci_ns_per_cycle",
         "drift_segment",
         "verdict",
         "slot_accounting",

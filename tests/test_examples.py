@@ -115,9 +115,11 @@ def test_robot_loop(tmp_path: Path) -> None:
     )
     audit_available = importlib.util.find_spec("gridtick._cli.audit") is not None
     if audit_available:
-        # The audit's verdict depends on the machine's load (exit 1); 2 = unreadable log.
-        assert result.returncode in (0, 1), result.stdout + result.stderr
+        # The example's own gate passes on a loaded machine too: its drift verdicts rest
+        # on intervals (noise is never drifting), and no other threshold is set.
+        assert result.returncode == 0, result.stdout + result.stderr
         assert "$ gridtick audit" in result.stdout
+        assert "drifting" not in result.stdout
     else:
         assert result.returncode == 0, result.stderr
         assert "audit skipped" in result.stdout

@@ -232,11 +232,10 @@ def test_gateway_live_task_set(live_run: tuple[dict[str, Any], str, Path]) -> No
 def test_gateway_log_passes_audit(live_run: tuple[dict[str, Any], str, Path]) -> None:
     """`gridtick audit` of the gateway's log: exit 0, every slot of every task accounted."""
     _, _, log = live_run
-    # The pollers' segments are a few dozen cycles long: on a loaded VM one late wake tilts
-    # their drift slope by tens of µs per cycle, which is noise, not evidence, so the drift
-    # limit is lifted for the run; control's drift (1000+ cycles) is checked below instead.
+    # The default drift limit: the pollers' segments are a few dozen cycles long, and a late
+    # wake that tilts their least-squares slope widens its interval as much (never drifting).
     audit = subprocess.run(
-        [sys.executable, "-m", "gridtick", "audit", str(log), "--max-drift", "1e9", "--json", "-"],
+        [sys.executable, "-m", "gridtick", "audit", str(log), "--json", "-"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -246,7 +245,10 @@ def test_gateway_log_passes_audit(live_run: tuple[dict[str, Any], str, Path]) ->
     tasks = {t["task"]: t for t in report["tasks"]}
     assert {"control", "pump", "valve"} <= set(tasks)
     assert {t["slot_accounting"]["status"] for t in report["tasks"]} == {"ok"}
-    assert abs(tasks["control"]["drift_ns_per_cycle"]) < 1000
+    assert {t["verdict"] for t in report["tasks"]} <= {"bounded", "n/a"}
+    control = tasks["control"]
+    assert control["verdict"] == "bounded" and control["drift_ci_ns_per_cycle"] is not None
+    assert abs(control["drift_ns_per_cycle"]) < 1000
 
 
 async def rejected_requests(base: str) -> None:

@@ -9,7 +9,16 @@ Slots are accounted per lattice segment (``_logacc``): inside each, run + skippe
 no violation, a gap inside a segment is. Lateness is pooled over the segments
 (each value is measured against the lattice of its own segment). Drift is not:
 a slope across a re-time would compare lateness on two lattices, so each segment
-gets its own, and the report gives the worst (largest |slope|) with its segment.
+gets its own, with the half-width of its 95 % interval (``_drift``: from the
+cycle events, the scheduler's own estimator; from windows, the last window's).
+
+A segment drifts only when its whole interval lies beyond the limit, ``|slope| -
+ci > max_drift``; without an interval (fewer than ``_drift.MIN_CYCLES`` cycles, a
+break in the run index, or a ``null`` in the window) it is ``n/a``, never
+drifting. Windows of logs older than the field carry no interval: their slope is
+judged alone once the segment has ``OLD_LOG_MIN_CYCLES`` cycles, ``n/a`` before.
+The report gives the deciding segment: the one furthest beyond the limit, else
+the one nearest to it, else (all ``n/a``) the largest |slope|.
 """
 
 from __future__ import annotations
@@ -21,7 +30,18 @@ from ._logacc import AnomalyAcc, CycleAcc, CycleSeg, LiveAcc
 from ._logscan import Partial
 from ._logwin import WindowAcc
 
-__all__ = ["Accounting", "AnomalyEvents", "Lateness", "TaskReport", "Violation", "reports"]
+__all__ = [
+    "OLD_LOG_MIN_CYCLES",
+    "Accounting",
+    "AnomalyEvents",
+    "Lateness",
+    "TaskReport",
+    "Violation",
+    "reports",
+]
+
+OLD_LOG_MIN_CYCLES = 100
+"""Cycles a segment needs for its slope to be judged without an interval (older logs)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,7 +126,9 @@ class TaskReport:
     faults: int
     lateness: Lateness | None
     drift_ns_per_cycle: float | None
-    """Least-squares slope of lateness over cycle index, ns/cycle: the worst segment's."""
+    """Least-squares slope of lateness over cycle index, ns/cycle: the deciding segment's."""
+    drift_ci_ns_per_cycle: float | None
+    """Half-width of its 95 % interval, ns/cycle (``None``: not known or too few cycles)."""
     drift_segment: int | None
     """The segment ``drift_ns_per_cycle`` is from (``None``: no drift, or not known)."""
     verdict: str
@@ -134,13 +156,26 @@ class Violation:
     message: str
 
 
+class _Drift(NamedTuple):
+    """One segment's drift: slope, interval half-width, segment number and how judged."""
+
+    slope: float | None
+    ci: float | None
+    segment: int | None
+    judged_ci: float | None
+    """The half-width the verdict uses: ``ci``, 0.0 for an older log's long segment
+    without one, ``None`` for no verdict (``n/a``)."""
+
+
+_NO_DRIFT = _Drift(None, None, None, None)
+
+
 class _Figures(NamedTuple):
     lateness: Lateness | None
     skipped: int
     paused: int
     accounting: Accounting
-    drift: float | None
-    drift_segment: int | None
+    drift: _Drift
     segments: int
 
 
@@ -167,13 +202,24 @@ class _Problems:
         )
 
 
-def _worst(slopes: list[tuple[float | None, int | None]]) -> tuple[float | None, int | None]:
-    """The largest |slope| with its segment (the latest of equals)."""
-    best: tuple[float | None, int | None] = (None, None)
-    for slope, number in slopes:
-        if slope is not None and (best[0] is None or abs(slope) >= abs(best[0])):
-            best = (slope, number)
+def _deciding(drifts: list[_Drift]) -> _Drift:
+    """The segment that decides the verdict: the largest ``|slope| - ci`` among those with
+    an interval, else the largest |slope| (the latest of equals)."""
+    judged = [d for d in drifts if d.slope is not None and d.judged_ci is not None]
+    if judged:
+        return max(reversed(judged), key=lambda d: abs(d.slope or 0.0) - (d.judged_ci or 0.0))
+    best = _NO_DRIFT
+    for d in drifts:
+        if d.slope is not None and (best.slope is None or abs(d.slope) >= abs(best.slope)):
+            best = d
     return best
+
+
+def _verdict(drift: _Drift, max_drift: float) -> str:
+    """``drifting`` when the whole interval lies beyond ``max_drift``; ``n/a`` without one."""
+    if drift.slope is None or drift.judged_ci is None:
+        return "n/a"
+    return "drifting" if abs(drift.slope) - drift.judged_ci > max_drift else "bounded"
 
 
 def _instance_problems(
@@ -307,14 +353,16 @@ def _from_cycles(c: CycleAcc, w: WindowAcc | None, v: LiveAcc | None, instance: 
     span_skipped = skipped - sum(s.first_skipped for s in segs)
     span_paused = c.paused + c.pend_paused + trailing_paused
     elapsed = sum(s.last_slot - s.first_slot + 1 for s in segs) + trailing
-    drift, drift_segment = _worst([(s.slope(), n) for s, n in zip(segs, numbers, strict=True)])
+    drifts = []
+    for seg, number in zip(segs, numbers, strict=True):
+        ci = seg.drift_ci()
+        drifts.append(_Drift(seg.slope(), ci, number, ci))
     return _Figures(
         lateness=lateness,
         skipped=skipped,
         paused=w.paused if w is not None else 0 if v is None else v.resumed_paused,
         accounting=problems.accounting(run, span_skipped, span_paused, elapsed),
-        drift=drift,
-        drift_segment=drift_segment,
+        drift=_deciding(drifts),
         segments=max(
             len(segs) + pending,
             0 if w is None else len(w.segs),
@@ -346,14 +394,18 @@ def _from_windows(w: WindowAcc, v: LiveAcc | None, instance: int) -> _Figures:
         skipped += seg.skipped - (before - before_paused)
         paused += seg.paused - before_paused
         elapsed += seg.last_slot - seg.first_slot + 1
-    drift, drift_segment = _worst([(s.drift, s.number) for s in w.segs])
+    drifts = []
+    for seg in w.segs:
+        judged = seg.drift_ci
+        if not seg.ci_logged and seg.cycles >= OLD_LOG_MIN_CYCLES:
+            judged = 0.0  # an older log: its slope alone, over enough cycles
+        drifts.append(_Drift(seg.drift, seg.drift_ci, seg.number, judged))
     return _Figures(
         lateness=lateness,
         skipped=w.skipped,
         paused=w.paused,
         accounting=problems.accounting(w.cycles, skipped, paused, elapsed),
-        drift=drift,
-        drift_segment=drift_segment,
+        drift=_deciding(drifts),
         segments=max(len(w.segs), 1 if v is None else 1 + v.rescheduled),
     )
 
@@ -368,12 +420,12 @@ def _from_events(
     paused = 0 if v is None else v.resumed_paused
     if a is not None or v is None:
         a = a or AnomalyAcc()
-        f = _Figures(None, a.slots_reported_skipped, paused, na, None, None, segments)
+        f = _Figures(None, a.slots_reported_skipped, paused, na, _NO_DRIFT, segments)
         return "anomalies", f, (None, a.task_overrun, a.task_failed)
     if v.removed is None:
-        return "lifecycle", _Figures(None, 0, paused, na, None, None, segments), (None, 0, 0)
+        return "lifecycle", _Figures(None, 0, paused, na, _NO_DRIFT, segments), (None, 0, 0)
     ran, skipped, paused = v.removed
-    return "lifecycle", _Figures(None, skipped, paused, na, None, None, segments), (ran, 0, 0)
+    return "lifecycle", _Figures(None, skipped, paused, na, _NO_DRIFT, segments), (ran, 0, 0)
 
 
 def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
@@ -399,12 +451,6 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
             counts = (w.cycles, w.overruns, w.faults)
         else:
             source, f, counts = _from_events(a if key in scanned.anomalies else None, v)
-        if f.drift is None:
-            verdict = "n/a"
-        elif abs(f.drift) > max_drift:
-            verdict = "drifting"
-        else:
-            verdict = "bounded"
         cycles, overruns, faults = counts
         out.append(
             TaskReport(
@@ -423,9 +469,10 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
                 overruns=overruns,
                 faults=faults,
                 lateness=f.lateness,
-                drift_ns_per_cycle=f.drift,
-                drift_segment=None if f.drift is None else f.drift_segment,
-                verdict=verdict,
+                drift_ns_per_cycle=f.drift.slope,
+                drift_ci_ns_per_cycle=f.drift.ci,
+                drift_segment=None if f.drift.slope is None else f.drift.segment,
+                verdict=_verdict(f.drift, max_drift),
                 accounting=f.accounting,
                 anomalies=AnomalyEvents(
                     a.slot_skipped, a.task_overrun, a.task_failed, a.last_error

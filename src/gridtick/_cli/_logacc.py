@@ -18,9 +18,13 @@ The first record of an instance (index 0) or of a segment never skips; slots
 paused before it lie outside the span audited. Breaks are recorded with where
 they were seen; the report decides the verdict.
 
-Nothing grows with the number of cycles: per segment a few integers (a list that
+Nothing grows with the number of cycles: per segment a few integers and the block
+medians of its drift interval (``_drift.MedianBlocks``, bounded; a list of segments
 grows with reschedules, each of them a log line), per instance a ``Histogram`` and
-(for ``--plot``) a decimated series.
+(for ``--plot``) a decimated series. The block medians are those the scheduler
+keeps (same run index, same lateness), so the interval is the one its own
+``cycle_window`` reports; a break in the run index inside a segment leaves that
+segment without one.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Final
 
+from .._drift import MedianBlocks, drift_ci
 from .._stats import Histogram
 from ._logschema import Where
 
@@ -119,6 +124,7 @@ class CycleSeg:
     """One segment of a task instance's ``cycle`` events."""
 
     __slots__ = (
+        "blocks",
         "first_at",
         "first_skipped",
         "first_slot",
@@ -141,6 +147,7 @@ class CycleSeg:
         first_skipped: int,
         last_slot: int,
         sums: tuple[int, int, int, int, int],
+        blocks: MedianBlocks | None,
     ) -> None:
         self.number = number
         """Segment number (``None``: not known from this log)."""
@@ -150,6 +157,8 @@ class CycleSeg:
         self.first_at, self.first_slot, self.first_skipped = first_at, first_slot, first_skipped
         self.last_slot = last_slot
         self.n, self.sx, self.sy, self.sxy, self.sxx = sums
+        self.blocks = blocks
+        """Block medians of its lateness (``None``: the run index broke inside it)."""
 
     def slope(self) -> float | None:
         """Least-squares drift of lateness over index, ns/cycle; ``None`` below 2 cycles."""
@@ -157,6 +166,12 @@ class CycleSeg:
         if den == 0:
             return None
         return (self.n * self.sxy - self.sx * self.sy) / den
+
+    def drift_ci(self) -> float | None:
+        """Half-width of the drift's 95 % interval, ns/cycle (``_drift``); ``None`` if
+        too few cycles or the run index broke inside the segment."""
+        slope = self.slope()
+        return None if slope is None else drift_ci(slope, self.blocks)
 
 
 class CycleAcc:
@@ -167,6 +182,7 @@ class CycleAcc:
     """
 
     __slots__ = (
+        "blocks",
         "buf",
         "done",
         "faults",
@@ -232,6 +248,8 @@ class CycleAcc:
         # Least squares of lateness over index as exact ints (``_stats.LinearFit``'s
         # method, inlined on the hot path and mergeable across chunks).
         self.sx = self.sy = self.sxy = self.sxx = 0
+        self.blocks: MedianBlocks | None = MedianBlocks()
+        """The open segment's block medians (fed from ``buf``); ``None`` after a break."""
         self.hist = Histogram()
         # Lateness waits here and is recorded in batches: the histogram's dict stays
         # in cache for a whole batch instead of competing with every parsed line.
@@ -242,11 +260,20 @@ class CycleAcc:
         self.plot = Decimator() if plot else None
 
     def flush(self) -> None:
-        """Record the buffered lateness values into ``hist``."""
+        """Record the buffered lateness values into ``hist`` and the open segment's blocks.
+
+        The buffer holds the runs up to ``last_index``, consecutive: it is flushed
+        before any record that does not continue the last one.
+        """
+        buf = self.buf
+        if not buf:
+            return
         record = self.hist.record
-        for value in self.buf:
+        for value in buf:
             record(value)
-        self.buf.clear()
+        if self.blocks is not None:
+            self.blocks.add_run(self.last_index - len(buf) + 1, buf)
+        buf.clear()
 
     def gap(self, at: Where, index: int, slot: int, skipped: int, paused: int = 0) -> None:
         """Record a break in continuity seen at ``at`` (keeps the first one's text)."""
@@ -266,6 +293,7 @@ class CycleAcc:
     def step_break(self, at: Where, index: int, slot: int, skipped: int) -> None:
         """A record that does not continue the last one: it opens the segment a
         ``task_rescheduled`` announced, steps over paused slots, or is a gap."""
+        self.flush()  # the buffer's runs belong before the break
         if self.pend_segment is not None:
             if index != self.last_index + 1:
                 self.gap(at, index, slot, skipped)
@@ -273,9 +301,12 @@ class CycleAcc:
             self.seg_number, self.seg_opens = self.pend_segment, True
             self.seg_at, self.seg_slot, self.seg_skipped = at, slot, skipped
             self.n = self.sx = self.sy = self.sxy = self.sxx = 0
+            self.blocks = MedianBlocks()
             self.pend_segment = None
             return
         paused = self.pend_paused
+        if index != self.last_index + 1:
+            self.blocks = None  # runs missing from the series: no interval for it
         if index != self.last_index + 1 or slot != self.last_slot + 1 + skipped + paused:
             self.gap(at, index, slot, skipped, paused)
         self.paused += paused
@@ -297,6 +328,7 @@ class CycleAcc:
             self.seg_skipped,
             self.last_slot + self.pend_paused,
             (self.n, self.sx, self.sy, self.sxy, self.sxx),
+            self.blocks,
         )
 
     def resumed(self, paused: int) -> None:
@@ -335,6 +367,8 @@ class CycleAcc:
         replayed onto ``self`` already. ``NeedSequential`` when a change pending
         here would outlive ``later``'s first record (its state was not known there).
         """
+        self.flush()
+        later.flush()
         index, slot, skipped = later.first_index, later.first_slot, later.first_skipped
         if index == self.last_index + 1 and slot == self.last_slot + 1 + skipped:
             if self.pend_segment is not None or self.pend_paused:
@@ -351,6 +385,7 @@ class CycleAcc:
         self.sy += first.sy
         self.sxy += first.sxy
         self.sxx += first.sxx
+        self.blocks = _joined(self.blocks, first.blocks)
         if later.done:
             self.last_slot = first.last_slot
             self._close_segment()
@@ -368,6 +403,7 @@ class CycleAcc:
                 later.sxy,
                 later.sxx,
             )
+            self.blocks = later.blocks
         self.last_index, self.last_slot = later.last_index, later.last_slot
         self.pend_paused, self.pend_segment = later.pend_paused, later.pend_segment
         self.skipped += later.skipped
@@ -375,8 +411,6 @@ class CycleAcc:
         self.faults += later.faults
         self.paused += later.paused
         self.paused_out += later.paused_out
-        self.flush()
-        later.flush()
         self.hist.merge(later.hist)
         if self.plot is not None and later.plot is not None:
             self.plot.extend(later.plot)
@@ -389,6 +423,20 @@ class CycleAcc:
             s.first_at = (path, s.first_at[1] + offset)
         if self.problem_at is not None:
             self.problem_at = (path, self.problem_at[1] + offset)
+
+
+def _joined(ours: MedianBlocks | None, theirs: MedianBlocks | None) -> MedianBlocks | None:
+    """One segment's blocks from two adjacent chunks' (``None`` if either, or the seam, broke)."""
+    if ours is None or theirs is None:
+        return None
+    if ours.last is None:
+        return theirs
+    if theirs.first is None:
+        return ours
+    if theirs.first != ours.last + 1:
+        return None
+    ours.extend(theirs)
+    return ours
 
 
 # --- live-set events and anomalies ----------------------------------------------------------

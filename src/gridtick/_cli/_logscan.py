@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import json
 import math
 import os
 import zlib
@@ -186,7 +187,25 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    w.add(at, values, paused, segment)
+    w.add(at, values, paused, segment, _drift_ci(obj, at))
+
+
+def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
+    """A window's ``drift_ci_ns_per_cycle`` (0.2): ``(present, value)``; null is allowed."""
+    if "drift_ci_ns_per_cycle" not in obj:
+        return False, None
+    ci = obj["drift_ci_ns_per_cycle"]
+    if ci is None:
+        return True, None
+    if type(ci) is int:  # JSON has one number type
+        ci = float(ci)
+    if type(ci) is not float or not (math.isfinite(ci) and ci >= 0):
+        raise LogInputError(
+            *at,
+            'cycle_window event: "drift_ci_ns_per_cycle" must be a finite number >= 0 '
+            f"or null (got {json.dumps(ci, default=repr)[:40]})",
+        )
+    return True, ci
 
 
 def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:

@@ -10,7 +10,9 @@ ints, never bools or floats, and fit int64), else the whole audit stops with
 Fields added to an event in a later release are *optional* here: a log written
 before them still reads, with the documented default (``cycle_window``'s
 ``paused`` and ``segment`` are 0 in a 0.1 log). When present they are checked
-like the others.
+like the others. ``cycle_window``'s ``drift_ci_ns_per_cycle`` (a number >= 0 or
+null) is read by the scan itself: absent is not 0 but "not logged", which the
+report tells apart from null ("too few cycles").
 """
 
 from __future__ import annotations

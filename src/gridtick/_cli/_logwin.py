@@ -4,7 +4,9 @@ The rules (``_logacc`` states the whole model): inside a segment each window
 starts at the index after the previous one and ``last_slot - prev.last_slot ==
 cycles + skipped + paused``; at a new segment (``segment`` increases) only the
 index must follow on, and the slot check restarts as at an instance's first
-window. Windows without ``paused``/``segment`` (0.1 logs) read as 0.
+window. Windows without ``paused``/``segment`` (0.1 logs) read as 0. A segment's
+drift is its last window's (cumulative over the segment), with that window's
+``drift_ci_ns_per_cycle`` when it has the field (``None`` for too few cycles).
 """
 
 from __future__ import annotations
@@ -21,8 +23,10 @@ class WinSeg:
     """One segment of a task instance's ``cycle_window`` summaries."""
 
     __slots__ = (
+        "ci_logged",
         "cycles",
         "drift",
+        "drift_ci",
         "first_at",
         "first_index",
         "first_paused",
@@ -59,6 +63,11 @@ class WinSeg:
         self.cycles = self.skipped = self.paused = 0
         self.drift = 0.0
         """The last window's ``drift_ns_per_cycle``: cumulative over the segment."""
+        self.drift_ci: float | None = None
+        """The last window's ``drift_ci_ns_per_cycle`` (``None``: too few cycles, or not
+        logged)."""
+        self.ci_logged = False
+        """Whether the last window has the ``drift_ci_ns_per_cycle`` field (0.2 logs)."""
 
 
 class WindowAcc:
@@ -139,8 +148,16 @@ class WindowAcc:
             self.problem_seen(at, f"cycle_window of segment {number} follows segment {seg.number}")
         return number == seg.number
 
-    def add(self, at: Where, values: tuple[Any, ...], paused: int, segment: int) -> None:
-        """One window: ``values`` are its fields in spec order (``_logschema``), checked."""
+    def add(
+        self,
+        at: Where,
+        values: tuple[Any, ...],
+        paused: int,
+        segment: int,
+        drift_ci: tuple[bool, float | None] = (False, None),
+    ) -> None:
+        """One window: ``values`` are its fields in spec order (``_logschema``), checked;
+        ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value."""
         (
             _scheduler,
             _pid,
@@ -196,6 +213,7 @@ class WindowAcc:
         seg.skipped += skipped
         seg.paused += paused
         seg.drift = float(drift)
+        seg.ci_logged, seg.drift_ci = drift_ci
         self.cycles += cycles
         self.skipped += skipped
         self.paused += paused
@@ -213,6 +231,7 @@ class WindowAcc:
             seg.skipped += first.skipped
             seg.paused += first.paused
             seg.drift = first.drift
+            seg.ci_logged, seg.drift_ci = first.ci_logged, first.drift_ci
         else:
             first.opens = first.opens or first.number > self.segs[-1].number
             rest = later.segs

@@ -4,13 +4,16 @@ Reads structlog JSON lines (plain or gzip, several files and processes merged,
 in the order given) and reports per task instance ``(pid, scheduler, task,
 instance)`` (a name added again after its ``task_removed`` is a new instance):
 cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
-(p50/p99/p99.9/max), the drift slope with a verdict, and whether every grid slot
-of each segment is accounted for. The precise source is the task's per-cycle
-``cycle`` events; without them its ``cycle_window`` summaries (p99 is then the
-max of the windows' p99, an upper bound, and a segment's drift its last window's
-cumulative slope). Drift is per segment (a re-time starts a new lattice), the
-worst segment's is reported. Line rules: ``_logschema``; continuity: ``_logacc``;
-figures: ``_auditreport``.
+(p50/p99/p99.9/max), the drift slope with the half-width of its 95 % interval and
+a verdict, and whether every grid slot of each segment is accounted for. The
+precise source is the task's per-cycle ``cycle`` events; without them its
+``cycle_window`` summaries (p99 is then the max of the windows' p99, an upper
+bound, and a segment's drift its last window's cumulative slope and interval).
+Drift is per segment (a re-time starts a new lattice), the deciding segment's is
+reported. A task drifts only when the whole interval lies beyond ``--max-drift``;
+too few cycles for an interval is ``n/a``, never drifting. Line rules:
+``_logschema``; continuity: ``_logacc``; figures: ``_auditreport``; the interval:
+``gridtick._drift``.
 
 Exit status: 0 every task within the thresholds; 1 a threshold exceeded, a
 task drifting or its slot accounting violated (each printed: task, check, value
@@ -18,7 +21,8 @@ vs limit); 2 unreadable input (one line naming the file and line), no gridtick
 event at all, or a bad flag.
 
 Thresholds: ``--max-drift`` (ns/cycle, default 1000: 0.1 % of a 1 ms period;
-GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio),
+GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio; a task
+is drifting when ``|drift| - drift_ci > max``),
 ``--max-p99`` (a duration: 250us, 1ms), ``--max-skipped``, ``--max-faults``,
 ``--max-overruns`` (counts per task; unset = not checked).
 
@@ -35,8 +39,8 @@ GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio),
                 "segments": int, "removed": bool, "overruns": int, "faults": int,
                 "lateness_ns": {"min": int, "mean": int, "p50": int|null, "p99": int,
                                 "p999": int|null, "max": int, "p99_upper_bound": bool} | null,
-                "drift_ns_per_cycle": float|null, "drift_segment": int|null,
-                "verdict": "bounded"|"drifting"|"n/a",
+                "drift_ns_per_cycle": float|null, "drift_ci_ns_per_cycle": float|null,
+                "drift_segment": int|null, "verdict": "bounded"|"drifting"|"n/a",
                 "slot_accounting": {"status": "ok"|"violated"|"n/a", "run": int|null,
                                     "skipped": int|null, "paused": int|null,
                                     "elapsed": int|null, "breaks": int, "problem": str|null},
@@ -112,7 +116,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-drift",
         metavar="NS_PER_CYCLE",
         default=None,
-        help=f"drifting above this |slope| of lateness (default {DEFAULT_MAX_DRIFT:g} ns/cycle)",
+        help=(
+            "drifting when the whole 95 %% interval of the slope of lateness lies beyond "
+            f"this (default {DEFAULT_MAX_DRIFT:g} ns/cycle)"
+        ),
     )
     parser.add_argument("--max-p99", metavar="DURATION", help="p99 lateness limit, e.g. 250us")
     parser.add_argument("--max-skipped", metavar="N", help="skipped slots allowed per task")
@@ -150,14 +157,17 @@ def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
     out: list[Violation] = []
     for r in reports:
         if r.verdict == "drifting" and r.drift_ns_per_cycle is not None:
+            ci = r.drift_ci_ns_per_cycle
+            within = "" if ci is None else f" ± {_drift(ci, '.1f')}"
+            whole = "" if ci is None else ", the whole 95 % interval"
             out.append(
                 Violation(
                     r,
                     "max_drift",
                     r.drift_ns_per_cycle,
                     o.max_drift,
-                    f"drift {_drift(r.drift_ns_per_cycle, '+.1f')} ns/cycle exceeds --max-drift "
-                    f"{o.max_drift:g} ns/cycle",
+                    f"drift {_drift(r.drift_ns_per_cycle, '+.1f')}{within} ns/cycle exceeds "
+                    f"--max-drift {o.max_drift:g} ns/cycle{whole}",
                 )
             )
         if o.max_p99_ns is not None and r.lateness is not None:
@@ -298,7 +308,7 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         ("p99", "right"),
         ("p99.9", "right"),
         ("max", "right"),
-        ("drift ns/cyc", "right"),
+        ("drift ± 95 % ns/cyc", "right"),
         ("verdict", "left"),
         ("slots", "left"),
     ):
@@ -307,6 +317,8 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         lat = r.lateness
         p99 = "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
         drift = _drift(r.drift_ns_per_cycle)
+        if r.drift_ns_per_cycle is not None and r.drift_ci_ns_per_cycle is not None:
+            drift += f" ± {_drift(r.drift_ci_ns_per_cycle, ',.0f')}"
         verdict_style = {"bounded": "green", "drifting": "bold red"}.get(r.verdict, "")
         slots = {"ok": "ok", "violated": "VIOLATED"}.get(r.accounting.status, "n/a")
         name = r.task + (f" #{r.instance}" if r.instance else "") + " (removed)" * r.removed
@@ -365,6 +377,7 @@ def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
             "p99_upper_bound": lat.p99_upper_bound,
         },
         "drift_ns_per_cycle": r.drift_ns_per_cycle,
+        "drift_ci_ns_per_cycle": r.drift_ci_ns_per_cycle,
         "drift_segment": r.drift_segment,
         "verdict": r.verdict,
         "slot_accounting": {
@@ -447,7 +460,11 @@ def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
             ax.set_xlabel("cycle_window number")
         else:
             ax.text(0.5, 0.5, "no cycle or window data", ha="center", transform=ax.transAxes)
-        ax.set_title(f"{r.label}: drift {_drift(r.drift_ns_per_cycle)} ns/cycle, {r.verdict}")
+        ci = r.drift_ci_ns_per_cycle
+        within = "" if ci is None else f" ± {_drift(ci, ',.1f')}"
+        ax.set_title(
+            f"{r.label}: drift {_drift(r.drift_ns_per_cycle)}{within} ns/cycle, {r.verdict}"
+        )
         ax.set_ylabel("lateness (µs)")
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
@@ -480,7 +497,7 @@ def _console(stream: IO[str]) -> Any:
     from rich.console import Console
 
     # Not a terminal (CI): rich would assume 80 columns and fold the table.
-    width = None if stream.isatty() else 180
+    width = None if stream.isatty() else 240
     return Console(file=stream, width=width, highlight=False, soft_wrap=False)
 
 
