@@ -375,7 +375,7 @@ async def test_every_live_change_passes_the_audit(tmp_path: Path, log_cycles: bo
         await vt.advance_to(epoch + 200 * P)
         await sched.__aexit__(None, None, None)
     audit = subprocess.run(
-        [sys.executable, "-m", "gridtick", "audit", str(log), "--max-drift", "1e9"],
+        [sys.executable, "-m", "gridtick", "audit", str(log)],
         capture_output=True,
         text=True,
         timeout=60,
