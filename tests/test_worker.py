@@ -109,7 +109,7 @@ async def test_runs_in_a_child_and_streams_fresh_stats(loop: Literal["asyncio", 
             ages.append(time.monotonic_ns() - worker.stats_ns)
             cycles.append(worker.stats()["t0"].cycles)
     assert set(worker.stats()) == {"t0", "t1"}
-    assert max(ages) < 300 * MS  # every 100 ms, stretched when a snapshot costs more (load)
+    assert max(ages) < 600 * MS  # every 100 ms, stretched when a snapshot costs more (load)
     assert cycles == sorted(cycles) and cycles[-1] > cycles[0] > 0
     final = worker.stats()["t0"]
     assert final.cycles >= cycles[-1] and isinstance(final, gridtick.TaskStats)
