@@ -353,7 +353,19 @@ async def test_every_live_change_passes_the_audit(tmp_path: Path, log_cycles: bo
             structlog.WriteLogger(f),
             processors=[structlog.processors.add_log_level, structlog.processors.JSONRenderer()],
         )
-        vt = VirtualTime(wake_latency_ns=lambda e: 1_500_000 if e // P % 37 == 0 else 20_000)
+        start = 1_000_000_000  # the virtual clock's start: the epoch, in ms 1000
+        vt = VirtualTime(
+            start,
+            # a late wake every 37 ms, and a 6 ms stall across the re-timing at 90 ms, so
+            # the old segment ends with slots left unserved
+            wake_latency_ns=lambda e: (
+                6_000_000
+                if e // P == start // P + 86
+                else 1_500_000
+                if e // P % 37 == 0
+                else 20_000
+            ),
+        )
         sched = vt.scheduler(logger=logger, log_window=0.01, log_cycles=log_cycles)
         sched.add_cyclic(lambda: None, period_ns=P, name="control")
         await started(vt, sched)

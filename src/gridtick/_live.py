@@ -249,7 +249,6 @@ class LiveSet(Dispatcher):
         task.waiting_change = None
         at = self._now()
         old_period, old_offset = task.period_ns, task.offset_ns
-        self._events.flush_window_of(task.telemetry)  # the old segment's last window
         first = None
         grid = task.group.grid
         skipped = paused = 0
@@ -262,7 +261,8 @@ class LiveSet(Dispatcher):
             first = grid.next_of(task.grid_index)
             self._lattice_out(old_period, old_offset)
             self._lattice_in(period, offset)
-        self._account_left(task, skipped, paused)
+        self._account_left(task, skipped, paused)  # the old segment's last slots, then
+        self._events.flush_window_of(task.telemetry)  # its last window, with them
         task.period_ns, task.offset_ns = period, offset
         task.telemetry.new_segment(period, task.budget_ns or period)
         if task.group.legacy and not task.paused:

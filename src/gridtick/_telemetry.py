@@ -362,6 +362,9 @@ class TaskTelemetry:
         self.blocks = MedianBlocks()
         self._fit_index0 = 0
         self.w_base = {}
+        # a window never spans two segments (the old one's was taken before this)
+        self.w_min, self.w_sum = None, 0
+        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
 
     @property
     def runs(self) -> int:
