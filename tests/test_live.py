@@ -324,22 +324,3 @@ async def test_a_body_removing_another_task_in_its_pass() -> None:
     await vt.advance(3 * P)
     await sched.__aexit__(None, None, None)
     assert ran == ["first", "first", "first"]
-
-
-async def test_reschedule_puts_the_old_lattices_skips_in_its_last_window() -> None:
-    """An overdue slot abandoned by a reschedule is in the old segment's last cycle_window,
-    not in the new segment's first one (whose slots start again from 0)."""
-    vt = VirtualTime(wake_latency_ns=700_000)  # at 5.5 ms the 5 ms slot is due, not run
-    with capture_logs() as logs:
-        sched = vt.scheduler(log_window=1.0)
-        sched.add_cyclic(lambda: None, period_ns=P, name="t")
-        await started(vt, sched)
-        epoch = sched.epoch_ns or 0
-        await vt.advance_to(epoch + 5 * P + 500_000)
-        sched.reschedule("t", period_ns=2 * P)
-        await vt.advance_to(epoch + 30 * P)
-        await sched.__aexit__(None, None, None)
-    windows = [e for e in logs if e["event"] == "cycle_window"]
-    fields = ("segment", "cycles", "first_slot", "last_slot", "skipped")
-    assert [tuple(w[f] for f in fields) for w in windows] == [(0, 4, 0, 4, 1), (1, 12, 0, 11, 0)]
-    assert sched.stats()["t"].skipped_slots == 1

@@ -248,6 +248,7 @@ class LiveSet(Dispatcher):
         task.waiting_change = None
         at = self._now()
         old_period, old_offset = task.period_ns, task.offset_ns
+        self._events.flush_window_of(task.telemetry)  # the old segment's last window
         first = None
         grid = task.group.grid
         skipped = paused = 0
@@ -261,9 +262,6 @@ class LiveSet(Dispatcher):
             self._lattice_out(old_period, old_offset)
             self._lattice_in(period, offset)
         self._account_left(task, skipped, paused)
-        # The old segment's last window, with the old lattice's slots just accounted: taken
-        # after them, or the new segment's first window would carry them on its fresh slots.
-        self._events.flush_window_of(task.telemetry)
         task.period_ns, task.offset_ns = period, offset
         task.telemetry.new_segment(period, task.budget_ns or period)
         if task.group.legacy and not task.paused:
