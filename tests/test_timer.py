@@ -22,10 +22,19 @@ def test_timerfd_is_nonblocking_cloexec_and_counts_merged_expirations() -> None:
     assert os.get_blocking(fd) is False
     assert fcntl.fcntl(fd, fcntl.F_GETFD) & fcntl.FD_CLOEXEC
     assert timer.read_expirations() == 0
-    timer.arm_absolute(time.monotonic_ns() + 1_000_000, 1_000_000)
-    time.sleep(0.0105)  # about ten expirations, read at once
-    assert 9 <= timer.read_expirations() <= 11
-    assert timer.read_expirations() == 0
+    first = time.monotonic_ns() + 1_000_000
+    timer.arm_absolute(first, 1_000_000)
+
+    def expired() -> int:  # expiries due by now, on the kernel's own schedule
+        return (time.monotonic_ns() - first) // 1_000_000 + 1
+
+    time.sleep(0.0105)  # about ten expirations, read at once (more if the host is slow)
+    due_before = expired()
+    merged = timer.read_expirations()
+    due_after = expired()
+    assert 10 <= due_before <= merged <= due_after
+    # Read once, never again: a second read returns only expiries that came since.
+    assert timer.read_expirations() <= expired() - merged
     timer.close()
     timer.close()
     assert timer.closed
