@@ -1,6 +1,7 @@
 """The live task set under load: change cost, churn beside a 1 kHz task, memory.
 
-    python benchmarks/live_churn.py [--rounds 3] [--duration 3] [--loop asyncio|uvloop]
+    python benchmarks/live_churn.py [--rounds 5] [--duration 2] [--loop asyncio|uvloop]
+                                    [--priority N] [--cpus 1]
 
 Real timer, each case in a fresh subprocess, rounds interleaved:
 
@@ -9,6 +10,8 @@ Real timer, each case in a fresh subprocess, rounds interleaved:
                ``remove`` take on the loop, 1 000 of each, median and p99
 * ``quiet``    a 1 kHz control task beside 20 pollers of random periods in 5..50 ms,
                registered once: the control task's p99 lateness and skipped slots
+* ``quiet2``   ``quiet`` again: the A/A pair, so the spread between two identical runs
+               (the machine's noise) is measured in the same rounds as the A/B pair
 * ``churn``    the same, but the pollers are replaced at 1 000 adds and 1 000 removes
                per second (a 1 kHz task half-way between the control task's slots adds
                a poller and removes the oldest; in ``quiet`` it does nothing): so the
@@ -85,10 +88,14 @@ async def case_cost() -> dict[str, Any]:
     }
 
 
-async def case_control(churn: bool, duration: float, gc_mode: str) -> dict[str, Any]:
+async def case_control(
+    churn: bool, duration: float, gc_mode: str, priority: int | None, cpus: list[int] | None
+) -> dict[str, Any]:
     import gridtick
 
-    sched = gridtick.Scheduler(logger=_null_logger(), log_window=None, gc=gc_mode)
+    sched = gridtick.Scheduler(
+        logger=_null_logger(), log_window=None, gc=gc_mode, priority=priority, cpus=cpus
+    )
     sched.add_cyclic(noop, period_ns=P, name="control")
     rng = random.Random(2)
     names = [f"s{k}" for k in range(20)]
@@ -116,7 +123,6 @@ async def case_control(churn: bool, duration: float, gc_mode: str) -> dict[str, 
         await asyncio.sleep(duration)
     stats = sched.stats()["control"]
     return {
-        "case": "churn" if churn else "quiet",
         "p50_us": stats.lateness.p50_ns / 1e3,
         "p99_us": stats.lateness.p99_ns / 1e3,
         "skipped": stats.skipped_slots,
@@ -155,8 +161,10 @@ def memory() -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--duration", type=float, default=3.0)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--duration", type=float, default=2.0)
+    parser.add_argument("--priority", type=int, help="Scheduler(priority=) for the control runs")
+    parser.add_argument("--cpus", help="Scheduler(cpus=), comma-separated")
     parser.add_argument("--loop", default="asyncio", choices=["asyncio", "uvloop"])
     parser.add_argument("--gc", default="auto", choices=["auto", "idle"], help="Scheduler(gc=)")
     parser.add_argument("--case", help=argparse.SUPPRESS)
@@ -169,16 +177,20 @@ def main() -> None:
         if args.case == "cost":
             result = asyncio.run(case_cost())
         else:
-            result = asyncio.run(case_control(args.case == "churn", args.duration, args.gc))
-        print(json.dumps(result))
+            cpus = [int(c) for c in args.cpus.split(",")] if args.cpus else None
+            churn = args.case == "churn"
+            result = asyncio.run(case_control(churn, args.duration, args.gc, args.priority, cpus))
+        print(json.dumps({"case": args.case, **result}))
         return
     results: dict[str, list[dict[str, Any]]] = {}
     for r in range(args.rounds):
-        order = ["quiet", "churn", "cost"] if r % 2 == 0 else ["churn", "quiet", "cost"]
-        for name in order:
+        order = ["quiet", "churn", "quiet2"] if r % 2 == 0 else ["quiet2", "churn", "quiet"]
+        for name in [*order, "cost"]:
+            extra = ["--priority", str(args.priority)] if args.priority is not None else []
+            extra += ["--cpus", args.cpus] if args.cpus else []
             proc = subprocess.run(
                 [sys.executable, __file__, "--case", name, "--loop", args.loop,
-                 "--duration", str(args.duration), "--gc", args.gc],
+                 "--duration", str(args.duration), "--gc", args.gc, *extra],
                 capture_output=True, text=True, check=True,
             )  # fmt: skip
             results.setdefault(name, []).append(json.loads(proc.stdout))
@@ -188,8 +200,9 @@ def main() -> None:
     for key in ("add_p50_us", "add_p99_us", "remove_p50_us", "remove_p99_us"):
         values = [c[key] for c in cost]
         print(f"  {key:14s} {med(values):7.1f}   rounds {' '.join(f'{v:.1f}' for v in values)}")
-    print(f"1 kHz control task, {args.duration:g} s per run ({args.loop}, gc={args.gc}):")
-    for name in ("quiet", "churn"):
+    prio = f", priority={args.priority}" if args.priority is not None else ""
+    print(f"1 kHz control task, {args.duration:g} s per run ({args.loop}, gc={args.gc}{prio}):")
+    for name in ("quiet", "quiet2", "churn"):
         rows = results[name]
         p99 = [x["p99_us"] for x in rows]
         skipped = [x["skipped"] for x in rows]
@@ -199,10 +212,16 @@ def main() -> None:
             f"skipped {med(skipped):.0f} (rounds {' '.join(map(str, skipped))})  "
             f"changes/s {rate:.0f}"
         )
-    ratios = [
-        c["p99_us"] / q["p99_us"] for c, q in zip(results["churn"], results["quiet"], strict=True)
-    ]
-    print(f"  churn/quiet p99 per round: {' '.join(f'{x:.2f}' for x in ratios)}")
+    # Per round: churn against the mean of the two quiet runs beside it (A/B), and the
+    # two quiet runs against each other (A/A, the noise the A/B ratio is judged by).
+    ab, aa = [], []
+    for c, q1, q2 in zip(results["churn"], results["quiet"], results["quiet2"], strict=True):
+        ab.append(c["p99_us"] / ((q1["p99_us"] + q2["p99_us"]) / 2))
+        aa.append(max(q1["p99_us"], q2["p99_us"]) / min(q1["p99_us"], q2["p99_us"]))
+    print(f"  churn/quiet p99 per round (A/B): {' '.join(f'{x:.2f}' for x in ab)}"
+          f"   median {med(ab):.2f}")  # fmt: skip
+    print(f"  quiet/quiet2 p99 per round (A/A, larger/smaller): "
+          f"{' '.join(f'{x:.2f}' for x in aa)}   median {med(aa):.2f}")  # fmt: skip
     mem = memory()
     print(
         f"memory (tracemalloc): {mem['base_kib']:.0f} KiB before, {mem['full_kib']:.0f} KiB "

@@ -425,3 +425,54 @@ async def test_fd_event_task_added_and_removed_live() -> None:
     finally:
         a.close()
         b.close()
+
+
+async def _changer_run(consume_ns: int, then: str | None = None) -> tuple[Runs, gridtick.Scheduler]:
+    """A 1 ms control task (slots 1, 2, ... ms); at 1.5 ms a body adds "new" (1 ms) and
+    keeps the loop for ``consume_ns``; ``then`` at 1.97 ms, from the test (not a pass):
+    "remove" or "stop"."""
+    vt = VirtualTime()
+    runs = Runs(vt)
+    sched = vt.scheduler()
+    sched.add_cyclic(runs.body("control"), period_ns=P, name="control")
+
+    def changer() -> None:
+        runs.body("changer")()
+        if len(runs.at["changer"]) == 1:
+            sched.add_cyclic(runs.body("new"), period_ns=P, name="new")
+            vt.consume(consume_ns)
+
+    sched.add_cyclic(changer, period_ns=P, offset_ns=P // 2, name="changer", group="changes")
+    await started(vt, sched)
+    assert sched.epoch_ns is not None
+    runs.epoch = sched.epoch_ns
+    await vt.advance_to(sched.epoch_ns + 1_970_000)
+    if then == "remove":
+        final = sched.remove("new")
+        await vt.advance_to(sched.epoch_ns + 4 * P)
+        assert (await final).cycles == 0  # type: ignore[misc]
+    elif then != "stop":
+        await vt.advance_to(sched.epoch_ns + 4 * P)
+    await sched.__aexit__(None, None, None)
+    return runs, sched
+
+
+async def test_a_change_from_a_pass_near_the_next_slot_waits_for_its_runs() -> None:
+    """A change asked for 50 µs before the next slot is applied after that slot's runs
+    started (the slot is not delayed); with time to spare it is applied right away."""
+    runs, sched = await _changer_run(consume_ns=450_000)
+    assert runs.at["control"] == [1, 2, 3, 4]  # on time: the add did not run into slot 2
+    assert runs.at["new"] == [3, 4]  # added after slot 2 started: first slot 3
+    assert sched.stats()["control"].lateness.max_ns == 0
+    runs, _ = await _changer_run(consume_ns=0)
+    assert runs.at["new"] == [2, 3, 4]  # applied at 1.5 ms: first slot 2
+
+
+async def test_a_held_change_keeps_its_order_and_is_applied_at_stop() -> None:
+    """A change asked for while one is held goes after it; a held change is applied at stop."""
+    runs, sched = await _changer_run(consume_ns=450_000, then="remove")
+    assert "new" not in runs.at and "new" not in sched.stats()  # added, then removed
+    with capture_logs() as logs:
+        runs, sched = await _changer_run(consume_ns=450_000, then="stop")
+    assert "new" in sched.stats() and "new" not in runs.at  # registered, never ran
+    assert [e["event"] for e in logs].count("scheduler_stopped") == 1

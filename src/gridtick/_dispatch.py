@@ -127,6 +127,8 @@ class Dispatcher(Upkeep):
                 self._stall_ns and now - self._last_tick_ns() > self._stall_ns
             ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
                 self._loop_stalled(expirations, now)
+            if self._postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._run_postponed)
         except Exception as exc:
             self._fail(exc)
 

@@ -77,6 +77,8 @@ class LiveSet(Dispatcher):
             if current is self._stand_in:  # inside a pass: right after it
                 loop.call_soon(self._apply, change, args)
             else:
+                if self._postponed:  # changes asked for earlier go first
+                    self._run_postponed()
                 change(*args)
             return True
         try:
@@ -87,7 +89,10 @@ class LiveSet(Dispatcher):
 
     @loop_callback
     def _apply(self, change: Callable[..., None], args: tuple[Any, ...]) -> None:
-        change(*args)
+        # A change from a pass or another thread is background work: it yields to a
+        # grid slot that is near (see _yield_to_grid).
+        if not self._yield_to_grid(change, args):
+            change(*args)
 
     # -- the changes
 

@@ -187,6 +187,7 @@ class Scheduler(TaskSet):
         self._stalls = 0  # wakes that found merged ticks
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
+        self._postponed = []
         self._fold_budget_ns = 250_000
         self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
         self._probe: SelectProbe | None = None
@@ -457,6 +458,7 @@ class Scheduler(TaskSet):
         if self._state is SchedulerState.RUNNING:
             self._state = SchedulerState.STOPPING
         self._close_wakes()
+        self._run_postponed()  # changes held back from the grid: applied before the account
         tasks = [*self._task_list(), *self._removing]
         try:
             runs = [t.run_task for t in tasks if t.run_task is not None]

@@ -102,6 +102,7 @@ class Upkeep:
     _to_fold: collections.deque[TaskTelemetry]
     _fold_scheduled: bool
     _fold_budget_ns: int
+    _postponed: list[tuple[Callable[..., None], tuple[Any, ...]]]  # see _yield_to_grid
     _stand_in: StandIn
     # wakes (see _congestion): buffered lateness and host part, folded off the hot path
     _probe: SelectProbe | None
@@ -187,6 +188,31 @@ class Upkeep:
         if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
             gc_idle.collect()
 
+    def _yield_to_grid(self, job: Callable[..., None], args: tuple[Any, ...]) -> bool:
+        """Hold background work that would run into the next grid slot: True if held.
+
+        Deferred live changes and log flushes are loop work the grid does not wait
+        for. Started too close to a slot (less than a fold budget before it, or
+        after it was due: the loop is late), they would delay its runs, so they wait
+        until the master timer's next wake has started them (``_on_wake`` hands them
+        back; they then run whatever the time). Held jobs keep their order: while
+        any is held, the next one queues behind it.
+        """
+        postponed = self._postponed
+        if postponed or (
+            self._state is SchedulerState.RUNNING and self._idle_ns() < self._fold_budget_ns
+        ):
+            postponed.append((job, args))
+            return True
+        return False
+
+    @loop_callback
+    def _run_postponed(self) -> None:
+        """Run the background work held by ``_yield_to_grid``, in order."""
+        jobs, self._postponed = self._postponed, []
+        for job, args in jobs:
+            job(*args)
+
     def _idle_ns(self) -> int:
         """Time until the next grid slot of any group (scheduling clock)."""
         deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
@@ -213,7 +239,8 @@ class Upkeep:
 
     @loop_callback
     def _flush_log(self) -> None:
-        self._events.flush()
+        if not self._yield_to_grid(self._events.flush, ()):
+            self._events.flush()
 
     @loop_callback
     def _flush_windows(self) -> None:
