@@ -508,6 +508,38 @@ class GridTimer:
             limit = heap[2][0]
         self.upcoming = (start, limit, self._members[j], self._carry[j])
 
+    def skip_through(self, now_ns: int) -> int:
+        """Abandon every slot at or before ``now_ns`` not served yet (a forward clock step).
+
+        Each lattice due by ``now_ns`` moves to its first slot strictly after it; the
+        slots passed over go to its carry (reported on its next dispatch, as a
+        skip-realign's), except for a lattice not served yet, whose slots before its
+        first dispatch never count. Returns the slots skipped, summed over tasks.
+        Paused tasks are untouched (their slots are counted as paused at resume).
+        """
+        _check_instant(now_ns)
+        nexts, periods = self._next, self._periods
+        skipped = 0
+        moved = False
+        for j, alive in enumerate(self._alive):
+            if not alive or nexts[j] > now_ns:
+                continue
+            period = periods[j]
+            base = self._epoch + self._offsets[j]
+            nxt = base + ((now_ns - base) // period + 1) * period
+            if self._served[j]:
+                count = (nxt - nexts[j]) // period
+                self._carry[j] += count
+                skipped += count * len(self._members[j])
+            nexts[j] = nxt
+            moved = True
+        if moved:  # a rare event: the heap is rebuilt from the live lattices
+            self._heap = [(n, j) for j, n in enumerate(nexts) if self._alive[j]]
+            heapq.heapify(self._heap)
+            self._stale = 0
+            self._plan()
+        return skipped
+
     def take_pending_skips(self) -> list[tuple[int, int]]:
         """``(task, skipped)`` for slots abandoned but not yet reported, and forget them.
 

@@ -37,7 +37,8 @@ from ._stats import Histogram, TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
 from ._taskset import TaskSet, in_loop_thread
 from ._telemetry import CycleRecord, TaskTelemetry
-from ._timer import MasterTimer
+from ._timebase import ClockSteps, resolve_timebase
+from ._timer import MasterTimer, RealtimeTimerFdMaster
 
 if TYPE_CHECKING:
     from ._thread import ThreadRun
@@ -45,17 +46,25 @@ if TYPE_CHECKING:
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
 
-class Scheduler(TaskSet):
+class Scheduler(TaskSet, ClockSteps):
     """Runs cyclic and event tasks in the running asyncio (or uvloop) event loop.
 
     Options (all keyword-only):
 
     * ``mode``: ``DispatchMode.GRID`` (default) or ``DispatchMode.LEGACY``.
+    * ``timebase``: ``"monotonic"`` (default) or ``"realtime"``: the grid on
+      CLOCK_REALTIME, anchored on its origin (slot ``k`` at ``offset + k*period``
+      realtime ns, so hosts with synchronised clocks tick in phase), a
+      CLOCK_REALTIME timerfd with cancel-on-set as the master timer, and clock
+      steps handled by slot index (``clock_stepped``). Every ``*_ns`` instant
+      (epoch, records, ``Cycle``, logs) is then realtime. GRID only.
     * ``clock``: scheduling clock, ``now_ns()`` of absolute CLOCK_MONOTONIC ns
       (inject another only together with a matching ``timer``, as
-      ``gridtick.testing`` does).
+      ``gridtick.testing`` does); on the realtime timebase an object with
+      ``now_ns()`` (realtime) and ``monotonic_ns()`` (its reference).
     * ``telemetry_clock``: the clock lateness is measured on (default: a
-      separate read of CLOCK_MONOTONIC), independent of the scheduling clock.
+      separate read of CLOCK_MONOTONIC, or of the realtime view on the realtime
+      timebase), independent of the scheduling clock.
     * ``logger``: a structlog logger (default ``structlog.get_logger("gridtick")``);
       gridtick never configures structlog.
     * ``name``: the scheduler's name in logs (default ``"scheduler"``).
@@ -92,6 +101,7 @@ class Scheduler(TaskSet):
         self,
         *,
         mode: DispatchMode = DispatchMode.GRID,
+        timebase: str = "monotonic",
         clock: object = None,
         telemetry_clock: object = None,
         logger: Any = None,
@@ -116,6 +126,9 @@ class Scheduler(TaskSet):
             raise ConfigurationError(
                 f"`mode` must be a gridtick.DispatchMode (GRID or LEGACY) (got {mode!r})"
             )
+        self._wall, clock_arg, telemetry_clock = resolve_timebase(
+            timebase, mode, clock, telemetry_clock, timer
+        )
         if on_cycle is not None and not callable(on_cycle):
             raise SignatureError(f"`on_cycle` must be callable (got {on_cycle!r})")
         if not isinstance(name, str) or not name:
@@ -133,7 +146,7 @@ class Scheduler(TaskSet):
         else:
             self._min_base_ns = 100_000
         self._mode = mode
-        self._now: Callable[[], int] = as_now_ns(clock, "clock")  # type: ignore[assignment]
+        self._now: Callable[[], int] = as_now_ns(clock_arg, "clock")  # type: ignore[assignment]
         self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
         # One clock for both (the default): a telemetry instant may stand for "now".
         self._one_clock = self._now == self._tnow
@@ -151,6 +164,12 @@ class Scheduler(TaskSet):
         self._on_cycle = on_cycle
         self._log_cycles = bool(log_cycles)
         self._timer_factory = timer
+        if self._wall is not None and timer is None:
+            self._timer_factory = RealtimeTimerFdMaster
+        self.timebase = timebase
+        """``"monotonic"`` or ``"realtime"``: the clock every ``*_ns`` instant is on."""
+        self._clock_steps = 0
+        self._stepped_runs = {}
         self._relative_factory = relative_timer or RelativeTimer
         self._events = EventLog(logger, name, self._window_ns, self._tnow)
 
@@ -175,6 +194,7 @@ class Scheduler(TaskSet):
         self._run_task: asyncio.Task[None] | None = None
         self._stop_reason = "stopped"
         self._epoch_ns: int | None = None
+        self._start_ns: int | None = None
         self._base_ns = 0
         self._end_ns = FOREVER
         self._event_wake_scheduled = False
@@ -215,8 +235,19 @@ class Scheduler(TaskSet):
 
     @property
     def epoch_ns(self) -> int | None:
-        """The scheduling epoch (scheduling clock), once running."""
+        """The scheduling epoch (scheduling clock), once running; 0 on the realtime timebase
+        (the grid is anchored on the CLOCK_REALTIME origin)."""
         return self._epoch_ns
+
+    @property
+    def start_ns(self) -> int | None:
+        """When dispatch started (scheduling clock), once running."""
+        return self._start_ns
+
+    @property
+    def clock_steps(self) -> int:
+        """Steps of the realtime clock handled so far (always 0 on the monotonic timebase)."""
+        return self._clock_steps
 
     @property
     def base_period_ns(self) -> int:
@@ -365,11 +396,14 @@ class Scheduler(TaskSet):
             self._congestion_ns = max(base // 4, 50_000)
         if self._default_clock:  # the split needs the selector's instants on our clock
             self._probe = SelectProbe.install(loop, self._now)
-        epoch = self._now()  # sampled once, before arming, so no tick lands just before a slot
-        if self._align and base:
-            epoch = -(-epoch // base) * base
-        self._epoch_ns = epoch
-        self._end_ns = FOREVER if duration is None else epoch + duration
+        start = self._now()  # sampled once, before arming, so no tick lands just before a slot
+        realtime = self._wall is not None
+        if realtime:  # anchored on the CLOCK_REALTIME origin (see _timebase)
+            epoch, origin = 0, start
+        else:
+            epoch = origin = -(-start // base) * base if self._align and base else start
+        self._epoch_ns, self._start_ns = epoch, origin
+        self._end_ns = FOREVER if duration is None else origin + duration
         tasks = self._task_list()
 
         # One bound method for all: per-task objects made here are what every full
@@ -392,12 +426,17 @@ class Scheduler(TaskSet):
                 if task.offset_ns:
                     self._live_gcd.add(task.offset_ns)
             if cyclic and not legacy:
-                group.grid = GridTimer(
-                    epoch, [t.period_ns for t in cyclic], [t.offset_ns for t in cyclic]
-                )
+                if realtime:  # each task from its first slot strictly after the start
+                    group.grid = GridTimer(0, [])
+                    for task in cyclic:
+                        group.grid.add(task.period_ns, task.offset_ns, after_ns=start)
+                else:
+                    group.grid = GridTimer(
+                        epoch, [t.period_ns for t in cyclic], [t.offset_ns for t in cyclic]
+                    )
                 for task in cyclic:
                     if task.paused:  # paused before the start
-                        group.grid.pause(task.grid_index, epoch)
+                        group.grid.pause(task.grid_index, origin)
                 self._grid_groups.append(group)
         self._relative = self._relative_factory(loop)  # LEGACY's wakes, overrun cancels
         if legacy:
@@ -409,12 +448,15 @@ class Scheduler(TaskSet):
                         self._arm_legacy(task)
 
         timer = self._new_timer()
+        if realtime:
+            self._arm_timebase(timer)
         self._timer = timer
         self._drain = timer.drain
         # The master timer always runs, so tasks added later only re-arm it (see _live).
-        self._tick_origin_ns = epoch
+        first = (start // base + 1) * base if realtime and base else epoch + base
+        self._tick_origin_ns = first - base
         if self._grid_groups:
-            timer.start(loop, self._on_wake, epoch + base, base)
+            timer.start(loop, self._on_wake, first, base)
         else:
             self._base_ns = 0
             timer.start(loop, self._on_wake, min(self._end_ns, _NEVER_NS), 0)
@@ -427,7 +469,9 @@ class Scheduler(TaskSet):
         self._events.log.info(
             "scheduler_started",
             mode=self._mode.value,
+            timebase=self.timebase,
             epoch_ns=epoch,
+            start_ns=origin,
             base_period_ns=self._base_ns,
             tasks=len(tasks),
             loop=type(loop).__module__.split(".")[0],
@@ -496,6 +540,7 @@ class Scheduler(TaskSet):
                 overruns=sum(t.telemetry.overruns for t in tasks),
                 loop_stalls=self._stalls,
                 congested_wakes=self._congested,
+                clock_steps=self._clock_steps,
             )
 
     def _account_pending_skips(self) -> None:

@@ -18,8 +18,18 @@ Some facts about timerfd (timerfd_create(2)):
 * A value of 0 in ``it_value`` disarms the timer, so 0 is never a valid
   absolute first expiry (CLOCK_MONOTONIC is far past 0 on a running host).
 
-``TimerFd`` is the fd itself; ``TimerFdMaster`` and ``CallAtMaster`` implement
-the ``MasterTimer`` protocol the scheduler drives (start / drain / close).
+And about ``CLOCK_REALTIME`` (``timebase="realtime"``):
+
+* Armed with ``TFD_TIMER_ABSTIME | TFD_TIMER_CANCEL_ON_SET``, a read fails
+  with ECANCELED (and the fd becomes readable at once) whenever the realtime
+  clock is stepped: ``clock_settime``, ``ADJ_SETOFFSET``, a leap second, a
+  resume from suspend. Slews (NTP/PTP frequency) move CLOCK_MONOTONIC too and
+  are not reported. Re-arming after a step arms the timer as usual.
+* ``timerfd_create(CLOCK_TAI)`` fails with EINVAL: there is no TAI timerfd.
+
+``TimerFd`` is the fd itself; ``TimerFdMaster``, ``RealtimeTimerFdMaster`` and
+``CallAtMaster`` implement the ``MasterTimer`` protocol the scheduler drives
+(start / drain / close).
 """
 
 from __future__ import annotations
@@ -40,8 +50,10 @@ __all__ = [
     "CallAtMaster",
     "ClockedMaster",
     "MasterTimer",
+    "RealtimeTimerFdMaster",
     "TimerFd",
     "TimerFdMaster",
+    "check_realtime_timerfd",
     "default_master_timer",
     "timerfd_available",
 ]
@@ -49,8 +61,10 @@ __all__ = [
 _BYTEORDER = sys.byteorder
 _read = os.read
 _from_bytes = int.from_bytes
+_CLOCK_REALTIME = 0
 _CLOCK_MONOTONIC = 1
 _TFD_TIMER_ABSTIME = 1
+_TFD_TIMER_CANCEL_ON_SET = 2  # 1 << 1, <linux/timerfd.h>
 _TFD_CLOEXEC = 0o2000000
 _TFD_NONBLOCK = 0o4000
 
@@ -109,17 +123,18 @@ _HAVE_OS_TIMERFD = sys.version_info >= (3, 13) and hasattr(os, "timerfd_create")
 _libc = None if _HAVE_OS_TIMERFD else _load_libc()
 
 
-def _os_create() -> int:
+def _os_create(clock_id: int) -> int:
     if sys.version_info >= (3, 13):  # the os module has timerfd from 3.13
-        return os.timerfd_create(time.CLOCK_MONOTONIC, flags=os.TFD_NONBLOCK | os.TFD_CLOEXEC)
+        return os.timerfd_create(clock_id, flags=os.TFD_NONBLOCK | os.TFD_CLOEXEC)
     raise AssertionError("unreachable")  # pragma: no cover
 
 
-def _os_settime(fd: int, first_ns: int, interval_ns: int) -> None:
+def _os_settime(fd: int, first_ns: int, interval_ns: int, cancel_on_set: bool) -> None:
     if sys.version_info >= (3, 13):
-        os.timerfd_settime_ns(
-            fd, flags=os.TFD_TIMER_ABSTIME, initial=first_ns, interval=interval_ns
-        )
+        flags = os.TFD_TIMER_ABSTIME
+        if cancel_on_set:
+            flags |= os.TFD_TIMER_CANCEL_ON_SET
+        os.timerfd_settime_ns(fd, flags=flags, initial=first_ns, interval=interval_ns)
 
 
 def timerfd_available() -> bool:
@@ -128,20 +143,26 @@ def timerfd_available() -> bool:
 
 
 class TimerFd:
-    """A non-blocking, close-on-exec ``CLOCK_MONOTONIC`` timerfd."""
+    """A non-blocking, close-on-exec timerfd, ``CLOCK_MONOTONIC`` unless ``realtime``.
 
-    __slots__ = ("_fd",)
+    A ``realtime`` timer is armed with ``TFD_TIMER_CANCEL_ON_SET``: its read fails
+    with ECANCELED when the realtime clock is stepped.
+    """
 
-    def __init__(self) -> None:
+    __slots__ = ("_cancel_on_set", "_fd")
+
+    def __init__(self, *, realtime: bool = False) -> None:
+        self._cancel_on_set = realtime
+        clock_id = _CLOCK_REALTIME if realtime else _CLOCK_MONOTONIC
         if _HAVE_OS_TIMERFD:
             try:
-                self._fd = _os_create()
+                self._fd = _os_create(clock_id)
             except OSError as exc:
                 raise TimerError(exc.errno, f"timerfd_create failed: {exc.strerror}") from exc
             return
         if _libc is None:
             raise TimerError(errno.ENOSYS, "timerfd is not available on this platform")
-        fd: int = _libc.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
+        fd: int = _libc.timerfd_create(clock_id, _TFD_NONBLOCK | _TFD_CLOEXEC)
         if fd < 0:
             err = ctypes.get_errno()
             raise TimerError(err, f"timerfd_create failed: {os.strerror(err)}")
@@ -155,12 +176,15 @@ class TimerFd:
         return self._fd < 0
 
     def arm_absolute(self, first_ns: int, interval_ns: int) -> None:
-        """First expiry at absolute CLOCK_MONOTONIC ``first_ns``, then every ``interval_ns``."""
+        """First expiry at absolute ``first_ns`` on its clock, then every ``interval_ns``.
+
+        A realtime timer is armed with cancel-on-set.
+        """
         if first_ns <= 0:
             raise TimerError(errno.EINVAL, f"absolute first expiry must be > 0 (got {first_ns})")
         if _HAVE_OS_TIMERFD:
             try:
-                _os_settime(self._fd, first_ns, interval_ns)
+                _os_settime(self._fd, first_ns, interval_ns, self._cancel_on_set)
             except OSError as exc:
                 raise TimerError(exc.errno, f"timerfd_settime failed: {exc.strerror}") from exc
             return
@@ -169,7 +193,8 @@ class TimerFd:
             _Timespec(*divmod(interval_ns, 1_000_000_000)),
             _Timespec(*divmod(first_ns, 1_000_000_000)),
         )
-        rc: int = _libc.timerfd_settime(self._fd, _TFD_TIMER_ABSTIME, ctypes.byref(spec), None)
+        flags = _TFD_TIMER_ABSTIME | (_TFD_TIMER_CANCEL_ON_SET if self._cancel_on_set else 0)
+        rc: int = _libc.timerfd_settime(self._fd, flags, ctypes.byref(spec), None)
         if rc < 0:
             err = ctypes.get_errno()
             raise TimerError(err, f"timerfd_settime failed: {os.strerror(err)}")
@@ -190,7 +215,8 @@ class TimerFd:
             os.close(fd)
 
     def __repr__(self) -> str:
-        return f"<TimerFd fd={self._fd}>"
+        clock = "realtime" if self._cancel_on_set else "monotonic"
+        return f"<TimerFd fd={self._fd} {clock}>"
 
 
 class TimerFdMaster:
@@ -210,7 +236,7 @@ class TimerFdMaster:
         first_ns: int,
         interval_ns: int,
     ) -> None:
-        timer = TimerFd()
+        timer = self._new_fd()
         try:
             timer.arm_absolute(first_ns, interval_ns)
             loop.add_reader(timer.fileno(), on_wake)
@@ -218,6 +244,9 @@ class TimerFdMaster:
             timer.close()
             raise
         self._timer, self._fd, self._loop = timer, timer.fileno(), loop
+
+    def _new_fd(self) -> TimerFd:
+        return TimerFd()
 
     def rearm(self, first_ns: int, interval_ns: int) -> None:
         # timerfd_settime resets the expiration count: nothing pending survives it.
@@ -247,7 +276,70 @@ class TimerFdMaster:
             timer.close()
 
     def __repr__(self) -> str:
-        return f"<TimerFdMaster {self._timer!r}>"
+        return f"<{type(self).__name__} {self._timer!r}>"
+
+
+class RealtimeTimerFdMaster(TimerFdMaster):
+    """``timebase="realtime"``'s wake source: an absolute ``CLOCK_REALTIME`` timerfd
+    armed with ``TFD_TIMER_CANCEL_ON_SET``.
+
+    A read that fails with ECANCELED (the clock was stepped) calls
+    ``on_clock_step`` (the scheduler measures the step, re-anchors and re-arms)
+    and counts as no expiration.
+    """
+
+    __slots__ = ("on_clock_step",)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.on_clock_step: Callable[[], None] | None = None
+        """Called from ``drain`` when the realtime clock was stepped."""
+
+    def _new_fd(self) -> TimerFd:
+        return TimerFd(realtime=True)
+
+    def drain(self) -> int:
+        fd = self._fd
+        if fd < 0:
+            return 0
+        try:
+            return _from_bytes(_read(fd, 8), _BYTEORDER)
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            if exc.errno != errno.ECANCELED:
+                raise TimerError(exc.errno, f"timerfd read failed: {exc.strerror}") from exc
+        on_clock_step = self.on_clock_step
+        if on_clock_step is not None:
+            on_clock_step()
+        return 0
+
+
+def check_realtime_timerfd() -> None:
+    """Raise ``TimerError`` unless a ``CLOCK_REALTIME`` timerfd with cancel-on-set can be
+    created and armed here (creates one, arms it far ahead, closes it)."""
+    if not timerfd_available():
+        raise TimerError(
+            errno.ENOSYS,
+            "`timebase` 'realtime' needs a CLOCK_REALTIME timerfd with TFD_TIMER_CANCEL_ON_SET "
+            f"(Linux); timerfd is not available on this platform ({sys.platform})",
+        )
+    try:
+        timer = TimerFd(realtime=True)
+    except TimerError as exc:
+        raise TimerError(
+            exc.errno, f"`timebase` 'realtime' needs a CLOCK_REALTIME timerfd: {exc.strerror}"
+        ) from exc
+    try:
+        timer.arm_absolute(time.time_ns() + 3600 * 1_000_000_000, 0)
+    except TimerError as exc:
+        raise TimerError(
+            exc.errno,
+            "`timebase` 'realtime' needs TFD_TIMER_ABSTIME | TFD_TIMER_CANCEL_ON_SET on a "
+            f"CLOCK_REALTIME timerfd: {exc.strerror}",
+        ) from exc
+    finally:
+        timer.close()
 
 
 class ClockedMaster:

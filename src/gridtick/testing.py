@@ -13,6 +13,12 @@ so you see exactly which tasks ran, with what lateness and skip counts.
 * ``vt.consume(ns)``: time passes inside the running code (a CPU-bound body);
   no wake is delivered meanwhile, the next ones arrive late and merged.
 * ``await vt.sleep(ns)``: an ``await`` that takes ``ns`` of virtual time.
+* ``vt.realtime``: a virtual CLOCK_REALTIME (the monotonic clock plus an
+  offset) for ``vt.scheduler(timebase="realtime")``; ``vt.step_realtime(ns)``
+  steps it forward or back, as ``clock_settime`` would, at any moment (also
+  while a run is in flight): the monotonic clock does not move, and every
+  realtime master timer reports the step like a cancel-on-set timerfd (its
+  next read fails, at once). The machine's clocks are never touched.
 
 Works on the standard asyncio loop (it reads the loop's ready queue to know
 when the loop is idle). The pytest plugin provides a ``virtual_time`` fixture.
@@ -29,7 +35,16 @@ from typing import Any
 from ._scheduler import Scheduler
 from ._timer import ClockedMaster
 
-__all__ = ["VirtualClock", "VirtualMasterTimer", "VirtualTime"]
+__all__ = [
+    "DEFAULT_REALTIME_START_NS",
+    "VirtualClock",
+    "VirtualMasterTimer",
+    "VirtualRealtimeClock",
+    "VirtualTime",
+]
+
+DEFAULT_REALTIME_START_NS = 1_767_225_600 * 1_000_000_000
+"""Where ``VirtualTime.realtime`` starts by default: 2026-01-01T00:00:00Z."""
 
 
 class VirtualClock:
@@ -51,20 +66,55 @@ class VirtualClock:
         return f"VirtualClock(now_ns={self._now})"
 
 
-class VirtualMasterTimer(ClockedMaster):
-    """The master-timer protocol on virtual time, with timerfd's counting rules."""
+class VirtualRealtimeClock:
+    """A virtual CLOCK_REALTIME: the virtual monotonic clock plus an offset that only
+    ``VirtualTime.step_realtime`` changes. ``now_ns()`` like ``time.time_ns``;
+    ``monotonic_ns()`` is its step-free reference (the scheduler measures steps by it)."""
 
-    def __init__(self, vt: VirtualTime) -> None:
-        super().__init__(vt.clock.now_ns)
+    __slots__ = ("_mono", "offset_ns")
+
+    def __init__(self, monotonic: VirtualClock, offset_ns: int) -> None:
+        self._mono = monotonic
+        self.offset_ns = offset_ns
+
+    def now_ns(self) -> int:
+        return self._mono.now_ns() + self.offset_ns
+
+    def monotonic_ns(self) -> int:
+        return self._mono.now_ns()
+
+    def __repr__(self) -> str:
+        return f"VirtualRealtimeClock(now_ns={self.now_ns()}, offset_ns={self.offset_ns})"
+
+
+class VirtualMasterTimer(ClockedMaster):
+    """The master-timer protocol on virtual time, with timerfd's counting rules.
+
+    With ``realtime=True`` it counts on ``vt.realtime`` and behaves like a
+    CLOCK_REALTIME timerfd armed with cancel-on-set: after a step, its next
+    ``drain`` reports it (``on_clock_step``) and returns 0, and a wake is
+    delivered at once to make that read happen.
+    """
+
+    def __init__(self, vt: VirtualTime, *, realtime: bool = False) -> None:
+        super().__init__(vt.realtime.now_ns if realtime else vt.clock.now_ns)
         self._vt = vt
+        self.realtime = realtime
+        self._cancelled = False
         self._arming = 0  # deliveries scheduled under an earlier arming are dropped
         self.wakes = 0
         """Readiness events delivered so far."""
         self.armings: list[tuple[int, int]] = []
         """Every ``(first_ns, interval_ns)`` the timer was armed with, in order."""
+        self.cancels = 0
+        """Reads that reported a clock step (ECANCELED)."""
+        if realtime:
+            self.on_clock_step: Callable[[], None] | None = None
+            """Called from ``drain`` when the virtual realtime clock was stepped."""
 
     def _armed(self) -> None:
         self._arming += 1
+        self._cancelled = False
         self.armings.append((self._first, self._interval))
         self._schedule_delivery()
 
@@ -73,12 +123,41 @@ class VirtualMasterTimer(ClockedMaster):
             return  # one-shot, already served
         expiry = self._first + self._consumed * self._interval
         arming = self._arming
-        self._vt._at(expiry + self._vt._latency(expiry), lambda: self._deliver(arming))
+        at = expiry - (self._now_ns() - self._vt.clock.now_ns())  # on the monotonic queue
+        self._vt._at(at + self._vt._latency(at), lambda: self._deliver(arming))
+
+    def _clock_set(self) -> None:
+        """The realtime clock was stepped: cancel-on-set, as the kernel does it."""
+        if not self.realtime or self._loop is None or self.closed:
+            return
+        self._cancelled = True
+        self._arming += 1  # deliveries planned on the old clock are void
+        arming = self._arming
+        now = self._vt.clock.now_ns()
+        self._vt._at(now + self._vt._latency(now), lambda: self._deliver_cancel(arming))
+
+    def _deliver_cancel(self, arming: int) -> None:
+        if self._on_wake is None or self._loop is None or arming != self._arming:
+            return
+        self.wakes += 1
+        self._loop.call_soon(self._wake_and_rearm, arming)
+
+    def drain(self) -> int:
+        if not self._cancelled:
+            return super().drain()
+        # The read fails with ECANCELED and zeroes the count: what expired is consumed.
+        self._cancelled = False
+        self.cancels += 1
+        self._consumed = max(self._consumed, self._expired_by(self._now_ns()))
+        on_clock_step = getattr(self, "on_clock_step", None)
+        if on_clock_step is not None:
+            on_clock_step()
+        return 0
 
     def _deliver(self, arming: int) -> None:
         if self._on_wake is None or self._loop is None or arming != self._arming:
             return
-        if self._expired_by(self._now_ns()) > self._consumed:
+        if self._expired_by(self._now_ns()) > self._consumed or self._cancelled:
             self.wakes += 1
             self._loop.call_soon(self._wake_and_rearm, arming)
         else:
@@ -127,8 +206,11 @@ class VirtualTime:
         start_ns: int = 1_000_000_000,
         *,
         wake_latency_ns: int | Callable[[int], int] = 0,
+        realtime_start_ns: int = DEFAULT_REALTIME_START_NS,
     ) -> None:
         self.clock = VirtualClock(start_ns)
+        self.realtime = VirtualRealtimeClock(self.clock, realtime_start_ns - start_ns)
+        """The virtual CLOCK_REALTIME (``vt.step_realtime`` steps it)."""
         self.wake_latency_ns = wake_latency_ns
         self._queue: list[tuple[int, int, Callable[[], None]]] = []
         self._seq = itertools.count()
@@ -145,14 +227,29 @@ class VirtualTime:
         self.timers.append(timer)
         return timer
 
+    def realtime_master_timer(self) -> VirtualMasterTimer:
+        """A master timer on ``vt.realtime`` with cancel-on-set (``timebase="realtime"``)."""
+        timer = VirtualMasterTimer(self, realtime=True)
+        self.timers.append(timer)
+        return timer
+
     def relative_timer(self, loop: asyncio.AbstractEventLoop) -> _VirtualRelativeTimer:
         return _VirtualRelativeTimer(self, loop)
 
     def scheduler(self, **options: Any) -> Scheduler:
-        """A ``Scheduler`` on this virtual time (both clocks, both timers); options pass on."""
-        options.setdefault("clock", self.clock)
-        options.setdefault("telemetry_clock", self.clock)
-        options.setdefault("timer", self.master_timer)
+        """A ``Scheduler`` on this virtual time (both clocks, both timers); options pass on.
+
+        With ``timebase="realtime"`` its clock is ``vt.realtime`` (the telemetry
+        clock is the scheduler's own realtime view of it) and its master timer a
+        realtime one.
+        """
+        if options.get("timebase") == "realtime":
+            options.setdefault("clock", self.realtime)
+            options.setdefault("timer", self.realtime_master_timer)
+        else:
+            options.setdefault("clock", self.clock)
+            options.setdefault("telemetry_clock", self.clock)
+            options.setdefault("timer", self.master_timer)
         options.setdefault("relative_timer", self.relative_timer)
         return Scheduler(**options)
 
@@ -164,6 +261,19 @@ class VirtualTime:
 
     def _at(self, instant_ns: int, action: Callable[[], None]) -> None:
         heapq.heappush(self._queue, (instant_ns, next(self._seq), action))
+
+    def step_realtime(self, ns: int) -> None:
+        """Step the virtual CLOCK_REALTIME by ``ns`` (negative: back); monotonic time stays.
+
+        Like ``clock_settime``: every realtime master timer reports the step (a
+        cancel-on-set read), delivered at once, so a scheduler on it handles the
+        step at the loop's next iteration, even with a run in flight.
+        """
+        if type(ns) is not int:
+            raise ValueError(f"`ns` must be an int of nanoseconds (got {ns!r})")
+        self.realtime.offset_ns += ns
+        for timer in self.timers:
+            timer._clock_set()
 
     def consume(self, ns: int) -> None:
         """Let ``ns`` pass inside running code: no wake is delivered meanwhile."""
