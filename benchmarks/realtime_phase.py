@@ -1,0 +1,156 @@
+"""Phase across processes on CLOCK_REALTIME: ``timebase="realtime"`` (no configuration).
+
+    python benchmarks/realtime_phase.py [--rounds 3] [--duration 3] [--stagger 0.3]
+                                        [--loop asyncio|uvloop] [--json FILE]
+
+Two processes stand in for two hosts with synchronised clocks: on one host they read
+the same CLOCK_REALTIME, so what is measured is what gridtick adds on top of the clock
+synchronisation (the wake and dispatch of each process), not the synchronisation
+itself. The second process starts ``--stagger`` seconds after the first; each runs one
+1 ms GRID task for ``--duration`` seconds and records ``time.time_ns()`` at every
+start (``time.monotonic_ns()`` on the monotonic timebase). Slots are matched by
+their nominal instant (``Cycle.nominal_ns``, on the grid's clock) and the two starts of
+the same slot compared. For comparison, each
+round also runs the same pair on the monotonic timebase with ``align=True`` (the
+one-host way); the two alternate, so both see the same host load.
+
+Reported per timebase: ``|a - b|`` p50 / p99 per round, and the median over rounds of
+the per-round p50.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+P = 1_000_000
+
+
+def child(duration: float, timebase: str, loop_name: str) -> None:
+    """One process: a 1 ms task recording its start stamps; JSON on stdout."""
+    import asyncio
+    import gc
+    import logging
+
+    import structlog
+
+    import gridtick
+
+    logger = structlog.wrap_logger(
+        structlog.ReturnLogger(),
+        wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
+    )
+    stamps: list[tuple[int, int]] = []
+    stamp = stamps.append
+    realtime = timebase == "realtime"
+    now = time.time_ns if realtime else time.monotonic_ns  # the clock of the grid
+
+    def tick(cycle: gridtick.Cycle) -> None:
+        stamp((cycle.nominal_ns, now()))  # the slot (on the grid's clock) and its start
+
+    sched = gridtick.Scheduler(
+        timebase=timebase, align=not realtime, log_window=None, logger=logger
+    )
+    sched.add_cyclic(tick, period_ns=P, name="t")
+    gc.collect()
+    gc.freeze()
+    with asyncio.Runner(loop_factory=gridtick.loop_factory(loop_name)) as runner:
+        runner.run(sched.run(duration=duration))
+    stats = sched.stats()["t"]
+    json.dump(
+        {
+            "stamps": stamps,
+            "skipped": stats.skipped_slots,
+            "lateness_p50_ns": stats.lateness.p50_ns,
+            "lateness_p99_ns": stats.lateness.p99_ns,
+        },
+        sys.stdout,
+    )
+
+
+def percentile(values: list[int], q: float) -> int:
+    """Nearest-rank percentile of ``values`` (q in 0..100)."""
+    ordered = sorted(values)
+    if not ordered:
+        return 0
+    rank = max(1, -(-len(ordered) * q // 100))
+    return ordered[int(rank) - 1]
+
+
+def pair(duration: float, timebase: str, loop_name: str, stagger: float) -> list[dict[str, Any]]:
+    """Two children, the second ``stagger`` s after the first; their JSON results."""
+    cmd = [sys.executable, __file__, "--child", timebase, "--duration", str(duration)]
+    cmd += ["--loop", loop_name]
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE)
+    time.sleep(stagger)
+    second = subprocess.Popen(cmd, stdout=subprocess.PIPE)
+    results = []
+    for proc in (first, second):
+        out, _ = proc.communicate(timeout=duration + 60)
+        if proc.returncode:
+            raise SystemExit(f"child {proc.pid} failed with exit code {proc.returncode}")
+        results.append(json.loads(out))
+    return results
+
+
+def gaps(results: list[dict[str, Any]]) -> list[int]:
+    """``|a - b|`` of the two starts of every slot both processes ran."""
+    a, b = ({slot: start for slot, start in r["stamps"]} for r in results)
+    return [abs(a[k] - b[k]) for k in sorted(a.keys() & b.keys())]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=3.0, help="seconds per process")
+    parser.add_argument("--stagger", type=float, default=0.3, help="start gap, seconds")
+    parser.add_argument("--loop", default="asyncio", choices=["asyncio", "uvloop", "auto"])
+    parser.add_argument("--json", help="also write the figures to this file")
+    parser.add_argument("--child", choices=["realtime", "monotonic"], help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        child(args.duration, args.child, args.loop)
+        return
+    print(
+        f"two processes, 1 ms GRID task, {args.duration:g} s each, second started "
+        f"{args.stagger * 1000:g} ms later, loop={args.loop}, {args.rounds} rounds"
+    )
+    figures: dict[str, list[dict[str, Any]]] = {"realtime": [], "monotonic+align": []}
+    for round_ in range(args.rounds):
+        for timebase, key in (("realtime", "realtime"), ("monotonic", "monotonic+align")):
+            results = pair(args.duration, timebase, args.loop, args.stagger)
+            found = gaps(results)
+            row = {
+                "matched_slots": len(found),
+                "gap_p50_ns": percentile(found, 50),
+                "gap_p99_ns": percentile(found, 99),
+                "skipped": [r["skipped"] for r in results],
+                "lateness_p50_ns": [r["lateness_p50_ns"] for r in results],
+                "lateness_p99_ns": [r["lateness_p99_ns"] for r in results],
+            }
+            figures[key].append(row)
+            print(
+                f"round {round_ + 1} {key:>16}: {row['matched_slots']} slots, |a - b| p50 "
+                f"{row['gap_p50_ns'] / 1000:7.1f} µs  p99 {row['gap_p99_ns'] / 1000:8.1f} µs"
+                f"  lateness p50 {[v // 1000 for v in row['lateness_p50_ns']]} µs"
+            )
+    for key, rows in figures.items():
+        p50s = [row["gap_p50_ns"] for row in rows]
+        p99s = [row["gap_p99_ns"] for row in rows]
+        print(
+            f"{key:>16}: |a - b| p50 median {statistics.median(p50s) / 1000:.1f} µs "
+            f"(rounds {min(p50s) / 1000:.1f} to {max(p50s) / 1000:.1f}), p99 median "
+            f"{statistics.median(p99s) / 1000:.1f} µs"
+        )
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump({"loop": args.loop, "duration_s": args.duration, "runs": figures}, out)
+
+
+if __name__ == "__main__":
+    main()
