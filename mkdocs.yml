@@ -16,6 +16,7 @@ nav:
       - Faults, overruns and shutdown: howto/faults.md
       - Structured logs and audit: howto/audit.md
       - Real-time tuning: howto/realtime.md
+      - "Many processes, many hosts": howto/fleet.md
       - Testing with virtual time: howto/testing.md
   - Command line: cli.md
   - API reference: api.md

@@ -33,6 +33,9 @@ out of the due set and ``resume`` puts it back at its lattice's first slot
 strictly after ``now``; the slots of its lattice in between are *paused*
 slots, counted in closed form (``resume`` returns them), never skipped, and
 the task's skip accounting goes on as if it had run them (no new segment).
+``skip_through(now)`` (a forward clock step on the realtime timebase) moves
+every lattice due by ``now`` past it in closed form, the slots passed over
+carried as skipped, like a skip-realign's.
 ``remove``, ``pause`` and ``retime`` return the slots abandoned and not yet
 reported (the carry, and any slot at or before ``now`` left unserved), so the
 caller can account them: from a task's first dispatch to its end, served +
