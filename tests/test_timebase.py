@@ -6,6 +6,8 @@ import asyncio
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from structlog.testing import capture_logs
 
 import gridtick
@@ -294,3 +296,39 @@ def test_wall_clock_is_never_behind_the_realtime_clock() -> None:
 
     wall = WallClock(real, mono)
     assert real_offset <= wall.offset_ns <= real_offset + 7
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    lattices=st.lists(st.tuples(st.integers(1, 6), st.integers(0, 5)), min_size=1, max_size=4).map(
+        lambda ls: [(p * 10, (o % p) * 10) for p, o in ls]
+    ),
+    moves=st.lists(st.tuples(st.booleans(), st.integers(-80, 200)), min_size=1, max_size=25),
+)
+def test_grid_accounts_every_slot_across_steps(
+    lattices: list[tuple[int, int]], moves: list[tuple[bool, int]]
+) -> None:
+    """Across any steps, no slot is served twice and served + skipped account for all."""
+    grid = GridTimer(0, [])
+    for period, offset in lattices:
+        grid.add(period, offset, after_ns=1000)
+    now = 1000
+    served: dict[int, list[int]] = {i: [] for i in range(len(lattices))}
+    skipped = dict.fromkeys(served, 0)
+    for step, delta in moves:
+        if step and delta > 0:  # a forward clock step
+            now += delta
+            grid.skip_through(now)
+        else:  # time passes (or a backward step: the grid just holds)
+            now = max(now + delta, 1)
+        for due in grid.take_due(now):
+            served[due.task].append(due.nominal_ns)
+            skipped[due.task] += due.skipped
+    for task, carry in grid.take_pending_skips():
+        skipped[task] += carry
+    for task, nominal in served.items():
+        assert nominal == sorted(set(nominal))  # strictly increasing: never twice
+        if nominal:
+            period = lattices[task][0]
+            slots = (grid.next_of(task) - nominal[0]) // period
+            assert len(nominal) + skipped[task] == slots

@@ -166,8 +166,7 @@ class Scheduler(TaskSet, ClockSteps):
         self._timer_factory = timer
         if self._wall is not None and timer is None:
             self._timer_factory = RealtimeTimerFdMaster
-        self.timebase = timebase
-        """``"monotonic"`` or ``"realtime"``: the clock every ``*_ns`` instant is on."""
+        self._timebase = timebase
         self._clock_steps = 0
         self._stepped_runs = {}
         self._relative_factory = relative_timer or RelativeTimer
@@ -238,6 +237,12 @@ class Scheduler(TaskSet, ClockSteps):
         """The scheduling epoch (scheduling clock), once running; 0 on the realtime timebase
         (the grid is anchored on the CLOCK_REALTIME origin)."""
         return self._epoch_ns
+
+    @property
+    def timebase(self) -> str:
+        """``"monotonic"`` or ``"realtime"``: the clock the grid and every ``*_ns`` instant
+        are on."""
+        return self._timebase
 
     @property
     def start_ns(self) -> int | None:
@@ -469,7 +474,7 @@ class Scheduler(TaskSet, ClockSteps):
         self._events.log.info(
             "scheduler_started",
             mode=self._mode.value,
-            timebase=self.timebase,
+            timebase=self._timebase,
             epoch_ns=epoch,
             start_ns=origin,
             base_period_ns=self._base_ns,
