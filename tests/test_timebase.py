@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import json
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import pytest
+import structlog
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from structlog.testing import capture_logs
@@ -332,3 +337,55 @@ def test_grid_accounts_every_slot_across_steps(
             period = lattices[task][0]
             slots = (grid.next_of(task) - nominal[0]) // period
             assert len(nominal) + skipped[task] == slots
+
+
+@pytest.mark.asyncio
+async def test_a_stepped_log_audits_cleanly(tmp_path: Path) -> None:
+    """The JSON log of a run with a forward and a backward step: every slot accounted."""
+    path = tmp_path / "stepped.jsonl"
+    vt = VirtualTime()
+    with path.open("w") as out:
+        log = structlog.wrap_logger(
+            structlog.WriteLogger(out),
+            processors=[structlog.processors.add_log_level, structlog.processors.JSONRenderer()],
+        )
+        sched = vt.scheduler(timebase="realtime", logger=log, log_cycles=True, log_window=0.1)
+        sched.add_cyclic(lambda: None, period="10ms", name="t")
+        sched.add_cyclic(lambda: None, period="4ms", name="u")
+        run = await _start(vt, sched, 1000 * MS)
+        await vt.advance(205 * MS)
+        vt.step_realtime(250 * MS)
+        await vt.advance(100 * MS)
+        vt.step_realtime(-300 * MS)
+        await vt.advance(2000 * MS)
+        await run
+    report = tmp_path / "audit.json"
+    audit = subprocess.run(
+        [sys.executable, "-m", "gridtick", "audit", str(path), "--json", str(report)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert audit.returncode == 0, audit.stdout + audit.stderr
+    tasks = {t["task"]: t for t in json.loads(report.read_text())["tasks"]}
+    # t: 210..450 ms jumped (25 slots); u: 208..452 ms (62 slots); 1 s of realtime each
+    assert [tasks[n]["slot_accounting"] for n in "tu"] == [
+        {
+            "status": "ok",
+            "run": 75,
+            "skipped": 25,
+            "paused": 0,
+            "elapsed": 100,
+            "breaks": 0,
+            "problem": None,
+        },
+        {
+            "status": "ok",
+            "run": 188,
+            "skipped": 62,
+            "paused": 0,
+            "elapsed": 250,
+            "breaks": 0,
+            "problem": None,
+        },
+    ]
