@@ -4,9 +4,10 @@
     valgrind --tool=callgrind python benchmarks/dispatch_ir.py one 6000
 
 (instructions per tick = the difference of the two totals / 5 000; ``fanout`` for 100
-tasks due per tick). N ticks are driven synchronously from loop callbacks, as timerfd
-wakes are, with an injected clock: no timer, no sleeps, so the count repeats exactly
-whatever else the machine is doing. Compare two trees with ``PYTHONPATH=tree/src``.
+tasks due per tick; ``realtime`` for one task on ``timebase="realtime"``). N ticks are
+driven synchronously from loop callbacks, as timerfd wakes are, with an injected clock:
+no timer, no sleeps, so the count repeats exactly whatever else the machine is doing.
+Compare two trees with ``PYTHONPATH=tree/src``.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ P = 1_000_000
 
 
 class SyncTimer:
+    on_clock_step: Any = None  # a realtime master timer's step report (never called here)
+
     def start(self, loop: Any, on_wake: Any, first: int, interval: int) -> None:
         self.on_wake = on_wake
 
@@ -49,9 +52,18 @@ def main() -> None:
         structlog.PrintLogger(sys.stderr),
         wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
     )
-    sched = gridtick.Scheduler(
-        clock=lambda: clock[0], timer=lambda: timer, log_window=None, logger=log
-    )
+    options: dict[str, Any] = {"clock": lambda: clock[0]}
+    if case == "realtime":  # CLOCK_REALTIME read as the monotonic clock plus an offset
+
+        class Wall:
+            def now_ns(self) -> int:
+                return clock[0] + 1_765_000_000 * 10**9
+
+            def monotonic_ns(self) -> int:
+                return clock[0]
+
+        options = {"timebase": "realtime", "clock": Wall()}
+    sched = gridtick.Scheduler(**options, timer=lambda: timer, log_window=None, logger=log)
     for k in range(100 if case == "fanout" else 1):
         sched.add_cyclic(noop, period_ns=P, name=f"t{k}")
 
