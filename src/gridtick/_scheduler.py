@@ -69,7 +69,8 @@ class Scheduler(TaskSet, ClockSteps):
       gridtick never configures structlog.
     * ``name``: the scheduler's name in logs (default ``"scheduler"``).
     * ``align``: round the epoch up to a multiple of the base period on the
-      CLOCK_MONOTONIC timeline, so schedulers and processes tick in phase.
+      CLOCK_MONOTONIC timeline, so schedulers and processes tick in phase
+      (implied, and stronger, on the realtime timebase: every lattice is anchored).
     * ``on_cycle``: called with each ``CycleRecord`` after its barrier.
     * ``log_window``: seconds between per-task ``cycle_window`` events (None: off).
     * ``log_cycles``: also log one ``cycle`` event per run (batched off the hot path).
