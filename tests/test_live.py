@@ -427,7 +427,9 @@ async def test_fd_event_task_added_and_removed_live() -> None:
         b.close()
 
 
-async def _changer_run(consume_ns: int, then: str | None = None) -> tuple[Runs, gridtick.Scheduler]:
+async def _changer_run(
+    consume_ns: int, then: str | None = None
+) -> tuple[Runs, gridtick.Scheduler]:
     """A 1 ms control task (slots 1, 2, ... ms); at 1.5 ms a body adds "new" (1 ms) and
     keeps the loop for ``consume_ns``; ``then`` at 1.97 ms, from the test (not a pass):
     "remove" or "stop"."""
