@@ -162,6 +162,27 @@ def test_summary_matches_reference(values: list[int]) -> None:
         assert within_bound(got, nearest_rank(values, k)), (got, k)
 
 
+@given(value_lists, value_lists, value_lists)
+def test_summary_after_more_values_and_reset_equals_a_fresh_histogram(
+    a: list[int], b: list[int], c: list[int]
+) -> None:
+    """The kept bucket order and summary never go stale: record, record_many, reset, merge."""
+    h = filled(a)
+    assert h.summary() is h.summary()  # kept while no value comes in
+    for v in b:
+        h.record(v)
+    assert h.summary() == filled(a + b).summary()
+    assert h.percentile(37.5) == filled(a + b).percentile(37.5)
+    h.record_many(c)
+    assert h.summary() == filled(a + b + c).summary()
+    h.reset()
+    assert h.summary() == Summary.empty()
+    h.record_many(c)
+    assert h.summary() == filled(c).summary()
+    h.merge(filled(a))
+    assert h.summary() == filled(c + a).summary()
+
+
 @given(value_lists)
 def test_min_max_mean_exact_property(values: list[int]) -> None:
     """min, max, total and mean() equal the exact values of the recorded list."""

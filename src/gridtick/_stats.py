@@ -41,7 +41,8 @@ from bisect import bisect_left
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import accumulate
-from typing import ClassVar
+from operator import itemgetter
+from typing import Any, ClassVar
 
 __all__ = ["Histogram", "LinearFit", "Summary", "TaskStats", "WakeStats", "format_stats"]
 
@@ -51,6 +52,9 @@ _EXACT = 1 << (_SUB_BITS + 1)
 """Values with ``|v| < _EXACT`` have a bucket each (exact)."""
 _SHIFT = _SUB_BITS + 1
 """``e = v.bit_length() - _SHIFT`` is the bucket exponent of ``v >= _EXACT``."""
+
+_CHUNK = 32
+"""Buckets summed per step (in C) when a percentile's rank is searched."""
 
 _Q_SCALE = 1_000_000
 """Percentiles are resolved to 1e-6 % (``q`` is rounded to this many parts)."""
@@ -112,10 +116,12 @@ class Histogram:
     MAX_RELATIVE_ERROR: ClassVar[float] = 1 / (1 << (_SUB_BITS + 1))
     """Bound on ``|percentile - exact| / |exact|`` for any ``q`` (1/128)."""
 
-    __slots__ = ("_counts", "_max", "_min", "_total")
+    __slots__ = ("_counts", "_max", "_min", "_order", "_summary", "_total")
 
     def __init__(self) -> None:
         self._counts: dict[int, int] = {}
+        self._order: tuple[list[int], Any] | None = None  # sorted keys, their itemgetter
+        self._summary: Summary | None = None  # the last summary(), until a value comes in
         self._total = 0
         self._min = 0
         self._max = 0
@@ -155,6 +161,7 @@ class Histogram:
             self._min = self._max = value
         counts[key] = counts.get(key, 0) + 1
         self._total += value
+        self._summary = None
 
     def record_many(self, values: Iterable[int]) -> tuple[int, int, int] | None:
         """Count many values at once: the same result as ``record`` on each, cheaper.
@@ -168,6 +175,7 @@ class Histogram:
         n = len(ordered)
         if not n:
             return None
+        self._summary = None
         counts = self._counts
         first, last = ordered[0], ordered[-1]
         if counts:
@@ -271,30 +279,44 @@ class Histogram:
         return self._at_ranks(n, [_rank(scaled, n)])[0]
 
     def _at_ranks(self, n: int, ranks: list[int]) -> list[int]:
-        """Values at the given 1-based ranks (ascending) of ``n``, exact at ranks 1 and n."""
+        """Values at the given 1-based ranks (ascending) of ``n``, exact at ranks 1 and n.
+
+        The buckets' order is kept between calls (buckets are only ever added, so
+        it is stale exactly when their number changed); their counts are read in
+        that order in one C call, summed in chunks of ``_CHUNK`` in C, and only
+        the chunk holding a rank is walked in Python.
+        """
         lo, hi = self._min, self._max
+        counts = self._counts
+        order = self._order
+        if order is None or len(order[0]) != len(counts):
+            keys = sorted(counts)
+            order = (keys, itemgetter(*keys))
+            self._order = order
+        keys, read = order
+        values: tuple[int, ...] = read(counts) if len(keys) > 1 else (counts[keys[0]],)
+        ends = list(accumulate(sum(values[i : i + _CHUNK]) for i in range(0, len(values), _CHUNK)))
         out: list[int] = []
-        pending = iter(ranks)
-        rank = next(pending, None)
-        cumulative = 0
-        for key, c in sorted(self._counts.items()):
-            cumulative += c
-            while rank is not None and rank <= cumulative:
-                if rank == 1:
-                    value = lo
-                elif rank == n:
-                    value = hi
-                else:
-                    value = min(max(_bucket_value(key), lo), hi)
-                out.append(value)
-                rank = next(pending, None)
-            if rank is None:
-                break
+        for rank in ranks:
+            if rank == 1:
+                out.append(lo)
+            elif rank == n:
+                out.append(hi)
+            else:
+                chunk = bisect_left(ends, rank)
+                seen = ends[chunk - 1] if chunk else 0
+                i = chunk * _CHUNK
+                seen += values[i]
+                while seen < rank:
+                    i += 1
+                    seen += values[i]
+                out.append(min(max(_bucket_value(keys[i]), lo), hi))
         return out
 
     def reset(self) -> None:
         """Forget every value (and release the buckets)."""
         self._counts.clear()
+        self._order = self._summary = None
         self._total = 0
         self._min = 0
         self._max = 0
@@ -303,6 +325,7 @@ class Histogram:
         """Add ``other``'s values to this histogram, as if recorded here too."""
         if not other._counts:
             return
+        self._summary = None
         counts = self._counts
         if counts:
             self._min = min(self._min, other._min)
@@ -314,14 +337,20 @@ class Histogram:
         self._total += other._total
 
     def summary(self) -> Summary:
-        """Frozen snapshot: count, exact min/max/mean, p50/p90/p99/p99.9 (all 0 if empty)."""
+        """Frozen snapshot: count, exact min/max/mean, p50/p90/p99/p99.9 (all 0 if empty).
+
+        Kept until the next value comes in: asking again costs nothing (a paused
+        or slow task's statistics are snapshotted as often as a busy one's).
+        """
+        if self._summary is not None:
+            return self._summary
         n = self.count
         if not n:
             return Summary.empty()
         p50, p90, p99, p999 = self._at_ranks(
             n, [max(1, -(-n * k // d)) for k, d in ((1, 2), (9, 10), (99, 100), (999, 1000))]
         )
-        return Summary(
+        self._summary = Summary(
             count=n,
             min_ns=self._min,
             max_ns=self._max,
@@ -331,6 +360,7 @@ class Histogram:
             p99_ns=p99,
             p999_ns=p999,
         )
+        return self._summary
 
 
 @dataclass(frozen=True, slots=True)
