@@ -164,3 +164,37 @@ def image_loop(image: Any, *, die_after: int | None = None) -> gridtick.Schedule
 
     sched.add_cyclic(body, period_ns=MS, name="t")
     return sched
+
+
+def noop() -> None:
+    """A task body for ``Worker.add_cyclic`` by import path."""
+
+
+NOT_CALLABLE = 42
+"""An import path to something that is no task body."""
+
+
+def make_writer(image: Any, *, value: float) -> Any:
+    """A task factory: the body writes ``value`` and the run count to the image's outputs."""
+    outputs = image.outputs
+    runs = [0]
+
+    def writer() -> None:
+        runs[0] += 1
+        outputs.write(measured=value, count=runs[0], pid=os.getpid())
+
+    return writer
+
+
+def held(image: Any) -> gridtick.Scheduler:
+    """``t`` blocks the child's loop from its first run until the input ``go`` is True."""
+    sched = gridtick.Scheduler(name="child", log_window=None)
+    inputs = image.inputs
+
+    def body() -> None:
+        while not inputs.snapshot().go:
+            time.sleep(0.001)
+
+    sched.add_cyclic(body, period_ns=10 * MS, name="t")
+    sched.add_cyclic(lambda: None, period_ns=10 * MS, name="u")
+    return sched

@@ -57,6 +57,7 @@ from ._stats import TaskStats
 from ._task import to_ns
 from ._thread import _set_done
 from ._worker_child import ChildConfig, child_main, decode_stats
+from ._worker_live import LiveControl
 
 __all__ = ["Worker"]
 
@@ -101,7 +102,7 @@ class _Outcome:
         self.cpu = (0, 0, 0)  # stats stream CPU ns, snapshots, CPU ns while dispatching
 
 
-class Worker:
+class Worker(LiveControl):
     """A scheduler built and run in a child process, supervised from this one.
 
     ``target`` is an import path ``"package.module:build"``; in the child,
@@ -124,6 +125,14 @@ class Worker:
       every event (default: ``target``).
     * ``start_timeout``, ``stop_timeout``: seconds before a child that does not
       start, or does not stop when asked, is killed.
+    * ``control_timeout``: seconds a live change (``pause``, ``resume``,
+      ``reschedule``, ``remove``, ``add_cyclic``, each also as ``*_sync``)
+      waits for the child's answer before ``TimeoutError``.
+
+    Live changes name the child's tasks (a task body cannot cross the process
+    boundary; ``add_cyclic`` takes an import path): the child's scheduler
+    applies them and answers, and what it refuses is raised here as the same
+    exception, with nothing changed (see ``gridtick._worker_live``).
 
     The child configures structlog to forward its events; a ``build`` that
     calls ``structlog.configure()`` itself, or gives its scheduler a logger of
@@ -150,6 +159,7 @@ class Worker:
         stats_interval: object = 0.1,
         start_timeout: object = 30.0,
         stop_timeout: object = 5.0,
+        control_timeout: object = 5.0,
     ) -> None:
         if not isinstance(target, str) or not _TARGET.match(target):
             raise ConfigurationError(
@@ -183,6 +193,7 @@ class Worker:
         )
         self._start_timeout = _seconds(start_timeout, "start_timeout")
         self._stop_timeout = _seconds(stop_timeout, "stop_timeout")
+        self._control_timeout = _seconds(control_timeout, "control_timeout")
         self._image_bytes = _pickled(image, "image")
         self._kwargs_bytes = _pickled(dict(kwargs or {}), "kwargs")
         del settings
@@ -206,6 +217,7 @@ class Worker:
         self._pid: int | None = None
         self._restarts = 0
         self._backoff_ns = 0
+        self._init_calls()
 
     # ------------------------------------------------------------------ state
 
@@ -512,6 +524,7 @@ class Worker:
         finally:
             with self._lock:
                 self._control = None
+            self._fail_calls(out.pid)
             control_w.close()
             status_r.close()
             proc.join(self._stop_timeout)
@@ -558,6 +571,8 @@ class Worker:
             self._reemit(message[1], message[2], out.pid)
         elif kind == "stats":
             self._snapshot = (message[1], decode_stats(message[2]))
+        elif kind == "reply":
+            self._on_reply(message[1], message[2], message[3])
         elif kind == "started":
             out.started = True
             self._pid = message[1]

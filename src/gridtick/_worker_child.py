@@ -29,8 +29,10 @@ Messages on *status* (pickled tuples):
 Statistics travel in a compact form (tuples of the fields, ``encode_stats``):
 building and pickling the frozen objects costs several times more.
 
-On *control*: ``("stop",)``. End of file on it means the parent is gone (the
-watchdog beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
+On *control*: ``("stop",)``, and ``("call", call_id, op, args)`` (a live change,
+answered on *status* with ``("reply", call_id, ok, value)``; see
+``_worker_live``). End of file on it means the parent is gone (the watchdog
+beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
 """
 
 from __future__ import annotations
@@ -256,9 +258,15 @@ def _build(config: ChildConfig) -> tuple[Any, object]:
 
 
 async def _serve(
-    sched: Any, config: ChildConfig, sender: _Sender, control: Connection, cpu: list[int]
+    sched: Any,
+    image: object,
+    config: ChildConfig,
+    sender: _Sender,
+    control: Connection,
+    cpu: list[int],
 ) -> None:
     from ._thread import start_dispatch
+    from ._worker_live import answer_call
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)
@@ -274,6 +282,8 @@ async def _serve(
             return
         if message == ("stop",):
             sched.stop()
+        elif message[0] == "call":
+            answer_call(sched, image, message, sender.send)
 
     loop.add_reader(control.fileno(), on_control)
     loop.add_signal_handler(signal.SIGTERM, sched.stop)
@@ -358,7 +368,7 @@ def child_main(payload: bytes, status: Connection, control: Connection) -> None:
         from ._runner import loop_factory
 
         with asyncio.Runner(loop_factory=loop_factory(config.loop)) as runner:
-            runner.run(_serve(sched, config, sender, control, cpu))
+            runner.run(_serve(sched, image, config, sender, control, cpu))
         final = encode_stats(sched.stats())
         sender.send(("stopped", final, cpu[0], cpu[1], time.process_time_ns() - cpu[2]))
     except BaseException as exc:
