@@ -124,6 +124,41 @@ def test_partial_writes_keep_other_fields(image: ProcessImage) -> None:
     assert image.outputs.read() == {"y": 0.0, "m": 0, "ok": False}
 
 
+def test_repeated_reads_are_new_dicts_and_see_every_write(image: ProcessImage) -> None:
+    """A read kept between writes is handed out as a copy; any writer's write is seen."""
+    first = image.inputs.read()
+    first["x"] = 99.0  # the caller's own dict
+    first["extra"] = 1
+    assert image.inputs.read() == {"x": 0.0, "n": 0, "on": False}
+    assert image.inputs.read() is not image.inputs.read()
+    assert image.inputs.snapshot() is image.inputs.snapshot()  # immutable: kept as is
+    handle = pickle.loads(pickle.dumps(image))
+    try:
+        before = handle.inputs.snapshot()
+        assert handle.inputs.read() == {"x": 0.0, "n": 0, "on": False}
+        image.inputs.write(n=5)  # through another object
+        assert handle.inputs.read() == {"x": 0.0, "n": 5, "on": False}
+        assert handle.inputs.snapshot() == (0.0, 5, False) != before
+        image.inputs.write(n=5)  # the same values again: a new write all the same
+        assert handle.inputs.snapshot() == (0.0, 5, False)
+        handle.close()
+        with pytest.raises(ImageError, match=r"is closed$"):
+            handle.inputs.read()  # a kept snapshot is not served from a closed image
+    finally:
+        handle.close()
+
+
+def test_field_names_that_shadow_the_reader_s_own_names() -> None:
+    """Fields named like locals or builtins of the read path read back as themselves."""
+    fields = {"values": float, "build": int, "dict": bool, "print": float, "seq": int}
+    with ProcessImage(outputs=fields) as img:
+        img.outputs.write(values=1.5, build=2, dict=True, print=-3.0, seq=4)
+        expected = {"values": 1.5, "build": 2, "dict": True, "print": -3.0, "seq": 4}
+        assert img.outputs.read() == expected
+        assert img.outputs.read() == expected
+        assert img.outputs.snapshot()._asdict() == expected  # type: ignore[attr-defined]
+
+
 def test_sides_may_share_field_names() -> None:
     """Each side has its own fields; the same name on both sides is two fields."""
     with ProcessImage(inputs={"v": float}, outputs={"v": float}) as img:

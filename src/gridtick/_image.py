@@ -24,6 +24,9 @@ low bit, and the writer only ever changes the copy readers are not directed to.
   again and keeps the snapshot if it is still ``s``; otherwise the writer moved
   on meanwhile and the reader retries (after 64 retries it yields the CPU
   between tries). Readers take no lock and never write: any number may read.
+* A reader object keeps its last snapshot with the counter it was read at. Every
+  write moves the counter on, so a read that finds the counter unchanged returns
+  the kept values (``read()`` a copy of its dict) without touching the copies.
 
 Why not the plain seqlock (one copy, readers retry while the counter is odd):
 there a writer preempted or killed between its two counter stores blocks every
@@ -96,7 +99,7 @@ import secrets
 import struct
 import weakref
 from collections import namedtuple
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from multiprocessing import shared_memory
 from types import MappingProxyType
 from typing import Any, TypeAlias, cast
@@ -168,6 +171,26 @@ def _side_offsets(spec: tuple[tuple[tuple[str, type], ...], ...]) -> tuple[list[
     return offsets, at
 
 
+def _dict_builder(names: tuple[str, ...]) -> Callable[[tuple[Value, ...]], dict[str, Value]]:
+    """``values -> {name: value}`` for one side's fields, compiled for its layout.
+
+    A dict display with constant keys is built in one presized step; ``dict(zip())``
+    or a template's ``update`` insert key by key (measured 0.7 against 1.1-1.2 µs for
+    16 fields). The names are validated identifiers (not keywords, no leading
+    ``_``), so the source is safe to compile, as ``namedtuple`` compiles its own.
+    """
+    if not names:
+        return lambda values: {}
+    source = (
+        f"def build(values):\n    {', '.join(names)}, = values\n"
+        f"    return {{{', '.join(f'{n!r}: {n}' for n in names)}}}\n"
+    )
+    namespace: dict[str, Any] = {}
+    exec(source, {"__builtins__": {}}, namespace)
+    build: Callable[[tuple[Value, ...]], dict[str, Value]] = namespace["build"]
+    return build
+
+
 class _Segment:
     """The mapping, the views into it and the claims on it; closes without the image."""
 
@@ -237,20 +260,24 @@ class ImageSide:
     __slots__ = (
         "__weakref__",
         "_bools",
+        "_build",
         "_claim_fd",
         "_codes",
         "_copies",
         "_counter",
         "_current",
         "_image",
+        "_last",
         "_lock_byte",
         "_make",
         "_names",
         "_pack",
         "_pid",
+        "_seen",
         "_seq",
-        "_template",
+        "_snap",
         "_unpack",
+        "_values",
         "fields",
         "name",
     )
@@ -271,12 +298,18 @@ class ImageSide:
         self.fields: Mapping[str, type] = MappingProxyType(dict(layout))
         self._names = tuple(n for n, _ in layout)
         self._codes = {n: _CODES[k] for n, k in layout}
-        self._bools = frozenset(n for n, k in layout if k is bool)
+        self._bools = tuple(n for n, k in layout if k is bool)
         self._pack = fmt.pack
         self._unpack = fmt.unpack
-        self._template: dict[str, Value] = dict.fromkeys(self._names, 0)
         snapshot_type: Any = namedtuple(f"{name.capitalize()}Snapshot", self._names)  # type: ignore[misc]  # names are data
         self._make = snapshot_type._make
+        self._build = _dict_builder(self._names)
+        # The last snapshot read: the counter it was read at (-1: none yet), its values,
+        # and the dict and named tuple made of them (None until asked for).
+        self._seen = -1
+        self._values: tuple[Value, ...] = ()
+        self._last: dict[str, Value] | None = None
+        self._snap: tuple[Value, ...] | None = None
         base = seg.base
         self._counter: Any = seg.keep(base[offset : offset + 8].cast("Q"))
         self._pid = seg.keep(base[offset + 8 : offset + 16].cast("q"))
@@ -292,15 +325,22 @@ class ImageSide:
         self._current: dict[str, Value] = {}
 
     def read(self) -> dict[str, Value]:
-        """A consistent snapshot of every field as a new ``{name: value}`` dict."""
+        """A consistent snapshot of every field as a new ``{name: value}`` dict.
+
+        A side not written since the last read costs one counter load and a dict copy.
+        """
         counter = self._counter
         seq = counter[0]
+        if seq == self._seen:  # the same counter: the same values (every write moves it)
+            last = self._last
+            if last is None:
+                last = self._last = self._build(self._values)
+            return last.copy()
         values = self._unpack(self._copies[seq & 1])
         if counter[0] != seq:
-            values = self._retry()
-        snap = self._template.copy()
-        snap.update(zip(self._names, values, strict=True))
-        return snap
+            seq, values = self._retry()
+        self._seen, self._values, self._last, self._snap = seq, values, None, None
+        return self._build(values)
 
     def snapshot(self) -> tuple[Value, ...]:
         """The same consistent snapshot as a named tuple (``snap.speed``), cheaper than ``read``.
@@ -309,10 +349,17 @@ class ImageSide:
         """
         counter = self._counter
         seq = counter[0]
+        if seq == self._seen:
+            snap = self._snap
+            if snap is None:
+                snap = self._snap = self._make(self._values)
+            return snap
         values = self._unpack(self._copies[seq & 1])
         if counter[0] != seq:
-            values = self._retry()
-        return self._make(values)
+            seq, values = self._retry()
+        self._seen, self._values, self._last = seq, values, None
+        snap = self._snap = self._make(values)
+        return snap
 
     def write(self, values: Mapping[str, Value] | None = None, /, **fields: Value) -> None:
         """Set the given fields in one consistent update; the others keep their values.
@@ -344,11 +391,9 @@ class ImageSide:
             new = {**self._current, **given}
         if len(new) != len(self._names):
             self._check(given)
-        bools = self._bools
-        if bools and not bools.isdisjoint(given):
-            for field in bools.intersection(given):
-                if type(given[field]) is not bool:
-                    self._check(given)
+        for field in self._bools:  # `new` holds every field now; `?` would take any object
+            if type(new[field]) is not bool:
+                self._check(given)
         try:
             data = self._pack(*new.values())
         except Exception as exc:
@@ -386,7 +431,7 @@ class ImageSide:
                     f"`{self.name}.{field}` {_RULES[code]} (got {value!r}); nothing was written"
                 )
 
-    def _retry(self) -> tuple[Value, ...]:
+    def _retry(self) -> tuple[int, tuple[Value, ...]]:
         """Read again until the counter holds still across the read of its copy."""
         counter, unpack, copies = self._counter, self._unpack, self._copies
         spins = 0
@@ -394,7 +439,7 @@ class ImageSide:
             seq = counter[0]
             values: tuple[Value, ...] = unpack(copies[seq & 1])
             if counter[0] == seq:
-                return values
+                return seq, values
             spins += 1
             if spins > _SPIN:
                 os.sched_yield()
