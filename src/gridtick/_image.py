@@ -259,6 +259,7 @@ class ImageSide:
 
     __slots__ = (
         "__weakref__",
+        "_bool_set",
         "_bools",
         "_build",
         "_claim_fd",
@@ -267,17 +268,14 @@ class ImageSide:
         "_counter",
         "_current",
         "_image",
-        "_last",
+        "_kept",
         "_lock_byte",
         "_make",
         "_names",
         "_pack",
         "_pid",
-        "_seen",
         "_seq",
-        "_snap",
         "_unpack",
-        "_values",
         "fields",
         "name",
     )
@@ -299,17 +297,23 @@ class ImageSide:
         self._names = tuple(n for n, _ in layout)
         self._codes = {n: _CODES[k] for n, k in layout}
         self._bools = tuple(n for n, k in layout if k is bool)
+        self._bool_set = frozenset(self._bools)
         self._pack = fmt.pack
         self._unpack = fmt.unpack
         snapshot_type: Any = namedtuple(f"{name.capitalize()}Snapshot", self._names)  # type: ignore[misc]  # names are data
         self._make = snapshot_type._make
         self._build = _dict_builder(self._names)
         # The last snapshot read: the counter it was read at (-1: none yet), its values,
-        # and the dict and named tuple made of them (None until asked for).
-        self._seen = -1
-        self._values: tuple[Value, ...] = ()
-        self._last: dict[str, Value] | None = None
-        self._snap: tuple[Value, ...] | None = None
+        # and the dict and named tuple made of them (None until asked for). One tuple,
+        # replaced whole, so that threads sharing this object never see a mix.
+        self._kept: tuple[
+            int, tuple[Value, ...], dict[str, Value] | None, tuple[Value, ...] | None
+        ] = (
+            -1,
+            (),
+            None,
+            None,
+        )
         base = seg.base
         self._counter: Any = seg.keep(base[offset : offset + 8].cast("Q"))
         self._pid = seg.keep(base[offset + 8 : offset + 16].cast("q"))
@@ -331,15 +335,17 @@ class ImageSide:
         """
         counter = self._counter
         seq = counter[0]
-        if seq == self._seen:  # the same counter: the same values (every write moves it)
-            last = self._last
+        kept = self._kept
+        if seq == kept[0]:  # the same counter: the same values (every write moves it)
+            last = kept[2]
             if last is None:
-                last = self._last = self._build(self._values)
+                last = self._build(kept[1])
+                self._kept = (seq, kept[1], last, kept[3])
             return last.copy()
         values = self._unpack(self._copies[seq & 1])
         if counter[0] != seq:
             seq, values = self._retry()
-        self._seen, self._values, self._last, self._snap = seq, values, None, None
+        self._kept = (seq, values, None, None)
         return self._build(values)
 
     def snapshot(self) -> tuple[Value, ...]:
@@ -349,16 +355,18 @@ class ImageSide:
         """
         counter = self._counter
         seq = counter[0]
-        if seq == self._seen:
-            snap = self._snap
+        kept = self._kept
+        if seq == kept[0]:
+            snap = kept[3]
             if snap is None:
-                snap = self._snap = self._make(self._values)
+                snap = self._make(kept[1])
+                self._kept = (seq, kept[1], kept[2], snap)
             return snap
         values = self._unpack(self._copies[seq & 1])
         if counter[0] != seq:
             seq, values = self._retry()
-        self._seen, self._values, self._last = seq, values, None
-        snap = self._snap = self._make(values)
+        snap = self._make(values)
+        self._kept = (seq, values, None, snap)
         return snap
 
     def write(self, values: Mapping[str, Value] | None = None, /, **fields: Value) -> None:
@@ -391,9 +399,11 @@ class ImageSide:
             new = {**self._current, **given}
         if len(new) != len(self._names):
             self._check(given)
-        for field in self._bools:  # `new` holds every field now; `?` would take any object
-            if type(new[field]) is not bool:
-                self._check(given)
+        bools = self._bools  # `?` would pack any object: bools are checked by type
+        if bools and (len(given) > len(bools) or not self._bool_set.isdisjoint(given)):
+            for field in bools:  # `new` holds every field (and no other) now
+                if type(new[field]) is not bool:
+                    self._check(given)
         try:
             data = self._pack(*new.values())
         except Exception as exc:
