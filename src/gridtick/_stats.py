@@ -38,7 +38,7 @@ points (10**7 cycles of nanosecond lateness lose nothing).
 from __future__ import annotations
 
 from bisect import bisect_left
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import accumulate
 from operator import itemgetter
@@ -275,16 +275,17 @@ class Histogram:
         scaled = _scale_q(q)
         if not self._counts:
             raise ValueError(_EMPTY_MESSAGE)
-        n = self.count
-        return self._at_ranks(n, [_rank(scaled, n)])[0]
+        return self._at_ranks(lambda n: [_rank(scaled, n)])[1][0]
 
-    def _at_ranks(self, n: int, ranks: list[int]) -> list[int]:
-        """Values at the given 1-based ranks (ascending) of ``n``, exact at ranks 1 and n.
+    def _at_ranks(self, ranks_of: Callable[[int], list[int]]) -> tuple[int, list[int]]:
+        """The count ``n`` and the values at the 1-based ranks ``ranks_of(n)`` (ascending).
 
-        The buckets' order is kept between calls (buckets are only ever added, so
-        it is stale exactly when their number changed); their counts are read in
-        that order in one C call, summed in chunks of ``_CHUNK`` in C, and only
-        the chunk holding a rank is walked in Python.
+        Exact at ranks 1 and n. The buckets' order is kept between calls (buckets
+        are only ever added, so it is stale exactly when their number changed);
+        their counts are read in that order in one C call and summed in chunks of
+        ``_CHUNK`` in C (which gives ``n`` too: one pass over the buckets, which
+        are cold in the CPU's caches between snapshots), and only the chunk
+        holding a rank is walked in Python.
         """
         lo, hi = self._min, self._max
         counts = self._counts
@@ -296,8 +297,9 @@ class Histogram:
         keys, read = order
         values: tuple[int, ...] = read(counts) if len(keys) > 1 else (counts[keys[0]],)
         ends = list(accumulate(sum(values[i : i + _CHUNK]) for i in range(0, len(values), _CHUNK)))
+        n = ends[-1]
         out: list[int] = []
-        for rank in ranks:
+        for rank in ranks_of(n):
             if rank == 1:
                 out.append(lo)
             elif rank == n:
@@ -311,7 +313,7 @@ class Histogram:
                     i += 1
                     seen += values[i]
                 out.append(min(max(_bucket_value(keys[i]), lo), hi))
-        return out
+        return n, out
 
     def reset(self) -> None:
         """Forget every value (and release the buckets)."""
@@ -344,11 +346,12 @@ class Histogram:
         """
         if self._summary is not None:
             return self._summary
-        n = self.count
-        if not n:
+        if not self._counts:
             return Summary.empty()
-        p50, p90, p99, p999 = self._at_ranks(
-            n, [max(1, -(-n * k // d)) for k, d in ((1, 2), (9, 10), (99, 100), (999, 1000))]
+        n, (p50, p90, p99, p999) = self._at_ranks(
+            lambda n: [
+                max(1, -(-n * k // d)) for k, d in ((1, 2), (9, 10), (99, 100), (999, 1000))
+            ]
         )
         self._summary = Summary(
             count=n,
