@@ -164,7 +164,13 @@ async def test_unanswered_call_times_out_and_a_call_pending_at_the_end_fails() -
         ):
             await worker.pause("u", timeout=0.3)
         assert 0.3 <= time.monotonic() - t0 < 3
-        image.inputs.write(go=True)  # the loop runs again; the late answer is dropped
+        for _ in range(63):  # the child owes 64 answers: the control pipe could fill up
+            with pytest.raises(TimeoutError):
+                await worker.pause("u", timeout=0.001)
+        with pytest.raises(SchedulerStateError, match=r"has 64 calls unanswered"):
+            await worker.resume("u")
+        image.inputs.write(go=True)  # the loop runs again; the late answers are dropped
+        await wait_until(lambda: worker._unanswered == 0)
         await worker.resume("u")
         image.inputs.write(go=False)  # blocked again from t's next run
         await asyncio.sleep(0.1)

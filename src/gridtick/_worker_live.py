@@ -67,6 +67,9 @@ _ERRORS: dict[str, type[GridtickError]] = {
 }
 
 _V = TypeVar("_V")
+_MAX_UNANSWERED = 64
+"""Calls a child may owe at once: their messages (a few hundred bytes each) then fit in
+the control pipe's buffer, so sending never blocks on a child whose loop is held."""
 _ADD_OPTIONS = frozenset(
     {"period", "period_ns", "offset", "offset_ns", "name", "group", "on_fault", "max_faults"}
     | {"budget", "budget_ns", "on_overrun"}
@@ -88,6 +91,7 @@ class LiveControl:
     def _init_calls(self) -> None:
         self._calls: dict[int, tuple[str, concurrent.futures.Future[Any]]] = {}
         self._call_ids = itertools.count(1)
+        self._unanswered = 0  # calls sent to this child and not answered (timed out too)
 
     # -- the calls, async and sync
 
@@ -207,6 +211,11 @@ class LiveControl:
                 raise SchedulerStateError(
                     f"{op}() needs a running worker (worker {self.name!r} is {state})"
                 )
+            if self._unanswered >= _MAX_UNANSWERED:  # a full pipe would block the sender
+                raise SchedulerStateError(
+                    f"{op}() refused: worker {self.name!r} has {self._unanswered} calls "
+                    "unanswered (its loop is not reading them)"
+                )
             call = next(self._call_ids)
             data = pickle.dumps(("call", call, op, args), protocol=pickle.HIGHEST_PROTOCOL)
             self._calls[call] = (op, future)
@@ -217,6 +226,7 @@ class LiveControl:
                 raise SchedulerStateError(
                     f"{op}() needs a running worker (worker {self.name!r} is ending)"
                 ) from None
+            self._unanswered += 1
         return call, future, wait
 
     async def _ask(self, op: str, args: tuple[Any, ...], timeout: object) -> Any:
@@ -247,6 +257,7 @@ class LiveControl:
 
         with self._lock:
             entry = self._calls.pop(call, None)
+            self._unanswered = max(0, self._unanswered - 1)
         if entry is None:  # timed out meanwhile
             return
         op, future = entry
@@ -270,6 +281,7 @@ class LiveControl:
         """The child ended: its unanswered calls never will be."""
         with self._lock:
             calls, self._calls = self._calls, {}
+            self._unanswered = 0
         for op, future in calls.values():
             with contextlib.suppress(concurrent.futures.InvalidStateError):
                 future.set_exception(
@@ -369,7 +381,11 @@ def answer_call(
             future = sched.remove(args[0], cancel=args[1])
 
             def removed(done: Any) -> None:
-                stats = done.result()
+                try:
+                    stats = done.result()
+                except BaseException as exc:  # the loop went away with the run in flight
+                    reply(("reply", call, False, ("SchedulerStateError", repr(exc))))
+                    return
                 reply(("reply", call, True, encode_stats({stats.name: stats})))
 
             future.add_done_callback(removed)
