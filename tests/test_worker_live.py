@@ -46,8 +46,8 @@ async def test_pause_resume_reschedule_remove_apply_in_the_child() -> None:
         await wait_until(lambda: worker.stats()["t0"].paused)
         paused_at = worker.stats()["t0"].cycles
         await worker.pause("t0")  # a no-op, as on a Scheduler
-        await asyncio.sleep(0.15)
-        assert worker.stats()["t0"].cycles == paused_at and worker.stats()["t0"].paused_slots > 0
+        await wait_until(lambda: worker.stats()["t0"].paused_slots > 0)
+        assert worker.stats()["t0"].cycles == paused_at
         await worker.resume("t0")
         await wait_until(lambda: worker.stats()["t0"].cycles > paused_at)
         assert not worker.stats()["t0"].paused
@@ -154,10 +154,10 @@ def test_parent_side_refusals_before_anything_is_sent() -> None:
 @pytest.mark.asyncio
 async def test_unanswered_call_times_out_and_a_call_pending_at_the_end_fails() -> None:
     """A child whose loop is blocked answers late: TimeoutError here; later calls work."""
-    with gridtick.ProcessImage(inputs={"go": bool}) as image:
+    with gridtick.ProcessImage(inputs={"go": bool}, outputs={"holding": bool}) as image:
         worker = gridtick.Worker("worker_targets:held", image=image, logger=NullLogger())
         await worker.start()
-        await asyncio.sleep(0.1)  # t's first run (10 ms after the start) holds the loop
+        await wait_until(lambda: image.outputs.snapshot().holding)  # t holds the loop
         t0 = time.monotonic()
         with pytest.raises(
             TimeoutError, match=re.escape("did not answer pause('u') within 0.3 s (`timeout`)")
@@ -173,7 +173,7 @@ async def test_unanswered_call_times_out_and_a_call_pending_at_the_end_fails() -
         await wait_until(lambda: worker._unanswered == 0)
         await worker.resume("u")
         image.inputs.write(go=False)  # blocked again from t's next run
-        await asyncio.sleep(0.1)
+        await wait_until(lambda: image.outputs.snapshot().holding)
         pending = asyncio.ensure_future(worker.resume("u", timeout=30))
         await asyncio.sleep(0.05)
         await worker.stop(timeout=0.3)  # not heard: killed after 0.3 s

@@ -187,13 +187,17 @@ def make_writer(image: Any, *, value: float) -> Any:
 
 
 def held(image: Any) -> gridtick.Scheduler:
-    """``t`` blocks the child's loop from its first run until the input ``go`` is True."""
+    """``t`` blocks the child's loop while the input ``go`` is False (output ``holding``)."""
     sched = gridtick.Scheduler(name="child", log_window=None)
-    inputs = image.inputs
+    inputs, outputs = image.inputs, image.outputs
 
     def body() -> None:
+        if inputs.snapshot().go:
+            return
+        outputs.write(holding=True)
         while not inputs.snapshot().go:
             time.sleep(0.001)
+        outputs.write(holding=False)
 
     sched.add_cyclic(body, period_ns=10 * MS, name="t")
     sched.add_cyclic(lambda: None, period_ns=10 * MS, name="u")
