@@ -164,3 +164,41 @@ def image_loop(image: Any, *, die_after: int | None = None) -> gridtick.Schedule
 
     sched.add_cyclic(body, period_ns=MS, name="t")
     return sched
+
+
+def noop() -> None:
+    """A task body for ``Worker.add_cyclic`` by import path."""
+
+
+NOT_CALLABLE = 42
+"""An import path to something that is no task body."""
+
+
+def make_writer(image: Any, *, value: float) -> Any:
+    """A task factory: the body writes ``value`` and the run count to the image's outputs."""
+    outputs = image.outputs
+    runs = [0]
+
+    def writer() -> None:
+        runs[0] += 1
+        outputs.write(measured=value, count=runs[0], pid=os.getpid())
+
+    return writer
+
+
+def held(image: Any) -> gridtick.Scheduler:
+    """``t`` blocks the child's loop while the input ``go`` is False (output ``holding``)."""
+    sched = gridtick.Scheduler(name="child", log_window=None)
+    inputs, outputs = image.inputs, image.outputs
+
+    def body() -> None:
+        if inputs.snapshot().go:
+            return
+        outputs.write(holding=True)
+        while not inputs.snapshot().go:
+            time.sleep(0.001)
+        outputs.write(holding=False)
+
+    sched.add_cyclic(body, period_ns=10 * MS, name="t")
+    sched.add_cyclic(lambda: None, period_ns=10 * MS, name="u")
+    return sched
