@@ -16,13 +16,15 @@ and go through the HTTP API (``aiohttp.web``, same event loop, ``async with sche
 * ``GET /pollers``           each poller: device readings and task statistics;
 * ``GET /stats``             ``sched.stats()``, ``TaskStats.to_dict()`` per task (``control``
   too), with ``paused_slots`` and ``skipped_slots`` apart;
-* ``GET /devices``           the simulator's side: connections open, requests served.
+* ``GET /devices``           the simulator's side: connections open, requests served;
+* ``GET /metrics``           the tasks' statistics for Prometheus (``gridtick.export``),
+  following the pollers as they come and go, rendered in a worker thread.
 
 Rejected requests change nothing: 400 for a bad body or period (with gridtick's message:
 ``period`` must be positive, a set whose base period would fall below ``min_base_period``,
 ...), 404 for an unknown poller, 409 for a name already in use.
 
-Needs aiohttp (``pip install 'gridtick[web]'``). Run::
+Needs aiohttp and prometheus_client (``pip install 'gridtick[web,prometheus]'``). Run::
 
     python examples/gateway.py --log gateway.jsonl        # port 8080, until Ctrl-C
     python examples/gateway.py --port 0 --duration 30     # any free port (printed), 30 s
@@ -50,6 +52,7 @@ import structlog
 from aiohttp import web  # optional dependency: pip install 'gridtick[web]'
 
 import gridtick
+from gridtick.export import PrometheusCollector  # pip install 'gridtick[prometheus]'
 
 HOST = "127.0.0.1"
 CONTROL_PERIOD_S = 0.001
@@ -321,6 +324,13 @@ def make_app(gateway: Gateway, simulator: DeviceSimulator) -> web.Application:
     async def devices(request: web.Request) -> web.Response:
         return reply({"connections": simulator.connections, "requests": simulator.requests})
 
+    collector = PrometheusCollector(gateway.sched)
+
+    async def metrics(request: web.Request) -> web.Response:
+        # Off the loop: the snapshot is taken on it in short slices, the text in a thread.
+        body = await asyncio.get_running_loop().run_in_executor(None, collector.render)
+        return web.Response(body=body, headers={"Content-Type": collector.CONTENT_TYPE})
+
     app = web.Application(middlewares=[errors_as_json])
     app.add_routes(
         [
@@ -330,6 +340,7 @@ def make_app(gateway: Gateway, simulator: DeviceSimulator) -> web.Application:
             web.delete("/pollers/{name}", remove),
             web.get("/stats", stats),
             web.get("/devices", devices),
+            web.get("/metrics", metrics),
         ]
     )
     return app

@@ -7,16 +7,19 @@ filter" smooths a noisy simulated signal; the server reports on it while it
 runs:
 
 * ``GET /``      the current filtered value, as text;
-* ``GET /stats`` live ``sched.stats()`` as JSON (``TaskStats.to_dict()`` per task).
+* ``GET /stats`` live ``sched.stats()`` as JSON (``TaskStats.to_dict()`` per task);
+* ``GET /metrics`` the same statistics for Prometheus (``gridtick.export``), rendered
+  in a worker thread, never on the event loop the 1 kHz task shares.
 
 Ctrl-C (SIGINT) or SIGTERM stops the service cleanly and prints a summary.
 
-Needs aiohttp (``pip install 'gridtick[web]'``). Run::
+Needs aiohttp and prometheus_client (``pip install 'gridtick[web,prometheus]'``). Run::
 
     python examples/service.py                   # port 8080, until Ctrl-C
     python examples/service.py --port 0          # any free port (printed)
     python examples/service.py --duration 10 --loop uvloop
     curl -s http://127.0.0.1:8080/stats
+    curl -s http://127.0.0.1:8080/metrics
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from collections.abc import Callable
 from aiohttp import web  # optional dependency: pip install 'gridtick[web]'
 
 import gridtick
+from gridtick.export import PrometheusCollector  # pip install 'gridtick[prometheus]'
 
 HOST = "127.0.0.1"
 SHUTDOWN_TIMEOUT_S = 2.0  # requests still being answered at shutdown get this long
@@ -70,7 +74,7 @@ def stats_body(sched: gridtick.Scheduler) -> dict[str, object]:
 
 
 def make_app(sched: gridtick.Scheduler, sensor: SensorFilter) -> web.Application:
-    """The HTTP API: ``GET /`` and ``GET /stats`` (aiohttp answers 404/405 for the rest)."""
+    """The HTTP API: ``GET /``, ``/stats``, ``/metrics`` (aiohttp answers 404/405 for the rest)."""
 
     async def index(request: web.Request) -> web.Response:
         text = (
@@ -83,8 +87,16 @@ def make_app(sched: gridtick.Scheduler, sensor: SensorFilter) -> web.Application
         body = json.dumps(stats_body(sched), indent=2) + "\n"
         return web.Response(text=body, content_type="application/json")
 
+    collector = PrometheusCollector(sched)
+
+    async def metrics(request: web.Request) -> web.Response:
+        # Rendered in a thread: the snapshot is taken on this loop in short slices,
+        # and the text is built off it (a scrape never holds the loop for long).
+        body = await asyncio.get_running_loop().run_in_executor(None, collector.render)
+        return web.Response(body=body, headers={"Content-Type": collector.CONTENT_TYPE})
+
     app = web.Application()
-    app.add_routes([web.get("/", index), web.get("/stats", stats)])
+    app.add_routes([web.get("/", index), web.get("/stats", stats), web.get("/metrics", metrics)])
     return app
 
 

@@ -1,0 +1,198 @@
+"""What a metrics scrape costs the grid: 100 tasks, a 1 kHz task, scraped 5 times a second.
+
+Run: ``python benchmarks/metrics_scrape.py`` (``--rounds``, ``--seconds``, ``--variants``).
+
+One scheduler per round on the standard asyncio loop of the main thread (the
+shared-loop set-up of ``examples/service.py``): a 1 kHz task ``fast`` and 99
+tasks at 10/20/50/100 ms, trivial bodies. A second thread scrapes every 200 ms
+in one of these ways, and the rounds of all variants are interleaved (ABCABC…)
+so the machine's slow changes hit them alike:
+
+- ``none``: no scrape (the reference);
+- ``render``: ``PrometheusCollector.render()`` (the cheap renderer; switch
+  interval shortened to 200 µs while it runs);
+- ``render-5ms``: the same with the interpreter's default 5 ms switch interval;
+- ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
+  collector (the standard path, for comparison).
+
+Per variant: median and spread (min..max over rounds) of ``fast``'s p99
+lateness and skipped slots per round. Then the cost of one collection of the
+100 tasks: wall time of ``render()`` and of ``generate_latest``, the slices the
+snapshot took on the loop and the longest one, and the longest time a probe
+thread (sleeping 0.5 ms in a loop) waited beyond its sleep while collections ran,
+i.e. the longest the interpreter lock was held away from another thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import statistics
+import threading
+import time
+from collections.abc import Callable
+
+import structlog
+from prometheus_client import CollectorRegistry, generate_latest
+
+import gridtick
+from gridtick.export import PrometheusCollector
+from gridtick.export import _prometheus as prom_module
+
+SCRAPE_EVERY_S = 0.2
+PERIODS_MS = (10, 20, 50, 100)
+
+
+def build(name: str) -> gridtick.Scheduler:
+    sched = gridtick.Scheduler(name=name)
+    sched.add_cyclic(lambda: None, period=0.001, name="fast")
+    for i in range(99):
+        period = PERIODS_MS[i % len(PERIODS_MS)] / 1000
+        sched.add_cyclic(lambda: None, period=period, name=f"t{i:02d}", group=f"g{i % 4}")
+    return sched
+
+
+def scraper(
+    variant: str, collector: PrometheusCollector, stop: threading.Event
+) -> Callable[[], None]:
+    registry = CollectorRegistry()
+    if variant == "registry":
+        collector.register(registry)
+
+    def run() -> None:
+        while not stop.wait(SCRAPE_EVERY_S):
+            if variant == "registry":
+                generate_latest(registry)
+            else:
+                collector.render()
+
+    return run
+
+
+async def one_round(variant: str, seconds: float) -> tuple[int, int]:
+    """``fast``'s p99 lateness (ns) and skipped slots over one round of ``variant``."""
+    sched = build(f"bench-{variant}")
+    collector = PrometheusCollector(sched)
+    stop = threading.Event()
+    thread = None
+    saved = prom_module.SCRAPE_SWITCH_INTERVAL
+    if variant == "render-5ms":
+        prom_module.SCRAPE_SWITCH_INTERVAL = None
+    try:
+        async with sched:
+            if variant != "none":
+                thread = threading.Thread(target=scraper(variant, collector, stop), daemon=True)
+                thread.start()
+            await asyncio.sleep(seconds)
+            stop.set()
+            if thread is not None:
+                await asyncio.to_thread(thread.join)
+    finally:
+        prom_module.SCRAPE_SWITCH_INTERVAL = saved
+    fast = sched.stats()["fast"]
+    return fast.lateness.p99_ns, fast.skipped_slots
+
+
+class Probe:
+    """A thread that sleeps 0.5 ms in a loop and keeps its longest overshoot."""
+
+    def __init__(self) -> None:
+        self.longest_ns = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            t0 = time.perf_counter_ns()
+            time.sleep(0.0005)
+            self.longest_ns = max(self.longest_ns, time.perf_counter_ns() - t0 - 500_000)
+
+    def __enter__(self) -> Probe:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+async def collection_cost(times: int) -> dict[str, float]:
+    """One collection of 100 tasks, ``times`` over: medians, and the longest holds."""
+    sched = build("cost")
+    collector = PrometheusCollector(sched)
+    registry = CollectorRegistry()
+    collector.register(registry)
+    render_ms, registry_ms, slices, longest_slice = [], [], [], []
+    idle_probe = busy_probe = 0
+    async with sched:
+        await asyncio.sleep(1.0)  # histograms filled
+
+        def measure() -> tuple[int, int]:
+            with Probe() as idle:
+                time.sleep(0.5)
+            with Probe() as busy:
+                for _ in range(times):
+                    t0 = time.perf_counter_ns()
+                    collector.render()
+                    render_ms.append((time.perf_counter_ns() - t0) / 1e6)
+                    snap = collector.last_snapshot
+                    assert snap is not None
+                    slices.append(snap.slices)
+                    longest_slice.append(snap.longest_slice_ns / 1e3)
+                    time.sleep(0.05)
+            return idle.longest_ns, busy.longest_ns
+
+        idle_probe, busy_probe = await asyncio.to_thread(measure)
+        for _ in range(max(3, times // 4)):
+            t0 = time.perf_counter_ns()
+            await asyncio.to_thread(generate_latest, registry)
+            registry_ms.append((time.perf_counter_ns() - t0) / 1e6)
+    return {
+        "render ms (median)": statistics.median(render_ms),
+        "generate_latest ms (median)": statistics.median(registry_ms),
+        "snapshot slices on the loop (median)": statistics.median(slices),
+        "longest slice on the loop, µs (max)": max(longest_slice),
+        "probe's longest wait, idle, µs": idle_probe / 1e3,
+        "probe's longest wait during renders, µs": busy_probe / 1e3,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=5, help="rounds per variant")
+    parser.add_argument("--seconds", type=float, default=3.0, help="seconds per round")
+    parser.add_argument(
+        "--variants", default="none,render,render-5ms,registry", help="comma-separated"
+    )
+    args = parser.parse_args()
+    # the skipped-slot warnings of a loaded machine would flood the terminal
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
+    variants = args.variants.split(",")
+    results: dict[str, list[tuple[int, int]]] = {v: [] for v in variants}
+    for r in range(args.rounds):
+        for v in variants if r % 2 == 0 else reversed(variants):
+            results[v].append(asyncio.run(one_round(v, args.seconds)))
+    print(
+        f"{len(variants)} variants x {args.rounds} rounds of {args.seconds:g} s, interleaved; "
+        f"scrape every {SCRAPE_EVERY_S * 1e3:.0f} ms; 100 tasks, 'fast' at 1 kHz"
+    )
+    print(
+        f"{'variant':<12} {'p99 µs median':>14} {'p99 µs min..max':>18} {'skipped med (max)':>18}"
+    )
+    for v, rows in results.items():
+        p99 = [p / 1e3 for p, _ in rows]
+        skipped = [s for _, s in rows]
+        print(
+            f"{v:<12} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
+            f"{statistics.median(skipped):>10g} ({max(skipped)})"
+        )
+    base = statistics.median(p / 1e3 for p, _ in results.get("none", [(0, 0)]))
+    if "none" in results:
+        print(f"target for a variant: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
+    print("one collection of 100 tasks:")
+    for key, value in asyncio.run(collection_cost(20)).items():
+        print(f"  {key:<42} {value:10.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,374 @@
+"""``PrometheusCollector``: a ``prometheus_client`` collector over the scheduler's histograms.
+
+Nothing is recorded into ``prometheus_client`` per run: on each scrape the
+collector takes a snapshot of the scheduler's own histograms (on its loop, in
+slices: ``_snapshot``), and turns their buckets into cumulative Prometheus
+buckets in the scraping thread. While a scrape runs, the interpreter's switch
+interval is shortened (as ``run_in_thread`` does) so the loop thread gets the
+interpreter lock back within ``SCRAPE_SWITCH_INTERVAL`` whenever it needs it,
+instead of after the default 5 ms: rendering 100 tasks is pure Python and
+would otherwise hold the lock for whole milliseconds at a time.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import weakref
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from .._exceptions import ConfigurationError, SignatureError
+from .._scheduler import Scheduler
+from .._thread import _SWITCH
+from ._snapshot import (
+    DEFAULT_TIMEOUT_S,
+    Snapshot,
+    TaskSnapshot,
+    cumulative,
+    take_snapshot,
+    thresholds,
+)
+
+__all__ = ["CONTENT_TYPE", "DEFAULT_BUCKETS_NS", "SCRAPE_SWITCH_INTERVAL", "PrometheusCollector"]
+
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+"""The media type of ``PrometheusCollector.render()``'s output."""
+
+DEFAULT_BUCKETS_NS: tuple[int, ...] = (
+    *(m * 10**e for e in range(3, 9) for m in (1, 2, 5)),
+    1_000_000_000,
+)
+"""1-2-5 bounds from 1 µs to 1 s, in ns (the task's period is added to them)."""
+
+SCRAPE_SWITCH_INTERVAL: float | None = 200e-6
+"""Seconds: the interpreter switch interval while a scrape runs (``None``: left alone)."""
+
+_LABELS = ("scheduler", "task", "group")
+
+_HISTOGRAMS = (
+    (
+        "gridtick_task_lateness_seconds",
+        "Start of a run minus its grid point, seconds (signed: early runs fall in the first "
+        "bucket).",
+        "lateness",
+    ),
+    (
+        "gridtick_task_jitter_seconds",
+        "|actual period - declared period| of consecutive runs, seconds.",
+        "jitter",
+    ),
+    (
+        "gridtick_task_execution_duration_seconds",
+        "Execution time of a run's body, seconds.",
+        "exec_time",
+    ),
+)
+_COUNTERS = (
+    ("gridtick_task_cycles", "Runs of the task (faulted runs included).", "cycles"),
+    ("gridtick_task_skipped_slots", "Grid slots abandoned by skip-realigns.", "skipped_slots"),
+    ("gridtick_task_paused_slots", "Grid slots missed while paused.", "paused_slots"),
+    ("gridtick_task_overruns", "Runs longer than the period or budget.", "overruns"),
+    ("gridtick_task_faults", "Runs whose body raised.", "faults"),
+)
+_STALLS = ("gridtick_loop_stalls", "Master-timer wakes that found merged ticks.")
+_DRIFT = (
+    "gridtick_task_drift_seconds_per_cycle",
+    "Least-squares slope of lateness over the run index, seconds per cycle.",
+)
+_PERIOD = ("gridtick_task_period_seconds", "Declared period, seconds (0 for an event task).")
+
+_IMPORT_HINT = "pip install 'gridtick[prometheus]'"
+
+# registries a collector of ours was registered in: registry -> the collector
+_REGISTERED: weakref.WeakKeyDictionary[Any, PrometheusCollector] = weakref.WeakKeyDictionary()
+_REGISTER_LOCK = threading.Lock()
+
+
+def _import_prometheus() -> Any:
+    try:
+        import prometheus_client.core as core
+        from prometheus_client.utils import floatToGoString
+    except ImportError as exc:
+        raise ImportError(
+            f"gridtick.export.PrometheusCollector needs prometheus_client: {_IMPORT_HINT}"
+        ) from exc
+    return core, floatToGoString
+
+
+def _check_buckets(buckets: object) -> tuple[int, ...]:
+    """Custom bounds (seconds) as strictly increasing positive ns; ConfigurationError if not."""
+    rule = "must be a non-empty sequence of strictly increasing, finite, positive seconds"
+    if isinstance(buckets, str | bytes) or not isinstance(buckets, Sequence):
+        raise ConfigurationError(f"`buckets` {rule} (got {buckets!r})")
+    if not buckets:
+        raise ConfigurationError(f"`buckets` {rule} (got {buckets!r})")
+    out: list[int] = []
+    for b in buckets:
+        if isinstance(b, bool) or not isinstance(b, int | float) or not math.isfinite(b):
+            raise ConfigurationError(f"`buckets` {rule}; +Inf is always added (got {b!r})")
+        ns = round(b * 1_000_000_000)
+        if ns <= 0 or (out and ns <= out[-1]):
+            raise ConfigurationError(
+                f"`buckets` {rule}, at least 1 ns apart (got {list(buckets)!r})"
+            )
+        out.append(ns)
+    return tuple(out)
+
+
+def _escape(value: str) -> str:
+    """A label value in the text format: backslash, double quote and newline escaped."""
+    return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+
+
+def _go(value: float) -> str:
+    """A float as Go (and ``prometheus_client``) writes it: ``+Inf``, ``NaN``, else repr."""
+    if value != value:
+        return "NaN"
+    if math.isinf(value):
+        return "+Inf" if value > 0 else "-Inf"
+    return repr(value)
+
+
+@dataclass(slots=True)
+class _TaskLines:
+    """One task's line prefixes (label strings built once): see ``render``."""
+
+    period_ns: int
+    keys_at: list[int]
+    hists: list[tuple[list[str], str, str]]  # per histogram: buckets, _count, _sum
+    simple: list[str]  # counters, then the drift and period gauges
+
+
+class PrometheusCollector:
+    """A ``prometheus_client`` collector of one scheduler's statistics (SPEC §11).
+
+    Register it (``collector.register()`` or ``REGISTRY.register(collector)``)
+    and serve the registry as usual (``prometheus_client.start_http_server``):
+    every scrape builds the metrics from the scheduler's own histograms, and
+    follows the live task set (a removed task's series disappear; a re-added
+    name starts from zero, which Prometheus reads as a counter reset).
+
+    Args:
+        sched: the ``gridtick.Scheduler`` to export (running or not).
+        buckets: histogram bounds in seconds, strictly increasing and positive;
+            default: 1-2-5 from 1 µs to 1 s. Each task's period is always added
+            as a bound, and ``+Inf`` ends every histogram.
+
+    Metrics (labels ``scheduler``, ``task``, ``group``; ``gridtick_loop_stalls_total``
+    has ``scheduler`` only): histograms ``gridtick_task_lateness_seconds``,
+    ``gridtick_task_jitter_seconds``, ``gridtick_task_execution_duration_seconds``;
+    counters ``gridtick_task_cycles_total``, ``gridtick_task_skipped_slots_total``,
+    ``gridtick_task_paused_slots_total``, ``gridtick_task_overruns_total``,
+    ``gridtick_task_faults_total``, ``gridtick_loop_stalls_total``; gauges
+    ``gridtick_task_drift_seconds_per_cycle``, ``gridtick_task_period_seconds``.
+
+    Bucket bounds are resolved to the scheduler's histogram resolution: a
+    value is counted under a bound when its bucket's midpoint is at or below it
+    (within 0.39 % of the bound).
+
+    Raises:
+        ImportError: ``prometheus_client`` is not installed.
+        SignatureError: ``sched`` is not a ``gridtick.Scheduler``.
+        ConfigurationError: ``buckets`` are not increasing positive seconds.
+    """
+
+    CONTENT_TYPE: ClassVar[str] = CONTENT_TYPE
+    """The media type of ``render()``'s output (text format 0.0.4, UTF-8)."""
+
+    def __init__(self, sched: Scheduler, *, buckets: Sequence[float] | None = None) -> None:
+        self._core, self._go = _import_prometheus()
+        if not isinstance(sched, Scheduler):
+            raise SignatureError(
+                f"`sched` must be a gridtick.Scheduler (got {type(sched).__name__}: {sched!r})"
+            )
+        self._bounds = DEFAULT_BUCKETS_NS if buckets is None else _check_buckets(buckets)
+        self._sched = sched
+        self._per_period: dict[int, tuple[list[str], list[int]]] = {}
+        self._lines: dict[object, _TaskLines] = {}  # by task (identity), for render()
+        self._render_lock = threading.Lock()
+        self.timeout = DEFAULT_TIMEOUT_S
+        """Seconds a scrape waits for the scheduler's loop to take its snapshot."""
+        self.last_snapshot: Snapshot | None = None
+        """The latest scrape's snapshot: its ``slices``, ``longest_slice_ns`` (the
+        longest time it held the loop) and ``total_ns``."""
+
+    def __repr__(self) -> str:
+        return f"<PrometheusCollector scheduler={self._sched.name!r}>"
+
+    @property
+    def scheduler(self) -> Scheduler:
+        """The scheduler this collector exports."""
+        return self._sched
+
+    def register(self, registry: Any = None) -> PrometheusCollector:
+        """Register in ``registry`` (default: ``prometheus_client.REGISTRY``); returns self.
+
+        ``ConfigurationError`` (nothing registered) if this registry already holds
+        a gridtick collector: the metric names are the same for every scheduler.
+        """
+        if registry is None:
+            registry = self._core.REGISTRY
+        with _REGISTER_LOCK:
+            held = _REGISTERED.get(registry)
+            if held is not None:
+                which = "this collector" if held is self else repr(held)
+                raise ConfigurationError(
+                    f"`registry` already holds {which}; a registry takes one gridtick "
+                    f"collector (use a registry per scheduler)"
+                )
+            try:
+                registry.register(self)
+            except ValueError as exc:  # its own duplicate check: the names are taken
+                raise ConfigurationError(
+                    f"`registry` already has metrics of these names ({exc}); nothing registered"
+                ) from None
+            _REGISTERED[registry] = self
+        return self
+
+    def unregister(self, registry: Any = None) -> None:
+        """Undo ``register`` (the registry's own ``unregister`` plus our bookkeeping)."""
+        if registry is None:
+            registry = self._core.REGISTRY
+        with _REGISTER_LOCK:
+            registry.unregister(self)
+            if _REGISTERED.get(registry) is self:
+                del _REGISTERED[registry]
+
+    def _families(self) -> list[Any]:
+        core = self._core
+        hists = [core.HistogramMetricFamily(n, d, labels=_LABELS) for n, d, _ in _HISTOGRAMS]
+        counters = [core.CounterMetricFamily(n, d, labels=_LABELS) for n, d, _ in _COUNTERS]
+        gauges = [core.GaugeMetricFamily(n, d, labels=_LABELS) for n, d in (_DRIFT, _PERIOD)]
+        stalls = core.CounterMetricFamily(*_STALLS, labels=("scheduler",))
+        return [*hists, *counters, *gauges, stalls]
+
+    def describe(self) -> list[Any]:
+        """The metric families without samples (for the registry's name check; cheap)."""
+        return self._families()
+
+    def _bounds_of(self, period_ns: int) -> tuple[list[str], list[int]]:
+        found = self._per_period.get(period_ns)
+        if found is None:
+            bounds = self._bounds
+            if period_ns > 0 and period_ns not in bounds:
+                bounds = tuple(sorted((*bounds, period_ns)))
+            les = [self._go(b / 1e9) for b in bounds]
+            les.append("+Inf")
+            if len(self._per_period) > 1024:
+                self._per_period.clear()
+            found = self._per_period[period_ns] = (les, thresholds(bounds))
+        return found
+
+    def render(self) -> bytes:
+        """The metrics now in the Prometheus text format (0.0.4), rendered cheaply.
+
+        The same samples as ``generate_latest`` over a registry holding this
+        collector (``_created`` series aside), at a fraction of the cost: each
+        task's label strings are built once, and a scrape is a snapshot plus
+        string joins. Call it off the event loop (a thread, ``run_in_executor``);
+        serve it with ``CONTENT_TYPE``.
+        """
+        token = object()
+        if SCRAPE_SWITCH_INTERVAL is not None:
+            _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
+        try:
+            snap = take_snapshot(self._sched, timeout=self.timeout)
+            self.last_snapshot = snap
+            with self._render_lock:  # concurrent scrapes share the line cache
+                return self._render_text(snap).encode()
+        finally:
+            if SCRAPE_SWITCH_INTERVAL is not None:
+                _SWITCH.release(id(token))
+
+    def _lines_of(self, snap: Snapshot, t: TaskSnapshot) -> _TaskLines:
+        """The label prefixes of one task's lines, built on its first scrape."""
+        found = self._lines.get(t.task)
+        if found is None or found.period_ns != t.period_ns:  # new, or re-timed
+            les, keys_at = self._bounds_of(t.period_ns)
+            labels = (
+                f'scheduler="{_escape(snap.scheduler)}",task="{_escape(t.name)}",'
+                f'group="{_escape(t.group)}"'
+            )
+            hists = [
+                (
+                    [f'{name}_bucket{{{labels},le="{le}"}} ' for le in les],
+                    f"{name}_count{{{labels}}} ",
+                    f"{name}_sum{{{labels}}} ",
+                )
+                for name, _, _ in _HISTOGRAMS
+            ]
+            simple = [
+                f"{name}{{{labels}}} "
+                for name in (*(f"{n}_total" for n, _, _ in _COUNTERS), _DRIFT[0], _PERIOD[0])
+            ]
+            found = self._lines[t.task] = _TaskLines(t.period_ns, keys_at, hists, simple)
+        return found
+
+    def _render_text(self, snap: Snapshot) -> str:
+        lines = [self._lines_of(snap, t) for t in snap.tasks]
+        live = {t.task for t in snap.tasks}
+        for gone in [k for k in self._lines if k not in live]:
+            del self._lines[gone]  # removed tasks: their series disappear
+        out: list[str] = []
+        for i, (name, doc, field) in enumerate(_HISTOGRAMS):
+            out.append(f"# HELP {name} {doc}\n# TYPE {name} histogram")
+            for t, tl in zip(snap.tasks, lines, strict=True):
+                hist = getattr(t, field)
+                running, n = cumulative(hist, tl.keys_at)
+                running.append(n)
+                buckets, count, total = tl.hists[i]
+                out.extend(map(str.__add__, buckets, map(str, running)))
+                out.append(count + str(n))
+                out.append(total + _go(hist.total_ns / 1e9))
+        kinds = [(n + "_total", d, "counter", f) for n, d, f in _COUNTERS]
+        kinds.append((_DRIFT[0], _DRIFT[1], "gauge", "drift_ns_per_cycle"))
+        kinds.append((_PERIOD[0], _PERIOD[1], "gauge", "period_ns"))
+        for j, (name, doc, kind, field) in enumerate(kinds):
+            family = name.removesuffix("_total")
+            out.append(f"# HELP {family} {doc}\n# TYPE {family} {kind}")
+            if kind == "counter":
+                values = [str(getattr(t, field)) for t in snap.tasks]
+            else:
+                values = [_go(getattr(t, field) / 1e9) for t in snap.tasks]
+            out.extend(map(str.__add__, (tl.simple[j] for tl in lines), values))
+        name, doc = _STALLS
+        out.append(f"# HELP {name} {doc}\n# TYPE {name} counter")
+        out.append(f'{name}_total{{scheduler="{_escape(snap.scheduler)}"}} {snap.loop_stalls}')
+        out.append("")
+        return "\n".join(out)
+
+    def collect(self) -> Iterator[Any]:
+        """The metrics now: a snapshot on the scheduler's loop, rendered in this thread."""
+        token = object()
+        if SCRAPE_SWITCH_INTERVAL is not None:
+            _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
+        try:
+            snap = take_snapshot(self._sched, timeout=self.timeout)
+            self.last_snapshot = snap
+            yield from self._render(snap)
+        finally:
+            if SCRAPE_SWITCH_INTERVAL is not None:
+                _SWITCH.release(id(token))
+
+    def _render(self, snap: Snapshot) -> list[Any]:
+        families = self._families()
+        hists, counters = families[0:3], families[3:8]
+        drift, period, stalls = families[8:11]
+        for t in snap.tasks:
+            labels = [snap.scheduler, t.name, t.group]
+            les, keys_at = self._bounds_of(t.period_ns)
+            for family, (_, _, field) in zip(hists, _HISTOGRAMS, strict=True):
+                hist = getattr(t, field)
+                running, n = cumulative(hist, keys_at)
+                running.append(n)
+                family.add_metric(
+                    labels, list(zip(les, running, strict=True)), hist.total_ns / 1e9
+                )
+            for family, (_, _, field) in zip(counters, _COUNTERS, strict=True):
+                family.add_metric(labels, getattr(t, field))
+            drift.add_metric(labels, t.drift_ns_per_cycle / 1e9)
+            period.add_metric(labels, t.period_ns / 1e9)
+        stalls.add_metric([snap.scheduler], snap.loop_stalls)
+        return families
