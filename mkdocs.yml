@@ -15,6 +15,7 @@ nav:
       - A robot loop with barrier groups: howto/robot-loop.md
       - Faults, overruns and shutdown: howto/faults.md
       - Structured logs and audit: howto/audit.md
+      - Metrics with Prometheus and OpenTelemetry: howto/metrics.md
       - Real-time tuning: howto/realtime.md
       - Testing with virtual time: howto/testing.md
   - Command line: cli.md

@@ -9,9 +9,12 @@ in one of these ways, and the rounds of all variants are interleaved (ABCABC…)
 so the machine's slow changes hit them alike:
 
 - ``none``: no scrape (the reference);
-- ``render``: ``PrometheusCollector.render()`` (the cheap renderer; switch
-  interval shortened to 200 µs while it runs);
-- ``render-5ms``: the same with the interpreter's default 5 ms switch interval;
+- ``render``: ``PrometheusCollector.render()`` (the cheap renderer: each task's text
+  made in its snapshot slice on the loop, 200 µs slices; the thread only joins);
+- ``render-thread``: the same text made in the scraping thread after the snapshot,
+  with the switch interval shortened to 200 µs while it runs;
+- ``render-fine``: as ``render`` with 100 µs slices;
+- ``render-5ms``: as ``render-thread`` with the default 5 ms switch interval;
 - ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
   collector (the standard path, for comparison).
 
@@ -20,7 +23,9 @@ lateness and skipped slots per round. Then the cost of one collection of the
 100 tasks: wall time of ``render()`` and of ``generate_latest``, the slices the
 snapshot took on the loop and the longest one, and the longest time a probe
 thread (sleeping 0.5 ms in a loop) waited beyond its sleep while collections ran,
-i.e. the longest the interpreter lock was held away from another thread.
+i.e. the longest the interpreter lock (or the CPU) was away from another thread.
+Wall-clock figures include the host's preemptions; the CPU figures
+(``time.thread_time_ns``) are the work itself.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 import gridtick
 from gridtick.export import PrometheusCollector
 from gridtick.export import _prometheus as prom_module
+from gridtick.export import _snapshot as snapshot_module
 
 SCRAPE_EVERY_S = 0.2
 PERIODS_MS = (10, 20, 50, 100)
@@ -75,9 +81,17 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
     collector = PrometheusCollector(sched)
     stop = threading.Event()
     thread = None
-    saved = prom_module.SCRAPE_SWITCH_INTERVAL
+    saved = (
+        prom_module.SCRAPE_SWITCH_INTERVAL,
+        snapshot_module.SLICE_BUDGET_NS,
+        prom_module.RENDER_ON_LOOP,
+    )
+    if variant in ("render-thread", "render-5ms"):
+        prom_module.RENDER_ON_LOOP = False
     if variant == "render-5ms":
         prom_module.SCRAPE_SWITCH_INTERVAL = None
+    elif variant == "render-fine":
+        snapshot_module.SLICE_BUDGET_NS = 100_000
     try:
         async with sched:
             if variant != "none":
@@ -88,7 +102,11 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
             if thread is not None:
                 await asyncio.to_thread(thread.join)
     finally:
-        prom_module.SCRAPE_SWITCH_INTERVAL = saved
+        (
+            prom_module.SCRAPE_SWITCH_INTERVAL,
+            snapshot_module.SLICE_BUDGET_NS,
+            prom_module.RENDER_ON_LOOP,
+        ) = saved
     fast = sched.stats()["fast"]
     return fast.lateness.p99_ns, fast.skipped_slots
 
@@ -122,7 +140,8 @@ async def collection_cost(times: int) -> dict[str, float]:
     collector = PrometheusCollector(sched)
     registry = CollectorRegistry()
     collector.register(registry)
-    render_ms, registry_ms, slices, longest_slice = [], [], [], []
+    render_ms, render_cpu_ms, registry_ms = [], [], []
+    slices, longest_slice, longest_cpu = [], [], []
     idle_probe = busy_probe = 0
     async with sched:
         await asyncio.sleep(1.0)  # histograms filled
@@ -132,13 +151,15 @@ async def collection_cost(times: int) -> dict[str, float]:
                 time.sleep(0.5)
             with Probe() as busy:
                 for _ in range(times):
-                    t0 = time.perf_counter_ns()
+                    t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
                     collector.render()
                     render_ms.append((time.perf_counter_ns() - t0) / 1e6)
+                    render_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
                     snap = collector.last_snapshot
                     assert snap is not None
                     slices.append(snap.slices)
                     longest_slice.append(snap.longest_slice_ns / 1e3)
+                    longest_cpu.append(snap.longest_slice_cpu_ns / 1e3)
                     time.sleep(0.05)
             return idle.longest_ns, busy.longest_ns
 
@@ -148,10 +169,12 @@ async def collection_cost(times: int) -> dict[str, float]:
             await asyncio.to_thread(generate_latest, registry)
             registry_ms.append((time.perf_counter_ns() - t0) / 1e6)
     return {
-        "render ms (median)": statistics.median(render_ms),
+        "render ms, wall (median)": statistics.median(render_ms),
+        "render ms, CPU of the scraping thread (median)": statistics.median(render_cpu_ms),
         "generate_latest ms (median)": statistics.median(registry_ms),
         "snapshot slices on the loop (median)": statistics.median(slices),
-        "longest slice on the loop, µs (max)": max(longest_slice),
+        "longest slice on the loop, µs wall (median of max)": statistics.median(longest_slice),
+        "longest slice on the loop, µs CPU (median of max)": statistics.median(longest_cpu),
         "probe's longest wait, idle, µs": idle_probe / 1e3,
         "probe's longest wait during renders, µs": busy_probe / 1e3,
     }
@@ -162,7 +185,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="rounds per variant")
     parser.add_argument("--seconds", type=float, default=3.0, help="seconds per round")
     parser.add_argument(
-        "--variants", default="none,render,render-5ms,registry", help="comma-separated"
+        "--variants",
+        default="none,render,render-thread,registry",
+        help="comma-separated",
     )
     args = parser.parse_args()
     # the skipped-slot warnings of a loaded machine would flood the terminal
@@ -191,7 +216,7 @@ def main() -> None:
         print(f"target for a variant: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
     print("one collection of 100 tasks:")
     for key, value in asyncio.run(collection_cost(20)).items():
-        print(f"  {key:<42} {value:10.2f}")
+        print(f"  {key:<50} {value:10.2f}")
 
 
 if __name__ == "__main__":

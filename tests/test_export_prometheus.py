@@ -203,6 +203,9 @@ async def test_snapshot_from_another_thread_is_taken_on_the_loop_in_slices() -> 
     assert [(t.name, t.cycles, t.lateness.counts) for t in there.tasks] == [
         (t.name, t.cycles, t.lateness.counts) for t in here.tasks
     ]
+    collector = PrometheusCollector(sched)
+    assert await asyncio.to_thread(collector.render) == collector.render()
+    assert collector.last_snapshot is not None and collector.last_snapshot.slices == 0
     await sched.__aexit__(None, None, None)
 
 

@@ -79,6 +79,17 @@ _DRIFT = (
 )
 _PERIOD = ("gridtick_task_period_seconds", "Declared period, seconds (0 for an event task).")
 
+_HEADERS = [
+    *(f"# HELP {n} {d}\n# TYPE {n} histogram" for n, d, _ in _HISTOGRAMS),
+    *(f"# HELP {n} {d}\n# TYPE {n} counter" for n, d, _ in _COUNTERS),
+    *(f"# HELP {n} {d}\n# TYPE {n} gauge" for n, d in (_DRIFT, _PERIOD)),
+]
+_HEADERS_STALLS = f"# HELP {_STALLS[0]} {_STALLS[1]}\n# TYPE {_STALLS[0]} counter"
+
+RENDER_ON_LOOP = True
+"""``render()`` makes each task's text in its snapshot slice on the loop (else: in the
+calling thread, after the snapshot; kept for ``benchmarks/metrics_scrape.py``)."""
+
 _IMPORT_HINT = "pip install 'gridtick[prometheus]'"
 
 # registries a collector of ours was registered in: registry -> the collector
@@ -266,29 +277,35 @@ class PrometheusCollector:
 
         The same samples as ``generate_latest`` over a registry holding this
         collector (``_created`` series aside), at a fraction of the cost: each
-        task's label strings are built once, and a scrape is a snapshot plus
-        string joins. Call it off the event loop (a thread, ``run_in_executor``);
-        serve it with ``CONTENT_TYPE``.
+        task's label strings are built once, and each task's lines are made in
+        the same loop slice as its snapshot, so no other thread runs Python
+        meanwhile; the calling thread only joins the text. Call it off the event
+        loop (a thread, ``run_in_executor``); serve it with ``CONTENT_TYPE``.
         """
         token = object()
         if SCRAPE_SWITCH_INTERVAL is not None:
             _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
         try:
-            snap = take_snapshot(self._sched, timeout=self.timeout)
-            self.last_snapshot = snap
             with self._render_lock:  # concurrent scrapes share the line cache
-                return self._render_text(snap).encode()
+                if RENDER_ON_LOOP:
+                    snap = take_snapshot(self._sched, timeout=self.timeout, then=self._chunks)
+                    chunks = snap.extra
+                else:  # the text in this thread (for the benchmark's comparison)
+                    snap = take_snapshot(self._sched, timeout=self.timeout)
+                    chunks = [self._chunks(t) for t in snap.tasks]
+                self.last_snapshot = snap
+                return self._join(snap, chunks).encode()
         finally:
             if SCRAPE_SWITCH_INTERVAL is not None:
                 _SWITCH.release(id(token))
 
-    def _lines_of(self, snap: Snapshot, t: TaskSnapshot) -> _TaskLines:
+    def _lines_of(self, t: TaskSnapshot) -> _TaskLines:
         """The label prefixes of one task's lines, built on its first scrape."""
         found = self._lines.get(t.task)
         if found is None or found.period_ns != t.period_ns:  # new, or re-timed
             les, keys_at = self._bounds_of(t.period_ns)
             labels = (
-                f'scheduler="{_escape(snap.scheduler)}",task="{_escape(t.name)}",'
+                f'scheduler="{_escape(self._sched.name)}",task="{_escape(t.name)}",'
                 f'group="{_escape(t.group)}"'
             )
             hists = [
@@ -306,35 +323,34 @@ class PrometheusCollector:
             found = self._lines[t.task] = _TaskLines(t.period_ns, keys_at, hists, simple)
         return found
 
-    def _render_text(self, snap: Snapshot) -> str:
-        lines = [self._lines_of(snap, t) for t in snap.tasks]
+    def _chunks(self, t: TaskSnapshot) -> list[str]:
+        """One task's text: a chunk per metric family, in ``_FAMILIES`` order."""
+        tl = self._lines_of(t)
+        chunks = []
+        for (buckets, count, total), (_, _, field) in zip(tl.hists, _HISTOGRAMS, strict=True):
+            hist = getattr(t, field)
+            running, n = cumulative(hist, tl.keys_at)
+            running.append(n)
+            lines = list(map(str.__add__, buckets, map(str, running)))
+            lines.append(count + str(n))
+            lines.append(total + _go(hist.total_ns / 1e9))
+            chunks.append("\n".join(lines))
+        values = [str(getattr(t, field)) for _, _, field in _COUNTERS]
+        values.append(_go(t.drift_ns_per_cycle / 1e9))
+        values.append(_go(t.period_ns / 1e9))
+        chunks.extend(map(str.__add__, tl.simple, values))
+        return chunks
+
+    def _join(self, snap: Snapshot, chunks: list[list[str]]) -> str:
         live = {t.task for t in snap.tasks}
-        for gone in [k for k in self._lines if k not in live]:
-            del self._lines[gone]  # removed tasks: their series disappear
+        for gone in [k for k in list(self._lines) if k not in live]:
+            self._lines.pop(gone, None)  # removed tasks: their series disappear
         out: list[str] = []
-        for i, (name, doc, field) in enumerate(_HISTOGRAMS):
-            out.append(f"# HELP {name} {doc}\n# TYPE {name} histogram")
-            for t, tl in zip(snap.tasks, lines, strict=True):
-                hist = getattr(t, field)
-                running, n = cumulative(hist, tl.keys_at)
-                running.append(n)
-                buckets, count, total = tl.hists[i]
-                out.extend(map(str.__add__, buckets, map(str, running)))
-                out.append(count + str(n))
-                out.append(total + _go(hist.total_ns / 1e9))
-        kinds = [(n + "_total", d, "counter", f) for n, d, f in _COUNTERS]
-        kinds.append((_DRIFT[0], _DRIFT[1], "gauge", "drift_ns_per_cycle"))
-        kinds.append((_PERIOD[0], _PERIOD[1], "gauge", "period_ns"))
-        for j, (name, doc, kind, field) in enumerate(kinds):
-            family = name.removesuffix("_total")
-            out.append(f"# HELP {family} {doc}\n# TYPE {family} {kind}")
-            if kind == "counter":
-                values = [str(getattr(t, field)) for t in snap.tasks]
-            else:
-                values = [_go(getattr(t, field) / 1e9) for t in snap.tasks]
-            out.extend(map(str.__add__, (tl.simple[j] for tl in lines), values))
-        name, doc = _STALLS
-        out.append(f"# HELP {name} {doc}\n# TYPE {name} counter")
+        for j, header in enumerate(_HEADERS):
+            out.append(header)
+            out.extend(c[j] for c in chunks)
+        name, _ = _STALLS
+        out.append(_HEADERS_STALLS)
         out.append(f'{name}_total{{scheduler="{_escape(snap.scheduler)}"}} {snap.loop_stalls}')
         out.append("")
         return "\n".join(out)

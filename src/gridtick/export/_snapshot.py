@@ -28,7 +28,7 @@ import threading
 import time
 from bisect import bisect_right
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
@@ -96,9 +96,13 @@ class Snapshot:
     slices: int
     """Loop callbacks the snapshot took (0: taken in the caller's thread)."""
     longest_slice_ns: int
-    """The longest time one slice held the loop (ns)."""
+    """The longest time one slice held the loop (ns, wall clock: an OS preemption counts)."""
+    longest_slice_cpu_ns: int
+    """The most CPU time one slice used (ns, the loop thread's own time)."""
     total_ns: int
     """Wall time from asking to having the snapshot (ns)."""
+    extra: list[Any] = field(default_factory=list)
+    """What ``then`` made of each task, in the same order (empty without ``then``)."""
 
 
 def _hist(h: Histogram) -> HistSnapshot:
@@ -131,41 +135,53 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
     )
 
 
-def _at_once(sched: Scheduler) -> Snapshot:
-    t0 = time.perf_counter_ns()
+def _at_once(sched: Scheduler, then: Callable[[TaskSnapshot], Any] | None) -> Snapshot:
+    t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
     tasks = [_task_snapshot(sched, t) for t in list(sched._by_name.values())]
-    took = time.perf_counter_ns() - t0
-    return Snapshot(sched.name, tasks, sched._stalls, 0, took, took)
+    extra = [] if then is None else [then(t) for t in tasks]
+    took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
+    return Snapshot(sched.name, tasks, sched._stalls, 0, took, cpu, took, extra)
 
 
 def take_snapshot(
     sched: Scheduler,
     *,
-    budget_ns: int = SLICE_BUDGET_NS,
+    budget_ns: int | None = None,
     timeout: float = DEFAULT_TIMEOUT_S,
+    then: Callable[[TaskSnapshot], Any] | None = None,
 ) -> Snapshot:
-    """A snapshot of ``sched``: on its loop in slices if it runs in another thread."""
+    """A snapshot of ``sched``: on its loop in slices if it runs in another thread.
+
+    ``budget_ns``: the work per slice (default ``SLICE_BUDGET_NS``). ``then``: more
+    work per task, done in the same slices (an exporter renders its text there, so
+    no other thread runs Python meanwhile); its results are ``Snapshot.extra``.
+    """
+    budget = SLICE_BUDGET_NS if budget_ns is None else budget_ns
     loop: asyncio.AbstractEventLoop | None = sched._loop
     if loop is None or loop.is_closed() or not loop.is_running() or in_loop_thread(loop):
-        return _at_once(sched)
+        return _at_once(sched, then)
     started = time.perf_counter_ns()
     answer: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
     pending: list[Task] | None = None
     done: list[TaskSnapshot] = []
-    longest = slices = 0
+    extra: list[Any] = []
+    longest = longest_cpu = slices = 0
 
     def step() -> None:
-        nonlocal pending, longest, slices
+        nonlocal pending, longest, longest_cpu, slices
         if answer.done():
             return  # the caller gave up
-        t0 = time.perf_counter_ns()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         try:
             if pending is None:
                 pending = list(sched._by_name.values())
                 pending.reverse()  # popped from the end: registration order
-            deadline = t0 + budget_ns
+            deadline = t0 + budget
             while pending:
-                done.append(_task_snapshot(sched, pending.pop()))
+                snap = _task_snapshot(sched, pending.pop())
+                done.append(snap)
+                if then is not None:
+                    extra.append(then(snap))
                 if time.perf_counter_ns() >= deadline:
                     break
         except BaseException as exc:
@@ -173,18 +189,20 @@ def take_snapshot(
             return
         slices += 1
         longest = max(longest, time.perf_counter_ns() - t0)
+        longest_cpu = max(longest_cpu, time.thread_time_ns() - c0)
         if pending:
             loop.call_soon(step)  # behind what is ready now: a tick is served first
         else:
             took = time.perf_counter_ns() - started
-            _settle(
-                answer.set_result, Snapshot(sched.name, done, sched._stalls, slices, longest, took)
+            result = Snapshot(
+                sched.name, done, sched._stalls, slices, longest, longest_cpu, took, extra
             )
+            _settle(answer.set_result, result)
 
     try:
         loop.call_soon_threadsafe(step)
     except RuntimeError:  # closed meanwhile: nothing changes any more
-        return _at_once(sched)
+        return _at_once(sched, then)
     deadline = time.monotonic() + timeout
     while True:
         try:
@@ -192,7 +210,7 @@ def take_snapshot(
         except concurrent.futures.TimeoutError:
             if loop.is_closed() or not loop.is_running():
                 if answer.cancel():
-                    return _at_once(sched)  # the loop ended before it got to it
+                    return _at_once(sched, then)  # the loop ended before it got to it
                 continue
             if time.monotonic() >= deadline:
                 answer.cancel()
