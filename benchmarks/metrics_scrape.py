@@ -9,12 +9,13 @@ in one of these ways, and the rounds of all variants are interleaved (ABCABC…)
 so the machine's slow changes hit them alike:
 
 - ``none``: no scrape (the reference);
-- ``render``: ``PrometheusCollector.render()`` (the cheap renderer: each task's text
-  made in its snapshot slice on the loop, 200 µs slices; the thread only joins);
-- ``render-thread``: the same text made in the scraping thread after the snapshot,
-  with the switch interval shortened to 200 µs while it runs;
+- ``render``: ``PrometheusCollector.render()`` (the cheap renderer; snapshot on the
+  loop in 200 µs slices, text made in the scraping thread with the switch interval
+  shortened to 200 µs while it runs);
+- ``render-loop``: each task's text made in its snapshot slice on the loop instead
+  (``RENDER_ON_LOOP``), the scraping thread only joins;
 - ``render-fine``: as ``render`` with 100 µs slices;
-- ``render-5ms``: as ``render-thread`` with the default 5 ms switch interval;
+- ``render-5ms``: as ``render`` with the default 5 ms switch interval;
 - ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
   collector (the standard path, for comparison).
 
@@ -36,12 +37,13 @@ import statistics
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import structlog
 from prometheus_client import CollectorRegistry, generate_latest
 
 import gridtick
-from gridtick.export import PrometheusCollector
+from gridtick.export import PrometheusCollector, instrument_otel
 from gridtick.export import _prometheus as prom_module
 from gridtick.export import _snapshot as snapshot_module
 
@@ -86,8 +88,7 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
         snapshot_module.SLICE_BUDGET_NS,
         prom_module.RENDER_ON_LOOP,
     )
-    if variant in ("render-thread", "render-5ms"):
-        prom_module.RENDER_ON_LOOP = False
+    prom_module.RENDER_ON_LOOP = variant == "render-loop"
     if variant == "render-5ms":
         prom_module.SCRAPE_SWITCH_INTERVAL = None
     elif variant == "render-fine":
@@ -134,6 +135,41 @@ class Probe:
         self._thread.join()
 
 
+class ApiOnly:
+    """A meter provider seen through the API only: instrument_otel feeds its histograms."""
+
+    def __init__(self, provider: Any) -> None:
+        self.get_meter = provider.get_meter
+
+
+async def otel_cost(sched: gridtick.Scheduler, producer: bool) -> tuple[float, float]:
+    """instrument_otel + InMemoryMetricReader: ms per collection, µs per run-value."""
+    from opentelemetry.sdk.metrics import MeterProvider
+    from opentelemetry.sdk.metrics.export import InMemoryMetricReader
+
+    reader = InMemoryMetricReader()
+    provider = MeterProvider(metric_readers=[reader])
+    instrument_otel(sched, meter_provider=provider if producer else ApiOnly(provider))
+
+    def runs() -> int:
+        return sum(s.cycles for s in sched.stats().values())
+
+    await asyncio.to_thread(reader.get_metrics_data)  # everything so far: fed once
+    last = runs()
+    took, per_value = [], []
+    for _ in range(5):
+        await asyncio.sleep(0.2)
+        t0 = time.perf_counter_ns()
+        await asyncio.to_thread(reader.get_metrics_data)
+        ns = time.perf_counter_ns() - t0
+        now = runs()
+        # about 3 values per run (lateness, jitter, execution time) since the last one
+        took.append(ns / 1e6)
+        per_value.append(ns / 1e3 / max(3 * (now - last), 1))
+        last = now
+    return statistics.median(took), statistics.median(per_value)
+
+
 async def collection_cost(times: int) -> dict[str, float]:
     """One collection of 100 tasks, ``times`` over: medians, and the longest holds."""
     sched = build("cost")
@@ -164,6 +200,8 @@ async def collection_cost(times: int) -> dict[str, float]:
             return idle.longest_ns, busy.longest_ns
 
         idle_probe, busy_probe = await asyncio.to_thread(measure)
+        otel_ms, _ = await otel_cost(sched, producer=True)
+        fed_ms, fed_us = await otel_cost(sched, producer=False)
         for _ in range(max(3, times // 4)):
             t0 = time.perf_counter_ns()
             await asyncio.to_thread(generate_latest, registry)
@@ -175,6 +213,9 @@ async def collection_cost(times: int) -> dict[str, float]:
         "snapshot slices on the loop (median)": statistics.median(slices),
         "longest slice on the loop, µs wall (median of max)": statistics.median(longest_slice),
         "longest slice on the loop, µs CPU (median of max)": statistics.median(longest_cpu),
+        "OpenTelemetry collection ms, MetricProducer (median)": otel_ms,
+        "OpenTelemetry collection ms, fed histograms (median)": fed_ms,
+        "  the same, µs per value fed (3 per run)": fed_us,
         "probe's longest wait, idle, µs": idle_probe / 1e3,
         "probe's longest wait during renders, µs": busy_probe / 1e3,
     }
@@ -186,7 +227,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="seconds per round")
     parser.add_argument(
         "--variants",
-        default="none,render,render-thread,registry",
+        default="none,render,render-loop,registry",
         help="comma-separated",
     )
     args = parser.parse_args()
@@ -216,7 +257,7 @@ def main() -> None:
         print(f"target for a variant: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
     print("one collection of 100 tasks:")
     for key, value in asyncio.run(collection_cost(20)).items():
-        print(f"  {key:<50} {value:10.2f}")
+        print(f"  {key:<54} {value:10.2f}")
 
 
 if __name__ == "__main__":

@@ -38,8 +38,15 @@ def points(metric: Any) -> dict[str, Any]:
     return {p.attributes.get("task", ""): p for p in metric.data.data_points}
 
 
+class ApiOnly:
+    """A meter provider seen through the API only (no readers to add a producer to)."""
+
+    def __init__(self, provider: MeterProvider) -> None:
+        self.get_meter = provider.get_meter
+
+
 def setup(
-    vt: VirtualTime, provider: list[MeterProvider] | None = None
+    vt: VirtualTime, provider: list[MeterProvider] | None = None, *, producer: bool = True
 ) -> tuple[gridtick.Scheduler, InMemoryMetricReader, list[int]]:
     sched = vt.scheduler(name="cell")
     seen: list[int] = []
@@ -51,18 +58,20 @@ def setup(
     sched.add_cyclic(lambda: None, period_ns=3 * P, name="slow", group="io")
     reader = InMemoryMetricReader()
     made = MeterProvider(metric_readers=[reader])
-    instrument_otel(sched, meter_provider=made)
+    instrument_otel(sched, meter_provider=made if producer else ApiOnly(made))
     if provider is not None:
         provider.append(made)
     return sched, reader, seen
 
 
 @pytest.mark.asyncio
-async def test_counters_gauges_and_histograms_match_stats() -> None:
+@pytest.mark.parametrize("producer", [True, False], ids=["producer", "fed"])
+async def test_counters_gauges_and_histograms_match_stats(producer: bool) -> None:
     """Names and units as specified; counters equal stats(); the lateness histogram has the
-    1-2-5 boundaries in seconds and counts the known values, fed once per collection."""
+    1-2-5 boundaries in seconds and counts the known values, built by a MetricProducer or
+    fed once per collection."""
     vt = VirtualTime(wake_latency_ns=latency)
-    sched, reader, seen = setup(vt)
+    sched, reader, seen = setup(vt, producer=producer)
     await sched.__aenter__()
     await vt.advance(300 * P)
     metrics = read(reader)
@@ -95,8 +104,13 @@ async def test_counters_gauges_and_histograms_match_stats() -> None:
     assert list(lateness.bucket_counts) == expected
     # a second collection adds only what ran since (cumulative temporality)
     await vt.advance(30 * P)
-    again = points(read(reader)["gridtick.task.lateness"])["fast"]
-    assert again.count == len(seen) == stats["fast"].cycles + 30
+    again = read(reader)
+    assert points(again["gridtick.task.lateness"])["fast"].count == len(seen)
+    assert len(seen) == stats["fast"].cycles + 30
+    slow = points(again["gridtick.task.lateness"])["slow"]
+    # a producer's points carry the task's period as a bound; fed histograms cannot
+    assert (0.003 in slow.explicit_bounds) is producer
+    assert slow.count == sched.stats()["slow"].lateness.count
     await sched.__aexit__(None, None, None)
 
 

@@ -16,6 +16,7 @@ from prometheus_client.parser import text_string_to_metric_families
 import gridtick
 from gridtick import ConfigurationError, SignatureError
 from gridtick.export import PrometheusCollector
+from gridtick.export import _prometheus as prometheus_module
 from gridtick.export._prometheus import DEFAULT_BUCKETS_NS
 from gridtick.export._snapshot import take_snapshot
 from gridtick.testing import VirtualTime
@@ -204,8 +205,16 @@ async def test_snapshot_from_another_thread_is_taken_on_the_loop_in_slices() -> 
         (t.name, t.cycles, t.lateness.counts) for t in here.tasks
     ]
     collector = PrometheusCollector(sched)
-    assert await asyncio.to_thread(collector.render) == collector.render()
+    at_once = collector.render()
     assert collector.last_snapshot is not None and collector.last_snapshot.slices == 0
+    assert await asyncio.to_thread(collector.render) == at_once
+    assert collector.last_snapshot.slices >= 1
+    prometheus_module.RENDER_ON_LOOP = not prometheus_module.RENDER_ON_LOOP
+    try:  # the other way of making the text gives the same bytes
+        assert await asyncio.to_thread(collector.render) == at_once
+        assert collector.render() == at_once
+    finally:
+        prometheus_module.RENDER_ON_LOOP = not prometheus_module.RENDER_ON_LOOP
     await sched.__aexit__(None, None, None)
 
 

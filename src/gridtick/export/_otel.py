@@ -6,23 +6,28 @@ kinds, and neither makes an SDK call on the loop thread:
 * counters and gauges are **observable** instruments; their callbacks run on
   the metric reader's thread at each collection and report a snapshot of the
   scheduler (taken on its loop in slices, see ``_snapshot``);
-* the three histograms are ordinary histograms, **fed at collection**: the
-  first callback of a collection takes the snapshot and records, for every
-  bucket of the scheduler's own histograms that grew since the previous
-  collection, its representative value as many times as it grew. The cost is
-  about one SDK ``record`` per run, paid on the reader's thread (measured in
-  ``benchmarks/metrics_scrape.py``), never on the loop.
+* the three histograms, where the SDK has ``MetricProducer`` (1.46 on) and the
+  provider is the SDK's: a producer added to each of the provider's readers
+  builds their data points from the same snapshot (explicit bounds in seconds:
+  1-2-5 from 1 µs to 1 s plus the task's period; cumulative), at the cost of a
+  few operations per bucket, not per run;
+* otherwise, ordinary histograms **fed at collection**: the first callback of a
+  collection takes the snapshot and records, for every bucket of the
+  scheduler's own histograms that grew since the previous collection, its
+  representative value as many times as it grew: one SDK ``record`` per run,
+  paid on the reader's thread (measured in ``benchmarks/metrics_scrape.py``),
+  never on the loop. They ask for explicit boundaries in seconds (the SDK's
+  defaults are in milliseconds); OpenTelemetry histograms drop negative values,
+  so an early start (negative lateness) is recorded as 0.
 
-The histograms ask for explicit bucket boundaries in seconds (the SDK's
-defaults are in milliseconds), 1-2-5 from 1 µs to 1 s, so that the SDK's
-Prometheus exporter (which fails on exponential histograms) can serve them.
-OpenTelemetry histograms drop negative values: an early start (negative
-lateness) is recorded as 0.
+Both kinds are explicit-bucket histograms, which the SDK's Prometheus exporter
+can serve (it fails on exponential ones).
 """
 
 from __future__ import annotations
 
 import threading
+import time
 import weakref
 from collections.abc import Iterable
 from typing import Any
@@ -32,7 +37,14 @@ from .._scheduler import Scheduler
 from .._stats import _bucket_value
 from .._thread import _SWITCH
 from ._prometheus import DEFAULT_BUCKETS_NS, SCRAPE_SWITCH_INTERVAL
-from ._snapshot import HistSnapshot, Snapshot, TaskSnapshot, take_snapshot
+from ._snapshot import (
+    HistSnapshot,
+    Snapshot,
+    TaskSnapshot,
+    cumulative,
+    take_snapshot,
+    thresholds,
+)
 
 __all__ = ["instrument_otel"]
 
@@ -94,6 +106,8 @@ class _Feed:
                 _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
             try:
                 snap = self.snap = take_snapshot(self.sched)
+                if not self.histograms:
+                    return snap  # a producer builds them (see _Producer)
                 fed: dict[tuple[object, str], dict[int, int]] = {}
                 for t in snap.tasks:
                     attributes = _attributes(snap, t)
@@ -125,6 +139,88 @@ class _Feed:
     def current(self) -> Snapshot:
         snap = self.snap
         return self.refresh() if snap is None else snap
+
+
+class _Producer:
+    """The histograms as data points built from the snapshot (an SDK ``MetricProducer``)."""
+
+    def __init__(self, feed: _Feed, scope: Any, point: Any) -> None:
+        self.feed = feed
+        self.scope = scope
+        self.point = point  # the SDK's classes: HistogramDataPoint, Histogram, Metric, ...
+        self.started: dict[object, int] = {}  # task -> when it was first seen (ns)
+        self.bounds: dict[int, tuple[list[float], list[int]]] = {}  # by period
+
+    def _bounds_of(self, period_ns: int) -> tuple[list[float], list[int]]:
+        found = self.bounds.get(period_ns)
+        if found is None:
+            bounds = DEFAULT_BUCKETS_NS
+            if period_ns > 0 and period_ns not in bounds:
+                bounds = tuple(sorted((*bounds, period_ns)))
+            if len(self.bounds) > 1024:
+                self.bounds.clear()
+            found = self.bounds[period_ns] = ([b / 1e9 for b in bounds], thresholds(bounds))
+        return found
+
+    def produce(self, timeout_millis: float = 10_000) -> Iterable[Any]:
+        """One ``ScopeMetrics`` with the three histograms, from this collection's snapshot."""
+        pt = self.point
+        snap = self.feed.current()
+        now = time.time_ns()
+        started = {t.task: self.started.get(t.task, now) for t in snap.tasks}
+        self.started = started  # removed tasks are forgotten; a re-added name is new
+        metrics = []
+        for name, doc, field in _HISTOGRAMS:
+            points = []
+            for t in snap.tasks:
+                hist: HistSnapshot = getattr(t, field)
+                explicit, keys_at = self._bounds_of(t.period_ns)
+                running, n = cumulative(hist, keys_at)
+                counts = [b - a for a, b in zip([0, *running], [*running, n], strict=True)]
+                points.append(
+                    pt.HistogramDataPoint(
+                        attributes=_attributes(snap, t),
+                        start_time_unix_nano=started[t.task],
+                        time_unix_nano=now,
+                        count=n,
+                        sum=hist.total_ns / 1e9,
+                        bucket_counts=counts,
+                        explicit_bounds=explicit,
+                        min=hist.min_ns / 1e9 if n else None,
+                        max=hist.max_ns / 1e9 if n else None,
+                    )
+                )
+            data = pt.Histogram(
+                data_points=points, aggregation_temporality=pt.AggregationTemporality.CUMULATIVE
+            )
+            metrics.append(pt.Metric(name=name, description=doc, unit="s", data=data))
+        return [pt.ScopeMetrics(scope=self.scope, metrics=metrics, schema_url="")]
+
+
+def _readers_taking_producers(provider: Any) -> list[Any] | None:
+    """The SDK provider's readers if every one takes a ``MetricProducer``; else ``None``."""
+    readers = getattr(provider, "_metric_readers", None)
+    if not readers:
+        return None
+    if not all(isinstance(getattr(r, "_metric_producers", None), tuple) for r in readers):
+        return None
+    return list(readers)
+
+
+def _sdk_points() -> Any:
+    import types
+
+    from opentelemetry.sdk.metrics import export
+    from opentelemetry.sdk.util.instrumentation import InstrumentationScope
+
+    return types.SimpleNamespace(
+        HistogramDataPoint=export.HistogramDataPoint,
+        Histogram=export.Histogram,
+        Metric=export.Metric,
+        ScopeMetrics=export.ScopeMetrics,
+        AggregationTemporality=export.AggregationTemporality,
+        InstrumentationScope=InstrumentationScope,
+    )
 
 
 def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
@@ -169,16 +265,25 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
         from .. import __version__
 
         meter = provider.get_meter("gridtick.export", __version__)
-        histograms = [
-            meter.create_histogram(
-                name,
-                unit="s",
-                description=doc,
-                explicit_bucket_boundaries_advisory=_BOUNDARIES_S,
-            )
-            for name, doc, _ in _HISTOGRAMS
-        ]
+        readers = _readers_taking_producers(provider)
+        histograms = []
+        if readers is None:  # no MetricProducer: histograms fed at collection
+            histograms = [
+                meter.create_histogram(
+                    name,
+                    unit="s",
+                    description=doc,
+                    explicit_bucket_boundaries_advisory=_BOUNDARIES_S,
+                )
+                for name, doc, _ in _HISTOGRAMS
+            ]
         feed = _Feed(sched, histograms)
+        if readers is not None:
+            points = _sdk_points()
+            scope = points.InstrumentationScope("gridtick.export", __version__)
+            producer = _Producer(feed, scope, points)
+            for reader in readers:  # private in the SDK: checked above, added once
+                reader._metric_producers = (*reader._metric_producers, producer)
 
         def counter(field: str, refresh: bool) -> Any:
             def observe(options: Any) -> Iterable[Any]:

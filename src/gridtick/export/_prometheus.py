@@ -86,9 +86,10 @@ _HEADERS = [
 ]
 _HEADERS_STALLS = f"# HELP {_STALLS[0]} {_STALLS[1]}\n# TYPE {_STALLS[0]} counter"
 
-RENDER_ON_LOOP = True
-"""``render()`` makes each task's text in its snapshot slice on the loop (else: in the
-calling thread, after the snapshot; kept for ``benchmarks/metrics_scrape.py``)."""
+RENDER_ON_LOOP = False
+"""Whether ``render()`` makes each task's text in its snapshot slice on the loop, rather
+than in the calling thread after the snapshot (the default: measured better in
+``benchmarks/metrics_scrape.py``, where this switch is compared)."""
 
 _IMPORT_HINT = "pip install 'gridtick[prometheus]'"
 
@@ -277,10 +278,9 @@ class PrometheusCollector:
 
         The same samples as ``generate_latest`` over a registry holding this
         collector (``_created`` series aside), at a fraction of the cost: each
-        task's label strings are built once, and each task's lines are made in
-        the same loop slice as its snapshot, so no other thread runs Python
-        meanwhile; the calling thread only joins the text. Call it off the event
-        loop (a thread, ``run_in_executor``); serve it with ``CONTENT_TYPE``.
+        task's label strings are built once, and the lines are C-level maps and
+        joins, made in the calling thread after the snapshot. Call it off the
+        event loop (a thread, ``run_in_executor``); serve it with ``CONTENT_TYPE``.
         """
         token = object()
         if SCRAPE_SWITCH_INTERVAL is not None:
@@ -290,7 +290,7 @@ class PrometheusCollector:
                 if RENDER_ON_LOOP:
                     snap = take_snapshot(self._sched, timeout=self.timeout, then=self._chunks)
                     chunks = snap.extra
-                else:  # the text in this thread (for the benchmark's comparison)
+                else:  # the text in this thread, after the snapshot
                     snap = take_snapshot(self._sched, timeout=self.timeout)
                     chunks = [self._chunks(t) for t in snap.tasks]
                 self.last_snapshot = snap

@@ -63,6 +63,8 @@ class HistSnapshot:
 
     counts: dict[int, int]
     total_ns: int
+    min_ns: int = 0
+    max_ns: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,7 +108,7 @@ class Snapshot:
 
 
 def _hist(h: Histogram) -> HistSnapshot:
-    return HistSnapshot(dict(h._counts), h._total)
+    return HistSnapshot(dict(h._counts), h._total, h._min, h._max)
 
 
 def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
