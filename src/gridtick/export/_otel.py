@@ -233,12 +233,15 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
     observable gauges ``gridtick.task.drift`` (``s/{cycle}``) and
     ``gridtick.task.period`` (``s``); histograms ``gridtick.task.lateness``,
     ``gridtick.task.jitter`` and ``gridtick.task.execution.duration`` (``s``,
-    explicit boundaries 1-2-5 from 1 µs to 1 s), fed from the scheduler's own
-    histograms at each collection, on the reader's thread.
+    explicit bounds 1-2-5 from 1 µs to 1 s). With the SDK's ``MeterProvider``
+    (1.46 on) the histograms come from a ``MetricProducer`` added to its readers,
+    built from the snapshot (the task's period is a bound too); otherwise they are
+    fed from the scheduler's own histograms at each collection, on the reader's
+    thread (about one SDK ``record`` per run, never on the loop).
 
-    Follows the live task set: a removed task is no longer observed; its
-    histogram streams keep their last values (the SDK keeps a stream per
-    attribute set), and a re-added name's counters start from zero.
+    Follows the live task set: a removed task is no longer observed, and a
+    re-added name starts from zero (fed histograms keep the SDK's one stream per
+    attribute set).
 
     Args:
         sched: the ``gridtick.Scheduler`` to instrument.
