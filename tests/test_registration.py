@@ -265,7 +265,7 @@ def test_public_names() -> None:
     names = gridtick.__all__
     assert names == sorted(names)
     public = {n for n in dir(gridtick) if n.isidentifier() and not n.startswith("_")}
-    modules = {"testing"}
+    modules = {"export", "testing"}  # public subpackages, imported on demand
     assert public - modules - {"annotations"} == set(names) - {"__version__"}
     for name in names:
         assert getattr(gridtick, name) is not None
