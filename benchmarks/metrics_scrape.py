@@ -238,23 +238,25 @@ def main() -> None:
     for r in range(args.rounds):
         for v in variants if r % 2 == 0 else reversed(variants):
             results[v].append(asyncio.run(one_round(v, args.seconds)))
-    print(
-        f"{len(variants)} variants x {args.rounds} rounds of {args.seconds:g} s, interleaved; "
-        f"scrape every {SCRAPE_EVERY_S * 1e3:.0f} ms; 100 tasks, 'fast' at 1 kHz"
-    )
-    print(
-        f"{'variant':<12} {'p99 µs median':>14} {'p99 µs min..max':>18} {'skipped med (max)':>18}"
-    )
-    for v, rows in results.items():
-        p99 = [p / 1e3 for p, _ in rows]
-        skipped = [s for _, s in rows]
+    if args.rounds:  # --rounds 0: the collection cost only
         print(
-            f"{v:<12} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
-            f"{statistics.median(skipped):>10g} ({max(skipped)})"
+            f"{len(variants)} variants x {args.rounds} rounds of {args.seconds:g} s, interleaved; "
+            f"scrape every {SCRAPE_EVERY_S * 1e3:.0f} ms; 100 tasks, 'fast' at 1 kHz"
         )
-    base = statistics.median(p / 1e3 for p, _ in results.get("none", [(0, 0)]))
-    if "none" in results:
-        print(f"target for a variant: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
+        print(
+            f"{'variant':<12} {'p99 µs median':>14} {'p99 µs min..max':>18} "
+            f"{'skipped med (max)':>18}"
+        )
+        for v, rows in results.items():
+            p99 = [p / 1e3 for p, _ in rows]
+            skipped = [s for _, s in rows]
+            print(
+                f"{v:<12} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
+                f"{statistics.median(skipped):>10g} ({max(skipped)})"
+            )
+        base = statistics.median(p / 1e3 for p, _ in results.get("none", [(0, 0)]))
+        if "none" in results:
+            print(f"target for a variant: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
     print("one collection of 100 tasks:")
     for key, value in asyncio.run(collection_cost(20)).items():
         print(f"  {key:<54} {value:10.2f}")

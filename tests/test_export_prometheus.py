@@ -219,6 +219,28 @@ async def test_snapshot_from_another_thread_is_taken_on_the_loop_in_slices() -> 
 
 
 @pytest.mark.asyncio
+async def test_pending_values_are_folded_one_series_per_slice() -> None:
+    """Values not yet in a task's histograms go in one series per loop slice (at a zero
+    budget: a slice per buffer to replay or series to fill, then one per task), and the
+    snapshot then counts every run, as stats() does."""
+    vt = VirtualTime(wake_latency_ns=latency)
+    sched, seen = await started(vt)
+    await vt.advance(500 * P)
+    fast = sched._by_name["fast"].telemetry
+    assert fast._lat and fast._exe and fast._jit  # piled up below a histogram batch
+    steps = sum(
+        bool(t._starts) + bool(t._lat or t._starts) + bool(t._exe or t._starts) + bool(t._jit)
+        for t in (task.telemetry for task in sched._by_name.values())
+    )
+    there = await asyncio.to_thread(take_snapshot, sched, budget_ns=0)
+    assert there.slices == len(there.tasks) + steps
+    counts = {t.name: sum(t.lateness.counts.values()) for t in there.tasks}
+    assert counts == {name: s.lateness.count for name, s in sched.stats().items()}
+    assert counts["fast"] == len(seen)
+    await sched.__aexit__(None, None, None)
+
+
+@pytest.mark.asyncio
 async def test_stopped_and_never_started_schedulers_export() -> None:
     """A scheduler not started exports its tasks at zero; a stopped one its final counts."""
     vt = VirtualTime()

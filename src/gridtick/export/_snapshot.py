@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     from .._scheduler import Scheduler
     from .._stats import Histogram
     from .._task import Task
+    from .._telemetry import TaskTelemetry
 
 __all__ = [
     "SLICE_BUDGET_NS",
@@ -137,6 +138,21 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
     )
 
 
+def _fold_step(tel: TaskTelemetry) -> bool:
+    """Fold one series of ``tel`` (its buffered runs first); False when nothing is left."""
+    if tel._starts:
+        tel._replay()
+    elif tel._lat:
+        tel._fill_lateness()
+    elif tel._exe:
+        tel._fill_exec()
+    elif tel._jit:
+        tel._fill_jitter()
+    else:
+        return False
+    return True
+
+
 def _at_once(sched: Scheduler, then: Callable[[TaskSnapshot], Any] | None) -> Snapshot:
     t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
     tasks = [_task_snapshot(sched, t) for t in list(sched._by_name.values())]
@@ -180,6 +196,13 @@ def take_snapshot(
                 pending.reverse()  # popped from the end: registration order
             deadline = t0 + budget
             while pending:
+                # Values waiting for a task's histograms (up to 1 023 per series, more
+                # if the loop was busy) go in one series per step, so a slice holds the
+                # loop for one series' batch at most, not for a whole task's.
+                if _fold_step(pending[-1].telemetry):
+                    if time.perf_counter_ns() >= deadline:
+                        break
+                    continue
                 snap = _task_snapshot(sched, pending.pop())
                 done.append(snap)
                 if then is not None:
