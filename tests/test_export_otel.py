@@ -109,7 +109,9 @@ async def test_counters_gauges_and_histograms_match_stats(producer: bool) -> Non
     assert len(seen) == stats["fast"].cycles + 30
     slow = points(again["gridtick.task.lateness"])["slow"]
     # a producer's points carry the task's period as a bound; fed histograms cannot
-    assert (0.003 in slow.explicit_bounds) is producer
+    # (an SDK before 1.46 has no MetricProducer: fed there too)
+    has_producers = isinstance(getattr(reader, "_metric_producers", None), tuple)
+    assert (0.003 in slow.explicit_bounds) is (producer and has_producers)
     assert slow.count == sched.stats()["slow"].lateness.count
     await sched.__aexit__(None, None, None)
 
