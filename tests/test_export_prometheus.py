@@ -301,8 +301,11 @@ def test_registering_twice_is_refused_and_changes_nothing() -> None:
         PrometheusCollector(other).register(registry)
     assert generate_latest(registry) == before
     collector.unregister(registry)
-    PrometheusCollector(other).register(registry)  # the registry is free again
+    second = PrometheusCollector(other).register(registry)  # the registry is free again
     assert b'scheduler="two"' in generate_latest(registry)
+    registry.unregister(second)  # the registry's own call frees it too
+    collector.register(registry)
+    assert b'scheduler="one"' in generate_latest(registry)
 
 
 def test_registering_where_the_names_are_taken_is_refused() -> None:

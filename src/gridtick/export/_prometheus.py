@@ -224,6 +224,9 @@ class PrometheusCollector:
             registry = self._core.REGISTRY
         with _REGISTER_LOCK:
             held = _REGISTERED.get(registry)
+            # unregistered behind our back (``registry.unregister``): the place is free
+            if held is not None and held not in getattr(registry, "_collector_to_names", {held}):
+                held = None
             if held is not None:
                 which = "this collector" if held is self else repr(held)
                 raise ConfigurationError(
