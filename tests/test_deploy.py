@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -62,11 +63,12 @@ def test_env_file_sets_only_what_the_node_reads() -> None:
     assert names and all(f'"{name}"' in source for name in names), names
 
 
-@pytest.mark.skipif(
-    shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed"
-)
 def test_systemd_analyze_verifies_an_instance(tmp_path: Path) -> None:
     """`systemd-analyze verify gridtick@1.service` passes with no warning (paths made local)."""
+    if ANALYZE is None:  # .ci/run installs it; elsewhere say what is missing
+        if os.environ.get("CI"):
+            pytest.fail("systemd-analyze is not installed; .ci/run installs it (systemd)")
+        pytest.skip("systemd-analyze not installed (apt-get install systemd)")
     text = UNIT.read_text(encoding="utf-8")
     text = text.replace("/opt/gridtick/venv/bin/python", sys.executable)
     text = text.replace("/opt/gridtick/fleet_node.py", str(NODE))
