@@ -2,7 +2,8 @@
 
 gridtick never configures structlog: it logs through the logger it is given
 (default ``structlog.get_logger("gridtick")``), bound once at start with
-``scheduler`` and ``pid``. Event names are stable snake_case, instants and
+``scheduler``, ``pid`` and ``host`` (``socket.gethostname()``: merged logs of
+several machines keep their processes apart). Event names are stable snake_case, instants and
 durations integer ``*_ns``. Nothing is written inside a phase: events are
 queued and flushed in the next loop pass. Anomalies (skips, overruns,
 failures, stalls) are throttled per task and kind to one per throttle
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import collections
 import os
+import socket
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -53,7 +55,7 @@ class EventLog:
         """Bind the logger (so a ``structlog.configure()`` made earlier applies) and open
         the first window; ``flush_soon`` asks the loop to call ``flush`` in its next pass."""
         base = self._base if self._base is not None else structlog.get_logger("gridtick")
-        self.log = base.bind(scheduler=self._name, pid=os.getpid())
+        self.log = base.bind(scheduler=self._name, pid=os.getpid(), host=socket.gethostname())
         self._flush_soon = flush_soon
         if self.window_ns:
             self.window_start_ns = self._tnow()

@@ -18,8 +18,8 @@ wait for its answers, from a coroutine (``start``, ``stop``, ``wait``) or a
 plain thread (``start_sync``, ``stop_sync``, ``wait_sync``).
 
 Events (structlog, through ``logger``): the child's own, re-emitted with their
-names and fields plus ``worker`` (its name; ``pid`` stays the child's, so one
-``gridtick audit`` keeps the processes apart), and the parent's
+names and fields plus ``worker`` (its name; ``pid`` and ``host`` stay the child's,
+so one ``gridtick audit`` keeps the processes apart), and the parent's
 ``worker_started``, ``worker_failed``, ``worker_restarted``, ``worker_stopped``.
 """
 
@@ -35,6 +35,7 @@ import os
 import pickle
 import re
 import signal
+import socket
 import threading
 import time
 from collections.abc import Iterable, Mapping
@@ -606,7 +607,9 @@ class Worker:
 
     def _event(self, level: str, event: str, **fields: Any) -> None:
         with contextlib.suppress(Exception):
-            getattr(self._log, level)(event, worker=self.name, pid=os.getpid(), **fields)
+            getattr(self._log, level)(
+                event, worker=self.name, pid=os.getpid(), host=socket.gethostname(), **fields
+            )
 
     def _describe(self, out: _Outcome) -> tuple[str, str | None]:
         """The message and traceback of a child that did not end cleanly."""
