@@ -103,6 +103,8 @@ class AnomalyEvents:
 class TaskReport:
     """Everything the audit concluded about one task instance."""
 
+    host: str
+    """The machine (``""``: a log without ``host``, written before 0.2)."""
     pid: int
     scheduler: str
     task: str
@@ -138,9 +140,11 @@ class TaskReport:
 
     @property
     def label(self) -> str:
-        """``task (scheduler main, pid 42)``; ``, instance 1`` for a task added again."""
+        """``task (scheduler main, pid 42)``; ``, instance 1`` for a task added again;
+        ``host h,`` first when the log names the machine."""
         again = f", instance {self.instance}" if self.instance else ""
-        return f"{self.task} (scheduler {self.scheduler}, pid {self.pid}{again})"
+        host = f"host {self.host}, " if self.host else ""
+        return f"{self.task} ({host}scheduler {self.scheduler}, pid {self.pid}{again})"
 
 
 @dataclass(frozen=True, slots=True)
@@ -429,13 +433,13 @@ def _from_events(
 
 
 def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
-    """One report per task instance seen, in ``(pid, scheduler, task, instance)`` order."""
+    """One report per task instance seen, in ``(host, pid, scheduler, task, instance)`` order."""
     keys = sorted(
         set(scanned.cycles) | set(scanned.windows) | set(scanned.anomalies) | set(scanned.live)
     )
     out = []
     for key in keys:
-        pid, scheduler, task, instance = key
+        host, pid, scheduler, task, instance = key
         c = scanned.cycles.get(key)
         w = scanned.windows.get(key)
         a = scanned.anomalies.get(key) or AnomalyAcc()
@@ -454,11 +458,12 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
         cycles, overruns, faults = counts
         out.append(
             TaskReport(
+                host=host,
                 pid=pid,
                 scheduler=scheduler,
                 task=task,
                 instance=instance,
-                mode=scanned.modes.get((pid, scheduler)),
+                mode=scanned.modes.get((host, pid, scheduler)),
                 period_ns=None if w is None else w.period_ns,
                 source=source,
                 cycles=cycles,

@@ -30,10 +30,12 @@ segment without one.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import mul
 from typing import Final
 
 from .._drift import MedianBlocks, drift_ci
 from .._stats import Histogram
+from ._logphase import PhaseAcc
 from ._logschema import Where
 
 __all__ = [
@@ -200,6 +202,7 @@ class CycleAcc:
         "paused_out",
         "pend_paused",
         "pend_segment",
+        "phase",
         "plot",
         "problem",
         "problem_at",
@@ -258,6 +261,8 @@ class CycleAcc:
         self.problem: str | None = None
         self.problem_at: Where | None = None
         self.plot = Decimator() if plot else None
+        self.phase: PhaseAcc | None = None
+        """``(nominal_ns, start_ns)`` of every run, for ``--phase`` (``None``: not asked)."""
 
     def flush(self) -> None:
         """Record the buffered lateness values into ``hist`` and the open segment's blocks.
@@ -268,11 +273,20 @@ class CycleAcc:
         buf = self.buf
         if not buf:
             return
-        record = self.hist.record
-        for value in buf:
-            record(value)
+        # The runs are consecutive: the index sums have closed forms, and the rest are
+        # C loops (the scan's hot path only appends).
+        k = len(buf)
+        first = self.last_index - k + 1
+        last = self.last_index
+        self.n += k
+        self.sx += (last * (last + 1) - (first - 1) * first) // 2
+        self.sxx += (
+            last * (last + 1) * (2 * last + 1) - (first - 1) * first * (2 * first - 1)
+        ) // 6
+        self.sxy += sum(map(mul, buf, range(first, last + 1)))
+        self.sy += self.hist.record_many(buf)[2]  # type: ignore[index]  # buf is not empty
         if self.blocks is not None:
-            self.blocks.add_run(self.last_index - len(buf) + 1, buf)
+            self.blocks.add_run(first, buf)
         buf.clear()
 
     def gap(self, at: Where, index: int, slot: int, skipped: int, paused: int = 0) -> None:
@@ -414,6 +428,8 @@ class CycleAcc:
         self.hist.merge(later.hist)
         if self.plot is not None and later.plot is not None:
             self.plot.extend(later.plot)
+        if self.phase is not None and later.phase is not None:
+            self.phase.extend(later.phase)
 
     def relocate(self, path: str, offset: int) -> None:
         """Shift every stored line number by ``offset`` (chunk-local to file-absolute)."""

@@ -8,7 +8,7 @@ bounded state (``_logacc``): counters, exact integer least-squares sums, a
 with the number of cycles. Which lines count and how a bad one is refused:
 ``_logschema``.
 
-A task instance is ``(pid, scheduler, task, instance)``: a name added again
+A task instance is ``(host, pid, scheduler, task, instance)``: a name added again
 after its ``task_removed`` is a new instance (fresh counts, index from 0), never
 merged with the old one. Its ``cycle`` events and ``cycle_window`` summaries must
 account for every slot of each lattice segment (``_logacc`` states the rules);
@@ -21,10 +21,23 @@ so scanning a big file in two processes gives exactly the result of one pass;
 in the rare case a seam cannot be merged exactly (a reschedule or resume pending
 across it while a straggling run continued the old lattice), the files are
 scanned again in one pass.
+
+Keys never mix two runs: a second ``scheduler_started`` of one ``(host, pid,
+scheduler)`` is a clash (two machines' logs without ``host``, the same log
+given twice under two names, a scheduler started again under its name),
+recorded in ``Partial.clashes`` and refused by the audit, never merged.
+
+Speed: the file is read in blocks, and a block is decoded at once by
+``_logfast`` (msgspec, typed: only the fields the audit reads are built); a
+block it cannot take exactly (a line that is not a gridtick event, bad JSON, a
+type error) is read line by line here, with the stdlib decoder and the exact
+messages. A task's first record, and any record that breaks its continuity,
+also goes through the checks here.
 """
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import io
 import json
@@ -47,6 +60,8 @@ from ._logacc import (
     LiveAcc,
     NeedSequential,
 )
+from ._logfast import Cycle, cycle_dict, scan_block
+from ._logphase import PhaseAcc
 from ._logschema import (
     CYCLE_FIELDS,
     DECODER,
@@ -57,8 +72,10 @@ from ._logschema import (
     Where,
     checked,
     field_error,
+    host_of,
     not_json,
     optional,
+    timebase_of,
 )
 from ._logwin import WindowAcc
 
@@ -84,8 +101,14 @@ process start-up costs more than the second core saves)."""
 
 _GZIP_MAGIC: Final = b"\x1f\x8b"
 
-_Name = tuple[int, str, str]
-"""``(pid, scheduler, task)``: a task name, whichever instance."""
+_Name = tuple[str, int, str, str]
+"""``(host, pid, scheduler, task)``: a task name, whichever instance."""
+
+Proc = tuple[str, int, str]
+"""``(host, pid, scheduler)``: one scheduler of one process."""
+
+_BLOCK: Final = 1 << 15
+"""Bytes read at once (then cut at the last newline)."""
 
 
 @dataclass(slots=True)
@@ -103,16 +126,24 @@ class Partial:
     windows: dict[TaskKey, WindowAcc] = field(default_factory=dict)
     anomalies: dict[TaskKey, AnomalyAcc] = field(default_factory=dict)
     live: dict[TaskKey, LiveAcc] = field(default_factory=dict)
-    modes: dict[tuple[int, str], str] = field(default_factory=dict)
-    """``(pid, scheduler)`` -> ``mode`` of its ``scheduler_started``."""
+    modes: dict[Proc, str] = field(default_factory=dict)
+    """``(host, pid, scheduler)`` -> ``mode`` of its ``scheduler_started``."""
+    timebases: dict[Proc, str] = field(default_factory=dict)
+    """``(host, pid, scheduler)`` -> ``timebase`` of its ``scheduler_started``."""
+    started: dict[Proc, Where] = field(default_factory=dict)
+    """Where each scheduler's ``scheduler_started`` is."""
+    clashes: list[tuple[Proc, Where, Where]] = field(default_factory=list)
+    """A ``scheduler_started`` seen again: the key, the first and the second."""
     removed: dict[_Name, int] = field(default_factory=dict)
     """``task_removed`` events per name (count): the instance its next events belong to."""
     current: dict[_Name, CycleAcc] = field(default_factory=dict)
     """While scanning: the accumulator each name's ``cycle`` events go to."""
+    phase: bool = False
+    """Keep every run's instants (``--phase``)."""
 
-    def key(self, pid: int, scheduler: str, task: str) -> TaskKey:
+    def key(self, host: str, pid: int, scheduler: str, task: str) -> TaskKey:
         """The instance a name's event belongs to at this point of the stream."""
-        return (pid, scheduler, task, self.removed.get((pid, scheduler, task), 0))
+        return (host, pid, scheduler, task, self.removed.get((host, pid, scheduler, task), 0))
 
     def relocate(self, offset: int) -> None:
         """Make every stored line number file-absolute (this chunk starts after ``offset``)."""
@@ -124,6 +155,12 @@ class Partial:
             w.relocate(self.path, offset)
         for v in self.live.values():
             v.relocate(self.path, offset)
+        for proc, (path, line) in self.started.items():
+            self.started[proc] = (path, line + offset)
+        self.clashes = [  # both in this chunk
+            (proc, (path, first + offset), (path, second + offset))
+            for proc, (path, first), (_, second) in self.clashes
+        ]
 
     def extend(self, later: Partial) -> None:
         """Fold in ``later`` (the next chunk or file, in order); ``NeedSequential`` if
@@ -132,8 +169,9 @@ class Partial:
         self.events += later.events
 
         def mine(key: TaskKey) -> TaskKey:  # later's instance numbers continue ours
-            pid, scheduler, task, instance = key
-            return (pid, scheduler, task, self.removed.get((pid, scheduler, task), 0) + instance)
+            host, pid, scheduler, task, instance = key
+            name = (host, pid, scheduler, task)
+            return (host, pid, scheduler, task, self.removed.get(name, 0) + instance)
 
         # The live-set events first: those before later's first record of an instance
         # apply to our records of it.
@@ -169,6 +207,14 @@ class Partial:
         for key, a in later.anomalies.items():
             self.anomalies.setdefault(mine(key), AnomalyAcc()).extend(a)
         self.modes.update(later.modes)
+        self.timebases.update(later.timebases)
+        for proc, at in later.started.items():
+            first = self.started.get(proc)
+            if first is None:
+                self.started[proc] = at
+            else:
+                self.clashes.append((proc, first, at))
+        self.clashes += later.clashes
         for name, count in later.removed.items():
             self.removed[name] = self.removed.get(name, 0) + count
 
@@ -180,10 +226,11 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     values = checked("cycle_window", obj, *at)
     paused, segment = optional("cycle_window", obj, *at)
     scheduler, pid, task = values[:3]
+    host = host_of("cycle_window", obj, *at)
     drift = obj["drift_ns_per_cycle"]
     if type(drift) is float and not math.isfinite(drift):  # 1e999 parses as inf
         raise LogInputError(*at, f'cycle_window event: "drift_ns_per_cycle" is {drift}')
-    key = part.key(pid, scheduler, task)
+    key = part.key(host, pid, scheduler, task)
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
@@ -210,7 +257,15 @@ def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
 
 def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, mode, *_ = checked("scheduler_started", obj, *at)
-    part.modes[pid, scheduler] = mode
+    proc = (host_of("scheduler_started", obj, *at), pid, scheduler)
+    timebase = timebase_of(obj, *at)
+    first = part.started.get(proc)
+    if first is not None:
+        part.clashes.append((proc, first, at))  # refused by the audit, never merged
+        return
+    part.started[proc] = at
+    part.modes[proc] = mode
+    part.timebases[proc] = timebase
 
 
 def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
@@ -218,23 +273,27 @@ def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
     # itself by its own events (a re-added name may be logged before the old one's
     # task_removed, so the add itself does not split instances).
     checked(obj["event"], obj, *at)
+    host_of(obj["event"], obj, *at)
 
 
 def _on_slot_skipped(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, _index, skipped, _slot = checked("slot_skipped", obj, *at)
-    a = part.anomalies.setdefault(part.key(pid, scheduler, task), AnomalyAcc())
+    host = host_of("slot_skipped", obj, *at)
+    a = part.anomalies.setdefault(part.key(host, pid, scheduler, task), AnomalyAcc())
     a.slot_skipped += 1
     a.slots_reported_skipped += skipped
 
 
 def _on_overrun(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, *_ = checked("task_overrun", obj, *at)
-    part.anomalies.setdefault(part.key(pid, scheduler, task), AnomalyAcc()).task_overrun += 1
+    key = part.key(host_of("task_overrun", obj, *at), pid, scheduler, task)
+    part.anomalies.setdefault(key, AnomalyAcc()).task_overrun += 1
 
 
 def _on_failed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, _index = checked("task_failed", obj, *at)
-    a = part.anomalies.setdefault(part.key(pid, scheduler, task), AnomalyAcc())
+    host = host_of("task_failed", obj, *at)
+    a = part.anomalies.setdefault(part.key(host, pid, scheduler, task), AnomalyAcc())
     a.task_failed += 1
     text = obj.get("exception")
     if not isinstance(text, str) or not text.strip():
@@ -243,8 +302,8 @@ def _on_failed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
         a.last_error = text.strip().splitlines()[-1][:200]
 
 
-def _live(part: Partial, pid: int, scheduler: str, task: str) -> LiveAcc:
-    key = part.key(pid, scheduler, task)
+def _live(part: Partial, host: str, pid: int, scheduler: str, task: str) -> LiveAcc:
+    key = part.key(host, pid, scheduler, task)
     v = part.live.get(key)
     if v is None:
         v = part.live[key] = LiveAcc()
@@ -253,17 +312,18 @@ def _live(part: Partial, pid: int, scheduler: str, task: str) -> LiveAcc:
 
 def _on_paused(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, _at_ns = checked("task_paused", obj, *at)
-    v = _live(part, pid, scheduler, task)
+    v = _live(part, host_of("task_paused", obj, *at), pid, scheduler, task)
     v.pauses += 1
     v.paused_now = True
 
 
 def _on_resumed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, _at_ns, paused = checked("task_resumed", obj, *at)
-    v = _live(part, pid, scheduler, task)
+    host = host_of("task_resumed", obj, *at)
+    v = _live(part, host, pid, scheduler, task)
     v.paused_now = False
     v.resumed_paused += paused
-    c = part.current.get((pid, scheduler, task))
+    c = part.current.get((host, pid, scheduler, task))
     if c is not None:
         c.resumed(paused)
     elif paused:
@@ -272,9 +332,10 @@ def _on_resumed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
 
 def _on_rescheduled(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, _period, _offset, _first, segment = checked("task_rescheduled", obj, *at)
-    v = _live(part, pid, scheduler, task)
+    host = host_of("task_rescheduled", obj, *at)
+    v = _live(part, host, pid, scheduler, task)
     v.rescheduled += 1
-    c = part.current.get((pid, scheduler, task))
+    c = part.current.get((host, pid, scheduler, task))
     if c is not None:
         c.rescheduled(segment)
     else:
@@ -283,9 +344,10 @@ def _on_rescheduled(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -
 
 def _on_removed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, _at_ns, cycles, skipped, paused = checked("task_removed", obj, *at)
-    v = _live(part, pid, scheduler, task)
+    host = host_of("task_removed", obj, *at)
+    v = _live(part, host, pid, scheduler, task)
     v.removed, v.removed_at = (cycles, skipped, paused), at
-    name = (pid, scheduler, task)
+    name = (host, pid, scheduler, task)
     part.removed[name] = part.removed.get(name, 0) + 1  # later events: the next instance
     part.current.pop(name, None)
 
@@ -301,6 +363,8 @@ def _new_cycles(
         c = CycleAcc(index, slot, skipped, at, plot, 0 if index == 0 else None)
     else:
         c = CycleAcc(index, slot, skipped, at, plot, segment, opens=True)
+    if part.phase:
+        c.phase = PhaseAcc()
     part.cycles[key] = part.current[name] = c
     return c
 
@@ -344,13 +408,15 @@ def _open(path: str) -> io.BufferedIOBase:
         raise LogInputError(path, None, f"cannot open: {exc.strerror or exc}") from None
 
 
-def scan_chunk(path: str, start: int = 0, stop: int | None = None, plot: bool = False) -> Partial:
+def scan_chunk(
+    path: str, start: int = 0, stop: int | None = None, plot: bool = False, phase: bool = False
+) -> Partial:
     """Scan the lines of ``path`` that start in ``[start, stop)`` (all lines by default).
 
     Never raises for bad input: the first problem is returned in ``Partial.error``
     with a chunk-local line number.
     """
-    part = Partial(path)
+    part = Partial(path, phase=phase)
     try:
         _scan_into(part, path, start, stop, plot)
     except LogInputError as exc:
@@ -361,134 +427,198 @@ def scan_chunk(path: str, start: int = 0, stop: int | None = None, plot: bool = 
 
 def _scan_into(part: Partial, path: str, start: int, stop: int | None, plot: bool) -> None:
     f = _open(path)
+    lineno = 0
     with f:
         if start:
             f.seek(start - 1)
             pos = start - 1 + len(f.readline())  # the rest of the line straddling `start`
         else:
             pos = 0
-        limit = -1 if stop is None else stop
-        lineno = 0
-        events = 0
-        cycles = part.current
-        raw_decode = DECODER.raw_decode
-        get_cycle = CYCLE_FIELDS
-        handlers = _HANDLERS
-        low, high = -LIMIT, LIMIT  # lateness feeds float arithmetic: keep it in int64
+        left = None if stop is None else stop - pos  # bytes of lines starting before `stop`
+        carry = b""
         try:
-            for raw in f:
-                if limit >= 0:
-                    if pos >= limit:
-                        break
-                    pos += len(raw)
-                lineno += 1
-                try:
-                    line = raw.decode()
-                except UnicodeDecodeError as exc:
-                    raise LogInputError(
-                        path, lineno, f"not valid UTF-8 (byte {exc.start + 1} of the line)"
-                    ) from None
-                try:
-                    obj, end = raw_decode(line)
-                except (ValueError, RecursionError):
-                    if not line.strip(JSON_WS):
-                        continue  # blank
-                    if line[0] not in JSON_WS:
-                        raise not_json(line, path, lineno) from None
-                    try:  # leading whitespace: raw_decode does not skip it
-                        obj, end = raw_decode(line, len(line) - len(line.lstrip(JSON_WS)))
-                    except (ValueError, RecursionError):
-                        raise not_json(line, path, lineno) from None
-                rest = len(line) - end
-                if rest and (rest > 1 or line[-1] != "\n") and line[end:].strip(JSON_WS):
-                    raise not_json(line, path, lineno)
-                if type(obj) is not dict:
+            while True:
+                size = _BLOCK if left is None else min(_BLOCK, left)
+                block = f.read(size) if size > 0 else b""
+                if left is not None:
+                    left -= len(block)
+                if not block:
+                    if carry and left is not None and left <= 0:
+                        carry += f.readline()  # the last line starts before `stop`: finish it
+                    if carry.endswith(b"\n"):
+                        carry = carry[:-1]
+                    if carry:
+                        lineno = _lines(part, carry.split(b"\n"), path, lineno, plot)
+                    break
+                if carry:
+                    block = carry + block
+                cut = block.rfind(b"\n") + 1
+                if not cut:
+                    carry = block
                     continue
-                event = obj.get("event")
-                if event == "cycle":
-                    # The hot path: one line per task per cycle. Inlined, no calls but
-                    # the histogram's, because this loop is the audit's whole cost.
-                    events += 1
-                    try:
-                        (
-                            scheduler,
-                            pid,
-                            task,
-                            index,
-                            slot,
-                            nominal,
-                            started,
-                            ended,
-                            lateness,
-                            jitter,
-                            exec_ns,
-                            skipped,
-                            faulted,
-                            overrun,
-                        ) = get_cycle(obj)
-                    except KeyError:
-                        raise field_error("cycle", obj, path, lineno) from None
-                    if not (
-                        type(scheduler) is str
-                        and type(pid) is int
-                        and type(task) is str
-                        and type(index) is int
-                        and type(slot) is int
-                        and type(nominal) is int
-                        and type(started) is int
-                        and type(ended) is int
-                        and type(lateness) is int
-                        and low <= lateness < high
-                        and (jitter is None or type(jitter) is int)
-                        and type(exec_ns) is int
-                        and type(skipped) is int
-                        and 0 <= skipped < high
-                        and type(faulted) is bool
-                        and type(overrun) is bool
-                    ):
-                        raise field_error("cycle", obj, path, lineno)
-                    key = (pid, scheduler, task)
-                    t = cycles.get(key)
-                    if t is None:
-                        # A task's first event, and any that breaks continuity, get the
-                        # full check (every int within int64). In between, index and slot
-                        # only step by 1 + skipped, so they cannot run away unchecked.
-                        checked("cycle", obj, path, lineno)
-                        t = _new_cycles(part, key, index, slot, skipped, (path, lineno), plot)
-                    elif index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
-                        checked("cycle", obj, path, lineno)
-                        t.step_break((path, lineno), index, slot, skipped)
-                    t.last_index = index
-                    t.last_slot = slot
-                    t.n += 1
-                    if skipped:
-                        t.skipped += skipped
-                    if faulted:
-                        t.faults += 1
-                    if overrun:
-                        t.overruns += 1
-                    t.sx += index
-                    t.sy += lateness
-                    t.sxy += index * lateness
-                    t.sxx += index * index
-                    buf = t.buf
-                    buf.append(lateness)
-                    if len(buf) >= 4096:
-                        t.flush()
-                    if plot and t.plot is not None:
-                        t.plot.add(index, lateness)
-                elif type(event) is str:
-                    handler = handlers.get(event)
-                    if handler is not None:
-                        events += 1
-                        handler(part, obj, (path, lineno), plot)
+                carry = block[cut:]
+                lineno = _block(part, block[:cut] if carry else block, path, lineno, plot)
         except (OSError, EOFError, zlib.error) as exc:  # I/O error or corrupt gzip mid-file
-            raise LogInputError(path, lineno + 1, f"cannot read: {exc}") from None
+            line = _bad_line(path, start, lineno)
+            raise LogInputError(path, line, f"cannot read: {exc}") from None
         finally:
             part.lines += lineno
-            part.events += events
             for t in part.cycles.values():
                 t.flush()
+
+
+def _bad_line(path: str, start: int, done: int) -> int:
+    """The line a read failed at: a block read loses the lines it had decompressed, so
+    read line by line again (only on this error path) up to the failure."""
+    lineno = 0
+    try:
+        with _open(path) as f:
+            if start:
+                f.seek(start - 1)
+                f.readline()
+            for _ in f:
+                lineno += 1
+    except (OSError, EOFError, zlib.error, LogInputError):
+        pass
+    return max(lineno, done) + 1
+
+
+def _block(part: Partial, block: bytes, path: str, lineno: int, plot: bool) -> int:
+    """Scan whole lines (``block`` ends with a newline) that follow line ``lineno``;
+    return the last one's number."""
+    done = scan_block(part, block, path, lineno, plot, _rare, _first)
+    if done is not None:
+        return done
+    return _lines(part, block[:-1].split(b"\n"), path, lineno, plot)
+
+
+def _rare(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    _HANDLERS[obj["event"]](part, obj, at, plot)
+
+
+def _first(part: Partial, name: _Name, c: Cycle, at: Where, plot: bool) -> CycleAcc:
+    """A record of the fast path that is a task's first or breaks its continuity."""
+    obj = cycle_dict(c)
+    checked("cycle", obj, *at)
+    t = part.current.get(name)
+    if t is None:
+        return _new_cycles(part, name, c.index, c.slot, c.skipped, at, plot)
+    t.step_break(at, c.index, c.slot, c.skipped)
+    return t
+
+
+def _lines(part: Partial, lines: list[bytes], path: str, lineno: int, plot: bool) -> int:
+    """Scan ``lines`` one by one with the exact checks (the reference path)."""
+    events = 0
+    cycles = part.current
+    raw_decode = DECODER.raw_decode
+    get_cycle = CYCLE_FIELDS
+    handlers = _HANDLERS
+    phase = part.phase
+    low, high = -LIMIT, LIMIT  # lateness feeds float arithmetic: keep it in int64
+    try:
+        for raw in lines:
+            lineno += 1
+            try:
+                line = raw.decode()
+            except UnicodeDecodeError as exc:
+                raise LogInputError(
+                    path, lineno, f"not valid UTF-8 (byte {exc.start + 1} of the line)"
+                ) from None
+            try:
+                obj, end = raw_decode(line)
+            except (ValueError, RecursionError):
+                if not line.strip(JSON_WS):
+                    continue  # blank
+                if line[0] not in JSON_WS:
+                    raise not_json(line, path, lineno) from None
+                try:  # leading whitespace: raw_decode does not skip it
+                    obj, end = raw_decode(line, len(line) - len(line.lstrip(JSON_WS)))
+                except (ValueError, RecursionError):
+                    raise not_json(line, path, lineno) from None
+            rest = len(line) - end
+            if rest and line[end:].strip(JSON_WS):
+                raise not_json(line, path, lineno)
+            if type(obj) is not dict:
+                continue
+            event = obj.get("event")
+            if event == "cycle":
+                events += 1
+                try:
+                    (
+                        scheduler,
+                        pid,
+                        task,
+                        index,
+                        slot,
+                        nominal,
+                        started,
+                        ended,
+                        lateness,
+                        jitter,
+                        exec_ns,
+                        skipped,
+                        faulted,
+                        overrun,
+                    ) = get_cycle(obj)
+                except KeyError:
+                    raise field_error("cycle", obj, path, lineno) from None
+                if not (
+                    type(scheduler) is str
+                    and type(pid) is int
+                    and type(task) is str
+                    and type(index) is int
+                    and type(slot) is int
+                    and type(nominal) is int
+                    and type(started) is int
+                    and type(ended) is int
+                    and type(lateness) is int
+                    and low <= lateness < high
+                    and (jitter is None or type(jitter) is int)
+                    and type(exec_ns) is int
+                    and type(skipped) is int
+                    and 0 <= skipped < high
+                    and type(faulted) is bool
+                    and type(overrun) is bool
+                ):
+                    raise field_error("cycle", obj, path, lineno)
+                key = (host_of("cycle", obj, path, lineno), pid, scheduler, task)
+                t = cycles.get(key)
+                if t is None:
+                    # A task's first event, and any that breaks continuity, get the
+                    # full check (every int within int64). In between, index and slot
+                    # only step by 1 + skipped, so they cannot run away unchecked.
+                    checked("cycle", obj, path, lineno)
+                    t = _new_cycles(part, key, index, slot, skipped, (path, lineno), plot)
+                elif index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
+                    checked("cycle", obj, path, lineno)
+                    t.step_break((path, lineno), index, slot, skipped)
+                elif phase and not (low <= nominal < high and low <= started < high):
+                    checked("cycle", obj, path, lineno)  # --phase stores them as int64
+                t.last_index = index
+                t.last_slot = slot
+                if skipped:
+                    t.skipped += skipped
+                if faulted:
+                    t.faults += 1
+                if overrun:
+                    t.overruns += 1
+                buf = t.buf
+                buf.append(lateness)
+                if len(buf) >= 4096:
+                    t.flush()
+                if plot and t.plot is not None:
+                    t.plot.add(index, lateness)
+                if t.phase is not None:
+                    t.phase.add(nominal, started)
+            elif type(event) is str:
+                handler = handlers.get(event)
+                if handler is not None:
+                    events += 1
+                    handler(part, obj, (path, lineno), plot)
+    finally:
+        part.events += events
+    return lineno
 
 
 def default_jobs() -> int:
@@ -517,18 +647,20 @@ def _chunks(path: str, jobs: int) -> list[_Chunk]:
     return [(path, 0, None, size)]
 
 
-def _scan_parallel(plan: list[_Chunk], jobs: int, plot: bool) -> list[Partial]:
+def _scan_parallel(
+    plan: list[_Chunk], jobs: int, plot: bool, phase: bool = False
+) -> list[Partial]:
     # This process scans the biggest chunk itself, saving one worker's start-up.
     mine = max(range(len(plan)), key=lambda i: plan[i][3])
     # spawn, not fork: the caller may have threads, and fork would copy them half-held.
     with ProcessPoolExecutor(max_workers=jobs - 1, mp_context=get_context("spawn")) as pool:
         futures = {
-            i: pool.submit(scan_chunk, p, start, stop, plot)
+            i: pool.submit(scan_chunk, p, start, stop, plot, phase)
             for i, (p, start, stop, _) in enumerate(plan)
             if i != mine
         }
         p, start, stop, _ = plan[mine]
-        own = scan_chunk(p, start, stop, plot)
+        own = scan_chunk(p, start, stop, plot, phase)
         return [own if i == mine else futures[i].result() for i in range(len(plan))]
 
 
@@ -549,22 +681,29 @@ def merge(plan: Sequence[_Chunk], parts: Sequence[Partial]) -> Partial:
     return merged
 
 
-def scan(paths: Sequence[str], *, jobs: int = 1, plot: bool = False) -> Partial:
+def scan(
+    paths: Sequence[str], *, jobs: int = 1, plot: bool = False, phase: bool = False
+) -> Partial:
     """Scan ``paths`` in order into one ``Partial``, as one stream; ``LogInputError`` on
     bad input.
 
     ``jobs > 1`` splits big plain files into byte ranges, scanned by this
     process and ``jobs - 1`` workers; the merged result is the same as one
     sequential pass (which is what is done when a seam cannot be merged exactly).
+    ``phase`` keeps every run's instants for ``--phase`` (``_logphase``).
     """
     plan = [chunk for p in paths for chunk in _chunks(p, jobs)]
+    part: Partial | None = None
     if len(plan) > len(paths):
-        try:
-            return merge(plan, _scan_parallel(plan, jobs, plot))
-        except (OSError, BrokenProcessPool, NeedSequential):
-            pass  # no semaphores, a worker killed, an inexact seam: one pass
-    part = Partial(paths[0] if paths else "")
-    for p in paths:
-        _scan_into(part, p, 0, None, plot)
-    part.current.clear()
+        # no semaphores, a worker killed, an inexact seam: one pass
+        with contextlib.suppress(OSError, BrokenProcessPool, NeedSequential):
+            extra = (phase,) if phase else ()
+            part = merge(plan, _scan_parallel(plan, jobs, plot, *extra))
+    if part is None:
+        part = Partial(paths[0] if paths else "", phase=phase)
+        for p in paths:
+            _scan_into(part, p, 0, None, plot)
+        part.current.clear()
+    order = {p: i for i, p in enumerate(paths)}
+    part.clashes.sort(key=lambda c: (order.get(c[2][0], 0), c[2][1]))
     return part

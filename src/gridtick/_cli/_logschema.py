@@ -12,7 +12,9 @@ before them still reads, with the documented default (``cycle_window``'s
 ``paused`` and ``segment`` are 0 in a 0.1 log). When present they are checked
 like the others. ``cycle_window``'s ``drift_ci_ns_per_cycle`` (a number >= 0 or
 null) is read by the scan itself: absent is not 0 but "not logged", which the
-report tells apart from null ("too few cycles").
+report tells apart from null ("too few cycles"). Every event's ``host`` (0.2: the
+machine, bound with ``pid``) is optional too: absent is ``""``, present it must be a
+string. ``scheduler_started``'s ``timebase`` (0.2) is ``"monotonic"`` when absent.
 """
 
 from __future__ import annotations
@@ -41,13 +43,16 @@ __all__ = [
     "Where",
     "checked",
     "field_error",
+    "host_of",
     "not_json",
     "optional",
+    "timebase_of",
 ]
 
-TaskKey = tuple[int, str, str, int]
-"""``(pid, scheduler, task, instance)``: one task instance of one scheduler of one
-process. ``instance`` counts the ``task_removed`` events of that name seen before
+TaskKey = tuple[str, int, str, str, int]
+"""``(host, pid, scheduler, task, instance)``: one task instance of one scheduler of one
+process of one machine (``host`` is ``""`` in logs written before 0.2, which lack
+it). ``instance`` counts the ``task_removed`` events of that name seen before
 (0 for the first task of that name; a name added again after its removal is 1, ...)."""
 
 Where = tuple[str, int]
@@ -257,3 +262,24 @@ def optional(event: str, obj: dict[str, Any], path: str, line: int) -> list[Any]
             raise _bad(event, name, kind, value, path, line)
         out.append(value)
     return out
+
+
+def host_of(event: str, obj: dict[str, Any], path: str, line: int) -> str:
+    """An event's ``host`` (``""`` when absent: a log written before 0.2), validated."""
+    host = obj.get("host", "")
+    if type(host) is not str:
+        raise _bad(event, "host", STR, host, path, line)
+    return host
+
+
+def timebase_of(obj: dict[str, Any], path: str, line: int) -> str:
+    """``scheduler_started``'s ``timebase`` (``"monotonic"`` when absent), validated."""
+    timebase = obj.get("timebase", "monotonic")
+    if timebase not in ("monotonic", "realtime"):
+        text = json.dumps(timebase, default=repr)[:40]
+        raise LogInputError(
+            path,
+            line,
+            f'scheduler_started event: "timebase" must be "monotonic" or "realtime" (got {text})',
+        )
+    return str(timebase)

@@ -446,7 +446,7 @@ def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
         layout="constrained",
     )
     for ax, r in zip(axes[:, 0], reports, strict=True):
-        key = (r.pid, r.scheduler, r.task, r.instance)
+        key = (r.host, r.pid, r.scheduler, r.task, r.instance)
         c, w = scanned.cycles.get(key), scanned.windows.get(key)
         if c is not None and c.plot is not None:
             xs, los, his = c.plot.series()

@@ -1,0 +1,156 @@
+"""The audit's fast path: a block of log lines decoded at once, typed, by msgspec.
+
+A block of whole lines becomes one JSON array (each newline followed by a
+comma, so a line holding two values, a value over two lines or a blank line
+cannot decode), decoded in C into ``Cycle`` structs (only the fields the audit
+reads, each with the type ``_logschema`` requires) or, for the other gridtick
+events, structs of the fields their handlers read. A block that does not
+decode (a line of another library, bad JSON, a wrong type, a value out of
+range, invalid UTF-8) returns ``None`` and is read line by line by ``_logscan``
+with the exact messages: this path only ever accepts what that one accepts,
+with the same values.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Annotated, Any, Final, Union
+
+import msgspec
+
+from ._logacc import CycleAcc
+from ._logschema import OPTIONAL, SPECS, Where
+
+__all__ = ["Cycle", "scan_block"]
+
+_I64 = Annotated[int, msgspec.Meta(ge=-(1 << 63), le=(1 << 63) - 1)]
+_COUNT = Annotated[int, msgspec.Meta(ge=0, le=(1 << 63) - 1)]
+
+
+class Cycle(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
+    """A ``cycle`` event's fields (``_logschema.SPECS["cycle"]``, plus ``host``)."""
+
+    scheduler: str
+    pid: int
+    task: str
+    index: int
+    slot: int
+    nominal_ns: _I64
+    start_ns: _I64
+    end_ns: int
+    lateness_ns: _I64
+    jitter_ns: int | None
+    exec_ns: int
+    skipped: _COUNT
+    faulted: bool
+    overrun: bool
+    host: str = ""
+
+
+_EXTRA: Final[dict[str, tuple[str, ...]]] = {
+    "scheduler_started": ("timebase",),
+    "cycle_window": ("drift_ci_ns_per_cycle",),
+    "task_failed": ("exception", "error"),
+}
+
+
+def _rare(event: str) -> type[msgspec.Struct]:
+    names = [name for name, _ in SPECS[event]]
+    names += [name for name, _ in OPTIONAL.get(event, ())]
+    names += ["host", *_EXTRA.get(event, ())]
+    return msgspec.defstruct(
+        "Event_" + event,
+        [(name, Any, msgspec.UNSET) for name in names],
+        tag_field="event",
+        tag=event,
+    )
+
+
+_RARE: Final = tuple(_rare(event) for event in SPECS if event != "cycle")
+_ITEM: Any = Union[(Cycle, *_RARE, None)]
+_DECODER: Final = msgspec.json.Decoder(list[_ITEM])
+_UNSET: Final = msgspec.UNSET
+_CYCLE_NAMES: Final = [name for name, _ in SPECS["cycle"]]
+
+
+def as_dict(obj: msgspec.Struct) -> dict[str, Any]:
+    """The event as the stdlib decoder gives it (the fields a handler reads)."""
+    out: dict[str, Any] = {"event": type(obj).__struct_config__.tag}
+    for name in obj.__struct_fields__:
+        value = getattr(obj, name)
+        if value is not _UNSET:
+            out[name] = value
+    return out
+
+
+def cycle_dict(c: Cycle) -> dict[str, Any]:
+    """A ``Cycle`` as the stdlib decoder gives it (for the full checks)."""
+    out = {name: getattr(c, name) for name in _CYCLE_NAMES}
+    out["event"] = "cycle"
+    return out
+
+
+Rare = Callable[[Any, dict[str, Any], Where, bool], None]
+Break = Callable[[Any, tuple[str, int, str, str], Cycle, Where, bool], CycleAcc]
+
+
+def scan_block(
+    part: Any, block: bytes, path: str, lineno: int, plot: bool, rare: Rare, first: Break
+) -> int | None:
+    """Scan ``block`` (whole lines, the first is line ``lineno + 1``) into ``part``;
+    the last line's number, or ``None`` (nothing done) if it must be read line by line.
+
+    ``rare(part, event, where, plot)`` handles an event other than ``cycle``;
+    ``first(part, name, cycle, where, plot)`` a task's first record or one that
+    breaks continuity (full checks), returning its accumulator.
+    """
+    if not block.isascii():
+        try:
+            block.decode()
+        except UnicodeDecodeError:
+            return None
+    try:
+        objs = _DECODER.decode(b"[" + block.replace(b"\n", b"\n,") + b"null]")
+    except msgspec.DecodeError:  # ValidationError included
+        return None
+    lines = block.count(b"\n")
+    if len(objs) != lines + 1:  # a line with top-level commas: two values
+        return None
+    part.events += lines - objs.count(None) + 1  # the last null closes the array
+    _rows(part, objs, path, lineno, plot, rare, first)
+    return lineno + lines
+
+
+def _rows(
+    part: Any, objs: list[Any], path: str, lineno: int, plot: bool, rare: Rare, first: Break
+) -> None:
+    """The decoded block, a record at a time (columns through ``attrgetter`` and
+    ``map`` measured slower: a specialized attribute load beats them)."""
+    cycles = part.current
+    phase = part.phase
+    for i, c in enumerate(objs, lineno + 1):
+        if c.__class__ is Cycle:
+            t = cycles.get((c.host, c.pid, c.scheduler, c.task))
+            index = c.index
+            slot = c.slot
+            skipped = c.skipped
+            if t is None or index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
+                t = first(part, (c.host, c.pid, c.scheduler, c.task), c, (path, i), plot)
+            t.last_index = index
+            t.last_slot = slot
+            if skipped:
+                t.skipped += skipped
+            if c.faulted:
+                t.faults += 1
+            if c.overrun:
+                t.overruns += 1
+            buf = t.buf
+            buf.append(c.lateness_ns)
+            if len(buf) >= 4096:
+                t.flush()
+            if plot and t.plot is not None:
+                t.plot.add(index, c.lateness_ns)
+            if phase:
+                t.phase.add(c.nominal_ns, c.start_ns)
+        elif c is not None:
+            rare(part, as_dict(c), (path, i), plot)
