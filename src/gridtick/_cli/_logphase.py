@@ -28,8 +28,9 @@ from array import array
 from dataclasses import dataclass
 from itertools import combinations
 from operator import sub
+from typing import Any
 
-__all__ = ["PhaseAcc", "PhasePair", "Process", "pairs"]
+__all__ = ["PhaseAcc", "PhasePair", "Process", "pairs", "table", "to_json"]
 
 Process = tuple[str, int, str]
 """``(host, pid, scheduler)``."""
@@ -150,3 +151,71 @@ def pairs(
                 )
             )
     return out
+
+
+def _us(ns: int | None) -> str:
+    return "—" if ns is None else f"{ns / 1000:,.1f}"
+
+
+def _who(p: Process) -> str:
+    host, pid, scheduler = p
+    return (f"{host}/" if host else "") + f"{pid}/{scheduler}"
+
+
+def table(found: list[PhasePair]) -> Any:
+    """The ``--phase`` table (rich)."""
+    from rich.table import Table
+    from rich.text import Text
+
+    out = Table(
+        title="gridtick audit --phase (start of the same slot, b - a, in µs)",
+        title_justify="left",
+    )
+    for name, justify in (
+        ("task", "left"),
+        ("period", "right"),
+        ("timebase", "left"),
+        ("a (host/pid/scheduler)", "left"),
+        ("b", "left"),
+        ("slots", "right"),
+        ("offset p50", "right"),
+        ("|Δ| p50", "right"),
+        ("|Δ| p99", "right"),
+        ("|Δ| max", "right"),
+    ):
+        out.add_column(name, justify=justify)  # type: ignore[arg-type]  # literal names
+    for p in found:
+        out.add_row(
+            Text(p.task),  # names come from the log: never markup
+            _us(p.period_ns),
+            p.timebase,
+            Text(_who(p.a)),
+            Text(_who(p.b)),
+            f"{p.count:,}",
+            _us(p.offset_ns),
+            _us(p.p50_ns),
+            _us(p.p99_ns),
+            _us(p.max_ns),
+        )
+    return out
+
+
+def to_json(found: list[PhasePair]) -> list[dict[str, Any]]:
+    """The ``--phase`` part of ``--json`` (``phase``)."""
+
+    def who(p: Process) -> dict[str, Any]:
+        return {"host": p[0] or None, "pid": p[1], "scheduler": p[2]}
+
+    return [
+        {
+            "task": p.task,
+            "period_ns": p.period_ns,
+            "timebase": p.timebase,
+            "a": who(p.a),
+            "b": who(p.b),
+            "slots": p.count,
+            "offset_ns": p.offset_ns,
+            "abs_ns": {"p50": p.p50_ns, "p99": p.p99_ns, "max": p.max_ns},
+        }
+        for p in found
+    ]

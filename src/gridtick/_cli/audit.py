@@ -72,6 +72,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from . import _logphase
 from ._auditreport import (
     Accounting,
     AnomalyEvents,
@@ -80,6 +81,7 @@ from ._auditreport import (
     Violation,
 )
 from ._auditreport import reports as _reports
+from ._logpart import clash_message
 from ._logscan import Decimator, LogInputError, Partial, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
@@ -130,6 +132,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--plot", metavar="FILE.png", help="draw lateness per task (needs matplotlib)"
     )
     parser.add_argument(
+        "--phase",
+        action="store_true",
+        help=(
+            "also report how far apart processes start the same slot of a task (same name "
+            "and period, on a realtime timebase or on one host), from the cycle events"
+        ),
+    )
+    parser.add_argument(
         "--jobs",
         metavar="N",
         help="worker processes for big plain files (default: the CPUs available)",
@@ -151,6 +161,7 @@ class _Options:
     json_path: str | None
     plot_path: Path | None
     jobs: int
+    phase: bool
 
 
 def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
@@ -272,6 +283,7 @@ def _options(args: argparse.Namespace) -> _Options:
         json_path=args.json,
         plot_path=plot,
         jobs=jobs,
+        phase=bool(args.phase),
     )
 
 
@@ -291,9 +303,11 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
     from rich.table import Table
     from rich.text import Text
 
+    hosts = any(r.host for r in reports)  # a log before 0.2 has none: its table is as it was
     table = Table(title="gridtick audit (lateness in µs)", title_justify="left")
     for name, justify in (
         ("task", "left"),
+        *((("host", "left"),) if hosts else ()),
         ("scheduler", "left"),
         ("pid", "right"),
         ("mode", "left"),
@@ -312,7 +326,7 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         ("verdict", "left"),
         ("slots", "left"),
     ):
-        table.add_column(name, justify=justify)  # type: ignore[arg-type]  # literal names
+        table.add_column(name, justify=justify)  # type: ignore[arg-type,unused-ignore]
     for i, r in enumerate(reports):
         lat = r.lateness
         p99 = "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
@@ -325,6 +339,7 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         table.add_row(
             # Text(), not str: names come from the log and must not be read as markup.
             Text(name, style="bold red" if i in failed else ""),
+            *((Text(r.host or "—"),) if hosts else ()),
             Text(r.scheduler),
             str(r.pid),
             Text(r.mode or "—"),
@@ -346,11 +361,12 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
     return table
 
 
-def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
+def _task_json(r: TaskReport, ok: bool, hosts: bool) -> dict[str, Any]:
     lat = r.lateness
     acc = r.accounting
     a = r.anomalies
     return {
+        **({"host": r.host or None} if hosts else {}),
         "pid": r.pid,
         "scheduler": r.scheduler,
         "task": r.task,
@@ -400,10 +416,15 @@ def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
 
 
 def _document(
-    o: _Options, scanned: Partial, reports: Sequence[TaskReport], violations: Sequence[Violation]
+    o: _Options,
+    scanned: Partial,
+    reports: Sequence[TaskReport],
+    violations: Sequence[Violation],
+    phase: list[_logphase.PhasePair] | None = None,
 ) -> dict[str, Any]:
     failed = {id(v.report) for v in violations}
-    return {
+    hosts = any(r.host for r in reports)  # "host" only in a document of logs that have it
+    doc: dict[str, Any] = {
         "schema": SCHEMA,
         "files": list(o.logs),
         "lines": scanned.lines,
@@ -415,9 +436,10 @@ def _document(
             "max_faults": o.max_faults,
             "max_overruns": o.max_overruns,
         },
-        "tasks": [_task_json(r, id(r) not in failed) for r in reports],
+        "tasks": [_task_json(r, id(r) not in failed, hosts) for r in reports],
         "violations": [
             {
+                **({"host": v.report.host or None} if hosts else {}),
                 "pid": v.report.pid,
                 "scheduler": v.report.scheduler,
                 "task": v.report.task,
@@ -432,6 +454,9 @@ def _document(
         "ok": not violations,
         "exit_code": 1 if violations else 0,
     }
+    if phase is not None:
+        doc["phase"] = _logphase.to_json(phase)
+    return doc
 
 
 def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
@@ -513,9 +538,15 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     o = _options(args)
     try:
-        scanned = scan(o.logs, jobs=o.jobs, plot=o.plot_path is not None)
+        scanned = scan(o.logs, jobs=o.jobs, plot=o.plot_path is not None, phase=o.phase)
     except LogInputError as exc:
         print(f"gridtick audit: error: {exc}", file=sys.stderr)
+        return 2
+    if scanned.clashes:
+        proc, first, again = scanned.clashes[0]
+        more = len(scanned.clashes) - 1
+        also = f" ({more} more)" if more else ""
+        print(f"gridtick audit: error: {clash_message(proc, first, again)}{also}", file=sys.stderr)
         return 2
     names = ", ".join(o.logs)
     if not scanned.events:
@@ -552,9 +583,27 @@ def _run(args: argparse.Namespace) -> int:
     else:
         summary = f"{len(reports)} task(s) within thresholds"
     console.print(Text(summary), soft_wrap=True)
+    phase = None
+    if o.phase:
+        runs = {
+            key: c.phase
+            for key, c in scanned.cycles.items()
+            if c.phase is not None and (o.tasks is None or key[3] in o.tasks)
+        }
+        phase = _logphase.pairs(runs, scanned.timebases)
+        if phase:
+            console.print(_logphase.table(phase))
+        else:
+            console.print(
+                Text(
+                    "--phase: no two processes to compare (the same task name and period, "
+                    "with cycle events, on a realtime timebase or on one host)"
+                ),
+                soft_wrap=True,
+            )
 
     if o.json_path is not None:
-        _write_json(o.json_path, _document(o, scanned, reports, violations))
+        _write_json(o.json_path, _document(o, scanned, reports, violations, phase))
     if o.plot_path is not None:
         _plot(o.plot_path, scanned, reports)
     return 1 if violations else 0

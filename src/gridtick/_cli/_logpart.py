@@ -1,0 +1,325 @@
+"""What a scan of a log chunk finds (``Partial``), and the events other than ``cycle``.
+
+``_logscan`` reads the lines and runs the ``cycle`` hot path; every other gridtick
+event goes to its handler here (``HANDLERS``), which validates it and adds it to
+the chunk's ``Partial``. Partials of consecutive chunks merge with ``extend``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+from ._logacc import PAUSED, SEGMENT, AnomalyAcc, CycleAcc, LiveAcc
+from ._logphase import PhaseAcc
+from ._logschema import (
+    LogInputError,
+    TaskKey,
+    Where,
+    checked,
+    host_of,
+    optional,
+    timebase_of,
+)
+from ._logwin import WindowAcc
+
+__all__ = ["HANDLERS", "Name", "Partial", "Proc", "clash_message", "new_cycles"]
+
+Name = tuple[str, int, str, str]
+"""``(host, pid, scheduler, task)``: a task name, whichever instance."""
+
+Proc = tuple[str, int, str]
+"""``(host, pid, scheduler)``: one scheduler of one process."""
+
+
+@dataclass(slots=True)
+class Partial:
+    """Everything one scan of one chunk found (picklable: it crosses process boundaries)."""
+
+    path: str
+    lines: int = 0
+    """Lines read (count)."""
+    events: int = 0
+    """gridtick events seen (count)."""
+    error: tuple[int | None, str] | None = None
+    """``(chunk-local line or None, reason)`` of the first unreadable input."""
+    cycles: dict[TaskKey, CycleAcc] = field(default_factory=dict)
+    windows: dict[TaskKey, WindowAcc] = field(default_factory=dict)
+    anomalies: dict[TaskKey, AnomalyAcc] = field(default_factory=dict)
+    live: dict[TaskKey, LiveAcc] = field(default_factory=dict)
+    modes: dict[Proc, str] = field(default_factory=dict)
+    """``(host, pid, scheduler)`` -> ``mode`` of its ``scheduler_started``."""
+    timebases: dict[Proc, str] = field(default_factory=dict)
+    """``(host, pid, scheduler)`` -> ``timebase`` of its ``scheduler_started``."""
+    started: dict[Proc, Where] = field(default_factory=dict)
+    """Where each scheduler's ``scheduler_started`` is."""
+    clashes: list[tuple[Proc, Where, Where]] = field(default_factory=list)
+    """A ``scheduler_started`` seen again: the key, the first and the second."""
+    removed: dict[Name, int] = field(default_factory=dict)
+    """``task_removed`` events per name (count): the instance its next events belong to."""
+    current: dict[Name, CycleAcc] = field(default_factory=dict)
+    """While scanning: the accumulator each name's ``cycle`` events go to."""
+    phase: bool = False
+    """Keep every run's instants (``--phase``)."""
+
+    def key(self, host: str, pid: int, scheduler: str, task: str) -> TaskKey:
+        """The instance a name's event belongs to at this point of the stream."""
+        return (host, pid, scheduler, task, self.removed.get((host, pid, scheduler, task), 0))
+
+    def relocate(self, offset: int) -> None:
+        """Make every stored line number file-absolute (this chunk starts after ``offset``)."""
+        if not offset:
+            return
+        for c in self.cycles.values():
+            c.relocate(self.path, offset)
+        for w in self.windows.values():
+            w.relocate(self.path, offset)
+        for v in self.live.values():
+            v.relocate(self.path, offset)
+        for proc, (path, line) in self.started.items():
+            self.started[proc] = (path, line + offset)
+        self.clashes = [  # both in this chunk
+            (proc, (path, first + offset), (path, second + offset))
+            for proc, (path, first), (_, second) in self.clashes
+        ]
+
+    def extend(self, later: Partial) -> None:
+        """Fold in ``later`` (the next chunk or file, in order); ``NeedSequential`` if
+        that cannot be done exactly."""
+        self.lines += later.lines
+        self.events += later.events
+
+        def mine(key: TaskKey) -> TaskKey:  # later's instance numbers continue ours
+            host, pid, scheduler, task, instance = key
+            name = (host, pid, scheduler, task)
+            return (host, pid, scheduler, task, self.removed.get(name, 0) + instance)
+
+        # The live-set events first: those before later's first record of an instance
+        # apply to our records of it.
+        for key, v in later.live.items():
+            k = mine(key)
+            c = self.cycles.get(k)
+            if c is not None:
+                v.replay(c)
+            ours = self.live.get(k)
+            if ours is None:
+                if c is not None:
+                    v.lead = []
+                self.live[k] = v
+            else:
+                ours.extend(v, keep_lead=c is None)
+        for key, c in later.cycles.items():
+            k = mine(key)
+            mc = self.cycles.get(k)
+            if mc is None:
+                lead = self.live.get(k)
+                if lead is not None:
+                    c.adopt_lead(lead.lead_segment())
+                self.cycles[k] = c
+            else:
+                mc.extend(c)
+        for key, w in later.windows.items():
+            k = mine(key)
+            mw = self.windows.get(k)
+            if mw is None:
+                self.windows[k] = w
+            else:
+                mw.extend(w)
+        for key, a in later.anomalies.items():
+            self.anomalies.setdefault(mine(key), AnomalyAcc()).extend(a)
+        self.modes.update(later.modes)
+        self.timebases.update(later.timebases)
+        for proc, at in later.started.items():
+            first = self.started.get(proc)
+            if first is None:
+                self.started[proc] = at
+            else:
+                self.clashes.append((proc, first, at))
+        self.clashes += later.clashes
+        for name, count in later.removed.items():
+            self.removed[name] = self.removed.get(name, 0) + count
+
+
+# --- the rare events ------------------------------------------------------------------------
+
+
+def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    values = checked("cycle_window", obj, *at)
+    paused, segment = optional("cycle_window", obj, *at)
+    scheduler, pid, task = values[:3]
+    host = host_of("cycle_window", obj, *at)
+    drift = obj["drift_ns_per_cycle"]
+    if type(drift) is float and not math.isfinite(drift):  # 1e999 parses as inf
+        raise LogInputError(*at, f'cycle_window event: "drift_ns_per_cycle" is {drift}')
+    key = part.key(host, pid, scheduler, task)
+    w = part.windows.get(key)
+    if w is None:
+        w = part.windows[key] = WindowAcc(plot)
+    w.add(at, values, paused, segment, _drift_ci(obj, at))
+
+
+def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
+    """A window's ``drift_ci_ns_per_cycle`` (0.2): ``(present, value)``; null is allowed."""
+    if "drift_ci_ns_per_cycle" not in obj:
+        return False, None
+    ci = obj["drift_ci_ns_per_cycle"]
+    if ci is None:
+        return True, None
+    if type(ci) is int:  # JSON has one number type
+        ci = float(ci)
+    if type(ci) is not float or not (math.isfinite(ci) and ci >= 0):
+        raise LogInputError(
+            *at,
+            'cycle_window event: "drift_ci_ns_per_cycle" must be a finite number >= 0 '
+            f"or null (got {json.dumps(ci, default=repr)[:40]})",
+        )
+    return True, ci
+
+
+def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, mode, *_ = checked("scheduler_started", obj, *at)
+    proc = (host_of("scheduler_started", obj, *at), pid, scheduler)
+    timebase = timebase_of(obj, *at)
+    first = part.started.get(proc)
+    if first is not None:
+        part.clashes.append((proc, first, at))  # refused by the audit, never merged
+        return
+    part.started[proc] = at
+    part.modes[proc] = mode
+    part.timebases[proc] = timebase
+
+
+def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    # scheduler_stopped: its totals span all tasks; task_added: a new instance shows
+    # itself by its own events (a re-added name may be logged before the old one's
+    # task_removed, so the add itself does not split instances).
+    checked(obj["event"], obj, *at)
+    host_of(obj["event"], obj, *at)
+
+
+def _on_slot_skipped(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, _index, skipped, _slot = checked("slot_skipped", obj, *at)
+    host = host_of("slot_skipped", obj, *at)
+    a = part.anomalies.setdefault(part.key(host, pid, scheduler, task), AnomalyAcc())
+    a.slot_skipped += 1
+    a.slots_reported_skipped += skipped
+
+
+def _on_overrun(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, *_ = checked("task_overrun", obj, *at)
+    key = part.key(host_of("task_overrun", obj, *at), pid, scheduler, task)
+    part.anomalies.setdefault(key, AnomalyAcc()).task_overrun += 1
+
+
+def _on_failed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, _index = checked("task_failed", obj, *at)
+    host = host_of("task_failed", obj, *at)
+    a = part.anomalies.setdefault(part.key(host, pid, scheduler, task), AnomalyAcc())
+    a.task_failed += 1
+    text = obj.get("exception")
+    if not isinstance(text, str) or not text.strip():
+        text = obj.get("error")  # the scheduler also logs repr(exc) under "error"
+    if isinstance(text, str) and text.strip():
+        a.last_error = text.strip().splitlines()[-1][:200]
+
+
+def _live(part: Partial, host: str, pid: int, scheduler: str, task: str) -> LiveAcc:
+    key = part.key(host, pid, scheduler, task)
+    v = part.live.get(key)
+    if v is None:
+        v = part.live[key] = LiveAcc()
+    return v
+
+
+def _on_paused(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, _at_ns = checked("task_paused", obj, *at)
+    v = _live(part, host_of("task_paused", obj, *at), pid, scheduler, task)
+    v.pauses += 1
+    v.paused_now = True
+
+
+def _on_resumed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, _at_ns, paused = checked("task_resumed", obj, *at)
+    host = host_of("task_resumed", obj, *at)
+    v = _live(part, host, pid, scheduler, task)
+    v.paused_now = False
+    v.resumed_paused += paused
+    c = part.current.get((host, pid, scheduler, task))
+    if c is not None:
+        c.resumed(paused)
+    elif paused:
+        v.lead_op(PAUSED, paused)
+
+
+def _on_rescheduled(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, _period, _offset, _first, segment = checked("task_rescheduled", obj, *at)
+    host = host_of("task_rescheduled", obj, *at)
+    v = _live(part, host, pid, scheduler, task)
+    v.rescheduled += 1
+    c = part.current.get((host, pid, scheduler, task))
+    if c is not None:
+        c.rescheduled(segment)
+    else:
+        v.lead_op(SEGMENT, segment)
+
+
+def _on_removed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, _at_ns, cycles, skipped, paused = checked("task_removed", obj, *at)
+    host = host_of("task_removed", obj, *at)
+    v = _live(part, host, pid, scheduler, task)
+    v.removed, v.removed_at = (cycles, skipped, paused), at
+    name = (host, pid, scheduler, task)
+    part.removed[name] = part.removed.get(name, 0) + 1  # later events: the next instance
+    part.current.pop(name, None)
+
+
+def new_cycles(
+    part: Partial, name: Name, index: int, slot: int, skipped: int, at: Where, plot: bool
+) -> CycleAcc:
+    """The accumulator of a name's first ``cycle`` event in this chunk (for its instance)."""
+    key = part.key(*name)
+    v = part.live.get(key)
+    segment = None if v is None else v.lead_segment()
+    if segment is None:
+        c = CycleAcc(index, slot, skipped, at, plot, 0 if index == 0 else None)
+    else:
+        c = CycleAcc(index, slot, skipped, at, plot, segment, opens=True)
+    if part.phase:
+        c.phase = PhaseAcc()
+    part.cycles[key] = part.current[name] = c
+    return c
+
+
+Handler = Callable[[Partial, dict[str, Any], Where, bool], None]
+HANDLERS: Final[dict[str, Handler]] = {
+    "cycle_window": _on_window,
+    "scheduler_started": _on_started,
+    "scheduler_stopped": _on_checked,
+    "slot_skipped": _on_slot_skipped,
+    "task_overrun": _on_overrun,
+    "task_failed": _on_failed,
+    "task_added": _on_checked,
+    "task_removed": _on_removed,
+    "task_paused": _on_paused,
+    "task_resumed": _on_resumed,
+    "task_rescheduled": _on_rescheduled,
+}
+
+
+def clash_message(proc: Proc, first: Where, again: Where) -> str:
+    """The audit's refusal of a ``scheduler_started`` seen twice."""
+    host, pid, scheduler = proc
+    who = f"host {host!r}, " if host else ""
+    hint = (
+        "two runs under one key are never merged: audit their logs apart"
+        if host
+        else "logs without a host field (before 0.2) of several machines, or a scheduler "
+        "started again under its name: never merged, audit them apart"
+    )
+    return (
+        f"{again[0]}:{again[1]}: scheduler_started again for {who}pid {pid}, scheduler "
+        f"{scheduler!r} (first at {first[0]}:{first[1]}); {hint}"
+    )
