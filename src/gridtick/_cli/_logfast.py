@@ -128,14 +128,25 @@ def _rows(
     ``map`` measured slower: a specialized attribute load beats them)."""
     cycles = part.current
     phase = part.phase
+    # The accumulator of the last record of each task name, checked against the other
+    # three parts of its key: cheaper than hashing a 4-tuple of new strings per line.
+    # Forgotten at any event that may change ``part.current``.
+    seen: dict[str, tuple[CycleAcc, int, str, str]] = {}
     for i, c in enumerate(objs, lineno + 1):
         if c.__class__ is Cycle:
-            t = cycles.get((c.host, c.pid, c.scheduler, c.task))
+            e = seen.get(c.task)
+            if e is not None and e[1] == c.pid and e[2] == c.scheduler and e[3] == c.host:
+                t = e[0]
+            else:
+                t = cycles.get((c.host, c.pid, c.scheduler, c.task))
+                if t is not None:
+                    seen[c.task] = (t, c.pid, c.scheduler, c.host)
             index = c.index
             slot = c.slot
             skipped = c.skipped
             if t is None or index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
                 t = first(part, (c.host, c.pid, c.scheduler, c.task), c, (path, i), plot)
+                seen.clear()
             t.last_index = index
             t.last_slot = slot
             if skipped:
@@ -150,7 +161,8 @@ def _rows(
                 t.flush()
             if plot and t.plot is not None:
                 t.plot.add(index, c.lateness_ns)
-            if phase:
+            if phase and t.phase is not None:
                 t.phase.add(c.nominal_ns, c.start_ns)
         elif c is not None:
             rare(part, as_dict(c), (path, i), plot)
+            seen.clear()
