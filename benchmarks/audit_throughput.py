@@ -1,4 +1,4 @@
-"""Throughput of ``gridtick audit`` on a 1 000 000-line log.
+"""Throughput of ``gridtick audit`` on a per-cycle log (1 000 000 lines by default).
 
 Generates a realistic structlog JSON-lines log into /tmp: one GRID scheduler
 with two 1 ms tasks logging per-cycle ``cycle`` events, a ``cycle_window`` per
@@ -9,6 +9,11 @@ timestamp, as structlog's JSONRenderer writes it. Then it times the in-process
 ``gridtick audit`` ``run()`` on it and prints lines/s, CPU time and peak memory.
 
     python benchmarks/audit_throughput.py [--lines 1000000] [--jobs auto|N] [--keep]
+    python benchmarks/audit_throughput.py --lines 10000000 --keep --rounds 3
+
+``--rounds N`` runs the CLI instead, ``--jobs 1`` and the default interleaved, each in
+a fresh process (wall time, CPU time with its workers, peak RSS of the largest
+process), and prints the medians: on a shared machine one run is never enough.
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import json
 import os
 import random
 import resource
+import statistics
+import subprocess
 import sys
 import time
 import tracemalloc
@@ -181,6 +188,44 @@ def generate(path: Path, lines: int, seed: int = 1) -> int:
     return n
 
 
+def _audit_once(path: Path, jobs: str) -> tuple[float, float, float, int]:
+    """One ``gridtick audit`` in a fresh process: wall s, CPU s (with its workers),
+    peak RSS MiB of the largest process, exit status."""
+    argv = [sys.executable, "-m", "gridtick", "audit", str(path), "--json", os.devnull]
+    if jobs != "auto":
+        argv += ["--jobs", jobs]
+    t = time.perf_counter()
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, proc.returncode
+
+
+def _rounds(path: Path, lines: int, rounds: int, jobs: list[str]) -> None:
+    """Interleaved rounds of each ``--jobs`` setting, each run in a fresh process; medians."""
+    results: dict[str, list[tuple[float, float, float, int]]] = {j: [] for j in jobs}
+    for r in range(rounds):
+        for j in jobs:
+            wall, cpu, rss, rc = _audit_once(path, j)
+            results[j].append((wall, cpu, rss, rc))
+            print(
+                f"round {r + 1} --jobs {j}: exit {rc}, {wall:.2f} s = "
+                f"{lines / wall:,.0f} lines/s, CPU {cpu:.2f} s ({lines / cpu:,.0f} lines "
+                f"per CPU-second), peak RSS {rss:.0f} MiB",
+                flush=True,
+            )
+    for j, runs in results.items():
+        walls = [w for w, *_ in runs]
+        rate = [lines / w for w in walls]
+        cpus = [c for _, c, _, _ in runs]
+        print(
+            f"--jobs {j}: median {lines / statistics.median(walls):,.0f} lines/s "
+            f"(rounds {min(rate):,.0f}..{max(rate):,.0f}), median CPU "
+            f"{statistics.median(cpus):.2f} s, peak RSS {max(r for _, _, r, _ in runs):.0f} MiB"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--lines", type=int, default=1_000_000)
@@ -190,13 +235,19 @@ def main() -> int:
     parser.add_argument(
         "--tracemalloc", action="store_true", help="also trace allocations (much slower)"
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=0,
+        help="instead: N interleaved rounds of `--jobs 1` and the default, fresh processes",
+    )
     ns = parser.parse_args()
     from gridtick._cli import audit  # after argparse: --help stays instant
 
     path = Path(ns.path)
     if ns.keep and path.exists():
         with open(path, "rb") as f:
-            lines = sum(1 for _ in f)
+            lines = sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 24), b""))
     else:
         t = time.perf_counter()
         lines = generate(path, ns.lines)
@@ -204,6 +255,9 @@ def main() -> int:
             f"generated {lines:,} lines ({path.stat().st_size / 1e6:.0f} MB) "
             f"in {time.perf_counter() - t:.1f} s -> {path}"
         )
+    if ns.rounds:
+        _rounds(path, lines, ns.rounds, ["1", "auto"])
+        return 0
     audit_parser = argparse.ArgumentParser(prog="gridtick audit")
     audit.add_arguments(audit_parser)
     argv = [str(path), "--json", os.devnull]

@@ -1,8 +1,10 @@
 """``gridtick audit LOG [LOG...]``: check the timing gridtick schedulers logged, as a CI gate.
 
 Reads structlog JSON lines (plain or gzip, several files and processes merged,
-in the order given) and reports per task instance ``(pid, scheduler, task,
-instance)`` (a name added again after its ``task_removed`` is a new instance):
+in the order given) and reports per task instance ``(host, pid, scheduler, task,
+instance)`` (a name added again after its ``task_removed`` is a new instance;
+``host`` is ``""`` in logs before 0.2; a ``scheduler_started`` seen twice for one
+``(host, pid, scheduler)`` is refused, exit 2):
 cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
 (p50/p99/p99.9/max), the drift slope with the half-width of its 95 % interval and
 a verdict, and whether every grid slot of each segment is accounted for. The
@@ -32,7 +34,7 @@ is drifting when ``|drift| - drift_ci > max``),
      "files": [str], "lines": int, "events": int,
      "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
                     "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null},
-     "tasks": [{"pid": int, "scheduler": str, "task": str, "instance": int,
+     "tasks": [{"host": str|null, "pid": int, "scheduler": str, "task": str, "instance": int,
                 "mode": "grid"|"legacy"|null, "period_ns": int|null,
                 "source": "cycles"|"windows"|"anomalies"|"lifecycle",
                 "cycles": int|null, "skipped": int, "paused_slots": int,
@@ -47,11 +49,18 @@ is drifting when ``|drift| - drift_ci > max``),
                 "anomaly_events": {"slot_skipped": int, "task_overrun": int,
                                    "task_failed": int, "last_error": str|null},
                 "ok": bool}],
-     "violations": [{"pid": int, "scheduler": str, "task": str, "instance": int,
+     "violations": [{"host": str|null, "pid": int, "scheduler": str, "task": str,
+                     "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
-     "ok": bool, "exit_code": 0|1}
+     "ok": bool, "exit_code": 0|1,
+     "phase": [{"task": str, "period_ns": int, "timebase": str,
+                "a": {"host": str|null, "pid": int, "scheduler": str}, "b": {...},
+                "slots": int, "offset_ns": int|null,
+                "abs_ns": {"p50": int|null, "p99": int|null, "max": int|null}}]}
+
+``host`` only when the logs carry it; ``phase`` only with ``--phase`` (``_logphase``).
 
 All ``*_ns`` are integer nanoseconds. With source ``anomalies`` (only
 ``slot_skipped``/``task_overrun``/``task_failed`` seen) the counts are lower
