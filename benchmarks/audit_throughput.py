@@ -242,12 +242,10 @@ def main() -> int:
         help="instead: N interleaved rounds of `--jobs 1` and the default, fresh processes",
     )
     ns = parser.parse_args()
-    from gridtick._cli import audit  # after argparse: --help stays instant
-
     path = Path(ns.path)
     if ns.keep and path.exists():
-        with open(path, "rb") as f:
-            lines = sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 24), b""))
+        with open(path, "rb") as f:  # small reads: a child's peak RSS starts from ours
+            lines = sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 20), b""))
     else:
         t = time.perf_counter()
         lines = generate(path, ns.lines)
@@ -258,6 +256,8 @@ def main() -> int:
     if ns.rounds:
         _rounds(path, lines, ns.rounds, ["1", "auto"])
         return 0
+    from gridtick._cli import audit  # not before the rounds: their children start from us
+
     audit_parser = argparse.ArgumentParser(prog="gridtick audit")
     audit.add_arguments(audit_parser)
     argv = [str(path), "--json", os.devnull]

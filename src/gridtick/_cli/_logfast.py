@@ -109,11 +109,12 @@ def scan_block(
             block.decode()
         except UnicodeDecodeError:
             return None
+    body = block.replace(b"\n", b"\n,")
+    lines = len(body) - len(block)  # newlines: far cheaper than bytes.count here
     try:
-        objs = _DECODER.decode(b"[" + block.replace(b"\n", b"\n,") + b"null]")
+        objs = _DECODER.decode(b"".join((b"[", body, b"null]")))
     except msgspec.DecodeError:  # ValidationError included
         return None
-    lines = block.count(b"\n")
     if len(objs) != lines + 1:  # a line with top-level commas: two values
         return None
     part.events += lines - objs.count(None) + 1  # the last null closes the array
