@@ -1,8 +1,10 @@
 """``gridtick audit LOG [LOG...]``: check the timing gridtick schedulers logged, as a CI gate.
 
 Reads structlog JSON lines (plain or gzip, several files and processes merged,
-in the order given) and reports per task instance ``(pid, scheduler, task,
-instance)`` (a name added again after its ``task_removed`` is a new instance):
+in the order given) and reports per task instance ``(host, pid, scheduler, task,
+instance)`` (a name added again after its ``task_removed`` is a new instance;
+``host`` is ``""`` in logs before 0.2; a ``scheduler_started`` seen twice for one
+``(host, pid, scheduler)`` is refused, exit 2):
 cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
 (p50/p99/p99.9/max), the drift slope with the half-width of its 95 % interval and
 a verdict, and whether every grid slot of each segment is accounted for. The
@@ -32,7 +34,7 @@ is drifting when ``|drift| - drift_ci > max``),
      "files": [str], "lines": int, "events": int,
      "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
                     "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null},
-     "tasks": [{"pid": int, "scheduler": str, "task": str, "instance": int,
+     "tasks": [{"host": str|null, "pid": int, "scheduler": str, "task": str, "instance": int,
                 "mode": "grid"|"legacy"|null, "period_ns": int|null,
                 "source": "cycles"|"windows"|"anomalies"|"lifecycle",
                 "cycles": int|null, "skipped": int, "paused_slots": int,
@@ -47,11 +49,18 @@ is drifting when ``|drift| - drift_ci > max``),
                 "anomaly_events": {"slot_skipped": int, "task_overrun": int,
                                    "task_failed": int, "last_error": str|null},
                 "ok": bool}],
-     "violations": [{"pid": int, "scheduler": str, "task": str, "instance": int,
+     "violations": [{"host": str|null, "pid": int, "scheduler": str, "task": str,
+                     "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
-     "ok": bool, "exit_code": 0|1}
+     "ok": bool, "exit_code": 0|1,
+     "phase": [{"task": str, "period_ns": int, "timebase": str,
+                "a": {"host": str|null, "pid": int, "scheduler": str}, "b": {...},
+                "slots": int, "offset_ns": int|null,
+                "abs_ns": {"p50": int|null, "p99": int|null, "max": int|null}}]}
+
+``host`` only when the logs carry it; ``phase`` only with ``--phase`` (``_logphase``).
 
 All ``*_ns`` are integer nanoseconds. With source ``anomalies`` (only
 ``slot_skipped``/``task_overrun``/``task_failed`` seen) the counts are lower
@@ -72,6 +81,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from . import _logphase
 from ._auditreport import (
     Accounting,
     AnomalyEvents,
@@ -80,6 +90,7 @@ from ._auditreport import (
     Violation,
 )
 from ._auditreport import reports as _reports
+from ._logpart import clash_message
 from ._logscan import Decimator, LogInputError, Partial, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
@@ -130,6 +141,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--plot", metavar="FILE.png", help="draw lateness per task (needs matplotlib)"
     )
     parser.add_argument(
+        "--phase",
+        action="store_true",
+        help=(
+            "also report how far apart processes start the same slot of a task (same name "
+            "and period, on a realtime timebase or on one host), from the cycle events"
+        ),
+    )
+    parser.add_argument(
         "--jobs",
         metavar="N",
         help="worker processes for big plain files (default: the CPUs available)",
@@ -151,6 +170,7 @@ class _Options:
     json_path: str | None
     plot_path: Path | None
     jobs: int
+    phase: bool
 
 
 def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
@@ -272,6 +292,7 @@ def _options(args: argparse.Namespace) -> _Options:
         json_path=args.json,
         plot_path=plot,
         jobs=jobs,
+        phase=bool(args.phase),
     )
 
 
@@ -291,9 +312,11 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
     from rich.table import Table
     from rich.text import Text
 
+    hosts = any(r.host for r in reports)  # a log before 0.2 has none: its table is as it was
     table = Table(title="gridtick audit (lateness in µs)", title_justify="left")
     for name, justify in (
         ("task", "left"),
+        *((("host", "left"),) if hosts else ()),
         ("scheduler", "left"),
         ("pid", "right"),
         ("mode", "left"),
@@ -312,7 +335,7 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         ("verdict", "left"),
         ("slots", "left"),
     ):
-        table.add_column(name, justify=justify)  # type: ignore[arg-type]  # literal names
+        table.add_column(name, justify=justify)  # type: ignore[arg-type,unused-ignore]
     for i, r in enumerate(reports):
         lat = r.lateness
         p99 = "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
@@ -325,6 +348,7 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         table.add_row(
             # Text(), not str: names come from the log and must not be read as markup.
             Text(name, style="bold red" if i in failed else ""),
+            *((Text(r.host or "—"),) if hosts else ()),
             Text(r.scheduler),
             str(r.pid),
             Text(r.mode or "—"),
@@ -346,11 +370,12 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
     return table
 
 
-def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
+def _task_json(r: TaskReport, ok: bool, hosts: bool) -> dict[str, Any]:
     lat = r.lateness
     acc = r.accounting
     a = r.anomalies
     return {
+        **({"host": r.host or None} if hosts else {}),
         "pid": r.pid,
         "scheduler": r.scheduler,
         "task": r.task,
@@ -400,10 +425,15 @@ def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
 
 
 def _document(
-    o: _Options, scanned: Partial, reports: Sequence[TaskReport], violations: Sequence[Violation]
+    o: _Options,
+    scanned: Partial,
+    reports: Sequence[TaskReport],
+    violations: Sequence[Violation],
+    phase: list[_logphase.PhasePair] | None = None,
 ) -> dict[str, Any]:
     failed = {id(v.report) for v in violations}
-    return {
+    hosts = any(r.host for r in reports)  # "host" only in a document of logs that have it
+    doc: dict[str, Any] = {
         "schema": SCHEMA,
         "files": list(o.logs),
         "lines": scanned.lines,
@@ -415,9 +445,10 @@ def _document(
             "max_faults": o.max_faults,
             "max_overruns": o.max_overruns,
         },
-        "tasks": [_task_json(r, id(r) not in failed) for r in reports],
+        "tasks": [_task_json(r, id(r) not in failed, hosts) for r in reports],
         "violations": [
             {
+                **({"host": v.report.host or None} if hosts else {}),
                 "pid": v.report.pid,
                 "scheduler": v.report.scheduler,
                 "task": v.report.task,
@@ -432,6 +463,9 @@ def _document(
         "ok": not violations,
         "exit_code": 1 if violations else 0,
     }
+    if phase is not None:
+        doc["phase"] = _logphase.to_json(phase)
+    return doc
 
 
 def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
@@ -446,7 +480,7 @@ def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
         layout="constrained",
     )
     for ax, r in zip(axes[:, 0], reports, strict=True):
-        key = (r.pid, r.scheduler, r.task, r.instance)
+        key = (r.host, r.pid, r.scheduler, r.task, r.instance)
         c, w = scanned.cycles.get(key), scanned.windows.get(key)
         if c is not None and c.plot is not None:
             xs, los, his = c.plot.series()
@@ -513,9 +547,15 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     o = _options(args)
     try:
-        scanned = scan(o.logs, jobs=o.jobs, plot=o.plot_path is not None)
+        scanned = scan(o.logs, jobs=o.jobs, plot=o.plot_path is not None, phase=o.phase)
     except LogInputError as exc:
         print(f"gridtick audit: error: {exc}", file=sys.stderr)
+        return 2
+    if scanned.clashes:
+        proc, first, again = scanned.clashes[0]
+        more = len(scanned.clashes) - 1
+        also = f" ({more} more)" if more else ""
+        print(f"gridtick audit: error: {clash_message(proc, first, again)}{also}", file=sys.stderr)
         return 2
     names = ", ".join(o.logs)
     if not scanned.events:
@@ -552,9 +592,27 @@ def _run(args: argparse.Namespace) -> int:
     else:
         summary = f"{len(reports)} task(s) within thresholds"
     console.print(Text(summary), soft_wrap=True)
+    phase = None
+    if o.phase:
+        runs = {
+            key: c.phase
+            for key, c in scanned.cycles.items()
+            if c.phase is not None and (o.tasks is None or key[3] in o.tasks)
+        }
+        phase = _logphase.pairs(runs, scanned.timebases)
+        if phase:
+            console.print(_logphase.table(phase))
+        else:
+            console.print(
+                Text(
+                    "--phase: no two processes to compare (the same task name and period, "
+                    "with cycle events, on a realtime timebase or on one host)"
+                ),
+                soft_wrap=True,
+            )
 
     if o.json_path is not None:
-        _write_json(o.json_path, _document(o, scanned, reports, violations))
+        _write_json(o.json_path, _document(o, scanned, reports, violations, phase))
     if o.plot_path is not None:
         _plot(o.plot_path, scanned, reports)
     return 1 if violations else 0
