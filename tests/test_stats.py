@@ -323,7 +323,7 @@ def test_slope_matches_references(points: list[tuple[int, int]]) -> None:
 
 
 def test_task_stats_fields_in_order() -> None:
-    """TaskStats has the fixed fields in the documented order, the fault state, the live set's."""
+    """TaskStats has the fixed fields in the documented order, then the later ones."""
     assert [f.name for f in dataclasses.fields(TaskStats)] == [
         "name",
         "period_ns",
@@ -342,6 +342,7 @@ def test_task_stats_fields_in_order() -> None:
         "segment",
         "paused",
         "drift_ci_ns_per_cycle",
+        "lateness_split",
     ]
 
 

@@ -24,7 +24,7 @@ from ._image import ImageSide, ProcessImage
 from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
-from ._stats import Summary, TaskStats, WakeStats, format_stats
+from ._stats import LatenessSplit, Summary, TaskStats, WakeStats, format_stats
 from ._telemetry import Cycle, CycleRecord
 from ._thread import ThreadRun
 from ._timer import MasterTimer, timerfd_available
@@ -45,6 +45,7 @@ __all__ = [
     "ImageError",
     "ImageFieldError",
     "ImageSide",
+    "LatenessSplit",
     "MasterTimer",
     "MonotonicClock",
     "ProcessImage",

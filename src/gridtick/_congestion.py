@@ -22,16 +22,25 @@ available and only the wake's total lateness is kept. A loop whose selector
 is not ``selectors``-based likewise. The split is per wake (the master timer
 wakes once per tick for every task); a task's own lateness adds its place in
 the dispatch pass, which is neither.
+
+Per task. Every tick a wake drains goes into a ``WakeJournal`` under its
+expiry instant, with its own split (a wake that drained merged ticks splits
+each of them against its own expiry). A task's run inherits the split of the
+tick of its slot: nothing is recorded per run on the hot path; the telemetry
+looks its runs' slot instants up in batches, when it folds (see
+``TaskTelemetry``), and the rest of the run's lateness (its place in the
+dispatch pass, a barrier it waited for) is the *dispatch* part.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import selectors
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["SelectProbe", "split_wake"]
+__all__ = ["SelectProbe", "WakeJournal", "split_wake"]
 
 
 class SelectProbe:
@@ -74,3 +83,37 @@ def split_wake(late_ns: int, expiry_ns: int, call_ns: int, return_ns: int) -> in
     if host < 0:
         return 0
     return late_ns if host > late_ns else host
+
+
+class WakeJournal:
+    """The host and loop parts of every measured tick, by expiry instant (scheduling clock).
+
+    Kept until the tasks took their runs' parts: ``trim`` drops the oldest ticks.
+    """
+
+    __slots__ = ("host", "loop", "order")
+
+    def __init__(self) -> None:
+        self.host: dict[int, int] = {}
+        self.loop: dict[int, int] = {}
+        self.order: collections.deque[int] = collections.deque()  # expiries, oldest first
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def add(self, expiry_ns: int, host_ns: int, loop_ns: int) -> None:
+        self.host[expiry_ns] = host_ns
+        self.loop[expiry_ns] = loop_ns
+        self.order.append(expiry_ns)
+
+    @property
+    def last_ns(self) -> int:
+        """The latest tick's expiry (-1 before the first)."""
+        return self.order[-1] if self.order else -1
+
+    def trim(self, before_ns: int) -> None:
+        """Forget the ticks that expired before ``before_ns``."""
+        order, host, loop = self.order, self.host, self.loop
+        while order and order[0] < before_ns:
+            expiry = order.popleft()
+            del host[expiry], loop[expiry]

@@ -105,11 +105,12 @@ class Dispatcher(Upkeep):
                 for group in self._grid_groups:
                     if not group.open:
                         self._start_phase(group, now)
+                probe = self._probe
             else:
+                probe = self._probe  # the last wake is measured too (the stop drops it)
                 self._serve(self._grid_groups, now)
             # The wake is accounted after its runs started, off the wake-to-start path.
             self._ticks += expirations
-            probe = self._probe
             if probe is not None and self._base_ns:  # why it was late (see _congestion)
                 # late since the first tick this wake drained: merged ticks count in full
                 expiry = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
@@ -118,6 +119,10 @@ class Dispatcher(Upkeep):
                     host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
                     self._wake_late.append(late)
                     self._wake_host.append(host)
+                    if expirations == 1:  # the tick, for its tasks' runs (see _congestion)
+                        self._journal.add(expiry, host, late - host)
+                    else:
+                        self._journal_merged(expiry, expirations, now, probe)
                     if late - host > host and late - host >= self._congestion_ns:
                         self._loop_congested(late, host)
                     if len(self._wake_late) >= 256 and not self._fold_scheduled:

@@ -98,6 +98,8 @@ class LiveSet(Dispatcher):
         task.group = group
         task.telemetry.on_full = self._fold_soon
         task.telemetry.on_anomaly = self._on_telemetry_anomaly
+        if self._probe is not None and self._mode is not DispatchMode.LEGACY:  # split too
+            task.telemetry.journal = self._journal
         fields: dict[str, Any] = {"task": task.name, "group": group.name}
         if not task.period_ns:
             fields.update(kind="event", period_ns=0, offset_ns=0)

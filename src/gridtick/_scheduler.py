@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
 from ._clock import as_now_ns
-from ._congestion import SelectProbe
+from ._congestion import SelectProbe, WakeJournal
 from ._dispatch import Group, RelativeTimer, no_wake
 from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
@@ -190,6 +190,7 @@ class Scheduler(TaskSet):
         self._fold_budget_ns = 250_000
         self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
         self._probe: SelectProbe | None = None
+        self._journal = WakeJournal()
         self._wake_late: list[int] = []
         self._wake_host: list[int] = []
         self._wake_hists = (Histogram(), Histogram(), Histogram())
@@ -365,6 +366,10 @@ class Scheduler(TaskSet):
             self._congestion_ns = max(base // 4, 50_000)
         if self._default_clock:  # the split needs the selector's instants on our clock
             self._probe = SelectProbe.install(loop, self._now)
+        self._timer = timer = self._new_timer()  # closed by _close_wakes whatever happens
+        if self._probe is None and not self._default_clock:
+            # an injected clock's own probe, if its timer has one (gridtick.testing's)
+            self._probe = getattr(timer, "probe", None)
         epoch = self._now()  # sampled once, before arming, so no tick lands just before a slot
         if self._align and base:
             epoch = -(-epoch // base) * base
@@ -375,14 +380,15 @@ class Scheduler(TaskSet):
         # One bound method for all: per-task objects made here are what every full
         # garbage collection traverses while the scheduler runs (10 000 tasks: many).
         on_full, on_anomaly = self._fold_soon, self._on_telemetry_anomaly
+        legacy = self._mode is DispatchMode.LEGACY  # no master-timer ticks to split by
         for task in tasks:
             # Each task runs in its own context, copied from run()'s and kept across runs.
             task.context = contextvars.copy_context()
             task.telemetry.on_full = on_full
             task.telemetry.on_anomaly = on_anomaly
+            if self._probe is not None and not legacy:
+                task.telemetry.journal = self._journal
         self._want_records = self._on_cycle is not None or self._log_cycles
-
-        legacy = self._mode is DispatchMode.LEGACY
         for group in self._groups.values():
             cyclic = list(group.cyclic.values())  # in registration order
             group.cyclic = dict(enumerate(cyclic))  # by grid index from now on
@@ -408,8 +414,6 @@ class Scheduler(TaskSet):
                     if not task.paused:
                         self._arm_legacy(task)
 
-        timer = self._new_timer()
-        self._timer = timer
         self._drain = timer.drain
         # The master timer always runs, so tasks added later only re-arm it (see _live).
         self._tick_origin_ns = epoch

@@ -43,7 +43,15 @@ from dataclasses import dataclass
 from itertools import accumulate
 from typing import ClassVar
 
-__all__ = ["Histogram", "LinearFit", "Summary", "TaskStats", "WakeStats", "format_stats"]
+__all__ = [
+    "Histogram",
+    "LatenessSplit",
+    "LinearFit",
+    "Summary",
+    "TaskStats",
+    "WakeStats",
+    "format_stats",
+]
 
 _SUB_BITS = 6
 """log2 of the sub-buckets per power of two; relative error <= 2**-(_SUB_BITS + 1)."""
@@ -445,6 +453,55 @@ class LinearFit:
 
 
 @dataclass(frozen=True, slots=True)
+class LatenessSplit:
+    """Where a task's lateness came from, per run, averaged (SPEC §13; ``TaskStats``).
+
+    Each run inherits the split of the master-timer tick of its slot: ``host`` (the
+    tick's expiry to the selector's return: the kernel's wake latency), ``loop`` (the
+    tick waited behind other callbacks of the event loop), and the rest of the run's
+    lateness is ``dispatch`` (its place in the dispatch pass after the tasks before it,
+    or a barrier it waited for). ``host + loop + dispatch`` is the run's lateness.
+    Over every segment of the task; runs whose tick was not measured are left out.
+    """
+
+    cycles: int
+    """Runs split (count)."""
+    host_mean_ns: int
+    """Mean host part, ns."""
+    loop_mean_ns: int
+    """Mean loop part, ns."""
+    dispatch_mean_ns: int
+    """Mean dispatch part (lateness minus host and loop), ns."""
+    host_max_ns: int
+    """Largest host part of a run, ns."""
+    loop_max_ns: int
+    """Largest loop part of a run, ns."""
+
+    @property
+    def dominant(self) -> str | None:
+        """``"host"``, ``"loop"`` or ``"dispatch"``: the largest mean part (``None``: no run)."""
+        if not self.cycles:
+            return None
+        parts = {
+            "host": self.host_mean_ns,
+            "loop": self.loop_mean_ns,
+            "dispatch": self.dispatch_mean_ns,
+        }
+        return max(parts, key=parts.__getitem__)
+
+    def to_dict(self) -> dict[str, int]:
+        """The fields as a plain ``{name: int}`` dict (JSON-serialisable)."""
+        return {
+            "cycles": self.cycles,
+            "host_mean_ns": self.host_mean_ns,
+            "loop_mean_ns": self.loop_mean_ns,
+            "dispatch_mean_ns": self.dispatch_mean_ns,
+            "host_max_ns": self.host_max_ns,
+            "loop_max_ns": self.loop_max_ns,
+        }
+
+
+@dataclass(frozen=True, slots=True)
 class TaskStats:
     """Frozen timing statistics of one task (see SPEC §4-§5 for the definitions)."""
 
@@ -484,6 +541,9 @@ class TaskStats:
     drift_ci_ns_per_cycle: float | None = None
     """Half-width of a 95 % interval around ``drift_ns_per_cycle``, ns per cycle, from a
     robust fit one stall cannot tilt (``gridtick._drift``); ``None`` below 20 cycles."""
+    lateness_split: LatenessSplit | None = None
+    """Its lateness split into host, loop and dispatch parts; ``None`` where the wakes are
+    not measured (uvloop, LEGACY, an injected clock without a probe) and for event tasks."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts of ints, floats, str and None (JSON-serialisable)."""
@@ -505,6 +565,9 @@ class TaskStats:
             "paused_slots": self.paused_slots,
             "segment": self.segment,
             "paused": self.paused,
+            "lateness_split": (
+                None if self.lateness_split is None else self.lateness_split.to_dict()
+            ),
         }
 
 

@@ -15,11 +15,15 @@ from __future__ import annotations
 
 import itertools
 import operator
+from bisect import bisect_right
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 from ._drift import MedianBlocks, drift_ci
-from ._stats import Histogram, LinearFit, TaskStats
+from ._stats import Histogram, LatenessSplit, LinearFit, TaskStats
+
+if TYPE_CHECKING:
+    from ._congestion import WakeJournal
 
 __all__ = ["Cycle", "CycleRecord", "TaskTelemetry"]
 
@@ -99,6 +103,14 @@ class TaskTelemetry:
     that runs once per millisecond runs cold; the same code in a batch runs
     warm, at a fraction of the cost. Every query folds first, so what it returns
     is exact up to the last run.
+
+    The lateness split (``journal`` set: the scheduler measures its wakes, see
+    ``_congestion``): an accounted run's slot instant on the scheduling clock
+    (the grid's own, kept from the anchor run) and its lateness wait in
+    ``_sp_nom``/``_sp_lat`` until the journal holds that tick (the tick of the
+    phase in progress is journaled after its runs); folding then looks the
+    tick's host and loop parts up for the whole batch, and the rest of the
+    run's lateness is its dispatch part. Only sums and maxima are kept.
     """
 
     __slots__ = (
@@ -106,10 +118,13 @@ class TaskTelemetry:
         "_epoch",
         "_exe",
         "_fit_index0",
+        "_grid_ns",
         "_jit",
         "_lat",
         "_prev_start",
         "_slot",
+        "_sp_lat",
+        "_sp_nom",
         "_starts",
         "anchored",
         "blocks",
@@ -118,6 +133,7 @@ class TaskTelemetry:
         "faults",
         "fit",
         "jitter",
+        "journal",
         "last_lateness",
         "lateness",
         "name",
@@ -129,6 +145,7 @@ class TaskTelemetry:
         "period_ns",
         "segment",
         "skipped",
+        "split",
         "w_base",
         "w_cycles",
         "w_faults",
@@ -139,6 +156,7 @@ class TaskTelemetry:
         "w_overruns",
         "w_paused",
         "w_skipped",
+        "w_split",
         "w_sum",
     )
 
@@ -185,6 +203,13 @@ class TaskTelemetry:
         self._exe: list[int] = []
         self._jit: list[int] = []
         self._fit_index0 = 0
+        # the lateness split (see the class docstring); None: not measured
+        self.journal: WakeJournal | None = None
+        self._grid_ns: int | None = None  # slot 0 of the segment, scheduling clock
+        self._sp_nom: list[int] = []
+        self._sp_lat: list[int] = []
+        self.split = [0, 0, 0, 0, 0, 0]  # runs, lateness, host, loop (sums), host, loop max
+        self.w_split = [0, 0, 0, 0]  # the window's runs and sums
 
     def push(self, start_ns: int, end_ns: int) -> None:
         """Buffer an ordinary run of an anchored cyclic task.
@@ -231,6 +256,7 @@ class TaskTelemetry:
                 epoch = self._epoch = start_ns - (late_by_ns or 0)
                 self.anchored = True
                 slot = skipped = 0  # slots before the first dispatch never count
+                self._grid_ns = None if late_by_ns is None else nominal_ns
             else:
                 slot = self._slot + 1 + skipped
             self._slot = slot
@@ -238,6 +264,9 @@ class TaskTelemetry:
         else:
             slot, nominal, skipped = index, nominal_ns, 0
         lateness = start_ns - nominal
+        if self.journal is not None and self._grid_ns is not None:
+            self._sp_nom.append(self._grid_ns + slot * period)
+            self._sp_lat.append(lateness)
         exec_ns = end_ns - start_ns
         prev = self._prev_start
         self._prev_start = start_ns
@@ -293,6 +322,10 @@ class TaskTelemetry:
         # consecutive); the previous run's lateness is taken against this grid too
         previous = self._prev_start - (nominal0 - period)
         self._jit += map(abs, map(operator.sub, lateness, itertools.chain((previous,), lateness)))
+        if self.journal is not None and self._grid_ns is not None:
+            grid0 = self._grid_ns + slot0 * period
+            self._sp_nom += range(grid0, grid0 + n * period, period)
+            self._sp_lat += lateness
         if not self.w_cycles:
             self.w_first_index, self.w_first_slot = self.cycles, slot0
         self.w_cycles += n
@@ -353,7 +386,7 @@ class TaskTelemetry:
         self.fold()
         self.period_ns, self.overrun_ns = period_ns, overrun_ns
         self.segment += 1
-        self._epoch = self._prev_start = None
+        self._epoch = self._prev_start = self._grid_ns = None
         self.anchored = False
         self._slot = -1
         self.last_lateness = None
@@ -392,6 +425,8 @@ class TaskTelemetry:
         """
         if self._starts:
             self._replay()
+        if self._sp_nom:
+            self._split()
         if everything:
             self._fill_lateness()
             self._fill_exec()
@@ -419,6 +454,68 @@ class TaskTelemetry:
         self._fit_index0 += len(lateness)
         self.blocks.add_run(self.cycles - len(lateness), lateness)
         self._lat = []
+
+    def _split(self) -> None:
+        """Split the lateness of the runs whose ticks are journaled (see the class docstring)."""
+        journal = self.journal
+        assert journal is not None
+        noms, lats = self._sp_nom, self._sp_lat
+        last = journal.last_ns
+        k = len(noms) if noms[-1] <= last else bisect_right(noms, last)
+        if not k:
+            return  # the phase in progress: its tick is journaled after its runs
+        if k == len(noms):
+            self._sp_nom, self._sp_lat = [], []
+        else:
+            self._sp_nom, self._sp_lat = noms[k:], lats[k:]
+            noms, lats = noms[:k], lats[:k]
+        found = list(map(journal.host.get, noms))
+        if None in found:  # ticks not journaled (before the measurement began): left out
+            kept = [i for i, h in enumerate(found) if h is not None]
+            if not kept:
+                return
+            noms = [noms[i] for i in kept]
+            lats = [lats[i] for i in kept]
+            found = list(map(journal.host.get, noms))
+        host = cast("list[int]", found)
+        loop = list(map(journal.loop.__getitem__, noms))  # the same ticks as host's
+        n, total, host_sum, loop_sum = len(host), sum(lats), sum(host), sum(loop)
+        split = self.split
+        split[0] += n
+        split[1] += total
+        split[2] += host_sum
+        split[3] += loop_sum
+        split[4] = max(split[4], max(host))
+        split[5] = max(split[5], max(loop))
+        w = self.w_split
+        w[0] += n
+        w[1] += total
+        w[2] += host_sum
+        w[3] += loop_sum
+
+    def split_oldest(self) -> int | None:
+        """The earliest tick instant a run of this task still waits for (``None``: none)."""
+        if self._sp_nom:
+            return self._sp_nom[0]
+        if self._starts and self._grid_ns is not None and self.journal is not None:
+            return self._grid_ns + (self._slot + 1) * self.period_ns
+        return None
+
+    def lateness_split(self) -> LatenessSplit | None:
+        """The split so far (``None``: not measured for this task)."""
+        if self.journal is None or not self.period_ns:
+            return None
+        runs, total, host, loop, host_max, loop_max = self.split
+        if not runs:
+            return LatenessSplit(0, 0, 0, 0, 0, 0)
+        return LatenessSplit(
+            cycles=runs,
+            host_mean_ns=_mean(host, runs),
+            loop_mean_ns=_mean(loop, runs),
+            dispatch_mean_ns=_mean(total - host - loop, runs),
+            host_max_ns=host_max,
+            loop_max_ns=loop_max,
+        )
 
     def _fill_exec(self) -> None:
         if self._exe:
@@ -456,6 +553,8 @@ class TaskTelemetry:
         # A window needs its lateness only: the other series wait for the background.
         if self._starts:
             self._replay()
+        if self._sp_nom:
+            self._split()
         self._fill_lateness()
         window: dict[str, int | float | None]
         if not self.w_cycles:
@@ -504,12 +603,26 @@ class TaskTelemetry:
             "lateness_max_ns": high,
             "lateness_p99_ns": min(max(p99, low), high),
             **self._drift(),
+            **self._window_split(),
             "window_start_ns": start_ns,
             "window_end_ns": end_ns,
         }
         self.w_min, self.w_sum = None, 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
         return window
+
+    def _window_split(self) -> dict[str, int]:
+        """The window's lateness split fields (none if not measured), and reset."""
+        if self.journal is None or not self.period_ns:
+            return {}
+        runs, total, host, loop = self.w_split
+        self.w_split = [0, 0, 0, 0]
+        return {
+            "split_cycles": runs,
+            "lateness_host_mean_ns": _mean(host, runs),
+            "lateness_loop_mean_ns": _mean(loop, runs),
+            "lateness_dispatch_mean_ns": _mean(total - host - loop, runs),
+        }
 
     def _drift(self) -> dict[str, float | None]:
         """The segment's drift fields: the least-squares slope and its interval's half-width."""
@@ -548,4 +661,10 @@ class TaskTelemetry:
             paused_slots=self.paused + paused_slots,
             segment=self.segment,
             paused=paused,
+            lateness_split=self.lateness_split(),
         )
+
+
+def _mean(total: int, n: int) -> int:
+    """``total / n`` rounded half up to an int; 0 for ``n == 0``."""
+    return (2 * total + n) // (2 * n) if n else 0

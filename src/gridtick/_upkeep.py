@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from ._congestion import SelectProbe
+from ._congestion import SelectProbe, WakeJournal, split_wake
 from ._eager import StandIn
 from ._exceptions import TaskFailedError
 from ._log import FOREVER, EventLog
@@ -34,6 +34,9 @@ if TYPE_CHECKING:
 __all__ = ["Upkeep", "loop_callback"]
 
 _Method = TypeVar("_Method", bound=Callable[..., None])
+
+_JOURNAL_KEEP = 4096
+"""Ticks of the wake journal kept for tasks that have not taken their runs' parts yet."""
 
 
 def loop_callback(method: _Method) -> _Method:
@@ -105,6 +108,7 @@ class Upkeep:
     _stand_in: StandIn
     # wakes (see _congestion): buffered lateness and host part, folded off the hot path
     _probe: SelectProbe | None
+    _journal: WakeJournal  # every tick's split, for the tasks' runs
     _wake_late: list[int]
     _wake_host: list[int]
     _wake_hists: tuple[Histogram, Histogram, Histogram]  # lateness, host, loop
@@ -135,6 +139,37 @@ class Upkeep:
         if host:
             host_hist.record_many(host)
             loop_hist.record_many([a - b for a, b in zip(late, host, strict=True)])
+
+    def _journal_merged(
+        self, first_ns: int, expirations: int, now: int, probe: SelectProbe
+    ) -> None:
+        # A wake that drained merged ticks: each is split against its own expiry.
+        base, journal = self._base_ns, self._journal
+        for k in range(expirations):
+            expiry = first_ns + k * base
+            late = now - expiry
+            host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
+            journal.add(expiry, host, late - host)
+
+    def _trim_journal(self) -> None:
+        """Keep the journal short: ticks every task has taken its runs' parts of go.
+
+        A task that lags (a slow one: its runs wait in its buffer for long) is folded
+        soon, in budgeted slices; its ticks stay until then.
+        """
+        journal = self._journal
+        horizon = journal.order[-_JOURNAL_KEEP]
+        keep_from = horizon
+        for task in self._task_list():
+            oldest = task.telemetry.split_oldest()
+            if oldest is not None and oldest < horizon:
+                keep_from = min(keep_from, oldest)
+                if task.telemetry not in self._to_fold:
+                    self._fold_soon(task.telemetry)
+        journal.trim(keep_from)
+
+    def _task_list(self) -> list[Task]:
+        raise NotImplementedError
 
     def _loop_congested(self, late: int, host: int) -> None:
         self._congested += 1
@@ -174,6 +209,8 @@ class Upkeep:
         self._fold_scheduled = False
         if len(self._wake_late) >= 256:
             self._fold_wakes()
+        if len(self._journal) > 2 * _JOURNAL_KEEP:
+            self._trim_journal()
         to_fold = self._to_fold
         deadline = self._tnow() + self._fold_budget_ns
         while to_fold:

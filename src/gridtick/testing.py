@@ -10,8 +10,18 @@ so you see exactly which tasks ran, with what lateness and skip counts.
 * ``wake_latency_ns``: how late every wake is delivered after its expiry
   (an int, or a callable ``expiry_ns -> latency``); a latency longer than the
   base period merges ticks, exactly like a late timerfd reader.
+* ``loop_delay_ns``: how long the loop is busy with other callbacks queued
+  ahead of each master-timer wake once it is delivered (an int, or a callable
+  ``expiry_ns -> delay``): a service sharing the loop, deterministically.
 * ``vt.consume(ns)``: time passes inside the running code (a CPU-bound body);
   no wake is delivered meanwhile, the next ones arrive late and merged.
+
+The loop's "select" is virtual too (``vt.probe``): it is called when the loop
+is idle and returns when the next virtual instant is delivered, so a
+scheduler's wake statistics and its tasks' lateness split
+(``TaskStats.lateness_split``) see ``wake_latency_ns`` as the host's part and
+``loop_delay_ns`` (or a ``consume`` that held the loop past an expiry) as the
+loop's, exactly.
 * ``await vt.sleep(ns)``: an ``await`` that takes ``ns`` of virtual time.
 
 Works on the standard asyncio loop (it reads the loop's ready queue to know
@@ -29,7 +39,7 @@ from typing import Any
 from ._scheduler import Scheduler
 from ._timer import ClockedMaster
 
-__all__ = ["VirtualClock", "VirtualMasterTimer", "VirtualTime"]
+__all__ = ["VirtualClock", "VirtualMasterTimer", "VirtualProbe", "VirtualTime"]
 
 
 class VirtualClock:
@@ -57,6 +67,8 @@ class VirtualMasterTimer(ClockedMaster):
     def __init__(self, vt: VirtualTime) -> None:
         super().__init__(vt.clock.now_ns)
         self._vt = vt
+        self.probe = vt.probe
+        """The virtual select's instants, for the scheduler's wake split."""
         self._arming = 0  # deliveries scheduled under an earlier arming are dropped
         self.wakes = 0
         """Readiness events delivered so far."""
@@ -80,6 +92,9 @@ class VirtualMasterTimer(ClockedMaster):
             return
         if self._expired_by(self._now_ns()) > self._consumed:
             self.wakes += 1
+            delay = self._vt._loop_delay(self._first + self._consumed * self._interval)
+            if delay:  # other callbacks ready ahead of the wake, in the same pass
+                self._loop.call_soon(self._vt.consume, delay)
             self._loop.call_soon(self._wake_and_rearm, arming)
         else:
             self._schedule_delivery()
@@ -119,6 +134,21 @@ class _Handle:
             self._loop.call_soon(self._callback)
 
 
+class VirtualProbe:
+    """The virtual loop's select: ``call_ns`` when it went idle, ``return_ns`` when woken."""
+
+    __slots__ = ("call_ns", "return_ns")
+
+    def __init__(self) -> None:
+        self.call_ns = self.return_ns = 0
+
+    def remove(self) -> None:
+        """Nothing to undo (the scheduler's probe protocol)."""
+
+    def __repr__(self) -> str:
+        return f"VirtualProbe(call_ns={self.call_ns}, return_ns={self.return_ns})"
+
+
 class VirtualTime:
     """A virtual clock plus virtual timers, and the means to move time."""
 
@@ -127,9 +157,12 @@ class VirtualTime:
         start_ns: int = 1_000_000_000,
         *,
         wake_latency_ns: int | Callable[[int], int] = 0,
+        loop_delay_ns: int | Callable[[int], int] = 0,
     ) -> None:
         self.clock = VirtualClock(start_ns)
         self.wake_latency_ns = wake_latency_ns
+        self.loop_delay_ns = loop_delay_ns
+        self.probe = VirtualProbe()
         self._queue: list[tuple[int, int, Callable[[], None]]] = []
         self._seq = itertools.count()
         self.timers: list[VirtualMasterTimer] = []
@@ -162,6 +195,10 @@ class VirtualTime:
         latency = self.wake_latency_ns
         return latency(expiry_ns) if callable(latency) else latency
 
+    def _loop_delay(self, expiry_ns: int) -> int:
+        delay = self.loop_delay_ns
+        return delay(expiry_ns) if callable(delay) else delay
+
     def _at(self, instant_ns: int, action: Callable[[], None]) -> None:
         heapq.heappush(self._queue, (instant_ns, next(self._seq), action))
 
@@ -190,9 +227,12 @@ class VirtualTime:
         """Move time to ``instant_ns``, delivering every wake due on the way, in order."""
         await self.settle()
         queue = self._queue
+        probe = self.probe
         while queue and queue[0][0] <= instant_ns:
             when, _, action = heapq.heappop(queue)
+            probe.call_ns = self.clock.now_ns()  # idle: the loop is in its select
             self.clock._move_to(when)
+            probe.return_ns = self.clock.now_ns()
             action()
             await self.settle()
         self.clock._move_to(instant_ns)
