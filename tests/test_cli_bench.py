@@ -308,6 +308,9 @@ def test_grid_vs_legacy(tmp_path: Path) -> None:
     assert abs(grid["drift_ns_per_cycle"]) - grid["drift_ci_ns_per_cycle"] <= 1000
     assert legacy["drift_ns_per_cycle"] - legacy["drift_ci_ns_per_cycle"] > 1000
     assert "drift_ci_ns_per_cycle" in grid["stats"]
+    split = grid["stats"]["lateness_split"]  # asyncio: the wakes are probed
+    assert split["cycles"] == grid["cycles"]
+    assert legacy["stats"]["lateness_split"] is None  # no master-timer ticks to split by
 
 
 def test_grid_lateness_finds_the_served_points() -> None:
@@ -354,6 +357,21 @@ def test_rounds_summary_takes_medians_and_per_round_ratios() -> None:
     assert grid["p50_ratio"] == pytest.approx(1.25)  # of 1.5, 1.25, 1.1
     assert grid["p99_ratio"] == pytest.approx(1.5)  # of 1.5, 1.5, 1.1
     assert raw["p50_ratio"] == raw["p99_ratio"] == 1.0
+    assert grid["host_part"] is None  # no split in these runs (as raw, uvloop, LEGACY)
+
+
+def test_rounds_summary_takes_the_split_parts_medians() -> None:
+    """The host / loop / dispatch columns are the medians of the rounds' mean parts."""
+    from gridtick._cli.bench import _summarize
+
+    runs = []
+    for round_, (host, loop) in enumerate([(10, 300), (30, 100), (20, 200)], 1):
+        run = _fake_run(round_, "grid", "asyncio", 30_000, 60_000, 40_000)
+        split = {"host_mean_ns": host, "loop_mean_ns": loop, "dispatch_mean_ns": 5}
+        run["stats"] = {"lateness_split": split}
+        runs.append(run)
+    (grid,) = _summarize(runs)
+    assert (grid["host_part"], grid["loop_part"], grid["dispatch_part"]) == (20, 200, 5)
 
 
 @pytest.mark.realtime

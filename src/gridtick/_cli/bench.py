@@ -383,7 +383,16 @@ _ROW_FIGURES: tuple[tuple[str, Callable[[dict[str, Any]], Any]], ...] = (
     ("final", lambda r: r["final_lateness_ns"]),
     ("skipped", lambda r: r["skipped_slots"]),
     ("cpu", lambda r: r["cpu_ns_per_cycle"]),
+    ("host_part", lambda r: _split_part(r, "host_mean_ns")),
+    ("loop_part", lambda r: _split_part(r, "loop_mean_ns")),
+    ("dispatch_part", lambda r: _split_part(r, "dispatch_mean_ns")),
 )
+
+
+def _split_part(run: dict[str, Any], part: str) -> Any:
+    """A mean part of the task's lateness split (``None``: raw, uvloop, LEGACY)."""
+    split = (run.get("stats") or {}).get("lateness_split")
+    return None if split is None else split[part]
 
 
 def _median(values: Sequence[float | None]) -> float | None:
@@ -437,6 +446,10 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
     caption = "lateness = start - grid point (µs); x raw = ratio to raw on the same loop"
     if plan.rounds > 1:
         caption += " in the same round"
+    caption += (
+        "; host / loop / dispatch = mean parts of the lateness: the wake, callbacks ahead "
+        "of the tick, the dispatch pass (— where the loop cannot be probed)"
+    )
     table = Table(title=title, caption=caption)
     for header in ("mode", "loop"):
         table.add_column(header)
@@ -452,6 +465,9 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         "CPU µs/cyc",
         "p50 x raw",
         "p99 x raw",
+        "host µs",
+        "loop µs",
+        "dispatch µs",
     ):
         table.add_column(header, justify="right")
     for row in _summarize(runs):
@@ -473,6 +489,9 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
             _us(row["cpu"]),
             _ratio(row["p50_ratio"]),
             _ratio(row["p99_ratio"]),
+            _us(row["host_part"]),
+            _us(row["loop_part"]),
+            _us(row["dispatch_part"]),
         )
     return table
 
