@@ -410,8 +410,10 @@ def test_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "verdict",
         "slot_accounting",
         "anomaly_events",
+        "lateness_split",
         "ok",
     }
+    assert t["lateness_split"] is None  # windows without the split fields
     assert set(t["lateness_ns"]) == {"min", "mean", "p50", "p99", "p999", "max", "p99_upper_bound"}
     assert all(isinstance(v, int) for k, v in t["lateness_ns"].items() if k != "p99_upper_bound")
     assert set(t["slot_accounting"]) == {

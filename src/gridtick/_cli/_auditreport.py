@@ -19,6 +19,13 @@ drifting. Windows of logs older than the field carry no interval: their slope is
 judged alone once the segment has ``OLD_LOG_MIN_CYCLES`` cycles, ``n/a`` before.
 The report gives the deciding segment: the one furthest beyond the limit, else
 the one nearest to it, else (all ``n/a``) the largest |slope|.
+
+Where the scheduler measured its wakes (asyncio), the windows carry the mean
+host, loop and dispatch parts of the runs' lateness (``TaskStats.lateness_split``);
+the report pools them over the windows, weighted by their runs, and names the
+largest part: a task whose lateness is mostly the loop's is *loop-bound* (the
+service's callbacks, not the host, make it late: SPEC §13's own thread or
+process is what helps).
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ __all__ = [
     "Accounting",
     "AnomalyEvents",
     "Lateness",
+    "LatenessParts",
     "TaskReport",
     "Violation",
     "reports",
@@ -62,6 +70,42 @@ class Lateness:
     """Largest, exact."""
     p99_upper_bound: bool
     """``p99_ns`` is an upper bound, not an estimate."""
+
+
+@dataclass(frozen=True, slots=True)
+class LatenessParts:
+    """Where a task's lateness came from, pooled over its windows (means, ns)."""
+
+    cycles: int
+    """Runs split (count)."""
+    host_mean_ns: int
+    """The wake's host part: timer expiry to the loop's readiness."""
+    loop_mean_ns: int
+    """The wake's loop part: callbacks that ran ahead of the tick."""
+    dispatch_mean_ns: int
+    """The rest: the run's place in the dispatch pass, barrier waits."""
+
+    @property
+    def bound(self) -> str:
+        """``"host"``, ``"loop"`` or ``"dispatch"``: the largest part."""
+        parts = {
+            "host": self.host_mean_ns,
+            "loop": self.loop_mean_ns,
+            "dispatch": self.dispatch_mean_ns,
+        }
+        return max(parts, key=parts.__getitem__)
+
+
+def _parts(split: list[int] | None) -> LatenessParts | None:
+    if split is None or not split[0]:
+        return None
+    runs, host, loop, dispatch = split
+    return LatenessParts(
+        runs,
+        (2 * host + runs) // (2 * runs),
+        (2 * loop + runs) // (2 * runs),
+        (2 * dispatch + runs) // (2 * runs),
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,6 +179,8 @@ class TaskReport:
     """``bounded``, ``drifting`` or ``n/a``."""
     accounting: Accounting
     anomalies: AnomalyEvents
+    lateness_split: LatenessParts | None = None
+    """From the windows, where the scheduler measured its wakes (``None``: not logged)."""
 
     @property
     def label(self) -> str:
@@ -477,6 +523,7 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
                 anomalies=AnomalyEvents(
                     a.slot_skipped, a.task_overrun, a.task_failed, a.last_error
                 ),
+                lateness_split=None if w is None else _parts(w.split),
             )
         )
     return out

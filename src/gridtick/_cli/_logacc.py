@@ -30,11 +30,11 @@ segment without one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final
 
 from .._drift import MedianBlocks, drift_ci
 from .._stats import Histogram
-from ._logschema import Where
+from ._logschema import COUNT, INT, LogInputError, Where, _bad, _fits
 
 __all__ = [
     "PAUSED",
@@ -45,6 +45,7 @@ __all__ = [
     "Decimator",
     "LiveAcc",
     "NeedSequential",
+    "window_split",
 ]
 
 _PLOT_POINTS: Final = 2000
@@ -52,6 +53,30 @@ _PLOT_POINTS: Final = 2000
 
 PAUSED, SEGMENT = range(2)
 """Kinds of a ``LiveAcc.lead`` entry: ``(PAUSED, slots)``, ``(SEGMENT, number)``."""
+
+_SPLIT_FIELDS: Final = (
+    ("split_cycles", COUNT),
+    ("lateness_host_mean_ns", INT),
+    ("lateness_loop_mean_ns", INT),
+    ("lateness_dispatch_mean_ns", INT),
+)
+
+
+def window_split(obj: dict[str, Any], at: Where) -> list[int] | None:
+    """A ``cycle_window``'s lateness split (0.2, where measured) as ``[runs, host, loop,
+    dispatch]`` sums (ns); ``None`` if the window has none. All four fields or none."""
+    if "split_cycles" not in obj:
+        return None
+    values = []
+    for name, kind in _SPLIT_FIELDS:
+        if name not in obj:
+            raise LogInputError(*at, f'cycle_window event has "split_cycles" but no "{name}"')
+        value = obj[name]
+        if not _fits(value, kind):
+            raise _bad("cycle_window", name, kind, value, *at)
+        values.append(value)
+    runs = values[0]
+    return [runs, values[1] * runs, values[2] * runs, values[3] * runs]
 
 
 class NeedSequential(Exception):

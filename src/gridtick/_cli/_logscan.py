@@ -46,6 +46,7 @@ from ._logacc import (
     Decimator,
     LiveAcc,
     NeedSequential,
+    window_split,
 )
 from ._logschema import (
     CYCLE_FIELDS,
@@ -187,7 +188,7 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    w.add(at, values, paused, segment, _drift_ci(obj, at))
+    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at))
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:

@@ -91,10 +91,13 @@ class WindowAcc:
         "problems",
         "segs",
         "skipped",
+        "split",
     )
 
     def __init__(self, plot: bool) -> None:
         self.segs: list[WinSeg] = []
+        self.split: list[int] | None = None
+        """The windows' lateness split: ``[runs, host, loop, dispatch]`` sums (ns)."""
         self.n = self.cycles = self.skipped = self.paused = self.overruns = self.faults = 0
         self.lmin: int | None = None
         self.lmax: int | None = None
@@ -155,9 +158,13 @@ class WindowAcc:
         paused: int,
         segment: int,
         drift_ci: tuple[bool, float | None] = (False, None),
+        split: list[int] | None = None,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
-        ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value."""
+        ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
+        its lateness split sums (``_logacc.window_split``), if it has one."""
+        if split is not None:
+            self._add_split(split)
         (
             _scheduler,
             _pid,
@@ -221,8 +228,16 @@ class WindowAcc:
         self.faults += faults
         self.period_ns = period_ns
 
+    def _add_split(self, split: list[int]) -> None:
+        if self.split is None:
+            self.split = list(split)
+        else:
+            self.split = [a + b for a, b in zip(self.split, split, strict=True)]
+
     def extend(self, later: WindowAcc) -> None:
         """Fold in ``later``, the same instance's next windows, checking the seam."""
+        if later.split is not None:
+            self._add_split(later.split)
         first, rest = later.segs[0], later.segs[1:]
         if self._seam(first.first_at, first.number, first.first_index, first.first_prev_slot):
             seg = self.segs[-1]

@@ -46,12 +46,20 @@ is drifting when ``|drift| - drift_ci > max``),
                                     "elapsed": int|null, "breaks": int, "problem": str|null},
                 "anomaly_events": {"slot_skipped": int, "task_overrun": int,
                                    "task_failed": int, "last_error": str|null},
+                "lateness_split": {"cycles": int, "host_mean_ns": int,
+                                   "loop_mean_ns": int, "dispatch_mean_ns": int,
+                                   "bound": "host"|"loop"|"dispatch"} | null,
                 "ok": bool}],
      "violations": [{"pid": int, "scheduler": str, "task": str, "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
      "ok": bool, "exit_code": 0|1}
+
+``lateness_split`` (from ``cycle_window``, where the scheduler measured its wakes:
+asyncio, not uvloop) says how much of the mean lateness was the host's wake latency,
+callbacks of the loop ahead of the tick, and the dispatch pass; the table shows the
+three means and the largest as ``host-bound``, ``loop-bound`` or ``dispatch-bound``.
 
 All ``*_ns`` are integer nanoseconds. With source ``anomalies`` (only
 ``slot_skipped``/``task_overrun``/``task_failed`` seen) the counts are lower
@@ -311,6 +319,10 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
         ("drift ± 95 % ns/cyc", "right"),
         ("verdict", "left"),
         ("slots", "left"),
+        ("host", "right"),
+        ("loop", "right"),
+        ("disp", "right"),
+        ("late from", "left"),
     ):
         table.add_column(name, justify=justify)  # type: ignore[arg-type]  # literal names
     for i, r in enumerate(reports):
@@ -342,8 +354,25 @@ def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
             drift,
             Text(r.verdict, style=verdict_style),
             Text(slots, style="bold red" if slots == "VIOLATED" else ""),
+            *_split_cells(r),
         )
     return table
+
+
+def _split_cells(r: TaskReport) -> tuple[Any, ...]:
+    """The host / loop / dispatch means and what the lateness is mostly from."""
+    from rich.text import Text
+
+    parts = r.lateness_split
+    if parts is None:
+        return ("—", "—", "—", "—")
+    bound = parts.bound
+    return (
+        _us(parts.host_mean_ns),
+        _us(parts.loop_mean_ns),
+        _us(parts.dispatch_mean_ns),
+        Text(f"{bound}-bound", style="bold yellow" if bound == "loop" else ""),
+    )
 
 
 def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
@@ -394,6 +423,15 @@ def _task_json(r: TaskReport, ok: bool) -> dict[str, Any]:
             "task_overrun": a.task_overrun,
             "task_failed": a.task_failed,
             "last_error": a.last_error,
+        },
+        "lateness_split": None
+        if r.lateness_split is None
+        else {
+            "cycles": r.lateness_split.cycles,
+            "host_mean_ns": r.lateness_split.host_mean_ns,
+            "loop_mean_ns": r.lateness_split.loop_mean_ns,
+            "dispatch_mean_ns": r.lateness_split.dispatch_mean_ns,
+            "bound": r.lateness_split.bound,
         },
         "ok": ok,
     }
