@@ -7,7 +7,9 @@ load-generator process of their own (aiohttp's client, over loopback), and a
 
 * ``shared``: ``async with sched:`` in the server's own event loop;
 * ``thread``: ``sched.run_in_thread()`` (its own loop, switch interval 200 µs);
-* ``process``: ``gridtick.Worker`` (a child process, target ``service_load:build``).
+* ``process``: ``gridtick.Worker`` (a child process, target ``service_load:build``);
+* ``tickfirst``: ``shared`` with the ``benchmarks/tick_first.py`` prototype (a due
+  tick served at the loop's next callback boundary), for its evaluation only.
 
 Each set-up runs without and with ``priority=`` (SCHED_FIFO on the task's
 thread: for ``shared`` that is the server's loop thread). A priority the system
@@ -46,6 +48,7 @@ HOST = "127.0.0.1"
 MS = 1_000_000
 WARMUP_S = 0.5  # load running before the task starts
 RESULT = "RESULT "  # the prefix of a run's JSON line on stdout
+SETUPS = ("shared", "thread", "process", "tickfirst")
 
 
 # ---------------------------------------------------------------------- the task
@@ -183,6 +186,8 @@ async def one_run(
         "slots": slots,
         "skipped_pct": 100.0 * tick.skipped_slots / slots if slots else 0.0,
         "req_per_s": rate,
+        # the task's lateness split (shared loop on asyncio; None where not measured)
+        "lateness_split": None if tick.lateness_split is None else tick.lateness_split.to_dict(),
     }
 
 
@@ -196,6 +201,18 @@ async def _measure(
             n0, t0 = served(), time.monotonic()
             await asyncio.sleep(duration)
             n1, t1 = served(), time.monotonic()
+        return sched.stats(), (n1 - n0) / (t1 - t0)
+    if setup == "tickfirst":
+        from tick_first import install, uninstall
+
+        sched = build(priority=priority, logger=_Quiet())
+        async with sched:
+            queue = install(asyncio.get_running_loop(), sched)
+            n0, t0 = served(), time.monotonic()
+            await asyncio.sleep(duration)
+            n1, t1 = served(), time.monotonic()
+            uninstall(asyncio.get_running_loop())
+        print(f"tickfirst: {queue.early} ticks served ahead of callbacks", file=sys.stderr)
         return sched.stats(), (n1 - n0) / (t1 - t0)
     if setup == "thread":
         sched = build(priority=priority, logger=_Quiet())
@@ -322,8 +339,8 @@ def rounds(args: argparse.Namespace) -> None:
     clients = [int(c) for c in args.clients.split(",") if c.strip()]
     setups = [s.strip() for s in args.setups.split(",") if s.strip()]
     for s in setups:
-        if s not in ("shared", "thread", "process"):
-            raise SystemExit(f"--setups: unknown set-up {s!r} (shared, thread, process)")
+        if s not in SETUPS:
+            raise SystemExit(f"--setups: unknown set-up {s!r} ({', '.join(SETUPS)})")
     fifo = 50 if args.priority is None else args.priority
     prios: list[int | None] = [None, fifo] if fifo else [None]
     plan = [(s, c, p) for c in clients for s in setups for p in prios]
@@ -375,7 +392,7 @@ def main() -> None:
     parser.add_argument("--loop", choices=["asyncio", "uvloop"], default="asyncio")
     parser.add_argument("--json", help="write every run and the summary to this file")
     parser.add_argument("--table", metavar="FILE", help="print the table of a --json file")
-    parser.add_argument("--one", choices=["shared", "thread", "process"], help=argparse.SUPPRESS)
+    parser.add_argument("--one", choices=SETUPS, help=argparse.SUPPRESS)
     parser.add_argument("--load", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.load is not None:
