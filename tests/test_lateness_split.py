@@ -83,6 +83,25 @@ async def test_merged_ticks_are_split_each_against_its_own_expiry() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_run_before_its_ticks_wake_never_gets_a_negative_dispatch_part() -> None:
+    """A barrier closing between expiry and wake starts the run early: host part <= lateness."""
+    vt = VirtualTime(wake_latency_ns=50_000)
+
+    async def body() -> None:
+        await vt.sleep(P - 30_000)  # ends 20 µs after the next expiry, 30 µs before its wake
+
+    sched = vt.scheduler(logger=NullLogger(), log_window=None)
+    sched.add_cyclic(body, period_ns=P, name="t")
+    await vt.run(sched, 20 * P)
+    stats = sched.stats()["t"]
+    # runs alternate: 50 µs late at a wake, 20 µs late when the barrier closes first
+    assert (stats.lateness.min_ns, stats.lateness.max_ns) == (20_000, 50_000)
+    # the last run's tick is never woken for (the run ended first): 19 of 20 split,
+    # 10 x 50 µs + 9 x 20 µs, all of it the host's (the wake latency), none negative
+    assert stats.lateness_split == gridtick.LatenessSplit(19, 35_789, 0, 0, 50_000, 0)
+
+
+@pytest.mark.asyncio
 async def test_cycle_window_carries_the_windows_split() -> None:
     """Each cycle_window has the split of its own runs: cycles and mean parts."""
     vt = VirtualTime(wake_latency_ns=10_000, loop_delay_ns=lambda e: 50_000 if e // P % 2 else 0)

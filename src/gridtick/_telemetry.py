@@ -479,6 +479,12 @@ class TaskTelemetry:
             found = list(map(journal.host.get, noms))
         host = cast("list[int]", found)
         loop = list(map(journal.loop.__getitem__, noms))  # the same ticks as host's
+        if any(map(operator.lt, lats, map(operator.add, host, loop))):
+            # A run that started before its tick's wake was served (from a barrier that
+            # closed in between, or a wake merged past its slot): its lateness is shorter
+            # than the tick's, so it takes the host's part first, then the loop's, never
+            # more than its own lateness.
+            host, loop = _clamped(host, loop, lats)
         n, total, host_sum, loop_sum = len(host), sum(lats), sum(host), sum(loop)
         split = self.split
         split[0] += n
@@ -663,6 +669,17 @@ class TaskTelemetry:
             paused=paused,
             lateness_split=self.lateness_split(),
         )
+
+
+def _clamped(host: list[int], loop: list[int], lats: list[int]) -> tuple[list[int], list[int]]:
+    """Each run's host and loop parts within its own lateness (>= 0), host first."""
+    hs, ls = [], []
+    for h, lo, late in zip(host, loop, lats, strict=True):
+        late = max(late, 0)
+        h = min(h, late)
+        hs.append(h)
+        ls.append(min(lo, late - h))
+    return hs, ls
 
 
 def _mean(total: int, n: int) -> int:
