@@ -4,9 +4,11 @@
     valgrind --tool=callgrind python benchmarks/dispatch_ir.py one 6000
 
 (instructions per tick = the difference of the two totals / 5 000; ``fanout`` for 100
-tasks due per tick). N ticks are driven synchronously from loop callbacks, as timerfd
-wakes are, with an injected clock: no timer, no sleeps, so the count repeats exactly
-whatever else the machine is doing. Compare two trees with ``PYTHONPATH=tree/src``.
+tasks due per tick; a third argument ``probe`` gives the timer a select probe, so the
+wakes' host/loop split and the tasks' lateness split are measured too, as on asyncio).
+N ticks are driven synchronously from loop callbacks, as timerfd wakes are, with an
+injected clock: no timer, no sleeps, so the count repeats exactly whatever else the
+machine is doing. Compare two trees with ``PYTHONPATH=tree/src``.
 """
 
 from __future__ import annotations
@@ -23,7 +25,19 @@ import gridtick
 P = 1_000_000
 
 
+class Probe:
+    """Stands in for the selector probe: a select called 200 µs after the tick, woken 20 µs
+    after the next one (the split's arithmetic, every tick)."""
+
+    call_ns = return_ns = 0
+
+    def remove(self) -> None:
+        pass
+
+
 class SyncTimer:
+    probe: Probe | None = None
+
     def start(self, loop: Any, on_wake: Any, first: int, interval: int) -> None:
         self.on_wake = on_wake
 
@@ -45,6 +59,7 @@ def main() -> None:
     case, n = sys.argv[1], int(sys.argv[2])
     clock = [1_000_000_000]
     timer = SyncTimer()
+    probe = timer.probe = Probe() if sys.argv[3:] == ["probe"] else None
     log = structlog.wrap_logger(
         structlog.PrintLogger(sys.stderr),
         wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
@@ -64,6 +79,8 @@ def main() -> None:
 
         def tick() -> None:
             clock[0] += P
+            if probe is not None:
+                probe.call_ns, probe.return_ns = clock[0] - P + 200_000, clock[0] + 20_000
             timer.on_wake()
             left[0] -= 1
             if left[0]:
