@@ -673,13 +673,9 @@ class TaskTelemetry:
 
 def _clamped(host: list[int], loop: list[int], lats: list[int]) -> tuple[list[int], list[int]]:
     """Each run's host and loop parts within its own lateness (>= 0), host first."""
-    hs, ls = [], []
-    for h, lo, late in zip(host, loop, lats, strict=True):
-        late = max(late, 0)
-        h = min(h, late)
-        hs.append(h)
-        ls.append(min(lo, late - h))
-    return hs, ls
+    late = list(map(max, lats, itertools.repeat(0)))
+    hs = list(map(min, host, late))
+    return hs, list(map(min, loop, map(operator.sub, late, hs)))
 
 
 def _mean(total: int, n: int) -> int:
