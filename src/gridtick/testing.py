@@ -10,8 +10,18 @@ so you see exactly which tasks ran, with what lateness and skip counts.
 * ``wake_latency_ns``: how late every wake is delivered after its expiry
   (an int, or a callable ``expiry_ns -> latency``); a latency longer than the
   base period merges ticks, exactly like a late timerfd reader.
+* ``loop_delay_ns``: how long the loop is busy with other callbacks queued
+  ahead of each master-timer wake once it is delivered (an int, or a callable
+  ``expiry_ns -> delay``): a service sharing the loop, deterministically.
 * ``vt.consume(ns)``: time passes inside the running code (a CPU-bound body);
   no wake is delivered meanwhile, the next ones arrive late and merged.
+
+The loop's "select" is virtual too (``vt.probe``): it is called when the loop
+is idle and returns when the next virtual instant is delivered, so a
+scheduler's wake statistics and its tasks' lateness split
+(``TaskStats.lateness_split``) see ``wake_latency_ns`` as the host's part and
+``loop_delay_ns`` (or a ``consume`` that held the loop past an expiry) as the
+loop's, exactly.
 * ``await vt.sleep(ns)``: an ``await`` that takes ``ns`` of virtual time.
 * ``vt.realtime``: a virtual CLOCK_REALTIME (the monotonic clock plus an
   offset) for ``vt.scheduler(timebase="realtime")``; ``vt.step_realtime(ns)``
@@ -39,6 +49,7 @@ __all__ = [
     "DEFAULT_REALTIME_START_NS",
     "VirtualClock",
     "VirtualMasterTimer",
+    "VirtualProbe",
     "VirtualRealtimeClock",
     "VirtualTime",
 ]
@@ -101,6 +112,8 @@ class VirtualMasterTimer(ClockedMaster):
         self._vt = vt
         self.realtime = realtime
         self._cancelled = False
+        self.probe = vt.probe
+        """The virtual select's instants, for the scheduler's wake split."""
         self._arming = 0  # deliveries scheduled under an earlier arming are dropped
         self.wakes = 0
         """Readiness events delivered so far."""
@@ -159,6 +172,9 @@ class VirtualMasterTimer(ClockedMaster):
             return
         if self._expired_by(self._now_ns()) > self._consumed or self._cancelled:
             self.wakes += 1
+            delay = self._vt._loop_delay(self._first + self._consumed * self._interval)
+            if delay:  # other callbacks ready ahead of the wake, in the same pass
+                self._loop.call_soon(self._vt.consume, delay)
             self._loop.call_soon(self._wake_and_rearm, arming)
         else:
             self._schedule_delivery()
@@ -198,6 +214,21 @@ class _Handle:
             self._loop.call_soon(self._callback)
 
 
+class VirtualProbe:
+    """The virtual loop's select: ``call_ns`` when it went idle, ``return_ns`` when woken."""
+
+    __slots__ = ("call_ns", "return_ns")
+
+    def __init__(self) -> None:
+        self.call_ns = self.return_ns = 0
+
+    def remove(self) -> None:
+        """Nothing to undo (the scheduler's probe protocol)."""
+
+    def __repr__(self) -> str:
+        return f"VirtualProbe(call_ns={self.call_ns}, return_ns={self.return_ns})"
+
+
 class VirtualTime:
     """A virtual clock plus virtual timers, and the means to move time."""
 
@@ -207,11 +238,14 @@ class VirtualTime:
         *,
         wake_latency_ns: int | Callable[[int], int] = 0,
         realtime_start_ns: int = DEFAULT_REALTIME_START_NS,
+        loop_delay_ns: int | Callable[[int], int] = 0,
     ) -> None:
         self.clock = VirtualClock(start_ns)
         self.realtime = VirtualRealtimeClock(self.clock, realtime_start_ns - start_ns)
         """The virtual CLOCK_REALTIME (``vt.step_realtime`` steps it)."""
         self.wake_latency_ns = wake_latency_ns
+        self.loop_delay_ns = loop_delay_ns
+        self.probe = VirtualProbe()
         self._queue: list[tuple[int, int, Callable[[], None]]] = []
         self._seq = itertools.count()
         self.timers: list[VirtualMasterTimer] = []
@@ -259,6 +293,10 @@ class VirtualTime:
         latency = self.wake_latency_ns
         return latency(expiry_ns) if callable(latency) else latency
 
+    def _loop_delay(self, expiry_ns: int) -> int:
+        delay = self.loop_delay_ns
+        return delay(expiry_ns) if callable(delay) else delay
+
     def _at(self, instant_ns: int, action: Callable[[], None]) -> None:
         heapq.heappush(self._queue, (instant_ns, next(self._seq), action))
 
@@ -300,9 +338,12 @@ class VirtualTime:
         """Move time to ``instant_ns``, delivering every wake due on the way, in order."""
         await self.settle()
         queue = self._queue
+        probe = self.probe
         while queue and queue[0][0] <= instant_ns:
             when, _, action = heapq.heappop(queue)
+            probe.call_ns = self.clock.now_ns()  # idle: the loop is in its select
             self.clock._move_to(when)
+            probe.return_ns = self.clock.now_ns()
             action()
             await self.settle()
         self.clock._move_to(instant_ns)

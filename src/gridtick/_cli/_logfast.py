@@ -49,7 +49,13 @@ class Cycle(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
 
 _EXTRA: Final[dict[str, tuple[str, ...]]] = {
     "scheduler_started": ("timebase",),
-    "cycle_window": ("drift_ci_ns_per_cycle",),
+    "cycle_window": (
+        "drift_ci_ns_per_cycle",
+        "split_cycles",
+        "lateness_host_mean_ns",
+        "lateness_loop_mean_ns",
+        "lateness_dispatch_mean_ns",
+    ),
     "task_failed": ("exception", "error"),
 }
 

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from ._logacc import PAUSED, SEGMENT, AnomalyAcc, CycleAcc, LiveAcc
+from ._logacc import PAUSED, SEGMENT, AnomalyAcc, CycleAcc, LiveAcc, window_split
 from ._logphase import PhaseAcc
 from ._logschema import (
     LogInputError,
@@ -158,7 +158,7 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    w.add(at, values, paused, segment, _drift_ci(obj, at))
+    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at))
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
