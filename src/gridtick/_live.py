@@ -32,11 +32,12 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from ._dispatch import Dispatcher, Group
+from ._dispatch import Group
 from ._gcdset import GcdSet
 from ._grid import GridTimer
 from ._log import FOREVER
 from ._modes import DispatchMode, SchedulerState
+from ._precision import PrecisionWake
 from ._stats import TaskStats
 from ._task import Task
 from ._timer import MasterTimer, default_master_timer
@@ -58,7 +59,7 @@ def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
         return False
 
 
-class LiveSet(Dispatcher):
+class LiveSet(PrecisionWake):
     """Applies changes of the task set on the loop (see the module docstring)."""
 
     _live_gcd: GcdSet  # periods and non-zero offsets of the tasks on the loop's grids
@@ -359,13 +360,14 @@ class LiveSet(Dispatcher):
         self._tick_origin_ns, self._ticks = first - base, 0
         timer = self._timer
         rearm = getattr(timer, "rearm", None)
+        armed = self._armed_first(first)  # a lead follows the new base (see _precision)
         if rearm is not None:
-            rearm(first, interval)
+            rearm(armed, interval)
         else:  # a timer that cannot re-arm: a fresh one from the factory
             if timer is not None:
                 timer.close()
             timer = self._new_timer()
-            timer.start(self._loop, self._on_wake, first, interval)
+            timer.start(self._loop, self._wake_callback(), armed, interval)
             self._timer, self._drain = timer, timer.drain
         # A slot already due (the old timer's wake was dropped): serve it now.
         for group in self._grid_groups:

@@ -48,6 +48,9 @@ class EventLog:
         # a window being summarized, task by task: its end and the tasks still to do
         self._window_end_ns = 0
         self._window_todo: collections.deque[TaskTelemetry] = collections.deque()
+        self.wake_fields: Callable[[], dict[str, int]] | None = None
+        """Scheduler-wide fields every ``cycle_window`` carries (the precision wake's)."""
+        self._wake_values: dict[str, int] = {}
 
     def start(self, flush_soon: Callable[[], None]) -> None:
         """Bind the logger (so a ``structlog.configure()`` made earlier applies) and open
@@ -162,7 +165,8 @@ class EventLog:
         window = telemetry.take_window(self.window_start_ns, self._tnow())
         if window is not None:
             self.flush()  # events queued before it come first
-            self.log.info("cycle_window", task=telemetry.name, **window)
+            wake = self.wake_fields() if self.wake_fields is not None else {}
+            self.log.info("cycle_window", task=telemetry.name, **window, **wake)
 
     def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
         """Summarize the window that ended, task by task, until ``deadline_ns``.
@@ -181,12 +185,14 @@ class EventLog:
         if not todo:
             self._window_end_ns = self._tnow()
             todo.extend(telemetries)
+            self._wake_values = self.wake_fields() if self.wake_fields is not None else {}
         start, end = self.window_start_ns, self._window_end_ns
+        wake = self._wake_values
         while todo:
             telemetry = todo.popleft()
             window = telemetry.take_window(start, end)
             if window is not None:
-                self.log.info("cycle_window", task=telemetry.name, **window)
+                self.log.info("cycle_window", task=telemetry.name, **window, **wake)
             if todo and self._tnow() >= deadline_ns:
                 return True
         self.window_start_ns = end

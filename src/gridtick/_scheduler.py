@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextvars
+import functools
 import threading
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
@@ -32,6 +33,7 @@ from ._grid import GridTimer
 from ._live import _NEVER_NS
 from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
+from ._precision import LeadState, parse_lead, spin_until
 from ._realtime import GcIdle, RealtimeSettings
 from ._stats import Histogram, TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
@@ -80,6 +82,14 @@ class Scheduler(TaskSet):
     * ``congestion_threshold``: seconds; a wake later than this mostly because the
       loop was busy with other callbacks logs ``loop_congested`` (default: a
       quarter of the base period, at least 50 µs). See ``wake_stats()``.
+    * ``lead`` (``None``, ``"auto"``, a duration text such as ``"150us"`` or a
+      ``timedelta``) / ``lead_ns``: precision wake (see ``_precision``): arm the
+      master timer this much before each grid point and spin on the clock to the
+      point itself; ``"auto"`` learns it from the timer's own wake lateness. GRID
+      only, and below the base period. Its cost is in ``wake_stats()``.
+    * ``cpu_latency_us``: hold a PM QoS CPU latency request (µs, 0 = no idle
+      state with an exit latency) while running: per CPU for ``cpus=``, else
+      ``/dev/cpu_dma_latency``; undone at stop (``RealtimeError`` where refused).
     * ``timer``: factory of the master timer (default: timerfd, or absolute
       ``call_at`` where timerfd is missing); ``relative_timer``: factory of
       LEGACY's relative timer, given the loop.
@@ -111,6 +121,9 @@ class Scheduler(TaskSet):
         min_base_period: object = None,
         min_base_period_ns: int | None = None,
         congestion_threshold: object = None,
+        lead: object = None,
+        lead_ns: int | None = None,
+        cpu_latency_us: int | None = None,
     ) -> None:
         if not isinstance(mode, DispatchMode):
             raise ConfigurationError(
@@ -142,7 +155,20 @@ class Scheduler(TaskSet):
         self._stall_ns = (
             0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
         )
-        self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus)
+        lead_setting = parse_lead(lead, lead_ns)
+        if lead_setting is not None and mode is DispatchMode.LEGACY:
+            argument = "lead" if lead is not None else "lead_ns"
+            value = lead if lead is not None else lead_ns
+            raise ConfigurationError(
+                f"`{argument}` needs mode=DispatchMode.GRID: LEGACY has no grid to wake "
+                f"ahead of (got {argument}={value!r} with LEGACY)"
+            )
+        self._lead = None if lead_setting is None else LeadState(lead_setting)
+        # the spin of a precision wake: on the scheduling clock, or the clock's own
+        # (a virtual clock moves to the target instead of being read in a loop)
+        spin = getattr(clock, "spin_until", None)
+        self._spin = spin if callable(spin) else functools.partial(spin_until, self._now)
+        self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
         self._gc_idle: GcIdle | None = GcIdle() if gc == "idle" else None
@@ -153,6 +179,8 @@ class Scheduler(TaskSet):
         self._timer_factory = timer
         self._relative_factory = relative_timer or RelativeTimer
         self._events = EventLog(logger, name, self._window_ns, self._tnow)
+        if self._lead is not None:
+            self._events.wake_fields = self._lead_fields
 
         self._state = SchedulerState.CREATED
         self._by_name: dict[str, Task] = {}  # the registry, in registration order
@@ -192,6 +220,7 @@ class Scheduler(TaskSet):
         self._probe: SelectProbe | None = None
         self._wake_late: list[int] = []
         self._wake_host: list[int] = []
+        self._wake_loop: list[int] = []  # with a lead: the loop part of each wake
         self._wake_hists = (Histogram(), Histogram(), Histogram())
         self._congested = 0
         self._congestion_ns = (
@@ -245,6 +274,9 @@ class Scheduler(TaskSet):
         self._fold_wakes()
         lateness, host, loop = (h.summary() for h in self._wake_hists)
         split = self._probe is not None or bool(host.count)
+        lead = self._lead
+        if lead is not None:
+            lead.fold()
         return WakeStats(
             wakes=lateness.count,
             lateness=lateness,
@@ -252,6 +284,11 @@ class Scheduler(TaskSet):
             loop=loop if split else None,
             congested_wakes=self._congested,
             split=split,
+            lead_ns=None if lead is None else lead.lead_ns,
+            spin=None if lead is None else lead.spin.summary(),
+            preempted_spins=0 if lead is None else lead.preempted,
+            late_wakes=0 if lead is None else lead.late_wakes,
+            early_starts=sum(t.telemetry.early_starts() for t in self._task_list()),
         )
 
     def run_in_thread(self, **options: Any) -> ThreadRun:
@@ -413,11 +450,12 @@ class Scheduler(TaskSet):
         self._drain = timer.drain
         # The master timer always runs, so tasks added later only re-arm it (see _live).
         self._tick_origin_ns = epoch
+        on_wake = self._wake_callback()
         if self._grid_groups:
-            timer.start(loop, self._on_wake, epoch + base, base)
+            timer.start(loop, on_wake, self._armed_first(epoch + base), base)
         else:
             self._base_ns = 0
-            timer.start(loop, self._on_wake, min(self._end_ns, _NEVER_NS), 0)
+            timer.start(loop, on_wake, min(self._end_ns, _NEVER_NS), 0)
         for task in tasks:
             if task.fd is not None and not task.paused:
                 loop.add_reader(task.fd, self._on_fd_ready, task)
@@ -496,6 +534,12 @@ class Scheduler(TaskSet):
                 overruns=sum(t.telemetry.overruns for t in tasks),
                 loop_stalls=self._stalls,
                 congested_wakes=self._congested,
+                **self._lead_fields(),
+                **(
+                    {"early_starts": sum(t.telemetry.early_starts() for t in tasks)}
+                    if self._lead is not None
+                    else {}
+                ),
             )
 
     def _account_pending_skips(self) -> None:

@@ -530,6 +530,18 @@ class WakeStats:
     """Wakes whose loop part dominated (above the host part and the threshold) (count)."""
     split: bool
     """Whether the host/loop split is measured on this loop (asyncio: yes, uvloop: no)."""
+    lead_ns: int | None = None
+    """The precision wake's lead now, ns (``None``: no lead). With a lead, ``lateness``
+    is taken after the spin and ``host``/``loop`` split the timer's own lateness
+    against its armed time (grid point - lead)."""
+    spin: Summary | None = None
+    """Time spun per wake to reach the grid point, ns (``None``: no lead)."""
+    preempted_spins: int = 0
+    """Spins in which two consecutive clock reads were > 20 µs apart (count)."""
+    late_wakes: int = 0
+    """Wakes that arrived after the grid point despite the lead (count)."""
+    early_starts: int = 0
+    """Runs whose start lies before their nominal time, over every task (count; 0)."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts (JSON-serialisable)."""
@@ -540,6 +552,11 @@ class WakeStats:
             "loop": None if self.loop is None else self.loop.to_dict(),
             "congested_wakes": self.congested_wakes,
             "split": self.split,
+            "lead_ns": self.lead_ns,
+            "spin": None if self.spin is None else self.spin.to_dict(),
+            "preempted_spins": self.preempted_spins,
+            "late_wakes": self.late_wakes,
+            "early_starts": self.early_starts,
         }
 
 

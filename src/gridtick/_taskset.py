@@ -256,6 +256,13 @@ class TaskSet(LiveSet):
                 f"non-zero offset) {base} ns, below `min_base_period` {self._min_base_ns} ns "
                 f"(got {got})"
             )
+        lead = self._lead
+        if lead is not None and not lead.auto and base <= lead.fixed_ns:
+            got = f"period_ns={values[0]}" + (f", offset_ns={values[1]}" if values[1:] else "")
+            raise ConfigurationError(
+                f"`lead` {lead.fixed_ns} ns must be shorter than the base period, which "
+                f"`{argument}` would make {base} ns (got {got})"
+            )
 
     def _lookup(self, name: object) -> Task:
         task = self._by_name.get(name) if isinstance(name, str) else None

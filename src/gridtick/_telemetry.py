@@ -366,6 +366,11 @@ class TaskTelemetry:
         self.w_min, self.w_sum = None, 0
         self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
 
+    def early_starts(self) -> int:
+        """Runs of this segment that started before their nominal time (all folded first)."""
+        self.fold()
+        return sum(n for key, n in self.lateness.counts().items() if key < 0)
+
     @property
     def runs(self) -> int:
         """Runs so far, the buffered ones included (``cycles`` counts accounted runs)."""

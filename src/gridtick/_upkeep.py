@@ -29,6 +29,7 @@ from ._timer import MasterTimer
 if TYPE_CHECKING:
     from ._dispatch import Group
     from ._modes import DispatchMode
+    from ._precision import LeadState
     from ._task import Task
 
 __all__ = ["Upkeep", "loop_callback"]
@@ -107,6 +108,8 @@ class Upkeep:
     _probe: SelectProbe | None
     _wake_late: list[int]
     _wake_host: list[int]
+    _wake_loop: list[int]  # with a lead: the loop part, measured against the armed time
+    _lead: LeadState | None
     _wake_hists: tuple[Histogram, Histogram, Histogram]  # lateness, host, loop
     _congested: int
     _congestion_ns: int
@@ -129,12 +132,13 @@ class Upkeep:
         late, host = self._wake_late, self._wake_host
         if not late:
             return
-        self._wake_late, self._wake_host = [], []
+        loop = self._wake_loop
+        self._wake_late, self._wake_host, self._wake_loop = [], [], []
         lateness, host_hist, loop_hist = self._wake_hists
         lateness.record_many(late)
         if host:
             host_hist.record_many(host)
-            loop_hist.record_many([a - b for a, b in zip(late, host, strict=True)])
+            loop_hist.record_many(loop or [a - b for a, b in zip(late, host, strict=True)])
 
     def _loop_congested(self, late: int, host: int) -> None:
         self._congested += 1
@@ -174,6 +178,8 @@ class Upkeep:
         self._fold_scheduled = False
         if len(self._wake_late) >= 256:
             self._fold_wakes()
+        if self._lead is not None:
+            self._lead.fold()
         to_fold = self._to_fold
         deadline = self._tnow() + self._fold_budget_ns
         while to_fold:

@@ -43,6 +43,14 @@ class VirtualClock:
     def now_ns(self) -> int:
         return self._now
 
+    def spin_until(self, target_ns: int, now_ns: int) -> tuple[int, int]:
+        """A precision wake's spin (``Scheduler(lead=...)``): time moves to ``target_ns``.
+
+        Returns ``(now, preempted spins)`` like the real spin (never preempted here).
+        """
+        self._move_to(target_ns)
+        return self._now, 0
+
     def _move_to(self, instant_ns: int) -> None:
         if instant_ns > self._now:
             self._now = instant_ns

@@ -1,0 +1,266 @@
+"""Precision wake: arm the master timer early, then spin on the clock to the grid point.
+
+The bare timerfd wake is late by the host's wake latency (idle-state exit, the
+scheduler, a vCPU's own wake-up): tens to hundreds of µs on a VM. With a
+``lead`` the master timer is armed that much **before** each grid point, and
+the wake busy-waits on the scheduling clock until the point itself; then the
+dispatch pass runs as before. Only pure spinning works (measured: a
+``sched_yield`` or a short sleep inside the spin goes back through the same
+slow wake path); what is left of the tail is the vCPU being preempted while it
+spins, counted as ``preempted_spins`` (a gap above 20 µs between two
+consecutive clock reads).
+
+Invariants:
+
+* one spin per wake, however many groups there are, and never past the grid
+  point: the pass starts at ``now >= point``, so the grid (which only hands out
+  slots whose time has come) can never start a run early; ``early_starts``
+  counts runs whose telemetry start still lies before their nominal time
+  (a clock that is not monotonic, or a bug), measured off the hot path;
+* the grid itself does not know about the lead: slot times, lateness and the
+  base period are unchanged, only the armed expiries are ``point - lead``;
+* ``lead="auto"`` learns from the lateness of the timer's own wakes against
+  their armed time: a quantile tracker in the log domain (grow by 1/8 after a
+  wake later than the estimate, shrink by 1/1592 otherwise, whose equilibrium
+  is the 99.5th percentile), plus a margin, clamped to ``[20 µs, base / 2]``.
+  It re-arms the timer (after the pass, off the wake-to-start path) only when
+  the lead moved by more than 1/16, so a steady lead costs no syscall.
+
+Without a lead none of this runs: the scheduler binds the plain wake callback.
+"""
+
+from __future__ import annotations
+
+import datetime
+from collections.abc import Callable
+
+from ._congestion import split_wake
+from ._dispatch import Dispatcher
+from ._exceptions import ConfigurationError
+from ._stats import Histogram
+from ._units import parse_duration_text
+
+__all__ = [
+    "LEAD_MIN_NS",
+    "PREEMPT_GAP_NS",
+    "LeadState",
+    "PrecisionWake",
+    "parse_lead",
+    "spin_until",
+]
+
+LEAD_MIN_NS = 20_000
+"""The smallest lead ``"auto"`` takes, ns."""
+PREEMPT_GAP_NS = 20_000
+"""A gap between two clock reads of a spin above this counts as a preemption, ns."""
+AUTO_START_NS = 150_000
+"""The auto tracker's first estimate, ns (clamped to the base period): a VM's p99.5."""
+AUTO_MARGIN_NS = 10_000
+"""Added to the tracked quantile, ns."""
+_GROW_SHIFT = 3  # q += q / 8 after a wake later than q
+_SHRINK_DIV = 1592  # q -= q / 1592 otherwise: equilibrium P(late > q) = 0.5 %
+
+
+def parse_lead(lead: object, lead_ns: object) -> int | str | None:
+    """``lead=`` / ``lead_ns=`` as ``None``, ``"auto"`` or a positive int of ns."""
+    if lead is not None and lead_ns is not None:
+        raise ConfigurationError("give at most one of `lead` and `lead_ns` (both were given)")
+    if lead_ns is not None:
+        if type(lead_ns) is not int or lead_ns <= 0:
+            raise ConfigurationError(f"`lead_ns` must be a positive int of ns (got {lead_ns!r})")
+        return lead_ns
+    if lead is None or lead == "auto":
+        return lead
+    if isinstance(lead, str):
+        return parse_duration_text(lead, argument="lead")
+    if isinstance(lead, datetime.timedelta):
+        ns = (lead.days * 86_400 + lead.seconds) * 1_000_000_000 + lead.microseconds * 1000
+        if ns <= 0:
+            raise ConfigurationError(f"`lead` must be positive (got {lead!r})")
+        return ns
+    raise ConfigurationError(
+        f'`lead` must be None, "auto", a duration text such as "150us" or a timedelta '
+        f"(got {lead!r})"
+    )
+
+
+def spin_until(now_ns: Callable[[], int], target_ns: int, now: int) -> tuple[int, int]:
+    """Read ``now_ns`` until it reaches ``target_ns``; ``(now, preempted gaps)``."""
+    preempted = 0
+    previous = now
+    while now < target_ns:
+        now = now_ns()
+        if now - previous > PREEMPT_GAP_NS:
+            preempted += 1
+        previous = now
+    return now, preempted
+
+
+class LeadState:
+    """One scheduler's lead: fixed or learnt, and what the spins cost."""
+
+    __slots__ = (
+        "armed_ns",
+        "auto",
+        "base_ns",
+        "fixed_ns",
+        "late_wakes",
+        "lead_ns",
+        "preempted",
+        "q_ns",
+        "spin",
+        "spins",
+    )
+
+    def __init__(self, setting: int | str) -> None:
+        self.auto = setting == "auto"
+        self.fixed_ns = 0 if self.auto else int(setting)
+        self.q_ns = AUTO_START_NS
+        self.base_ns = 0
+        self.lead_ns = self.fixed_ns  # what it should be now
+        self.armed_ns = 0  # what the timer is armed with
+        self.spins: list[int] = []  # spin ns per wake, folded off the hot path
+        self.spin = Histogram()
+        self.preempted = 0  # spins with a gap > PREEMPT_GAP_NS
+        self.late_wakes = 0  # wakes that came after the grid point despite the lead
+
+    def for_base(self, base_ns: int) -> int:
+        """The lead to arm with for ``base_ns`` (0: no grid, no lead)."""
+        self.base_ns = base_ns
+        if not base_ns:
+            self.lead_ns = 0
+        elif self.auto:
+            self.lead_ns = self._clamped()
+        else:
+            self.lead_ns = self.fixed_ns
+        return self.lead_ns
+
+    def _clamped(self) -> int:
+        half = self.base_ns // 2
+        return max(min(self.q_ns + AUTO_MARGIN_NS, half), min(LEAD_MIN_NS, half))
+
+    def learn(self, late_ns: int) -> bool:
+        """One wake ``late_ns`` after its armed time; whether the timer should be re-armed.
+
+        A wake later than half the base period is not learnt from: no lead could have
+        caught it (the loop was blocked, or the vCPU was not running), and chasing it
+        would only spin away half of every period.
+        """
+        q = self.q_ns
+        high = self.base_ns // 2
+        if late_ns > high:
+            return False
+        if late_ns > q:
+            q += q >> _GROW_SHIFT
+        else:
+            q -= q // _SHRINK_DIV
+        self.q_ns = q = max(min(q, high), LEAD_MIN_NS - AUTO_MARGIN_NS)
+        lead = self._clamped()
+        self.lead_ns = lead
+        armed = self.armed_ns
+        return abs(lead - armed) > (armed >> 4)
+
+    def fold(self) -> None:
+        spins = self.spins
+        if spins:
+            self.spins = []
+            self.spin.record_many(spins)
+
+
+class PrecisionWake(Dispatcher):
+    """The wake callback with a lead (see the module docstring)."""
+
+    _lead: LeadState | None
+    _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
+
+    def _wake_callback(self) -> Callable[[], None]:
+        return self._on_wake if self._lead is None else self._on_wake_lead
+
+    def _armed_first(self, first_ns: int) -> int:
+        """The armed time of grid point ``first_ns`` (base period set), recording the lead."""
+        lead = self._lead
+        if lead is None:
+            return first_ns
+        lead.armed_ns = lead.for_base(self._base_ns)
+        return first_ns - lead.armed_ns
+
+    def _on_wake_lead(self) -> None:
+        lead = self._lead
+        base = self._base_ns
+        if lead is None or not base or not lead.armed_ns:
+            self._on_wake()  # no grid (one shot at the end): as without a lead
+            return
+        try:
+            expirations = self._drain()
+            if not expirations:
+                return
+            woke = now = self._now()
+            ticks = self._ticks
+            target = self._tick_origin_ns + (ticks + expirations) * base
+            preempted = 0
+            if now < target:  # the one spin of this wake
+                now, preempted = self._spin(target, now)
+            if now < self._end_ns:
+                for group in self._grid_groups:
+                    if not group.open:
+                        self._start_phase(group, now)
+            else:
+                self._serve(self._grid_groups, now)
+            self._ticks = ticks + expirations
+            # Accounting, after the runs started.
+            first_point = self._tick_origin_ns + (ticks + 1) * base
+            armed = first_point - lead.armed_ns
+            late_armed = woke - armed  # the timer's own lateness
+            lead.spins.append(now - woke)
+            if preempted:
+                lead.preempted += 1
+            if woke > target:
+                lead.late_wakes += 1
+            probe = self._probe
+            if probe is not None:
+                late = now - first_point  # what the tasks see
+                if late_armed >= 0:
+                    # The host part against the armed time; the loop part is what
+                    # remains of the timer's lateness (see _congestion).
+                    host = split_wake(late_armed, armed, probe.call_ns, probe.return_ns)
+                    self._wake_late.append(late if late > 0 else 0)
+                    self._wake_host.append(host)
+                    self._wake_loop.append(late_armed - host)
+                    if late_armed - host > host and late_armed - host >= self._congestion_ns:
+                        self._loop_congested(late_armed, host)
+            elif woke >= armed:
+                self._wake_late.append(now - first_point)
+            if len(lead.spins) >= 256 and not self._fold_scheduled:
+                self._fold_scheduled = True
+                self._call_soon(self._fold)
+            if lead.auto and lead.learn(late_armed) and self._timer is not None:
+                self._rearm_lead(target + base)
+            if expirations > 1 or (self._stall_ns and woke - target > self._stall_ns):
+                self._loop_stalled(expirations, now)
+        except Exception as exc:
+            self._fail(exc)
+
+    def _lead_fields(self) -> dict[str, int]:
+        """The lead's figures for ``scheduler_stopped`` and ``cycle_window`` (none without)."""
+        lead = self._lead
+        if lead is None:
+            return {}
+        lead.fold()
+        spin = lead.spin.summary()
+        return {
+            "lead_ns": lead.lead_ns,
+            "spin_mean_ns": spin.mean_ns,
+            "spin_p99_ns": spin.p99_ns,
+            "preempted_spins": lead.preempted,
+            "late_wakes": lead.late_wakes,
+        }
+
+    def _rearm_lead(self, next_point: int) -> None:
+        """Arm the timer with the lead learnt, from grid point ``next_point`` on."""
+        lead = self._lead
+        timer = self._timer
+        assert lead is not None and timer is not None
+        lead.armed_ns = lead.lead_ns
+        base = self._base_ns
+        self._tick_origin_ns, self._ticks = next_point - base, 0
+        timer.rearm(next_point - lead.armed_ns, base)
