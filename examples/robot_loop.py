@@ -30,6 +30,11 @@ Run::
 
     python examples/robot_loop.py                       # 5 s, log in ./robot.jsonl
     python examples/robot_loop.py --duration 20 --cycles --log /tmp/robot.jsonl
+    python examples/robot_loop.py --lead auto           # precision wake: control on the point
+
+With ``--lead auto`` (or a duration such as ``--lead 200us``) the master timer is
+armed ahead of each grid point and the wake spins to the point itself
+(``Scheduler(lead=...)``); the example then also prints what that cost.
 """
 
 from __future__ import annotations
@@ -211,13 +216,25 @@ def main() -> int:
     parser.add_argument("--log", type=Path, default=Path("robot.jsonl"), help="JSON-lines log")
     parser.add_argument("--cycles", action="store_true", help="also log every run")
     parser.add_argument("--loop", choices=["auto", "asyncio", "uvloop"], default="auto")
+    parser.add_argument(
+        "--lead",
+        default=None,
+        help='precision wake: "auto" or a duration like 200us (default off)',
+    )
     args = parser.parse_args()
 
     robot = Robot()
     with args.log.open("w") as log_file:
-        sched = gridtick.Scheduler(
-            name="robot", logger=json_logger(log_file), log_window=1.0, log_cycles=args.cycles
-        )
+        try:
+            sched = gridtick.Scheduler(
+                name="robot",
+                logger=json_logger(log_file),
+                log_window=1.0,
+                log_cycles=args.cycles,
+                lead=args.lead,
+            )
+        except gridtick.ConfigurationError as exc:
+            parser.error(str(exc))
         sched.add_cyclic(robot.control, period=CONTROL_PERIOD_S, name="control", group="control")
         sched.add_cyclic(
             robot.estimator, period=ESTIMATOR_PERIOD_S, name="estimator", group="estimation"
@@ -230,6 +247,15 @@ def main() -> int:
         f"max {robot.error_max * 1e3:.2f} mm over {robot.error_count} control cycles"
     )
     print(gridtick.format_stats(stats))
+    if args.lead is not None:
+        wake = sched.wake_stats()
+        spin = wake.spin or gridtick.Summary.empty()
+        lead_us, spin_us = (wake.lead_ns or 0) / 1e3, spin.mean_ns / 1e3
+        print(
+            f"precision wake: lead {lead_us:.0f} µs, spin {spin_us:.0f} µs per wake "
+            f"({spin_us / 10:.0f} % of a core at 1 kHz), "
+            f"{wake.preempted_spins} preempted spins, {wake.early_starts} early starts"
+        )
     print(f"log: {args.log}")
     return audit(args.log)
 

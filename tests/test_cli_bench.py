@@ -92,7 +92,14 @@ def test_audit_missing_is_a_clear_error(
         (["--period", "fast"], "`--period` must be a number with an optional unit"),
         (["--duration", "1ks"], "`--duration` has an unknown unit 'ks'"),
         (["--duration", "100us"], "`--duration` must be at least one `--period`"),
-        (["--mode", "grid,turbo"], "`--mode` must be a comma-separated list of grid, legacy, raw"),
+        (
+            ["--mode", "grid,turbo"],
+            "`--mode` must be a comma-separated list of grid, grid+lead, legacy",
+        ),
+        (["--lead", "soon"], "`--lead` must be a number with an optional unit"),
+        (["--lead=-5us"], "`--lead` must be positive (got '-5us')"),
+        (["--lead", "1ms"], "`--lead` must be shorter than `--period` (got '1ms')"),
+        (["--cpu-latency", "-1"], "`--cpu-latency` must be >= 0 (got '-1')"),
         (["--mode", "raw,raw"], "`--mode` must not repeat an entry"),
         (["--loop", "trio"], "`--loop` must be a comma-separated list of asyncio, uvloop"),
         (["--tasks", "0"], "`--tasks` must be >= 1 (got '0')"),
@@ -245,7 +252,7 @@ def test_raw_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     """``--mode raw --json`` writes SPEC §7's schema with sane values on both loops."""
     out = tmp_path / "bench.json"
     argv = ["bench", "--mode", "raw", "--loop", "asyncio,uvloop", "--duration", "200ms"]
-    assert main([*argv, "--json", str(out)]) == 0
+    assert main([*argv, "--rounds", "1", "--json", str(out)]) == 0
     table = capsys.readouterr().out
     assert "raw" in table
     assert "p99.9" in table
@@ -273,9 +280,41 @@ def test_default_uvloop_missing_is_skipped(
     """uvloop missing and --loop left at its default: uvloop runs are skipped, with a warning."""
     monkeypatch.setitem(sys.modules, "uvloop", None)
     out = tmp_path / "bench.json"
-    assert main(["bench", "--mode", "raw", "--duration", "50ms", "--json", str(out)]) == 0
+    argv = ["bench", "--mode", "raw", "--duration", "50ms", "--rounds", "1"]
+    assert main([*argv, "--json", str(out)]) == 0
     assert "uvloop is not installed: skipping" in capsys.readouterr().err
     assert [r["loop"] for r in json.loads(out.read_text())["runs"]] == ["asyncio"]
+
+
+def test_defaults_are_three_interleaved_rounds_of_one_second() -> None:
+    """No flags: every mode (grid+lead included) on both loops, 3 rounds of 1 s, lead auto."""
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    plan = bench.plan_from_args(parser.parse_args([]))
+    assert (plan.rounds, plan.duration_ns, plan.lead) == (3, 1_000_000_000, "auto")
+    assert plan.modes == ("grid", "grid+lead", "legacy", "raw")
+    configs = plan.configs()
+    per_round = len(plan.loops) * len(plan.modes)
+    assert len(configs) == 3 * per_round
+    assert [c.mode for c in configs[:4]] == ["grid", "grid+lead", "legacy", "raw"]
+    assert sum(c.duration_ns for c in configs) <= 24_000_000_000  # well under a minute
+
+
+@pytest.mark.realtime
+def test_grid_lead_reports_spin_and_early_starts(tmp_path: Path) -> None:
+    """grid+lead runs carry the lead, spin per cycle, preempted spins and 0 early starts."""
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--mode", "grid+lead,raw", "--loop", "asyncio", "--duration", "300ms"]
+    assert main([*argv, "--rounds", "1", "--lead", "200us", "--json", str(out)]) == 0
+    runs = {r["mode"]: r for r in json.loads(out.read_text())["runs"]}
+    lead, raw = runs["grid+lead"], runs["raw"]
+    assert lead.keys() >= RUN_KEYS
+    assert lead["lead_ns"] == 200_000 and lead["early_starts"] == 0
+    assert 0 < lead["spin_ns_per_cycle"] <= 200_000 + 50_000
+    assert lead["preempted_spins"] >= 0 and lead["wake"]["spin"]["count"] > 0
+    assert raw["lead_ns"] is None and raw["spin_ns_per_cycle"] is None
 
 
 @pytest.mark.realtime

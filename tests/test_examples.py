@@ -256,3 +256,25 @@ def test_robot_cell(tmp_path: Path) -> None:
     )
     assert audit.returncode == 0, audit.stdout + audit.stderr
     assert "controller" in audit.stdout
+
+
+def test_robot_loop_with_lead(tmp_path: Path) -> None:
+    """robot_loop.py --lead auto: the wake's cost is printed, no early start, audit passes."""
+    log = tmp_path / "robot.jsonl"
+    result = run_example(
+        "robot_loop.py", "--duration", "1.0", "--log", str(log), "--lead", "auto", cwd=tmp_path
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    match = re.search(r"precision wake: lead (\d+) µs, .* (\d+) early starts", result.stdout)
+    assert match is not None, result.stdout
+    assert 20 <= int(match[1]) <= 500 and int(match[2]) == 0
+    stopped = [json.loads(line) for line in log.read_text().splitlines()][-1]
+    assert stopped["event"] == "scheduler_stopped" and stopped["early_starts"] == 0
+
+
+def test_robot_loop_rejects_a_bad_lead(tmp_path: Path) -> None:
+    """robot_loop.py --lead soon: a one-line usage error naming the argument, exit 2."""
+    result = run_example("robot_loop.py", "--lead", "soon", cwd=tmp_path)
+    assert result.returncode == 2
+    assert "`lead` must be a number with an optional unit" in result.stderr
+    assert "Traceback" not in result.stderr

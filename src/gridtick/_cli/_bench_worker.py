@@ -9,6 +9,10 @@ minus its point on the absolute grid ``epoch + k*period`` (task ``t0`` for
 the scheduler modes), summarised here with exact nearest-rank percentiles and
 the same least-squares slope. The scheduler's own ``stats()`` (lateness
 anchored as SPEC §5 says) are reported beside them, under ``"stats"``.
+
+``grid+lead`` is GRID with a precision wake (``Scheduler(lead=...)``, ``--lead``);
+its spin per cycle, preempted spins and early starts come from ``wake_stats()``.
+``--cpu-latency`` holds the same PM QoS request around every mode's run.
 """
 
 from __future__ import annotations
@@ -32,13 +36,14 @@ import structlog
 import gridtick
 
 from .._drift import MedianBlocks, drift_ci
-from .._realtime import set_timer_slack_ns
+from .._exceptions import ConfigurationError
+from .._realtime import CpuLatency, RealtimeError, set_timer_slack_ns
 from .._stats import LinearFit
 from .._timer import TimerFd
 
 __all__ = ["MODES", "WorkerConfig", "WorkerError", "downsample", "main", "run_worker", "summarize"]
 
-MODES = ("grid", "legacy", "raw")
+MODES = ("grid", "grid+lead", "legacy", "raw")
 LOOPS = ("asyncio", "uvloop")
 
 
@@ -63,6 +68,10 @@ class WorkerConfig:
     """Garbage collector mode of grid/legacy runs ("auto" or "idle")."""
     series_points: int = 0
     """Downsample the lateness series to at most this many points (0 = no series)."""
+    lead: str = "auto"
+    """The lead of grid+lead runs: "auto" or a duration text."""
+    cpu_latency_us: int | None = None
+    """A PM QoS CPU latency request held around every mode's run (None: none)."""
 
 
 @dataclass(slots=True)
@@ -72,6 +81,7 @@ class _Measured:
     cpu_ns: int
     wall_ns: int
     stats: dict[str, object] | None = None
+    wake: dict[str, Any] | None = None
 
 
 # --- placement ---------------------------------------------------------------------------
@@ -170,6 +180,7 @@ async def _measure_scheduler(
     *,
     slack_ns: int | None = 1000,
     gc_mode: str = "auto",
+    lead: str | None = None,
 ) -> _Measured:
     """GRID or LEGACY through the public API, ``tasks`` no-op tasks of one period."""
     # t0 stamps CLOCK_MONOTONIC as its body starts, as raw stamps its wake: the same
@@ -181,11 +192,22 @@ async def _measure_scheduler(
     async def t0() -> None:
         stamp(now())
 
-    dispatch = gridtick.DispatchMode.GRID if mode == "grid" else gridtick.DispatchMode.LEGACY
-    sched = gridtick.Scheduler(
-        mode=dispatch, logger=_silent_logger(), timer_slack_ns=slack_ns, gc=gc_mode
-    )
-    sched.add_cyclic(t0, period_ns=period_ns, name="t0")
+    grid = mode != "legacy"
+    dispatch = gridtick.DispatchMode.GRID if grid else gridtick.DispatchMode.LEGACY
+    try:
+        sched = gridtick.Scheduler(
+            mode=dispatch,
+            logger=_silent_logger(),
+            timer_slack_ns=slack_ns,
+            gc=gc_mode,
+            lead=lead if mode == "grid+lead" else None,
+        )
+    except ConfigurationError as exc:
+        raise WorkerError(str(exc).replace("`lead`", "`--lead`")) from None
+    try:
+        sched.add_cyclic(t0, period_ns=period_ns, name="t0")
+    except ConfigurationError as exc:  # a fixed lead not below the period
+        raise WorkerError(str(exc).replace("`lead`", "`--lead`")) from None
     for i in range(1, tasks):
         sched.add_cyclic(_noop, period_ns=period_ns, name=f"t{i}")
     _settle()
@@ -197,8 +219,16 @@ async def _measure_scheduler(
     stats = sched.stats()["t0"]
     epoch = sched.epoch_ns
     assert epoch is not None  # it ran
-    lateness = grid_lateness(stamps, epoch, period_ns, follow_grid=mode == "grid")
-    return _Measured(lateness, stats.skipped_slots, cpu_ns, wall_ns, stats=stats.to_dict())
+    lateness = grid_lateness(stamps, epoch, period_ns, follow_grid=grid)
+    wake = sched.wake_stats()
+    return _Measured(
+        lateness,
+        stats.skipped_slots,
+        cpu_ns,
+        wall_ns,
+        stats=stats.to_dict(),
+        wake=wake.to_dict() if grid else None,
+    )
 
 
 def grid_lateness(
@@ -307,22 +337,22 @@ def run_worker(config: WorkerConfig) -> dict[str, Any]:
     apply_placement(config.cpu, config.fifo)
     if config.slack_ns is not None:  # raw gets what the scheduler sets for itself
         set_timer_slack_ns(config.slack_ns)
-    if config.mode == "raw":
-        measured = _run(config.loop, lambda: _measure_raw(config.period_ns, config.duration_ns))
-    else:
-        measured = _run(
-            config.loop,
-            lambda: _measure_scheduler(
-                config.mode,
-                config.period_ns,
-                config.duration_ns,
-                config.tasks,
-                slack_ns=config.slack_ns,
-                gc_mode=config.gc,
-            ),
-        )
+    qos = None
+    if config.cpu_latency_us is not None:  # the same request for every mode
+        qos = CpuLatency(config.cpu_latency_us, None if config.cpu is None else [config.cpu])
+        try:
+            qos.apply()
+        except RealtimeError as exc:
+            raise WorkerError(str(exc).replace("`cpu_latency_us`", "`--cpu-latency`")) from None
+    try:
+        measured = _measure(config)
+    finally:
+        if qos is not None:
+            qos.restore()
     summary = summarize(measured.lateness)
     cycles = summary["cycles"]
+    wake = measured.wake
+    spin = None if wake is None or wake["spin"] is None else wake["spin"]
     result: dict[str, Any] = {
         "mode": config.mode,
         "loop": config.loop,
@@ -331,6 +361,11 @@ def run_worker(config: WorkerConfig) -> dict[str, Any]:
         "skipped_slots": measured.skipped,
         "cpu_ns_per_cycle": round(measured.cpu_ns / cycles) if cycles else None,
         # Extras beyond SPEC §7's schema.
+        "lead_ns": None if wake is None else wake["lead_ns"],
+        "spin_ns_per_cycle": None if spin is None else spin["mean_ns"],
+        "preempted_spins": None if wake is None or spin is None else wake["preempted_spins"],
+        "early_starts": None if wake is None else wake["early_starts"],
+        "cpu_latency_us": config.cpu_latency_us,
         "tasks": 0 if config.mode == "raw" else config.tasks,
         "duration_ns": config.duration_ns,
         "wall_ns": measured.wall_ns,
@@ -343,10 +378,31 @@ def run_worker(config: WorkerConfig) -> dict[str, Any]:
     }
     if measured.stats is not None:
         result["stats"] = measured.stats
+    if wake is not None:
+        result["wake"] = wake
     if config.series_points:
         xs, ys = downsample(measured.lateness, config.series_points)
         result["series"] = {"x": xs, "y": ys}
     return result
+
+
+def _measure(config: WorkerConfig) -> _Measured:
+    if config.mode == "raw":
+        measured = _run(config.loop, lambda: _measure_raw(config.period_ns, config.duration_ns))
+    else:
+        measured = _run(
+            config.loop,
+            lambda: _measure_scheduler(
+                config.mode,
+                config.period_ns,
+                config.duration_ns,
+                config.tasks,
+                slack_ns=config.slack_ns,
+                gc_mode=config.gc,
+                lead=config.lead,
+            ),
+        )
+    return measured
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -361,6 +417,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--slack-ns", type=int, default=1000, help="0: leave the kernel's")
     p.add_argument("--gc", choices=("auto", "idle"), default="auto")
     p.add_argument("--series-points", type=int, default=0)
+    p.add_argument("--lead", default="auto")
+    p.add_argument("--cpu-latency-us", type=int, default=None)
     return p
 
 
@@ -378,6 +436,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         slack_ns=args.slack_ns or None,
         gc=args.gc,
         series_points=args.series_points,
+        lead=args.lead,
+        cpu_latency_us=args.cpu_latency_us,
     )
     try:
         result = run_worker(config)

@@ -2,7 +2,8 @@
 
 Each run is a fresh ``python -m gridtick._cli._bench_worker`` process, so no
 run inherits another's heap or loop state. Runs are interleaved (for each
-loop, every mode in the order given) so slow machine drift hits all modes
+loop, every mode in the order given, round after round: 3 rounds of 1 s by
+default, the table showing medians) so slow machine drift hits all modes
 alike. Every mode's lateness is summarised by the same code in the worker.
 """
 
@@ -26,7 +27,7 @@ from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
 __all__ = ["BenchPlan", "add_arguments", "plan_from_args", "run"]
 
-_DEFAULT_MODES = ("grid", "legacy", "raw")
+_DEFAULT_MODES = ("grid", "grid+lead", "legacy", "raw")
 _DEFAULT_LOOPS = ("asyncio", "uvloop")
 _SERIES_POINTS = 5000
 _PLOT_SUFFIXES = (".png", ".svg", ".pdf")
@@ -49,8 +50,10 @@ class BenchPlan:
     gc: str = "auto"
     json_path: Path | None = None
     plot_path: Path | None = None
-    rounds: int = 1
+    rounds: int = 3
     warnings: tuple[str, ...] = field(default=())
+    lead: str = "auto"
+    cpu_latency_us: int | None = None
 
     def configs(self) -> list[WorkerConfig]:
         """One worker per (round, loop, mode), in that nesting: the interleaved run order."""
@@ -66,6 +69,8 @@ class BenchPlan:
                 slack_ns=self.slack_ns,
                 gc=self.gc,
                 series_points=_SERIES_POINTS if self.plot_path is not None else 0,
+                lead=self.lead,
+                cpu_latency_us=self.cpu_latency_us,
             )
             for _ in range(self.rounds)
             for loop in self.loops
@@ -83,7 +88,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--period", default="1ms", help="cycle period, with a unit: ns, us, ms, s (default 1ms)"
     )
-    parser.add_argument("--duration", default="2s", help="length of each run (default 2s)")
+    parser.add_argument("--duration", default="1s", help="length of each run (default 1s)")
     parser.add_argument(
         "--mode",
         default=None,
@@ -103,10 +108,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--rounds",
-        default="1",
-        help="repeat every run this many times, interleaved; the table then shows each "
+        default="3",
+        help="repeat every run this many times, interleaved; the table shows each "
         "figure's median over the rounds, and each ratio's median over the rounds' ratios "
-        "(default 1; on a shared, noisy machine use 3 or more)",
+        "(default 3)",
+    )
+    parser.add_argument(
+        "--lead",
+        default="auto",
+        help="the precision wake of grid+lead runs: auto or a duration such as 150us",
+    )
+    parser.add_argument(
+        "--cpu-latency",
+        metavar="US",
+        default=None,
+        help="hold a PM QoS CPU latency request of US µs around every run (needs root)",
     )
     parser.add_argument("--json", metavar="FILE", default=None, help="write the runs as JSON")
     parser.add_argument(
@@ -195,6 +211,12 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
             )
     tasks = parse_positive_int(args.tasks, flag="--tasks")
     rounds = parse_positive_int(args.rounds, flag="--rounds")
+    lead = _parse_lead(args.lead, period_ns)
+    cpu_latency = (
+        None
+        if args.cpu_latency is None
+        else parse_positive_int(args.cpu_latency, flag="--cpu-latency", minimum=0)
+    )
     cpu = None if args.cpu is None else _parse_cpu(args.cpu)
     fifo = None if args.fifo is None else _parse_fifo(args.fifo)
     slack_ns = None if args.slack == "kernel" else parse_duration_ns(args.slack, flag="--slack")
@@ -220,7 +242,18 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
         plot_path=plot_path,
         rounds=rounds,
         warnings=tuple(warnings),
+        lead=lead,
+        cpu_latency_us=cpu_latency,
     )
+
+
+def _parse_lead(text: str, period_ns: int) -> str:
+    if text == "auto":
+        return text
+    ns = parse_duration_ns(text, flag="--lead")
+    if ns >= period_ns:
+        raise UsageError(f"`--lead` must be shorter than `--period` (got {text!r})")
+    return text
 
 
 def _parse_cpu(text: str) -> int:
@@ -273,7 +306,9 @@ def _worker_command(config: WorkerConfig) -> list[str]:
         cmd += ["--cpu", str(config.cpu)]
     if config.fifo is not None:
         cmd += ["--fifo", str(config.fifo)]
-    cmd += ["--slack-ns", str(config.slack_ns or 0), "--gc", config.gc]
+    cmd += ["--slack-ns", str(config.slack_ns or 0), "--gc", config.gc, "--lead", config.lead]
+    if config.cpu_latency_us is not None:
+        cmd += ["--cpu-latency-us", str(config.cpu_latency_us)]
     return cmd
 
 
@@ -383,6 +418,9 @@ _ROW_FIGURES: tuple[tuple[str, Callable[[dict[str, Any]], Any]], ...] = (
     ("final", lambda r: r["final_lateness_ns"]),
     ("skipped", lambda r: r["skipped_slots"]),
     ("cpu", lambda r: r["cpu_ns_per_cycle"]),
+    ("spin", lambda r: r.get("spin_ns_per_cycle")),
+    ("preempted", lambda r: r.get("preempted_spins")),
+    ("early", lambda r: r.get("early_starts")),
 )
 
 
@@ -434,6 +472,10 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         title += ", timer slack " + ("kernel" if plan.slack_ns is None else f"{plan.slack_ns} ns")
     if plan.gc != "auto":
         title += f", gc {plan.gc}"
+    if "grid+lead" in plan.modes:
+        title += f", lead {plan.lead}"
+    if plan.cpu_latency_us is not None:
+        title += f", PM QoS {plan.cpu_latency_us} µs"
     caption = "lateness = start - grid point (µs); x raw = ratio to raw on the same loop"
     if plan.rounds > 1:
         caption += " in the same round"
@@ -450,6 +492,9 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         "final µs",
         "skipped",
         "CPU µs/cyc",
+        "spin µs/cyc",
+        "preempted",
+        "early",
         "p50 x raw",
         "p99 x raw",
     ):
@@ -471,6 +516,9 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
             _us(row["final"]),
             _count(row["skipped"]),
             _us(row["cpu"]),
+            _us(row["spin"]),
+            _count(row["preempted"]),
+            _count(row["early"]),
             _ratio(row["p50_ratio"]),
             _ratio(row["p99_ratio"]),
         )
@@ -489,6 +537,8 @@ def _write_json(path: Path, runs: Sequence[dict[str, Any]]) -> None:
 _COLORS = {
     ("grid", "asyncio"): "tab:blue",
     ("grid", "uvloop"): "tab:cyan",
+    ("grid+lead", "asyncio"): "tab:green",
+    ("grid+lead", "uvloop"): "tab:olive",
     ("legacy", "asyncio"): "tab:red",
     ("legacy", "uvloop"): "tab:orange",
     ("raw", "asyncio"): "black",
