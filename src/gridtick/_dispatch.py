@@ -260,8 +260,10 @@ class Dispatcher(Upkeep):
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
-            late_by = self._now() - nominal
+            # On one clock (the default) both come from one read, so the anchor holds no
+            # gap between two reads: a later run on its point measures 0, never below.
             start = self._tnow()
+            late_by = (start if self._one_clock else self._now()) - nominal
         context = task.context
         yielded: object = RUN_DONE
         stand_in = self._stand_in  # the pass's current task, named after this run's

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ._bench_worker import LOOPS, MODES, WorkerConfig
+from ._benchplot import plot_runs
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
 __all__ = ["BenchPlan", "add_arguments", "plan_from_args", "run"]
@@ -534,59 +535,6 @@ def _write_json(path: Path, runs: Sequence[dict[str, Any]]) -> None:
         raise UsageError(f"`--json` cannot write {str(path)!r}: {exc.strerror}") from None
 
 
-_COLORS = {
-    ("grid", "asyncio"): "tab:blue",
-    ("grid", "uvloop"): "tab:cyan",
-    ("grid+lead", "asyncio"): "tab:green",
-    ("grid+lead", "uvloop"): "tab:olive",
-    ("legacy", "asyncio"): "tab:red",
-    ("legacy", "uvloop"): "tab:orange",
-    ("raw", "asyncio"): "black",
-    ("raw", "uvloop"): "tab:gray",
-}
-
-
-def _plot(plan: BenchPlan, path: Path, runs: Sequence[dict[str, Any]]) -> None:
-    matplotlib: Any = importlib.import_module("matplotlib")
-    matplotlib.use("Agg")  # files only: never open a window or need a display
-    plt: Any = importlib.import_module("matplotlib.pyplot")
-    fig, ax = plt.subplots(figsize=(11, 6), layout="constrained")
-    for r in runs:
-        if r.get("round", 1) != 1:
-            continue  # one line per (mode, loop): the first round's
-        series = r.get("series") or {"x": [], "y": []}
-        ax.plot(
-            series["x"],
-            [y / 1000 for y in series["y"]],
-            label=f"{r['mode']}/{r['loop']}",
-            color=_COLORS.get((r["mode"], r["loop"])),
-            linewidth=0.8,
-            alpha=0.85,
-        )
-    # symlog: LEGACY's drift spans decades while GRID stays in a flat band near the floor;
-    # lateness under 10 µs is noise on any Linux box, so that part stays linear.
-    ax.set_yscale("symlog", linthresh=10)
-    ticker: Any = importlib.import_module("matplotlib.ticker")
-    ax.yaxis.set_major_locator(
-        ticker.SymmetricalLogLocator(base=10, linthresh=10, subs=(1.0, 2.0, 5.0))
-    )
-    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _pos: f"{v:,g}"))
-    ax.set_xlabel("cycle index")
-    ax.set_ylabel("lateness (µs, symlog)")
-    ax.set_title(
-        f"lateness per cycle, period {format_ns(plan.period_ns)}, "
-        f"{format_ns(plan.duration_ns)} per run (max per bucket, ≤ {_SERIES_POINTS} points)"
-    )
-    ax.grid(True, which="major", alpha=0.3)
-    ax.legend(loc="center right")  # upper left is where LEGACY climbs
-    try:
-        fig.savefig(path, dpi=120)
-    except OSError as exc:
-        raise UsageError(f"`--plot` cannot write {str(path)!r}: {exc.strerror}") from None
-    finally:
-        plt.close(fig)
-
-
 def run(args: argparse.Namespace) -> int:
     """Run ``gridtick bench``; 0 = done, 1 = a worker crashed, 2 = a usage error."""
     from rich.console import Console
@@ -606,6 +554,6 @@ def run(args: argparse.Namespace) -> int:
         _write_json(plan.json_path, runs)
         err.print(f"wrote {plan.json_path}", highlight=False)
     if plan.plot_path is not None:
-        _plot(plan, plan.plot_path, runs)
+        plot_runs(plan.plot_path, runs, plan.period_ns, plan.duration_ns, _SERIES_POINTS)
         err.print(f"wrote {plan.plot_path}", highlight=False)
     return 0
