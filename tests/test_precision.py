@@ -259,3 +259,27 @@ def test_auto_lead_on_the_real_timer(factory: Callable[[], asyncio.AbstractEvent
     assert stats.lateness.min_ns >= 0 and wake.early_starts == 0
     assert wake.lead_ns is not None and LEAD_MIN_NS <= wake.lead_ns <= 500_000
     assert wake.spin is not None and wake.spin.count > 500
+
+
+@pytest.mark.asyncio
+async def test_stall_under_auto_lead_is_reported_and_healed() -> None:
+    """A 2.5 ms body under lead="auto": loop_stalled counts the merged tick; then on time."""
+    vt = VirtualTime(wake_latency_ns=10_000)
+    runs = {"n": 0}
+
+    def body() -> None:
+        runs["n"] += 1
+        if runs["n"] == 5:
+            vt.consume(2_500_000)
+
+    with capture_logs() as logs:
+        sched = vt.scheduler(log_window=None, lead="auto")
+        sched.add_cyclic(body, period_ns=P, name="t")
+        await vt.run(sched, 20 * P)
+    stalls = [e for e in logs if e["event"] == "loop_stalled"]
+    assert len(stalls) == 1
+    # run 5 (at P5) ends at P7.5: P6 and P7 merged; blocked since P6
+    assert stalls[0]["missed_ticks"] == 1 and stalls[0]["blocked_ns"] == 1_500_000
+    stats = sched.stats()["t"]
+    assert stats.skipped_slots == 1 and stats.cycles == 19
+    assert stats.lateness.p50_ns == 0 and sched.wake_stats().early_starts == 0

@@ -233,10 +233,10 @@ class PrecisionWake(Dispatcher):
             if len(lead.spins) >= 256 and not self._fold_scheduled:
                 self._fold_scheduled = True
                 self._call_soon(self._fold)
+            if expirations > 1 or (self._stall_ns and woke - target > self._stall_ns):
+                self._loop_stalled(expirations, now)  # before a re-arm resets the count
             if lead.auto and lead.learn(late_armed) and self._timer is not None:
                 self._rearm_lead(target + base)
-            if expirations > 1 or (self._stall_ns and woke - target > self._stall_ns):
-                self._loop_stalled(expirations, now)
         except Exception as exc:
             self._fail(exc)
 
