@@ -13,6 +13,8 @@ so you see exactly which tasks ran, with what lateness and skip counts.
 * ``vt.consume(ns)``: time passes inside the running code (a CPU-bound body);
   no wake is delivered meanwhile, the next ones arrive late and merged.
 * ``await vt.sleep(ns)``: an ``await`` that takes ``ns`` of virtual time.
+* A precision wake (``Scheduler(lead=...)``) spins on the virtual clock by moving it
+  to the grid point (``VirtualClock.spin_until``), as a spin would use up the time.
 
 Works on the standard asyncio loop (it reads the loop's ready queue to know
 when the loop is idle). The pytest plugin provides a ``virtual_time`` fixture.
