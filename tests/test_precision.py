@@ -283,3 +283,4 @@ async def test_stall_under_auto_lead_is_reported_and_healed() -> None:
     stats = sched.stats()["t"]
     assert stats.skipped_slots == 1 and stats.cycles == 19
     assert stats.lateness.p50_ns == 0 and sched.wake_stats().early_starts == 0
+
