@@ -12,7 +12,7 @@ from structlog.testing import capture_logs
 import gridtick
 from gridtick import ConfigurationError, DispatchMode
 from gridtick._precision import LEAD_MIN_NS, LeadState, spin_until
-from gridtick.testing import VirtualTime
+from gridtick.testing import VirtualClock, VirtualTime
 from helpers import loop_factories
 
 P = 1_000_000  # 1 ms
@@ -284,3 +284,39 @@ async def test_stall_under_auto_lead_is_reported_and_healed() -> None:
     assert stats.skipped_slots == 1 and stats.cycles == 19
     assert stats.lateness.p50_ns == 0 and sched.wake_stats().early_starts == 0
 
+
+class _PreemptedClock(VirtualClock):
+    """Every read takes 100 ns; the third read after the first spin is 2 µs late (preempted)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._reads: int | None = None
+        self._spins = 0
+
+    def now_ns(self) -> int:
+        self._now += 100
+        if self._reads is not None:
+            self._reads += 1
+            if self._reads == 3:
+                self._now += 2_000
+                self._reads = None
+        return self._now
+
+    def spin_until(self, target_ns: int, now_ns: int) -> tuple[int, int]:
+        self._spins += 1
+        if self._spins == 1:
+            self._reads = 0
+        return super().spin_until(target_ns, now_ns)
+
+
+@pytest.mark.asyncio
+async def test_a_preempted_anchor_run_does_not_shift_the_grid() -> None:
+    """A 2 µs preemption as the first run starts: no later run on its point measures early."""
+    vt = VirtualTime(wake_latency_ns=5_000)
+    vt.clock = _PreemptedClock()
+    sched = vt.scheduler(log_window=None, lead="50us")
+    sched.add_cyclic(_noop, period_ns=P, name="t")
+    await vt.run(sched, 30 * P)
+    stats = sched.stats()["t"]
+    assert stats.cycles == 30 and stats.lateness.min_ns >= 0
+    assert sched.wake_stats().early_starts == 0
