@@ -71,6 +71,7 @@ async def test_one_spin_per_wake_whatever_the_groups() -> None:
     """Three groups due on the same point: one spin per wake, every group on time."""
     vt = VirtualTime(wake_latency_ns=10_000)
     sched = vt.scheduler(log_window=None, lead=datetime.timedelta(microseconds=80))
+    assert gridtick.Scheduler(lead=0.00008).wake_stats().lead_ns == 80_000  # seconds too
     for g in "abc":
         sched.add_cyclic(_noop, period_ns=P, name=g, group=g)
     await vt.run(sched, 30 * P)
@@ -212,9 +213,12 @@ def test_tracker_equilibrium_is_a_high_quantile() -> None:
         ({"lead": "-5us"}, r"^`lead` must be positive \(got '-5us'\)$"),
         ({"lead": "0us"}, r"^`lead` must be positive \(got '0us'\)$"),
         ({"lead": "soon"}, r"^`lead` must be a number with an optional unit"),
-        ({"lead": 0.0001}, r'^`lead` must be None, "auto", a duration text'),
+        ({"lead": [1]}, r'^`lead` must be None, "auto", seconds, a timedelta or text'),
+        ({"lead": True}, r'^`lead` must be None, "auto", seconds, a timedelta or text'),
+        ({"lead": -0.0001}, r"^`lead` must be positive \(got -0.0001\)$"),
         ({"lead": datetime.timedelta(0)}, r"^`lead` must be positive \(got datetime"),
-        ({"lead_ns": 0}, r"^`lead_ns` must be a positive int of ns \(got 0\)$"),
+        ({"lead_ns": 0}, r"^`lead_ns` must be positive \(got 0\)$"),
+        ({"lead_ns": 1.5}, r"^`lead_ns` must be an int of nanoseconds \(got 1.5\)$"),
         ({"lead": "auto", "lead_ns": 5}, r"^give at most one of `lead` and `lead_ns`"),
         (
             {"lead": "auto", "mode": DispatchMode.LEGACY},

@@ -32,13 +32,14 @@ Without a lead none of this runs: the scheduler binds the plain wake callback.
 from __future__ import annotations
 
 import datetime
+import numbers
 from collections.abc import Callable
 
 from ._congestion import split_wake
 from ._dispatch import Dispatcher
 from ._exceptions import ConfigurationError
 from ._stats import Histogram
-from ._units import parse_duration_text
+from ._task import exact_ns, to_ns
 
 __all__ = [
     "LEAD_MIN_NS",
@@ -62,25 +63,22 @@ _SHRINK_DIV = 1592  # q -= q / 1592 otherwise: equilibrium P(late > q) = 0.5 %
 
 
 def parse_lead(lead: object, lead_ns: object) -> int | str | None:
-    """``lead=`` / ``lead_ns=`` as ``None``, ``"auto"`` or a positive int of ns."""
+    """``lead=`` / ``lead_ns=`` as ``None``, ``"auto"`` or a positive int of ns.
+
+    ``lead`` takes what every duration of the library takes (seconds, a ``timedelta``,
+    text with a unit such as ``"150us"``) or ``"auto"``; ``lead_ns`` an exact int.
+    """
     if lead is not None and lead_ns is not None:
         raise ConfigurationError("give at most one of `lead` and `lead_ns` (both were given)")
     if lead_ns is not None:
-        if type(lead_ns) is not int or lead_ns <= 0:
-            raise ConfigurationError(f"`lead_ns` must be a positive int of ns (got {lead_ns!r})")
-        return lead_ns
+        return exact_ns(lead_ns, "lead_ns", allow_zero=False)
     if lead is None or lead == "auto":
         return lead
-    if isinstance(lead, str):
-        return parse_duration_text(lead, argument="lead")
-    if isinstance(lead, datetime.timedelta):
-        ns = (lead.days * 86_400 + lead.seconds) * 1_000_000_000 + lead.microseconds * 1000
-        if ns <= 0:
-            raise ConfigurationError(f"`lead` must be positive (got {lead!r})")
-        return ns
+    if isinstance(lead, (str, datetime.timedelta, numbers.Real)) and not isinstance(lead, bool):
+        return to_ns(lead, "lead")
     raise ConfigurationError(
-        f'`lead` must be None, "auto", a duration text such as "150us" or a timedelta '
-        f"(got {lead!r})"
+        f'`lead` must be None, "auto", seconds, a timedelta or text with a unit such as '
+        f'"150us" (got {lead!r})'
     )
 
 

@@ -82,8 +82,8 @@ class Scheduler(TaskSet):
     * ``congestion_threshold``: seconds; a wake later than this mostly because the
       loop was busy with other callbacks logs ``loop_congested`` (default: a
       quarter of the base period, at least 50 µs). See ``wake_stats()``.
-    * ``lead`` (``None``, ``"auto"``, a duration text such as ``"150us"`` or a
-      ``timedelta``) / ``lead_ns``: precision wake (see ``_precision``): arm the
+    * ``lead`` (``None``, ``"auto"``, or a duration: seconds, a ``timedelta`` or text
+      such as ``"150us"``) / ``lead_ns``: precision wake (see ``_precision``): arm the
       master timer this much before each grid point and spin on the clock to the
       point itself; ``"auto"`` learns it from the timer's own wake lateness. GRID
       only, and below the base period. Its cost is in ``wake_stats()``.
