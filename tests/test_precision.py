@@ -324,3 +324,27 @@ async def test_a_preempted_anchor_run_does_not_shift_the_grid() -> None:
     stats = sched.stats()["t"]
     assert stats.cycles == 30 and stats.lateness.min_ns >= 0
     assert sched.wake_stats().early_starts == 0
+
+
+@pytest.mark.asyncio
+async def test_lead_on_the_realtime_timebase_survives_a_clock_step() -> None:
+    """timebase="realtime" with a lead: a forward step re-arms ahead of the next point."""
+    vt = VirtualTime(wake_latency_ns=20_000)
+    records: list[gridtick.CycleRecord] = []
+    sched = vt.scheduler(
+        timebase="realtime", lead="100us", on_cycle=records.append, log_window=None
+    )
+    sched.add_cyclic(_noop, period_ns=10 * P, name="t")
+    run = asyncio.get_running_loop().create_task(sched.run(duration_ns=1000 * P))
+    await vt.settle()
+    await vt.advance(55 * P)
+    vt.step_realtime(250 * P)
+    await vt.advance(30 * P)
+    sched.stop()
+    await run
+    timer = vt.timers[-1]
+    first, interval = timer.armings[-1]  # after the step: a boundary minus the lead
+    assert interval == 10 * P and (first + 100_000) % (10 * P) == 0
+    assert {r.lateness_ns for r in records} == {0}
+    assert [r.skipped for r in records if r.skipped] == [25]
+    assert sched.wake_stats().early_starts == 0

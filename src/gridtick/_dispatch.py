@@ -127,6 +127,8 @@ class Dispatcher(Upkeep):
                 self._stall_ns and now - self._last_tick_ns() > self._stall_ns
             ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
                 self._loop_stalled(expirations, now)
+            if self._postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._run_postponed)
         except Exception as exc:
             self._fail(exc)
 
@@ -260,8 +262,7 @@ class Dispatcher(Upkeep):
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
-            # On one clock (the default) both come from one read, so the anchor holds no
-            # gap between two reads: a later run on its point measures 0, never below.
+            # One clock for both: one read, so the anchored grid is the scheduler's exactly.
             start = self._tnow()
             late_by = (start if self._one_clock else self._now()) - nominal
         context = task.context

@@ -235,6 +235,8 @@ class PrecisionWake(Dispatcher):
                 self._loop_stalled(expirations, now)  # before a re-arm resets the count
             if lead.auto and lead.learn(late_armed) and self._timer is not None:
                 self._rearm_lead(target + base)
+            if self._postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._run_postponed)
         except Exception as exc:
             self._fail(exc)
 

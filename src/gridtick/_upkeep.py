@@ -103,6 +103,7 @@ class Upkeep:
     _to_fold: collections.deque[TaskTelemetry]
     _fold_scheduled: bool
     _fold_budget_ns: int
+    _postponed: list[tuple[Callable[..., None], tuple[Any, ...]]]  # see _yield_to_grid
     _stand_in: StandIn
     # wakes (see _congestion): buffered lateness and host part, folded off the hot path
     _probe: SelectProbe | None
@@ -193,11 +194,40 @@ class Upkeep:
         if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
             gc_idle.collect()
 
+    def _yield_to_grid(self, job: Callable[..., None], args: tuple[Any, ...]) -> bool:
+        """Hold background work that would run into the next grid slot: True if held.
+
+        Deferred live changes and log flushes are loop work the grid does not wait
+        for. Started too close to a slot (less than a fold budget before it, or
+        after it was due: the loop is late), they would delay its runs, so they wait
+        until the master timer's next wake has started them (``_on_wake`` hands them
+        back; they then run whatever the time). Held jobs keep their order: while
+        any is held, the next one queues behind it.
+        """
+        postponed = self._postponed
+        if postponed or (
+            self._state is SchedulerState.RUNNING and self._idle_ns() < self._fold_budget_ns
+        ):
+            postponed.append((job, args))
+            return True
+        return False
+
+    @loop_callback
+    def _run_postponed(self) -> None:
+        """Run the background work held by ``_yield_to_grid``, in order."""
+        jobs, self._postponed = self._postponed, []
+        for job, args in jobs:
+            job(*args)
+
     def _idle_ns(self) -> int:
-        """Time until the next grid slot of any group (scheduling clock)."""
+        """Time until the master timer's next wake for a grid slot of any group (scheduling
+        clock): the slot itself, or the lead before it with a precision wake."""
         deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
         nearest = min((d for d in deadlines if d is not None), default=None)
-        return FOREVER if nearest is None else nearest - self._now()
+        if nearest is None:
+            return FOREVER
+        lead = self._lead
+        return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
 
     def _on_telemetry_anomaly(
         self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
@@ -219,7 +249,8 @@ class Upkeep:
 
     @loop_callback
     def _flush_log(self) -> None:
-        self._events.flush()
+        if not self._yield_to_grid(self._events.flush, ()):
+            self._events.flush()
 
     @loop_callback
     def _flush_windows(self) -> None:
