@@ -261,3 +261,26 @@ def test_uvloop_tasks_have_no_split() -> None:
     stats = uvloop.run(main())
     assert stats["t"].cycles > 0
     assert stats["t"].lateness_split is None
+
+
+@pytest.mark.asyncio
+async def test_with_a_lead_the_runs_parts_are_capped_at_their_lateness() -> None:
+    """lead 100 µs, 30 µs host, 200 µs of callbacks: the runs are 130 µs late, the timer
+    230 µs; the runs' parts are host 30 µs, then loop 100 µs (the lead absorbed the rest)."""
+    vt = VirtualTime(wake_latency_ns=30_000, loop_delay_ns=200_000)
+    sched = vt.scheduler(logger=NullLogger(), log_window=None, lead="100us")
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    await vt.run(sched, 50 * P)
+    stats = sched.stats()["t"]
+    assert (stats.cycles, stats.lateness.mean_ns) == (50, 130_000)
+    assert stats.lateness_split == gridtick.LatenessSplit(
+        cycles=49,  # the first run anchors the task (SPEC §5): not split
+        host_mean_ns=30_000,
+        loop_mean_ns=100_000,
+        dispatch_mean_ns=0,
+        host_max_ns=30_000,
+        loop_max_ns=100_000,
+    )
+    wakes = sched.wake_stats()  # the timer's own wakes, against the armed time
+    assert wakes.host is not None and wakes.loop is not None
+    assert (wakes.host.mean_ns, wakes.loop.mean_ns) == (30_000, 200_000)

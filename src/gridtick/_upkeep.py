@@ -29,6 +29,7 @@ from ._timer import MasterTimer
 if TYPE_CHECKING:
     from ._dispatch import Group
     from ._modes import DispatchMode
+    from ._precision import LeadState
     from ._task import Task
 
 __all__ = ["Upkeep", "loop_callback"]
@@ -112,6 +113,8 @@ class Upkeep:
     _journal: WakeJournal  # every tick's split, for the tasks' runs
     _wake_late: list[int]
     _wake_host: list[int]
+    _wake_loop: list[int]  # with a lead: the loop part, measured against the armed time
+    _lead: LeadState | None
     _wake_hists: tuple[Histogram, Histogram, Histogram]  # lateness, host, loop
     _congested: int
     _congestion_ns: int
@@ -134,12 +137,13 @@ class Upkeep:
         late, host = self._wake_late, self._wake_host
         if not late:
             return
-        self._wake_late, self._wake_host = [], []
+        loop = self._wake_loop
+        self._wake_late, self._wake_host, self._wake_loop = [], [], []
         lateness, host_hist, loop_hist = self._wake_hists
         lateness.record_many(late)
         if host:
             host_hist.record_many(host)
-            loop_hist.record_many([a - b for a, b in zip(late, host, strict=True)])
+            loop_hist.record_many(loop or [a - b for a, b in zip(late, host, strict=True)])
 
     def _journal_merged(
         self, first_ns: int, expirations: int, now: int, probe: SelectProbe
@@ -212,6 +216,8 @@ class Upkeep:
             self._fold_wakes()
         if len(self._journal) > 2 * _JOURNAL_KEEP:
             self._trim_journal()
+        if self._lead is not None:
+            self._lead.fold()
         to_fold = self._to_fold
         deadline = self._tnow() + self._fold_budget_ns
         while to_fold:
@@ -251,10 +257,14 @@ class Upkeep:
             job(*args)
 
     def _idle_ns(self) -> int:
-        """Time until the next grid slot of any group (scheduling clock)."""
+        """Time until the master timer's next wake for a grid slot of any group (scheduling
+        clock): the slot itself, or the lead before it with a precision wake."""
         deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
         nearest = min((d for d in deadlines if d is not None), default=None)
-        return FOREVER if nearest is None else nearest - self._now()
+        if nearest is None:
+            return FOREVER
+        lead = self._lead
+        return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
 
     def _on_telemetry_anomaly(
         self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int

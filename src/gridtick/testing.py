@@ -23,6 +23,8 @@ scheduler's wake statistics and its tasks' lateness split
 ``loop_delay_ns`` (or a ``consume`` that held the loop past an expiry) as the
 loop's, exactly.
 * ``await vt.sleep(ns)``: an ``await`` that takes ``ns`` of virtual time.
+* A precision wake (``Scheduler(lead=...)``) spins on the virtual clock by moving it
+  to the grid point (``VirtualClock.spin_until``), as a spin would use up the time.
 * ``vt.realtime``: a virtual CLOCK_REALTIME (the monotonic clock plus an
   offset) for ``vt.scheduler(timebase="realtime")``; ``vt.step_realtime(ns)``
   steps it forward or back, as ``clock_settime`` would, at any moment (also
@@ -69,6 +71,14 @@ class VirtualClock:
     def now_ns(self) -> int:
         return self._now
 
+    def spin_until(self, target_ns: int, now_ns: int) -> tuple[int, int]:
+        """A precision wake's spin (``Scheduler(lead=...)``): time moves to ``target_ns``.
+
+        Returns ``(now, preempted spins)`` like the real spin (never preempted here).
+        """
+        self._move_to(target_ns)
+        return self._now, 0
+
     def _move_to(self, instant_ns: int) -> None:
         if instant_ns > self._now:
             self._now = instant_ns
@@ -93,6 +103,11 @@ class VirtualRealtimeClock:
 
     def monotonic_ns(self) -> int:
         return self._mono.now_ns()
+
+    def spin_until(self, target_ns: int, now_ns: int) -> tuple[int, int]:
+        """A precision wake's spin on this clock: the monotonic clock moves to the target."""
+        self._mono._move_to(target_ns - self.offset_ns)
+        return self.now_ns(), 0
 
     def __repr__(self) -> str:
         return f"VirtualRealtimeClock(now_ns={self.now_ns()}, offset_ns={self.offset_ns})"

@@ -2,7 +2,8 @@
 
 Each run is a fresh ``python -m gridtick._cli._bench_worker`` process, so no
 run inherits another's heap or loop state. Runs are interleaved (for each
-loop, every mode in the order given) so slow machine drift hits all modes
+loop, every mode in the order given, round after round: 3 rounds of 1 s by
+default, the table showing medians) so slow machine drift hits all modes
 alike. Every mode's lateness is summarised by the same code in the worker.
 """
 
@@ -22,11 +23,12 @@ from pathlib import Path
 from typing import Any
 
 from ._bench_worker import LOOPS, MODES, WorkerConfig
+from ._benchplot import plot_runs
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
 __all__ = ["BenchPlan", "add_arguments", "plan_from_args", "run"]
 
-_DEFAULT_MODES = ("grid", "legacy", "raw")
+_DEFAULT_MODES = ("grid", "grid+lead", "legacy", "raw")
 _DEFAULT_LOOPS = ("asyncio", "uvloop")
 _SERIES_POINTS = 5000
 _PLOT_SUFFIXES = (".png", ".svg", ".pdf")
@@ -49,8 +51,10 @@ class BenchPlan:
     gc: str = "auto"
     json_path: Path | None = None
     plot_path: Path | None = None
-    rounds: int = 1
+    rounds: int = 3
     warnings: tuple[str, ...] = field(default=())
+    lead: str = "auto"
+    cpu_latency_us: int | None = None
 
     def configs(self) -> list[WorkerConfig]:
         """One worker per (round, loop, mode), in that nesting: the interleaved run order."""
@@ -66,6 +70,8 @@ class BenchPlan:
                 slack_ns=self.slack_ns,
                 gc=self.gc,
                 series_points=_SERIES_POINTS if self.plot_path is not None else 0,
+                lead=self.lead,
+                cpu_latency_us=self.cpu_latency_us,
             )
             for _ in range(self.rounds)
             for loop in self.loops
@@ -83,7 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--period", default="1ms", help="cycle period, with a unit: ns, us, ms, s (default 1ms)"
     )
-    parser.add_argument("--duration", default="2s", help="length of each run (default 2s)")
+    parser.add_argument("--duration", default="1s", help="length of each run (default 1s)")
     parser.add_argument(
         "--mode",
         default=None,
@@ -103,10 +109,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--rounds",
-        default="1",
-        help="repeat every run this many times, interleaved; the table then shows each "
+        default="3",
+        help="repeat every run this many times, interleaved; the table shows each "
         "figure's median over the rounds, and each ratio's median over the rounds' ratios "
-        "(default 1; on a shared, noisy machine use 3 or more)",
+        "(default 3)",
+    )
+    parser.add_argument(
+        "--lead",
+        default="auto",
+        help="the precision wake of grid+lead runs: auto or a duration such as 150us",
+    )
+    parser.add_argument(
+        "--cpu-latency",
+        metavar="US",
+        default=None,
+        help="hold a PM QoS CPU latency request of US µs around every run (needs root)",
     )
     parser.add_argument("--json", metavar="FILE", default=None, help="write the runs as JSON")
     parser.add_argument(
@@ -195,6 +212,12 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
             )
     tasks = parse_positive_int(args.tasks, flag="--tasks")
     rounds = parse_positive_int(args.rounds, flag="--rounds")
+    lead = _parse_lead(args.lead, period_ns)
+    cpu_latency = (
+        None
+        if args.cpu_latency is None
+        else parse_positive_int(args.cpu_latency, flag="--cpu-latency", minimum=0)
+    )
     cpu = None if args.cpu is None else _parse_cpu(args.cpu)
     fifo = None if args.fifo is None else _parse_fifo(args.fifo)
     slack_ns = None if args.slack == "kernel" else parse_duration_ns(args.slack, flag="--slack")
@@ -220,7 +243,18 @@ def plan_from_args(args: argparse.Namespace) -> BenchPlan:
         plot_path=plot_path,
         rounds=rounds,
         warnings=tuple(warnings),
+        lead=lead,
+        cpu_latency_us=cpu_latency,
     )
+
+
+def _parse_lead(text: str, period_ns: int) -> str:
+    if text == "auto":
+        return text
+    ns = parse_duration_ns(text, flag="--lead")
+    if ns >= period_ns:
+        raise UsageError(f"`--lead` must be shorter than `--period` (got {text!r})")
+    return text
 
 
 def _parse_cpu(text: str) -> int:
@@ -273,7 +307,9 @@ def _worker_command(config: WorkerConfig) -> list[str]:
         cmd += ["--cpu", str(config.cpu)]
     if config.fifo is not None:
         cmd += ["--fifo", str(config.fifo)]
-    cmd += ["--slack-ns", str(config.slack_ns or 0), "--gc", config.gc]
+    cmd += ["--slack-ns", str(config.slack_ns or 0), "--gc", config.gc, "--lead", config.lead]
+    if config.cpu_latency_us is not None:
+        cmd += ["--cpu-latency-us", str(config.cpu_latency_us)]
     return cmd
 
 
@@ -386,6 +422,9 @@ _ROW_FIGURES: tuple[tuple[str, Callable[[dict[str, Any]], Any]], ...] = (
     ("host_part", lambda r: _split_part(r, "host_mean_ns")),
     ("loop_part", lambda r: _split_part(r, "loop_mean_ns")),
     ("dispatch_part", lambda r: _split_part(r, "dispatch_mean_ns")),
+    ("spin", lambda r: r.get("spin_ns_per_cycle")),
+    ("preempted", lambda r: r.get("preempted_spins")),
+    ("early", lambda r: r.get("early_starts")),
 )
 
 
@@ -443,6 +482,10 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         title += ", timer slack " + ("kernel" if plan.slack_ns is None else f"{plan.slack_ns} ns")
     if plan.gc != "auto":
         title += f", gc {plan.gc}"
+    if "grid+lead" in plan.modes:
+        title += f", lead {plan.lead}"
+    if plan.cpu_latency_us is not None:
+        title += f", PM QoS {plan.cpu_latency_us} µs"
     caption = "lateness = start - grid point (µs); x raw = ratio to raw on the same loop"
     if plan.rounds > 1:
         caption += " in the same round"
@@ -463,6 +506,9 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         "final µs",
         "skipped",
         "CPU µs/cyc",
+        "spin µs/cyc",
+        "preempted",
+        "early",
         "p50 x raw",
         "p99 x raw",
         "host µs",
@@ -487,6 +533,9 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
             _us(row["final"]),
             _count(row["skipped"]),
             _us(row["cpu"]),
+            _us(row["spin"]),
+            _count(row["preempted"]),
+            _count(row["early"]),
             _ratio(row["p50_ratio"]),
             _ratio(row["p99_ratio"]),
             _us(row["host_part"]),
@@ -503,57 +552,6 @@ def _write_json(path: Path, runs: Sequence[dict[str, Any]]) -> None:
         path.write_text(json.dumps({"runs": clean}, indent=2) + "\n", encoding="utf-8")
     except OSError as exc:
         raise UsageError(f"`--json` cannot write {str(path)!r}: {exc.strerror}") from None
-
-
-_COLORS = {
-    ("grid", "asyncio"): "tab:blue",
-    ("grid", "uvloop"): "tab:cyan",
-    ("legacy", "asyncio"): "tab:red",
-    ("legacy", "uvloop"): "tab:orange",
-    ("raw", "asyncio"): "black",
-    ("raw", "uvloop"): "tab:gray",
-}
-
-
-def _plot(plan: BenchPlan, path: Path, runs: Sequence[dict[str, Any]]) -> None:
-    matplotlib: Any = importlib.import_module("matplotlib")
-    matplotlib.use("Agg")  # files only: never open a window or need a display
-    plt: Any = importlib.import_module("matplotlib.pyplot")
-    fig, ax = plt.subplots(figsize=(11, 6), layout="constrained")
-    for r in runs:
-        if r.get("round", 1) != 1:
-            continue  # one line per (mode, loop): the first round's
-        series = r.get("series") or {"x": [], "y": []}
-        ax.plot(
-            series["x"],
-            [y / 1000 for y in series["y"]],
-            label=f"{r['mode']}/{r['loop']}",
-            color=_COLORS.get((r["mode"], r["loop"])),
-            linewidth=0.8,
-            alpha=0.85,
-        )
-    # symlog: LEGACY's drift spans decades while GRID stays in a flat band near the floor;
-    # lateness under 10 µs is noise on any Linux box, so that part stays linear.
-    ax.set_yscale("symlog", linthresh=10)
-    ticker: Any = importlib.import_module("matplotlib.ticker")
-    ax.yaxis.set_major_locator(
-        ticker.SymmetricalLogLocator(base=10, linthresh=10, subs=(1.0, 2.0, 5.0))
-    )
-    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _pos: f"{v:,g}"))
-    ax.set_xlabel("cycle index")
-    ax.set_ylabel("lateness (µs, symlog)")
-    ax.set_title(
-        f"lateness per cycle, period {format_ns(plan.period_ns)}, "
-        f"{format_ns(plan.duration_ns)} per run (max per bucket, ≤ {_SERIES_POINTS} points)"
-    )
-    ax.grid(True, which="major", alpha=0.3)
-    ax.legend(loc="center right")  # upper left is where LEGACY climbs
-    try:
-        fig.savefig(path, dpi=120)
-    except OSError as exc:
-        raise UsageError(f"`--plot` cannot write {str(path)!r}: {exc.strerror}") from None
-    finally:
-        plt.close(fig)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -575,6 +573,6 @@ def run(args: argparse.Namespace) -> int:
         _write_json(plan.json_path, runs)
         err.print(f"wrote {plan.json_path}", highlight=False)
     if plan.plot_path is not None:
-        _plot(plan, plan.plot_path, runs)
+        plot_runs(plan.plot_path, runs, plan.period_ns, plan.duration_ns, _SERIES_POINTS)
         err.print(f"wrote {plan.plot_path}", highlight=False)
     return 0
