@@ -119,7 +119,7 @@ async def test_runs_in_a_child_and_streams_fresh_stats(loop: Literal["asyncio", 
     stopped = log.named("worker_stopped")
     assert len(stopped) == 1 and stopped[0]["exitcode"] == 0
     assert stopped[0]["reason"] == "stopped" and stopped[0]["worker_pid"] == pid
-    assert stopped[0]["stats_snapshots"] >= 3
+    assert stopped[0]["stats_snapshots"] >= 2  # ~1.1 s at most 600 ms apart (above)
     started = log.named("scheduler_started")
     assert [s["loop"] for s in started] == [loop]
 
