@@ -24,7 +24,7 @@ Rejected requests change nothing: 400 for a bad body or period (with gridtick's 
 ``period`` must be positive, a set whose base period would fall below ``min_base_period``,
 ...), 404 for an unknown poller, 409 for a name already in use.
 
-Needs aiohttp and prometheus_client (``pip install 'gridtick[web,prometheus]'``). Run::
+Needs aiohttp and prometheus_client (``pip install 'gridtick[web]'`` installs both). Run::
 
     python examples/gateway.py --log gateway.jsonl        # port 8080, until Ctrl-C
     python examples/gateway.py --port 0 --duration 30     # any free port (printed), 30 s

@@ -13,7 +13,7 @@ runs:
 
 Ctrl-C (SIGINT) or SIGTERM stops the service cleanly and prints a summary.
 
-Needs aiohttp and prometheus_client (``pip install 'gridtick[web,prometheus]'``). Run::
+Needs aiohttp and prometheus_client (``pip install 'gridtick[web]'`` installs both). Run::
 
     python examples/service.py                   # port 8080, until Ctrl-C
     python examples/service.py --port 0          # any free port (printed)
