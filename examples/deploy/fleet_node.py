@@ -57,12 +57,13 @@ def json_logger(out: TextIO, instance: int) -> Any:
 def start_metrics(sched: gridtick.Scheduler, port: int, log: Any) -> None:
     """Serve Prometheus metrics on ``port`` with gridtick's collector, if it is installed."""
     try:
-        from gridtick.export import PrometheusCollector  # type: ignore[import-not-found]
-        from prometheus_client import REGISTRY, start_http_server
+        from prometheus_client import start_http_server
+
+        from gridtick.export import PrometheusCollector
     except ImportError as exc:
         log.warning("metrics_unavailable", port=port, reason=repr(exc))
         return
-    REGISTRY.register(PrometheusCollector(sched))
+    PrometheusCollector(sched).register()  # into prometheus_client.REGISTRY
     start_http_server(port)
     log.info("metrics_serving", port=port)
 

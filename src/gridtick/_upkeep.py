@@ -36,7 +36,7 @@ __all__ = ["Upkeep", "loop_callback"]
 
 _Method = TypeVar("_Method", bound=Callable[..., None])
 
-_JOURNAL_KEEP = 4096
+_JOURNAL_KEEP = 1024
 """Ticks of the wake journal kept for tasks that have not taken their runs' parts yet."""
 
 
