@@ -19,11 +19,23 @@ pytestmark = pytest.mark.realtime
 MS = 1_000_000
 
 
-async def wait_until(condition: Any, timeout: float = 10.0) -> None:
-    """Poll ``condition()`` on the running loop until true (fail after ``timeout`` s)."""
+async def wait_until(
+    condition: Any, timeout: float = 30.0, worker: gridtick.Worker | None = None
+) -> None:
+    """Poll ``condition()`` on the running loop until true (fail after ``timeout`` s; a
+    loaded CI host can stretch the child's stream, so the bound is generous)."""
     deadline = time.monotonic() + timeout
     while not condition():
-        assert time.monotonic() < deadline, "condition not reached in time"
+        if time.monotonic() >= deadline:
+            seen = (
+                ""
+                if worker is None
+                else (
+                    f"; last stats {(time.monotonic_ns() - worker.stats_ns) / 1e9:.1f} s old: "
+                    f"{worker.stats()}"
+                )
+            )
+            raise AssertionError(f"condition not reached in {timeout:g} s{seen}")
         await asyncio.sleep(0.01)
 
 
@@ -46,7 +58,7 @@ async def test_pause_resume_reschedule_remove_apply_in_the_child() -> None:
         await wait_until(lambda: worker.stats()["t0"].paused)
         paused_at = worker.stats()["t0"].cycles
         await worker.pause("t0")  # a no-op, as on a Scheduler
-        await wait_until(lambda: worker.stats()["t0"].paused_slots > 0)
+        await wait_until(lambda: worker.stats()["t0"].paused_slots > 0, worker=worker)
         assert worker.stats()["t0"].cycles == paused_at
         await worker.resume("t0")
         await wait_until(lambda: worker.stats()["t0"].cycles > paused_at)
