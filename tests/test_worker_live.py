@@ -54,6 +54,9 @@ def ticking(**options: Any) -> gridtick.Worker:
 async def test_pause_resume_reschedule_remove_apply_in_the_child() -> None:
     """Each change is applied by the child's scheduler and shows in the streamed stats."""
     async with ticking() as worker:
+        # paused before its first run, t0 would count no paused slots (SPEC §9's rule:
+        # slots before a segment's first run are neither skipped nor paused)
+        await wait_until(lambda: "t0" in worker.stats() and worker.stats()["t0"].cycles > 0)
         await worker.pause("t0")
         await wait_until(lambda: worker.stats()["t0"].paused)
         paused_at = worker.stats()["t0"].cycles
