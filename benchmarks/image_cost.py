@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable
 
 import gridtick
-from gridtick._image import _CODES, _side_offsets
+from gridtick._image_segment import CODES, side_offsets
 
 FIELDS: dict[str, type] = {}
 for i in range(16):
@@ -68,9 +68,9 @@ def cases(
     unpack = side._unpack
     template = dict.fromkeys(names, 0)
     base = image._segment.base
-    start = _side_offsets(image._spec)[0][1] + 16  # copy 0 of the outputs in the mapping
+    start = side_offsets(image._spec)[0][1] + 16  # copy 0 of the outputs in the mapping
     stride = -(-len(copies[0]) // 8) * 8  # copy 1 follows, 8-byte aligned
-    fmt = struct.Struct("@" + "".join(_CODES[k] for k in FIELDS.values()))
+    fmt = struct.Struct("@" + "".join(CODES[k] for k in FIELDS.values()))
     lock = multiprocessing.get_context("spawn").Lock()
 
     def bump() -> None:

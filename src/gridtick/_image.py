@@ -4,7 +4,8 @@ One segment of POSIX shared memory (``multiprocessing.shared_memory``, under
 ``/dev/shm`` on Linux) holds two sides, ``inputs`` and ``outputs``; each side is
 a fixed set of fields of type ``float`` (IEEE f64), ``int`` (signed 64-bit) or
 ``bool``, declared as a mapping of field name to type. Every field starts at
-zero (``0.0``, ``0``, ``False``).
+zero (``0.0``, ``0``, ``False``). The segment's layout, header and mapping are in
+``gridtick._image_segment``; this module is the protocol and the public classes.
 
 Theory of operation: a sequence counter over two copies
 --------------------------------------------------------
@@ -88,164 +89,42 @@ Pickling contract (what ``gridtick.Worker`` relies on)
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import fcntl
-import hashlib
-import keyword
 import mmap
 import os
 import secrets
 import struct
 import weakref
 from collections import namedtuple
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from multiprocessing import shared_memory
 from types import MappingProxyType
-from typing import Any, TypeAlias, cast
+from typing import Any
 
 from ._exceptions import ConfigurationError, ImageError, ImageFieldError
+from ._image_segment import (
+    CODES,
+    HEADER,
+    MAGIC,
+    RULES,
+    SHM_DIR,
+    ClosedCounter,
+    Segment,
+    Value,
+    dict_builder,
+    layout_digest,
+    parse_layout,
+    side_offsets,
+)
 
 __all__ = ["ImageSide", "ProcessImage"]
 
-Value: TypeAlias = float | int | bool
-
-_SHM_DIR = "/dev/shm"
-_MAGIC = b"gridtick"
-_HEADER = struct.Struct("@8s16s")  # magic, layout digest
-_CODES: dict[type, str] = {float: "d", int: "q", bool: "?"}
-_RULES = {
-    "d": "must be a real number (float or int)",
-    "q": "must be an integer in [-2**63, 2**63)",
-    "?": "must be True or False",
-}
 _SPIN = 64  # tight retries before a reader starts yielding the CPU
 _FLOCK = "@hhqqi4x"  # struct flock on Linux: type, whence, start, len, pid
-_ALIGN = 64
 
 # Sides holding a write claim in this process, forgotten in a forked child.
 _CLAIMED: weakref.WeakSet[ImageSide] = weakref.WeakSet()
-
-
-def _layout(side: str, fields: object) -> tuple[tuple[str, type], ...]:
-    """Validate one side's declaration; returns (name, type) pairs in order."""
-    if fields is None:
-        return ()
-    if not isinstance(fields, Mapping):
-        raise ConfigurationError(
-            f"`{side}` must be a mapping of field name to type (got {fields!r})"
-        )
-    pairs = []
-    for name, kind in fields.items():
-        if not (
-            isinstance(name, str)
-            and name.isidentifier()
-            and not keyword.iskeyword(name)
-            and not name.startswith("_")
-        ):
-            raise ConfigurationError(
-                f"`{side}` field names must be identifiers, not keywords, not starting"
-                f" with '_' (got {name!r})"
-            )
-        if not (isinstance(kind, type) and kind in _CODES):
-            raise ConfigurationError(
-                f"`{side}[{name!r}]` must be one of the types float, int, bool (got {kind!r})"
-            )
-        pairs.append((name, kind))
-    return tuple(pairs)
-
-
-def _digest(spec: tuple[tuple[tuple[str, type], ...], ...]) -> bytes:
-    """16 bytes naming the layout, checked when a handle attaches."""
-    text = repr([[(n, _CODES[k]) for n, k in side] for side in spec])
-    return hashlib.blake2b(text.encode(), digest_size=16).digest()
-
-
-def _side_offsets(spec: tuple[tuple[tuple[str, type], ...], ...]) -> tuple[list[int], int]:
-    """Start of each side and the total size of the segment."""
-    offsets, at = [], _ALIGN
-    for side in spec:
-        offsets.append(at)
-        copy = -(-struct.calcsize("@" + "".join(_CODES[k] for _, k in side)) // 8) * 8
-        at += -(-(16 + 2 * copy) // _ALIGN) * _ALIGN
-    return offsets, at
-
-
-def _dict_builder(names: tuple[str, ...]) -> Callable[[tuple[Value, ...]], dict[str, Value]]:
-    """``values -> {name: value}`` for one side's fields, compiled for its layout.
-
-    A dict display with constant keys is built in one presized step; ``dict(zip())``
-    or a template's ``update`` insert key by key (measured 0.7 against 1.1-1.2 µs for
-    16 fields). The names are validated identifiers (not keywords, no leading
-    ``_``), so the source is safe to compile, as ``namedtuple`` compiles its own.
-    """
-    if not names:
-        return lambda values: {}
-    source = (
-        f"def build(values):\n    {', '.join(names)}, = values\n"
-        f"    return {{{', '.join(f'{n!r}: {n}' for n in names)}}}\n"
-    )
-    namespace: dict[str, Any] = {}
-    exec(source, {"__builtins__": {}}, namespace)
-    build: Callable[[tuple[Value, ...]], dict[str, Value]] = namespace["build"]
-    return build
-
-
-class _Segment:
-    """The mapping, the views into it and the claims on it; closes without the image."""
-
-    def __init__(self, name: str, shm: shared_memory.SharedMemory | None, mm: Any) -> None:
-        self.name = name
-        self.path = os.path.join(_SHM_DIR, name)
-        self.shm = shm  # set in the creating object only: it unlinks
-        self.creator_pid = os.getpid() if shm is not None else -1
-        self.mm = mm
-        self.base = memoryview(mm) if shm is None else cast(memoryview, shm.buf)
-        self.views: list[memoryview] = []
-        self.claims: dict[int, memoryview] = {}  # claim fd -> that side's pid view
-        self.closed = False
-
-    def keep(self, view: memoryview) -> memoryview:
-        """Register a view into the mapping, to release it before unmapping."""
-        self.views.append(view)
-        return view
-
-    def drop_claim(self, fd: int, *, in_child: bool = False) -> None:
-        pid_view = self.claims.pop(fd, None)
-        if pid_view is not None and not in_child and pid_view[0] == os.getpid():
-            pid_view[0] = 0
-        os.close(fd)  # releases the lock unless a forked copy still holds it
-
-    def close(self) -> None:
-        if self.closed:
-            return
-        self.closed = True
-        for fd in list(self.claims):
-            self.drop_claim(fd)
-        for v in self.views:
-            v.release()
-        self.views.clear()
-        if self.shm is None:
-            self.base.release()
-            self.mm.close()
-            return
-        self.shm.close()
-        if os.getpid() == self.creator_pid:
-            with contextlib.suppress(FileNotFoundError):  # removed by hand: nothing leaks
-                self.shm.unlink()
-
-
-class _Closed:
-    """Stands in for a side's counter once the image is closed."""
-
-    def __init__(self, side: str, segment: str) -> None:
-        self.what = f"`{side}` of process image {segment!r}"
-
-    def __getitem__(self, index: int) -> int:
-        raise ImageError(f"{self.what} is closed")
-
-    def __setitem__(self, index: int, value: int) -> None:
-        raise ImageError(f"{self.what} is closed")
 
 
 class ImageSide:
@@ -289,20 +168,20 @@ class ImageSide:
         index: int,
     ) -> None:
         seg = image._segment
-        fmt = struct.Struct("@" + "".join(_CODES[k] for _, k in layout))
+        fmt = struct.Struct("@" + "".join(CODES[k] for _, k in layout))
         self._image = image  # keeps the image (and its segment) alive while a side is used
         self.name = name
         #: Field name -> type (``float``, ``int`` or ``bool``), in declaration order.
         self.fields: Mapping[str, type] = MappingProxyType(dict(layout))
         self._names = tuple(n for n, _ in layout)
-        self._codes = {n: _CODES[k] for n, k in layout}
+        self._codes = {n: CODES[k] for n, k in layout}
         self._bools = tuple(n for n, k in layout if k is bool)
         self._bool_set = frozenset(self._bools)
         self._pack = fmt.pack
         self._unpack = fmt.unpack
         snapshot_type: Any = namedtuple(f"{name.capitalize()}Snapshot", self._names)  # type: ignore[misc]  # names are data
         self._make = snapshot_type._make
-        self._build = _dict_builder(self._names)
+        self._build = dict_builder(self._names)
         # The last snapshot read: the counter it was read at (-1: none yet), its values,
         # and the dict and named tuple made of them (None until asked for). One tuple,
         # replaced whole, so that threads sharing this object never see a mix.
@@ -438,7 +317,7 @@ class ImageSide:
                     ok = False
             if not ok:
                 raise ImageFieldError(
-                    f"`{self.name}.{field}` {_RULES[code]} (got {value!r}); nothing was written"
+                    f"`{self.name}.{field}` {RULES[code]} (got {value!r}); nothing was written"
                 )
 
     def _retry(self) -> tuple[int, tuple[Value, ...]]:
@@ -494,7 +373,7 @@ class ImageSide:
             self._claim_fd = -1
 
     def _close(self) -> None:
-        self._counter = _Closed(self.name, self._image.name)
+        self._counter = ClosedCounter(self.name, self._image.name)
         self._claim_fd = -1
         _CLAIMED.discard(self)
 
@@ -517,8 +396,8 @@ def _attach(
 ) -> ProcessImage:
     """Unpickle: attach to the creator's segment (never unlinks, no resource tracker)."""
     spec = (inputs, outputs)
-    _, size = _side_offsets(spec)
-    path = os.path.join(_SHM_DIR, name)
+    _, size = side_offsets(spec)
+    path = os.path.join(SHM_DIR, name)
     try:
         fd = os.open(path, os.O_RDWR | os.O_CLOEXEC)
     except FileNotFoundError:
@@ -531,12 +410,12 @@ def _attach(
         mm = mmap.mmap(fd, size)
     finally:
         os.close(fd)
-    magic, digest = _HEADER.unpack_from(mm, 0)
-    if magic != _MAGIC or digest != _digest(spec):
+    magic, digest = HEADER.unpack_from(mm, 0)
+    if magic != MAGIC or digest != layout_digest(spec):
         mm.close()
         raise ImageError(f"process image {name!r} holds another layout than its handle")
     image = ProcessImage.__new__(ProcessImage)
-    image._setup(_Segment(name, None, mm), spec)
+    image._setup(Segment(name, None, mm), spec)
     return image
 
 
@@ -569,14 +448,14 @@ class ProcessImage:
         inputs: Mapping[str, type] | None = None,
         outputs: Mapping[str, type] | None = None,
     ) -> None:
-        spec = (_layout("inputs", inputs), _layout("outputs", outputs))
+        spec = (parse_layout("inputs", inputs), parse_layout("outputs", outputs))
         if not spec[0] and not spec[1]:
             raise ConfigurationError(
                 "`inputs` and `outputs` must declare at least one field between them (got none)"
             )
-        if not os.path.isdir(_SHM_DIR):
-            raise ImageError(f"ProcessImage needs POSIX shared memory under {_SHM_DIR} (Linux)")
-        _, size = _side_offsets(spec)
+        if not os.path.isdir(SHM_DIR):
+            raise ImageError(f"ProcessImage needs POSIX shared memory under {SHM_DIR} (Linux)")
+        _, size = side_offsets(spec)
         for _ in range(8):
             name = f"gridtick_{os.getpid()}_{secrets.token_hex(4)}"
             try:
@@ -586,15 +465,15 @@ class ProcessImage:
                 continue
         else:  # pragma: no cover
             raise ImageError("could not find a free shared memory name")
-        seg = _Segment(name, shm, None)
-        _HEADER.pack_into(seg.base, 0, _MAGIC, _digest(spec))
+        seg = Segment(name, shm, None)
+        HEADER.pack_into(seg.base, 0, MAGIC, layout_digest(spec))
         self._setup(seg, spec)
 
-    def _setup(self, seg: _Segment, spec: tuple[tuple[tuple[str, type], ...], ...]) -> None:
+    def _setup(self, seg: Segment, spec: tuple[tuple[tuple[str, type], ...], ...]) -> None:
         self._segment = seg
         self._spec = spec
         self._finalizer = weakref.finalize(self, seg.close)
-        offsets, _ = _side_offsets(spec)
+        offsets, _ = side_offsets(spec)
         try:
             self.inputs = ImageSide(self, "inputs", spec[0], offsets[0], 0)
             self.outputs = ImageSide(self, "outputs", spec[1], offsets[1], 1)
