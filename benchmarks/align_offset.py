@@ -20,28 +20,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from typing import Any
 
-P = 1_000_000
+from _twoproc import P, pair, percentile, quiet_logger, run_and_dump
 
 
 def child(duration: float, align: bool, loop_name: str) -> None:
     """One process: a 1 ms task recording its start stamps; JSON on stdout."""
-    import asyncio
-    import gc
-    import logging
-
-    import structlog
-
     import gridtick
 
-    logger = structlog.wrap_logger(
-        structlog.ReturnLogger(),
-        wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
-    )
     stamps: list[int] = []
     stamp = stamps.append
     now = time.monotonic_ns
@@ -49,50 +38,17 @@ def child(duration: float, align: bool, loop_name: str) -> None:
     def tick() -> None:
         stamp(now())
 
-    sched = gridtick.Scheduler(align=align, log_window=None, logger=logger)
+    sched = gridtick.Scheduler(align=align, log_window=None, logger=quiet_logger())
     sched.add_cyclic(tick, period_ns=P, name="t")
-    gc.collect()
-    gc.freeze()
-    with asyncio.Runner(loop_factory=gridtick.loop_factory(loop_name)) as runner:
-        runner.run(sched.run(duration=duration))
-    stats = sched.stats()["t"]
-    json.dump(
-        {
-            "pid": os.getpid(),
-            "epoch_ns": sched.epoch_ns,
-            "stamps": stamps,
-            "skipped": stats.skipped_slots,
-            "lateness_p50_ns": stats.lateness.p50_ns,
-            "lateness_p99_ns": stats.lateness.p99_ns,
-        },
-        sys.stdout,
-    )
+    run_and_dump(sched, loop_name, duration, pid=os.getpid(), stamps=stamps)
 
 
-def percentile(values: list[int], q: float) -> int:
-    """Nearest-rank percentile of ``values`` (q in 0..100)."""
-    ordered = sorted(values)
-    if not ordered:
-        return 0
-    rank = max(1, -(-len(ordered) * q // 100))
-    return ordered[int(rank) - 1]
-
-
-def pair(duration: float, align: bool, loop_name: str, stagger: float) -> list[dict[str, Any]]:
+def run_pair(duration: float, align: bool, loop_name: str, stagger: float) -> list[dict[str, Any]]:
     """Run two children, the second ``stagger`` s after the first; their JSON results."""
     cmd = [sys.executable, __file__, "--child", "--duration", str(duration), "--loop", loop_name]
     if not align:
         cmd.append("--no-align")
-    first = subprocess.Popen(cmd, stdout=subprocess.PIPE)
-    time.sleep(stagger)
-    second = subprocess.Popen(cmd, stdout=subprocess.PIPE)
-    results = []
-    for proc in (first, second):
-        out, _ = proc.communicate(timeout=duration + 30)
-        if proc.returncode:
-            raise SystemExit(f"child {proc.pid} failed with exit code {proc.returncode}")
-        results.append(json.loads(out))
-    return results
+    return pair(cmd, duration, stagger)
 
 
 def fmt_us(ns: float) -> str:
@@ -150,7 +106,7 @@ def main() -> None:
         f"{args.stagger * 1000:g} ms later, loop={args.loop}"
     )
     figures = [
-        report(align, pair(args.duration, align, args.loop, args.stagger))
+        report(align, run_pair(args.duration, align, args.loop, args.stagger))
         for align in (True, False)
     ]
     if args.json:

@@ -23,28 +23,17 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import time
 from typing import Any
 
-P = 1_000_000
+from _twoproc import P, pair, percentile, quiet_logger, run_and_dump
 
 
 def child(duration: float, timebase: str, loop_name: str) -> None:
     """One process: a 1 ms task recording its start stamps; JSON on stdout."""
-    import asyncio
-    import gc
-    import logging
-
-    import structlog
-
     import gridtick
 
-    logger = structlog.wrap_logger(
-        structlog.ReturnLogger(),
-        wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
-    )
     stamps: list[tuple[int, int]] = []
     stamp = stamps.append
     realtime = timebase == "realtime"
@@ -54,48 +43,18 @@ def child(duration: float, timebase: str, loop_name: str) -> None:
         stamp((cycle.nominal_ns, now()))  # the slot (on the grid's clock) and its start
 
     sched = gridtick.Scheduler(
-        timebase=timebase, align=not realtime, log_window=None, logger=logger
+        timebase=timebase, align=not realtime, log_window=None, logger=quiet_logger()
     )
     sched.add_cyclic(tick, period_ns=P, name="t")
-    gc.collect()
-    gc.freeze()
-    with asyncio.Runner(loop_factory=gridtick.loop_factory(loop_name)) as runner:
-        runner.run(sched.run(duration=duration))
-    stats = sched.stats()["t"]
-    json.dump(
-        {
-            "stamps": stamps,
-            "skipped": stats.skipped_slots,
-            "lateness_p50_ns": stats.lateness.p50_ns,
-            "lateness_p99_ns": stats.lateness.p99_ns,
-        },
-        sys.stdout,
-    )
+    run_and_dump(sched, loop_name, duration, stamps=stamps)
 
 
-def percentile(values: list[int], q: float) -> int:
-    """Nearest-rank percentile of ``values`` (q in 0..100)."""
-    ordered = sorted(values)
-    if not ordered:
-        return 0
-    rank = max(1, -(-len(ordered) * q // 100))
-    return ordered[int(rank) - 1]
-
-
-def pair(duration: float, timebase: str, loop_name: str, stagger: float) -> list[dict[str, Any]]:
+def run_pair(
+    duration: float, timebase: str, loop_name: str, stagger: float
+) -> list[dict[str, Any]]:
     """Two children, the second ``stagger`` s after the first; their JSON results."""
     cmd = [sys.executable, __file__, "--child", timebase, "--duration", str(duration)]
-    cmd += ["--loop", loop_name]
-    first = subprocess.Popen(cmd, stdout=subprocess.PIPE)
-    time.sleep(stagger)
-    second = subprocess.Popen(cmd, stdout=subprocess.PIPE)
-    results = []
-    for proc in (first, second):
-        out, _ = proc.communicate(timeout=duration + 60)
-        if proc.returncode:
-            raise SystemExit(f"child {proc.pid} failed with exit code {proc.returncode}")
-        results.append(json.loads(out))
-    return results
+    return pair([*cmd, "--loop", loop_name], duration, stagger)
 
 
 def gaps(results: list[dict[str, Any]]) -> list[int]:
@@ -123,7 +82,7 @@ def main() -> None:
     figures: dict[str, list[dict[str, Any]]] = {"realtime": [], "monotonic+align": []}
     for round_ in range(args.rounds):
         for timebase, key in (("realtime", "realtime"), ("monotonic", "monotonic+align")):
-            results = pair(args.duration, timebase, args.loop, args.stagger)
+            results = run_pair(args.duration, timebase, args.loop, args.stagger)
             found = gaps(results)
             row = {
                 "matched_slots": len(found),
