@@ -1,7 +1,8 @@
 """Phase across processes on CLOCK_REALTIME: ``timebase="realtime"`` (no configuration).
 
     python benchmarks/realtime_phase.py [--rounds 3] [--duration 3] [--stagger 0.3]
-                                        [--loop asyncio|uvloop] [--json FILE]
+                                        [--loop asyncio|uvloop] [--lead auto|150us]
+                                        [--json FILE]
 
 Two processes stand in for two hosts with synchronised clocks: on one host they read
 the same CLOCK_REALTIME, so what is measured is what gridtick adds on top of the clock
@@ -12,7 +13,8 @@ start (``time.monotonic_ns()`` on the monotonic timebase). Slots are matched by
 their nominal instant (``Cycle.nominal_ns``, on the grid's clock) and the two starts of
 the same slot compared. For comparison, each
 round also runs the same pair on the monotonic timebase with ``align=True`` (the
-one-host way); the two alternate, so both see the same host load.
+one-host way); the two alternate, so both see the same host load. ``--lead`` gives
+every child the precision wake (``Scheduler(lead=...)``, SPEC §10).
 
 Reported per timebase: ``|a - b|`` p50 / p99 per round, and the median over rounds of
 the per-round p50.
@@ -30,7 +32,7 @@ from typing import Any
 from _twoproc import P, pair, percentile, quiet_logger, run_and_dump
 
 
-def child(duration: float, timebase: str, loop_name: str) -> None:
+def child(duration: float, timebase: str, loop_name: str, lead: str | None) -> None:
     """One process: a 1 ms task recording its start stamps; JSON on stdout."""
     import gridtick
 
@@ -43,18 +45,23 @@ def child(duration: float, timebase: str, loop_name: str) -> None:
         stamp((cycle.nominal_ns, now()))  # the slot (on the grid's clock) and its start
 
     sched = gridtick.Scheduler(
-        timebase=timebase, align=not realtime, log_window=None, logger=quiet_logger()
+        timebase=timebase,
+        align=not realtime,
+        lead=lead,
+        log_window=None,
+        logger=quiet_logger(),
     )
     sched.add_cyclic(tick, period_ns=P, name="t")
     run_and_dump(sched, loop_name, duration, stamps=stamps)
 
 
 def run_pair(
-    duration: float, timebase: str, loop_name: str, stagger: float
+    duration: float, timebase: str, loop_name: str, stagger: float, lead: str | None
 ) -> list[dict[str, Any]]:
     """Two children, the second ``stagger`` s after the first; their JSON results."""
     cmd = [sys.executable, __file__, "--child", timebase, "--duration", str(duration)]
-    return pair([*cmd, "--loop", loop_name], duration, stagger)
+    cmd += ["--loop", loop_name] + (["--lead", lead] if lead else [])
+    return pair(cmd, duration, stagger)
 
 
 def gaps(results: list[dict[str, Any]]) -> list[int]:
@@ -69,20 +76,22 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=3.0, help="seconds per process")
     parser.add_argument("--stagger", type=float, default=0.3, help="start gap, seconds")
     parser.add_argument("--loop", default="asyncio", choices=["asyncio", "uvloop", "auto"])
+    parser.add_argument("--lead", help="the precision wake of every child: auto or 150us")
     parser.add_argument("--json", help="also write the figures to this file")
     parser.add_argument("--child", choices=["realtime", "monotonic"], help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        child(args.duration, args.child, args.loop)
+        child(args.duration, args.child, args.loop, args.lead)
         return
     print(
         f"two processes, 1 ms GRID task, {args.duration:g} s each, second started "
-        f"{args.stagger * 1000:g} ms later, loop={args.loop}, {args.rounds} rounds"
+        f"{args.stagger * 1000:g} ms later, loop={args.loop}, lead={args.lead}, "
+        f"{args.rounds} rounds"
     )
     figures: dict[str, list[dict[str, Any]]] = {"realtime": [], "monotonic+align": []}
     for round_ in range(args.rounds):
         for timebase, key in (("realtime", "realtime"), ("monotonic", "monotonic+align")):
-            results = run_pair(args.duration, timebase, args.loop, args.stagger)
+            results = run_pair(args.duration, timebase, args.loop, args.stagger, args.lead)
             found = gaps(results)
             row = {
                 "matched_slots": len(found),
@@ -108,7 +117,15 @@ def main() -> None:
         )
     if args.json:
         with open(args.json, "w") as out:
-            json.dump({"loop": args.loop, "duration_s": args.duration, "runs": figures}, out)
+            json.dump(
+                {
+                    "loop": args.loop,
+                    "lead": args.lead,
+                    "duration_s": args.duration,
+                    "runs": figures,
+                },
+                out,
+            )
 
 
 if __name__ == "__main__":
