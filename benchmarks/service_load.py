@@ -8,6 +8,9 @@ load-generator process of their own (aiohttp's client, over loopback), and a
 * ``shared``: ``async with sched:`` in the server's own event loop;
 * ``thread``: ``sched.run_in_thread()`` (its own loop, switch interval 200 µs);
 * ``process``: ``gridtick.Worker`` (a child process, target ``service_load:build``);
+* ``probe``: no gridtick, the bare reference for ``thread``: a plain thread running an
+  asyncio loop with a timerfd reader (switch interval 200 µs, SCHED_FIFO on the thread's
+  native id with ``--priority``), its lateness the read's return against the expiry;
 * ``tickfirst``: ``shared`` with the ``benchmarks/tick_first.py`` prototype (a due
   tick served at the loop's next callback boundary), for its evaluation only.
 
@@ -32,11 +35,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
+import itertools
 import json
 import os
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -48,7 +54,9 @@ HOST = "127.0.0.1"
 MS = 1_000_000
 WARMUP_S = 0.5  # load running before the task starts
 RESULT = "RESULT "  # the prefix of a run's JSON line on stdout
-SETUPS = ("shared", "thread", "process", "tickfirst")
+SETUPS = ("shared", "thread", "process", "tickfirst", "probe")
+VARIANTS = {"held", "trace", "base"}  # set-up suffixes for experiments (see _spawn_one)
+HELD_READ = os.environ.get("SERVICE_LOAD_HELD_READ") == "1"  # experiment: see held_read
 
 
 # ---------------------------------------------------------------------- the task
@@ -72,6 +80,149 @@ def burn(us: int) -> None:
     end = time.thread_time_ns() + us * 1000
     while time.thread_time_ns() < end:
         pass
+
+
+def build_traced(image: object = None) -> gridtick.Scheduler:
+    """``build`` for a traced worker: the child's own account of where its time went.
+
+    Records every run's start, every garbage collection, every statistics snapshot
+    and every message sent to the parent (stats, logs), and at exit writes them with
+    the thread's scheduler counters and the host's steal time to the file named by
+    ``SERVICE_LOAD_TRACE`` (read back by the parent: ``child_trace``).
+    """
+    import atexit
+
+    from gridtick import _worker_child
+
+    starts: list[tuple[int, int, int, int]] = []  # start, select call, its return, origin
+    spans: dict[str, list[tuple[int, int]]] = {"gc": [], "snapshot": [], "send": [], "fold": []}
+    now = time.monotonic_ns
+    sched = gridtick.Scheduler(name="load", log_window=None)
+
+    def tick() -> None:
+        probe = sched._probe
+        if probe is not None:
+            starts.append((now(), probe.call_ns, probe.return_ns, sched._tick_origin_ns))
+
+    sched.add_cyclic(tick, period_ns=MS, name="tick")
+    stats_of = sched._stats_of
+
+    def timed_stats_of(names: Any) -> Any:
+        t0 = now()
+        try:
+            return stats_of(names)
+        finally:
+            spans["snapshot"].append((t0, now()))
+
+    sched._stats_of = timed_stats_of  # type: ignore[method-assign]
+    fold = sched._fold
+
+    def timed_fold() -> None:
+        t0 = now()
+        try:
+            fold()
+        finally:
+            spans["fold"].append((t0, now()))
+
+    sched._fold = timed_fold  # type: ignore[method-assign]
+    telemetry = type(sched._by_name["tick"].telemetry)
+    fold_telemetry = telemetry.fold
+
+    def timed_fold_telemetry(self: Any) -> None:
+        t0 = now()
+        try:
+            fold_telemetry(self)
+        finally:
+            spans["snapshot"].append((t0, now()))
+
+    telemetry.fold = timed_fold_telemetry  # type: ignore[method-assign]
+    send = _worker_child._Sender.send
+
+    def timed_send(self: Any, message: tuple[Any, ...]) -> None:
+        t0 = now()
+        try:
+            send(self, message)
+        finally:
+            spans["send"].append((t0, now()))
+
+    _worker_child._Sender.send = timed_send  # type: ignore[method-assign]
+    gc_start = [0]
+
+    def on_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            gc_start[0] = now()
+        else:
+            spans["gc"].append((gc_start[0], now()))
+
+    gc.callbacks.append(on_gc)
+    steal0 = _steal_ns()
+    counters0 = _thread_counters(threading.get_native_id())
+
+    def dump() -> None:
+        counters = _delta(counters0, _thread_counters(threading.get_native_id()), 1.0)
+        trace = {
+            "starts": starts,
+            "spans": spans,
+            "steal_ns": _steal_ns() - steal0,
+            "counters": counters,
+        }
+        Path(os.environ["SERVICE_LOAD_TRACE"]).write_text(json.dumps(trace))
+
+    atexit.register(dump)
+    return sched
+
+
+def _steal_ns() -> int:
+    """The host's steal time over all CPUs (``/proc/stat``, in ns)."""
+    with open("/proc/stat") as f:
+        fields = f.readline().split()
+    return int(fields[8]) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+
+
+KINDS = ("gc", "snapshot", "send", "fold")
+
+
+def explain(trace: dict[str, Any]) -> dict[str, Any]:
+    """Each gap between runs longer than 1.5 periods: the host's or the loop's, and why.
+
+    The run after the gap knows the ``select()`` that delivered its wake: called
+    after the first slot it missed, the loop was busy (``loop``: blamed on the
+    first kind of span that overlapped the gap, else ``loop, nothing seen``);
+    called before it, the thread slept in ``epoll_wait`` past the expiry: the
+    host's wake (``host``: a FIFO thread with no involuntary switch and no steal
+    time is the hypervisor's or the kernel's).
+    """
+    rows = trace["starts"][50:-50]  # the start and the stop excluded
+    spans = trace["spans"]
+    blame: dict[str, int] = {"host": 0, **{f"loop, {k}": 0 for k in KINDS}}
+    blame["loop, nothing seen"] = 0
+    slots: dict[str, int] = dict.fromkeys(blame, 0)
+    gaps, host_ns = [], []
+    for (a, _, _, origin), (b, call, ret, origin_b) in itertools.pairwise(rows):
+        if b - a <= 1.5 * MS or origin != origin_b:
+            continue
+        gaps.append(b - a)
+        expiry = origin + ((a - origin) // MS + 1) * MS  # the first slot missed
+        if call <= expiry:
+            kind = "host"
+            host_ns.append(ret - expiry)
+        else:
+            seen = [k for k in KINDS if any(s < b and e > a for s, e in spans[k])]
+            kind = f"loop, {seen[0] if seen else 'nothing seen'}"
+        blame[kind] += 1
+        slots[kind] += max(round((b - a) / MS) - 1, 0)
+    out: dict[str, Any] = {"gaps": len(gaps), "gap_max_ns": max(gaps, default=0)}
+    out.update({f"gaps [{k}]": v for k, v in blame.items()})
+    out.update({f"slots [{k}]": v for k, v in slots.items()})
+    out["host_wake_max_ns"] = max(host_ns, default=0)
+    for kind in KINDS:
+        d = sorted(e - s for s, e in spans[kind])
+        out[f"{kind}_n"] = len(d)
+        out[f"{kind}_max_ns"] = max(d, default=0)
+        out[f"{kind}_p50_ns"] = d[len(d) // 2] if d else 0
+    out["steal_ms"] = trace["steal_ns"] / 1e6
+    out["counters"] = trace["counters"]
+    return out
 
 
 class _Quiet:
@@ -163,7 +314,9 @@ async def one_run(
                 raise RuntimeError(f"load generator did not start (printed {line!r})")
         await asyncio.sleep(WARMUP_S)
         try:
-            stats, rate = await _measure(setup, priority, duration, loop, lambda: served)
+            with _GcWatch() as gcw:
+                figures, rate = await _measure(setup, priority, duration, loop, lambda: served)
+            figures["service_gc"] = gcw.summary()
         except gridtick.RealtimeError as exc:
             return {**result, "status": "n/a", "reason": str(exc).splitlines()[0]}
     finally:
@@ -172,11 +325,13 @@ async def one_run(
                 load.kill()
             await load.wait()
         await runner.cleanup()
-    tick = stats["tick"]
+    return {**result, "status": "ok", **figures, "req_per_s": rate}
+
+
+def _figures(tick: gridtick.TaskStats) -> dict[str, Any]:
+    """A gridtick task's figures for the table."""
     slots = tick.cycles + tick.skipped_slots
     return {
-        **result,
-        "status": "ok",
         "p50_ns": tick.lateness.p50_ns,
         "p99_ns": tick.lateness.p99_ns,
         "p999_ns": tick.lateness.p999_ns,
@@ -185,7 +340,6 @@ async def one_run(
         "skipped": tick.skipped_slots,
         "slots": slots,
         "skipped_pct": 100.0 * tick.skipped_slots / slots if slots else 0.0,
-        "req_per_s": rate,
         # the task's lateness split (shared loop on asyncio; None where not measured)
         "lateness_split": None if tick.lateness_split is None else tick.lateness_split.to_dict(),
     }
@@ -193,15 +347,15 @@ async def one_run(
 
 async def _measure(
     setup: str, priority: int | None, duration: float, loop: str, served: Any
-) -> tuple[dict[str, gridtick.TaskStats], float]:
-    """Run the task the ``setup`` way; its final statistics and the requests/s meanwhile."""
+) -> tuple[dict[str, Any], float]:
+    """Run the task the ``setup`` way; its figures and the requests/s meanwhile."""
     if setup == "shared":
         sched = build(priority=priority, logger=_Quiet())
         async with sched:
             n0, t0 = served(), time.monotonic()
             await asyncio.sleep(duration)
             n1, t1 = served(), time.monotonic()
-        return sched.stats(), (n1 - n0) / (t1 - t0)
+        return _figures(sched.stats()["tick"]), (n1 - n0) / (t1 - t0)
     if setup == "tickfirst":
         from tick_first import install, uninstall
 
@@ -213,35 +367,339 @@ async def _measure(
             n1, t1 = served(), time.monotonic()
             uninstall(asyncio.get_running_loop())
         print(f"tickfirst: {queue.early} ticks served ahead of callbacks", file=sys.stderr)
-        return sched.stats(), (n1 - n0) / (t1 - t0)
+        return _figures(sched.stats()["tick"]), (n1 - n0) / (t1 - t0)
     if setup == "thread":
         sched = build(priority=priority, logger=_Quiet())
         async with sched.run_in_thread(loop=loop) as run:
+            timeline = Timeline()
+            assert run._loop is not None
+            run._loop.call_soon_threadsafe(_trace_drain, sched, timeline)
+            tid = run._thread.native_id if run._thread is not None else None
+            main = threading.get_native_id()
+            before, main0 = _thread_counters(tid), _thread_counters(main)
             n0, t0 = served(), time.monotonic()
-            await asyncio.sleep(duration)
+            seen = await _watch(duration, tid)
             n1, t1 = served(), time.monotonic()
-        return run.scheduler.stats(), (n1 - n0) / (t1 - t0)
+            after, main1 = _thread_counters(tid), _thread_counters(main)
+        figures = _figures(run.scheduler.stats()["tick"])
+        figures["timeline"] = timeline.summary()
+        counters = {**_delta(before, after, duration), **_delta(main0, main1, duration, "main")}
+        return {**figures, **seen, **counters}, (n1 - n0) / (t1 - t0)
+    if setup == "probe":
+        probe = BareProbe(priority, duration + 0.2)
+        probe.start()
+        try:
+            main = threading.get_native_id()
+            before, main0 = _thread_counters(probe.native_id), _thread_counters(main)
+            n0, t0 = served(), time.monotonic()
+            seen = await _watch(duration, probe.native_id)
+            n1, t1 = served(), time.monotonic()
+            after, main1 = _thread_counters(probe.native_id), _thread_counters(main)
+        finally:
+            probe.join()
+        counters = {**_delta(before, after, duration), **_delta(main0, main1, duration, "main")}
+        return {**probe.figures(), **seen, **counters}, (n1 - n0) / (t1 - t0)
     if setup == "process":
-        worker = gridtick.Worker(
-            "service_load:build", priority=priority, loop=loop, logger=_Quiet()
-        )
+        trace = os.environ.get("SERVICE_LOAD_TRACE")
+        target = "service_load:build_traced" if trace else "service_load:build"
+        worker = gridtick.Worker(target, priority=priority, loop=loop, logger=_Quiet())
         async with worker:
             n0, t0 = served(), time.monotonic()
             await asyncio.sleep(duration)
             n1, t1 = served(), time.monotonic()
-        return worker.stats(), (n1 - n0) / (t1 - t0)
+        figures = _figures(worker.stats()["tick"])
+        if trace:
+            figures["child_trace"] = explain(json.loads(Path(trace).read_text()))
+        return figures, (n1 - n0) / (t1 - t0)
     raise ValueError(f"unknown set-up {setup!r}")
+
+
+# ---------------------------------------------------------------------- a wake's timeline
+
+
+class Timeline:
+    """Per wake: when the loop's ``select()`` returned, and the timerfd read's duration.
+
+    ``select() return - expiry`` is the kernel's wake plus the interpreter lock's first
+    hand-over (the thread needs the lock back after ``epoll_wait``); the read's duration
+    is the second hand-over when ``os.read`` releases the lock (it does) and the
+    service's thread takes it meanwhile.
+    """
+
+    def __init__(self) -> None:
+        self.rows: list[tuple[int, int, int, int, int]] = []  # expiry, n, select, r0, r1
+        self.busy = 0  # wakes whose select() was called after the expiry: the loop was busy
+
+    def summary(self) -> dict[str, Any]:
+        rows = self.rows[50:]  # the start excluded
+        if not rows:
+            return {}
+        wake = sorted(max(sel - e, 0) for e, _, sel, _, _ in rows)
+        read = sorted(r1 - r0 for _, _, _, r0, r1 in rows)
+        gap = sorted(r0 - sel for _, _, sel, r0, _ in rows)
+        merged = [row for row in rows if row[1] > 1]
+
+        def q(v: list[int], p: float) -> int:
+            return v[min(len(v) - 1, int(p * len(v)))]
+
+        out: dict[str, Any] = {
+            "wakes": len(rows),
+            "merged_wakes": len(merged),
+            "busy_wakes": self.busy,
+        }
+        for name, v in (("wake", wake), ("gap", gap), ("read", read)):
+            out[f"{name}_p50_ns"] = q(v, 0.5)
+            out[f"{name}_p99_ns"] = q(v, 0.99)
+            out[f"{name}_mean_ns"] = sum(v) / len(v)
+            out[f"{name}_over_200us"] = sum(1 for x in v if x > 200_000)
+        if merged:  # where the time of the wakes that skipped slots went
+            out["merged_wake_mean_ns"] = sum(max(r[2] - r[0], 0) for r in merged) / len(merged)
+            out["merged_read_mean_ns"] = sum(r[4] - r[3] for r in merged) / len(merged)
+        return out
+
+
+def held_read(fd: int) -> Any:
+    """A timerfd read that keeps the interpreter lock (``ctypes.PyDLL``): 0 if none pending."""
+    import ctypes
+
+    libc = ctypes.PyDLL(None, use_errno=True)
+    libc.read.restype = ctypes.c_ssize_t
+    fn, buf = libc.read, ctypes.c_uint64()
+    ref = ctypes.byref(buf)
+
+    def read() -> int:
+        return buf.value if fn(fd, ref, 8) == 8 else 0
+
+    return read
+
+
+# ---------------------------------------------------------------------- the bare probe
+
+
+class BareProbe:
+    """A plain thread with an asyncio loop and a 1 kHz timerfd reader: no gridtick.
+
+    What ``thread`` is compared with: the lateness of each read's return against the
+    first expiry it read (as the scheduler measures a run that skipped slots against
+    the first slot it missed), expirations beyond one per read counted as skipped slots.
+    """
+
+    def __init__(self, priority: int | None, seconds: float) -> None:
+        self.priority, self.seconds = priority, seconds
+        self.late: list[int] = []
+        self.skipped = 0
+        self.native_id: int | None = None
+        self.timeline = Timeline()
+        self.error: BaseException | None = None
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._main, name="bare-probe", daemon=True)
+
+    def start(self) -> None:
+        self._saved = sys.getswitchinterval()
+        sys.setswitchinterval(200e-6)
+        self._thread.start()
+        self._ready.wait(10)
+        if self.error is not None:
+            raise self.error
+
+    def join(self) -> None:
+        self._thread.join()
+        sys.setswitchinterval(self._saved)
+        if self.error is not None:
+            raise self.error
+
+    def _main(self) -> None:
+        from gridtick._timer import TimerFd
+
+        try:
+            self.native_id = threading.get_native_id()
+            if self.priority:
+                try:
+                    os.sched_setscheduler(
+                        self.native_id, os.SCHED_FIFO, os.sched_param(self.priority)
+                    )
+                except PermissionError as exc:
+                    raise gridtick.RealtimeError(f"SCHED_FIFO refused: {exc}") from None
+            loop = asyncio.new_event_loop()
+            timer = TimerFd()
+            first = (time.monotonic_ns() // MS + 2) * MS
+            timer.arm_absolute(first, MS)
+            read = held_read(timer.fileno()) if HELD_READ else timer.read_expirations
+            now, late, rows, count = time.monotonic_ns, self.late, self.timeline.rows, 0
+            selector = loop._selector  # type: ignore[attr-defined]
+            select, returned, called = selector.select, [0], [0]
+
+            def stamped(timeout: float | None = None) -> Any:
+                called[0] = now()
+                try:
+                    return select(timeout)
+                finally:
+                    returned[0] = now()
+
+            selector.select = stamped
+
+            def on_ready() -> None:
+                nonlocal count
+                r0 = now()
+                n = read()
+                if n:
+                    t = now()
+                    expiry = first + count * MS
+                    late.append(t - expiry)  # the first expiry, as gridtick
+                    rows.append((expiry, n, returned[0], r0, t))
+                    if called[0] > expiry:
+                        self.timeline.busy += 1
+                    count += n
+                    self.skipped += n - 1
+
+            loop.add_reader(timer.fileno(), on_ready)
+            loop.call_later(self.seconds, loop.stop)
+        except BaseException as exc:
+            self.error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            loop.run_forever()
+        finally:
+            loop.remove_reader(timer.fileno())
+            timer.close()
+            loop.close()
+
+    def figures(self) -> dict[str, Any]:
+        late = sorted(self.late)
+        n = len(late)
+
+        def q(p: float) -> int:
+            return late[min(n - 1, int(p * n))]
+
+        slots = n + self.skipped
+        return {
+            "p50_ns": q(0.5),
+            "p99_ns": q(0.99),
+            "p999_ns": q(0.999),
+            "max_ns": late[-1],
+            "cycles": n,
+            "skipped": self.skipped,
+            "slots": slots,
+            "skipped_pct": 100.0 * self.skipped / slots if slots else 0.0,
+            "lateness_split": None,
+            "timeline": self.timeline.summary(),
+        }
+
+
+def _trace_drain(sched: Any, timeline: Timeline) -> None:
+    """In the loop thread: wrap the scheduler's timer drain to fill ``timeline``."""
+    real = held_read(sched._timer._fd) if HELD_READ else sched._drain
+    now, rows = time.monotonic_ns, timeline.rows
+
+    def drain() -> int:
+        expiry = sched._tick_origin_ns + (sched._ticks + 1) * sched._base_ns
+        r0 = now()
+        n: int = real()
+        if n:
+            probe = sched._probe
+            rows.append((expiry, n, probe.return_ns if probe is not None else r0, r0, now()))
+            if probe is not None and probe.call_ns > expiry:
+                timeline.busy += 1
+        return n
+
+    sched._drain = drain
+
+
+class _GcWatch:
+    """The garbage collections of this process (any thread) while the task runs."""
+
+    def __init__(self) -> None:
+        self.done: list[tuple[int, int]] = []  # generation, ns
+        self._t0 = 0
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter_ns()
+        else:
+            self.done.append((info["generation"], time.perf_counter_ns() - self._t0))
+
+    def __enter__(self) -> _GcWatch:
+        gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        gc.callbacks.remove(self._callback)
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for g in (0, 1, 2):
+            ns = [d for gen, d in self.done if gen == g]
+            out[f"gen{g}"] = len(ns)
+            out[f"gen{g}_max_ns"] = max(ns, default=0)
+            out[f"gen{g}_over_200us"] = sum(1 for d in ns if d > 200_000)
+        return out
+
+
+# ---------------------------------------------------------------------- what the thread saw
+
+
+async def _watch(duration: float, tid: int | None) -> dict[str, Any]:
+    """Sleep ``duration`` s, sampling the switch interval and the thread's policy meanwhile."""
+    intervals: set[float] = set()
+    policies: set[tuple[int, int]] = set()
+    end = time.monotonic() + duration
+    while (left := end - time.monotonic()) > 0:
+        intervals.add(sys.getswitchinterval())
+        if tid is not None:
+            policies.add((os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority))
+        await asyncio.sleep(min(left, 0.25))
+    return {
+        "switch_intervals_s": sorted(intervals),
+        "thread_policies": sorted(policies),
+    }
+
+
+def _thread_counters(tid: int | None) -> dict[str, int]:
+    """The thread's context switches and scheduler times (``/proc``), where readable."""
+    if tid is None:
+        return {}
+    try:
+        with open(f"/proc/self/task/{tid}/status") as f:
+            status = dict(line.split(":", 1) for line in f if ":" in line)
+        with open(f"/proc/self/task/{tid}/schedstat") as f:
+            run_ns, wait_ns, slices = (int(v) for v in f.read().split())
+    except OSError:
+        return {}
+    return {
+        "voluntary": int(status["voluntary_ctxt_switches"]),
+        "involuntary": int(status["nonvoluntary_ctxt_switches"]),
+        "cpu_ns": run_ns,
+        "runqueue_wait_ns": wait_ns,
+        "slices": slices,
+    }
+
+
+def _delta(
+    before: dict[str, int], after: dict[str, int], seconds: float, who: str = "thread"
+) -> dict[str, Any]:
+    """Per-second rates of a thread's counters over the measured interval."""
+    if not before or not after:
+        return {}
+    return {f"{who}_{k}_per_s": (after[k] - before[k]) / seconds for k in before}
 
 
 # ---------------------------------------------------------------------- rounds and the table
 
 
 def _spawn_one(args: argparse.Namespace, setup: str, clients: int, prio: int | None) -> Any:
+    base, *variants = setup.split("+")
+    env = {**os.environ, "SERVICE_LOAD_HELD_READ": "1" if "held" in variants else "0"}
+    if "trace" in variants:
+        env["SERVICE_LOAD_TRACE"] = f"/tmp/service_load_trace_{os.getpid()}.json"
+    if "base" in variants and os.environ.get("SERVICE_LOAD_BASE"):  # A/B: another tree
+        env["PYTHONPATH"] = os.environ["SERVICE_LOAD_BASE"]
     cmd = [
         sys.executable,
         str(HERE),
         "--one",
-        setup,
+        base,
         "--clients",
         str(clients),
         "--duration",
@@ -253,10 +711,14 @@ def _spawn_one(args: argparse.Namespace, setup: str, clients: int, prio: int | N
     ]
     if prio is not None:
         cmd += ["--priority", str(prio)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.duration + 120)
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=args.duration + 120, env=env
+    )
     for line in proc.stdout.splitlines():
         if line.startswith(RESULT):
-            return json.loads(line.removeprefix(RESULT))
+            result = json.loads(line.removeprefix(RESULT))
+            result["setup"] = setup
+            return result
     raise RuntimeError(f"run {cmd[3:]} failed (exit {proc.returncode}):\n{proc.stderr}")
 
 
@@ -339,10 +801,13 @@ def rounds(args: argparse.Namespace) -> None:
     clients = [int(c) for c in args.clients.split(",") if c.strip()]
     setups = [s.strip() for s in args.setups.split(",") if s.strip()]
     for s in setups:
-        if s not in SETUPS:
+        base, *variants = s.split("+")
+        if base not in SETUPS or not set(variants) <= VARIANTS:
             raise SystemExit(f"--setups: unknown set-up {s!r} ({', '.join(SETUPS)})")
     fifo = 50 if args.priority is None else args.priority
     prios: list[int | None] = [None, fifo] if fifo else [None]
+    if args.fifo_only and fifo:
+        prios = [fifo]
     plan = [(s, c, p) for c in clients for s in setups for p in prios]
     results: list[dict[str, Any]] = []
     began = time.monotonic()
@@ -387,6 +852,9 @@ def main() -> None:
         type=int,
         help="SCHED_FIFO priority of the runs with one (default 50; 0: runs without only); "
         "with --one: the run's priority (default none)",
+    )
+    parser.add_argument(
+        "--fifo-only", action="store_true", help="only the runs with a priority (rounds)"
     )
     parser.add_argument("--burn-us", type=int, default=300, help="CPU µs per request")
     parser.add_argument("--loop", choices=["asyncio", "uvloop"], default="asyncio")
