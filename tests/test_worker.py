@@ -720,3 +720,37 @@ if __name__ == "__main__":
     (stopped,) = [e for e in events if e["event"] == "worker_stopped"]
     assert (stopped["reason"], stopped["exitcode"]) == ("stopped", 0)
     assert gone(stopped["worker_pid"])
+
+
+@pytest.mark.asyncio
+async def test_stream_piece_waits_for_the_tick_only_when_it_would_run_into_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A stream piece that would still run at the next tick sleeps until it; one that fits goes."""
+    from gridtick import _worker_child
+
+    slept: list[float] = []
+
+    async def sleep(seconds: float) -> None:
+        slept.append(seconds)
+
+    class Grid:
+        _base_ns, _default_clock, _tick_origin_ns = MS, True, 10**9
+
+    now = [10**9 + 5 * MS + 700_000]  # 300 µs before a tick
+    monkeypatch.setattr(_worker_child.time, "monotonic_ns", lambda: now[0])
+    monkeypatch.setattr(_worker_child.asyncio, "sleep", sleep)
+    grid = Grid()
+    await _worker_child._clear_of_ticks(grid, 200_000)  # fits in the 300 µs left
+    assert slept == []
+    await _worker_child._clear_of_ticks(grid, 500_000)  # does not: until the tick
+    await _worker_child._clear_of_ticks(grid, 5 * MS)  # asks for 3/4 of a period, no more
+    assert slept == [300e-6, 300e-6]
+    now[0] = 10**9 + 5 * MS + 100_000  # 900 µs left: 3/4 of a period fits
+    await _worker_child._clear_of_ticks(grid, 5 * MS)
+    grid._default_clock = False  # another clock: nothing to keep clear of
+    await _worker_child._clear_of_ticks(grid, 5 * MS)
+    grid._default_clock, grid._base_ns = True, 0  # no grid
+    now[0] = 10**9 + 5 * MS + 999_000
+    await _worker_child._clear_of_ticks(grid, 5 * MS)
+    assert slept == [300e-6, 300e-6]

@@ -51,6 +51,7 @@ import time
 import traceback
 import typing
 from collections.abc import Mapping, MutableMapping
+from functools import partial
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -306,6 +307,27 @@ _SLICE_NS = 200_000
 """CPU time a snapshot may take in one loop pass before it lets the ticks through."""
 
 
+async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
+    """Return when ``need_ns`` fit before the next master-timer tick, or right after it.
+
+    A piece of the stream that would still run when a tick expires delays that
+    tick by what is left of it (a 1 kHz task lost a slot to most snapshots taken
+    late in a period). When too little room is left, this sleeps until the tick:
+    the loop serves the tick's wake first, then the piece, in the same pass. At
+    most three quarters of a period are asked for (a piece longer than that cannot
+    fit: it starts right after a tick). Without a grid on the monotonic clock there
+    is nothing to keep clear of.
+    """
+    base: int = getattr(sched, "_base_ns", 0)
+    if not base or not getattr(sched, "_default_clock", False):
+        return
+    origin: int = sched._tick_origin_ns
+    now = time.monotonic_ns()
+    room = base - (now - origin) % base
+    if room < min(need_ns, base * 3 // 4):
+        await asyncio.sleep(room / 1e9)
+
+
 async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) -> None:
     """Send a statistics snapshot every ``interval`` s, counting its CPU time in ``cpu``.
 
@@ -313,11 +335,38 @@ async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) 
     between them, so a scheduler with many tasks is never blocked for long; the
     interval stretches so that the stream stays within ``_STREAM_BUDGET`` on average
     (a moving average of the cost, so one slow snapshot does not delay the next).
+    Each task's buffered runs are folded in a piece of their own before its
+    statistics are taken, and every piece starts where it fits between two ticks
+    (``_clear_of_ticks``, with the piece's cost as last measured).
     """
     clock = time.thread_time_ns
     stats_of = getattr(sched, "_stats_of", None)
+    tasks: Mapping[str, Any] = getattr(sched, "_by_name", {})
     wait = interval
     cost = 0.0  # moving average of a snapshot's CPU time, s
+    each = {"fold": 0.0, "stats": 0.0, "send": 0.0}  # last cost of one item, ns
+
+    async def sliced(step: str, names: list[str], work: Any) -> int:
+        spent = i = 0
+        while i < len(names):
+            await _clear_of_ticks(sched, each[step])
+            first = i
+            t0 = end = clock()
+            while i < len(names) and end - t0 < _SLICE_NS:
+                work(names[i])
+                i += 1
+                end = clock()
+            each[step] = (end - t0) / (i - first)
+            spent += end - t0
+            if i < len(names):
+                await asyncio.sleep(0)  # the ticks due meanwhile go first
+        return spent
+
+    def fold(name: str) -> None:
+        task = tasks.get(name)
+        if task is not None:
+            task.telemetry.fold()
+
     while True:
         await asyncio.sleep(wait)
         spent = 0
@@ -328,23 +377,22 @@ async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) 
             spent = clock() - t0
         else:
             names = sched.task_names
-            i = 0
-            while i < len(names):
-                t0 = end = clock()
-                while i < len(names) and end - t0 < _SLICE_NS:
-                    snapshot.update(stats_of(names[i : i + 1]))
-                    i += 1
-                    end = clock()
-                spent += end - t0
-                if i < len(names):
-                    await asyncio.sleep(0)  # the ticks due meanwhile go first
+            if tasks:
+                spent += await sliced("fold", names, fold)
+            spent += await sliced("stats", names, partial(_take, snapshot, stats_of))
+        await _clear_of_ticks(sched, each["send"])
         t0 = clock()
         sender.send(("stats", time.monotonic_ns(), encode_stats(snapshot)))
-        spent += clock() - t0
+        each["send"] = float(clock() - t0)
+        spent += int(each["send"])
         cpu[0] += spent
         cpu[1] += 1
         cost = spent / 1e9 if cpu[1] == 1 else 0.9 * cost + 0.1 * spent / 1e9
         wait = max(interval, cost / _STREAM_BUDGET)
+
+
+def _take(snapshot: dict[str, TaskStats], stats_of: Any, name: str) -> None:
+    snapshot.update(stats_of([name]))
 
 
 def child_main(payload: bytes, status: Connection, control: Connection) -> None:
