@@ -55,7 +55,8 @@ MS = 1_000_000
 WARMUP_S = 0.5  # load running before the task starts
 RESULT = "RESULT "  # the prefix of a run's JSON line on stdout
 SETUPS = ("shared", "thread", "process", "tickfirst", "probe")
-VARIANTS = {"held", "trace", "base"}  # set-up suffixes for experiments (see _spawn_one)
+VARIANTS = {"held", "trace", "base", "si50", "si100", "si500"}  # experiments (_spawn_one)
+SWITCH_S = float(os.environ.get("SERVICE_LOAD_SWITCH_US", "200")) * 1e-6  # thread, probe
 HELD_READ = os.environ.get("SERVICE_LOAD_HELD_READ") == "1"  # experiment: see held_read
 
 
@@ -370,7 +371,7 @@ async def _measure(
         return _figures(sched.stats()["tick"]), (n1 - n0) / (t1 - t0)
     if setup == "thread":
         sched = build(priority=priority, logger=_Quiet())
-        async with sched.run_in_thread(loop=loop) as run:
+        async with sched.run_in_thread(loop=loop, switch_interval=SWITCH_S) as run:
             timeline = Timeline()
             assert run._loop is not None
             run._loop.call_soon_threadsafe(_trace_drain, sched, timeline)
@@ -496,7 +497,7 @@ class BareProbe:
 
     def start(self) -> None:
         self._saved = sys.getswitchinterval()
-        sys.setswitchinterval(200e-6)
+        sys.setswitchinterval(SWITCH_S)
         self._thread.start()
         self._ready.wait(10)
         if self.error is not None:
@@ -691,6 +692,9 @@ def _delta(
 def _spawn_one(args: argparse.Namespace, setup: str, clients: int, prio: int | None) -> Any:
     base, *variants = setup.split("+")
     env = {**os.environ, "SERVICE_LOAD_HELD_READ": "1" if "held" in variants else "0"}
+    for v in variants:
+        if v.startswith("si"):
+            env["SERVICE_LOAD_SWITCH_US"] = v[2:]
     if "trace" in variants:
         env["SERVICE_LOAD_TRACE"] = f"/tmp/service_load_trace_{os.getpid()}.json"
     if "base" in variants and os.environ.get("SERVICE_LOAD_BASE"):  # A/B: another tree

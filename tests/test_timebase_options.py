@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import errno
 import os
 import time
@@ -101,22 +102,30 @@ async def test_timer_without_step_reports_fails_the_start() -> None:
     assert sched.state is gridtick.SchedulerState.FAILED
 
 
+@pytest.mark.parametrize("held", [True, False], ids=["held-read", "os-read"])
 def test_realtime_drain_reports_a_step_and_translates_other_errors(
-    monkeypatch: pytest.MonkeyPatch,
+    monkeypatch: pytest.MonkeyPatch, held: bool
 ) -> None:
     """ECANCELED on read calls on_clock_step and counts 0; any other error is a TimerError."""
     master = RealtimeTimerFdMaster()
     steps: list[int] = []
     master.on_clock_step = lambda: steps.append(1)
-    master._fd = 99  # drain reads through the module's _read, replaced below
-    failure = OSError(errno.ECANCELED, "Operation canceled")
+    master._fd = 99  # drain reads through the module's readers, replaced below
+    code = [errno.ECANCELED]
 
-    def read(fd: int, n: int) -> bytes:
-        raise failure
+    def held_read(fd: int, buf: object, n: int) -> int:  # libc's read: -1 and errno
+        ctypes.set_errno(code[0])
+        return -1
 
+    def read(fd: int, n: int) -> bytes:  # os.read
+        raise OSError(code[0], os.strerror(code[0]))
+
+    monkeypatch.setattr(timer_module, "_HELD_READ", held_read if held else None)
     monkeypatch.setattr(timer_module, "_read", read)
     assert master.drain() == 0 and steps == [1]
-    failure = OSError(errno.EIO, "Input/output error")
+    code[0] = errno.EAGAIN  # nothing pending
+    assert master.drain() == 0 and steps == [1]
+    code[0] = errno.EIO
     with pytest.raises(TimerError, match="timerfd read failed"):
         master.drain()
     master._fd = -1

@@ -15,6 +15,12 @@ Some facts about timerfd (timerfd_create(2)):
   at once, so every readiness event must read it.
 * epoll returns on readiness whatever its own timeout, so the event loop's
   millisecond rounding of timeouts never delays a timerfd wake.
+* ``os.read`` releases the interpreter lock around the syscall. In a thread
+  beside a CPU-bound one (``run_in_thread``) that is a second hand-over per
+  tick: the other thread, waiting for the lock, may take it during the read,
+  and the tick then waits a switch interval or more to get it back. The
+  masters drain through libc's ``read`` called via ``ctypes.PyDLL``, which
+  keeps the lock (a non-blocking read of 8 bytes never waits; it costs the same).
 * A value of 0 in ``it_value`` disarms the timer, so 0 is never a valid
   absolute first expiry (CLOCK_MONOTONIC is far past 0 on a running host).
 
@@ -42,7 +48,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import Any, Protocol
 
 from ._exceptions import TimerError
 
@@ -121,6 +127,23 @@ def _load_libc() -> ctypes.CDLL | None:
 
 _HAVE_OS_TIMERFD = sys.version_info >= (3, 13) and hasattr(os, "timerfd_create")
 _libc = None if _HAVE_OS_TIMERFD else _load_libc()
+
+
+def _held_read() -> Any:
+    """libc's ``read`` called through ``ctypes.PyDLL`` (keeping the interpreter lock),
+    ``(fd, POINTER(c_uint64), 8) -> ssize_t`` with errno kept; ``None`` without libc."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.PyDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).read
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.POINTER(ctypes.c_uint64), ctypes.c_size_t]
+    fn.restype = ctypes.c_ssize_t
+    return fn
+
+
+_HELD_READ = _held_read()
 
 
 def _os_create(clock_id: int) -> int:
@@ -222,12 +245,29 @@ class TimerFd:
 class TimerFdMaster:
     """GRID's wake source on Linux: one absolute timerfd watched with ``add_reader``."""
 
-    __slots__ = ("_fd", "_loop", "_timer")
+    __slots__ = ("_buf", "_fd", "_loop", "_ref", "_timer")
 
     def __init__(self) -> None:
         self._timer: TimerFd | None = None
         self._fd = -1  # the timer's fd while started, for drain
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._buf = ctypes.c_uint64()  # this master's own: only its loop thread drains it
+        self._ref = ctypes.pointer(self._buf)
+
+    def _read(self, fd: int) -> int:
+        """Expirations pending on ``fd`` (0 if none); ``OSError`` for any other failure."""
+        read = _HELD_READ
+        if read is None:
+            try:
+                return _from_bytes(_read(fd, 8), _BYTEORDER)
+            except BlockingIOError:
+                return 0
+        if read(fd, self._ref, 8) == 8:
+            return self._buf.value
+        err = ctypes.get_errno()
+        if err in (errno.EAGAIN, errno.EINTR):  # none pending (or read at the next pass)
+            return 0
+        raise OSError(err, os.strerror(err))
 
     def start(
         self,
@@ -254,14 +294,11 @@ class TimerFdMaster:
         self._timer.arm_absolute(first_ns, interval_ns)
 
     def drain(self) -> int:
-        # TimerFd.read_expirations inlined: this runs once per tick, first thing.
+        # This runs once per tick, first thing.
         fd = self._fd
         if fd < 0:
             return 0
-        try:
-            return _from_bytes(_read(fd, 8), _BYTEORDER)
-        except BlockingIOError:
-            return 0
+        return self._read(fd)
 
     def close(self) -> None:
         timer, loop = self._timer, self._loop
@@ -303,9 +340,7 @@ class RealtimeTimerFdMaster(TimerFdMaster):
         if fd < 0:
             return 0
         try:
-            return _from_bytes(_read(fd, 8), _BYTEORDER)
-        except BlockingIOError:
-            return 0
+            return self._read(fd)
         except OSError as exc:
             if exc.errno != errno.ECANCELED:
                 raise TimerError(exc.errno, f"timerfd read failed: {exc.strerror}") from exc
