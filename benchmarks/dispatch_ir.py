@@ -10,13 +10,22 @@ tasks' lateness split are measured too, as on asyncio). N ticks are driven synch
 from loop callbacks, as timerfd wakes are, with an injected clock: no timer, no sleeps, so
 the count repeats exactly whatever else the machine is doing. Compare two trees with
 ``PYTHONPATH=tree/src``.
+
+``--time`` prints the CPU time per tick of the ticks alone (start-up and stop left out),
+in-process and hot; ``bare`` is the same tick loop with no scheduler (the harness's own
+cost). ``--step-clock`` makes both clocks one counter that moves on 100 ns at every read
+and to the tick's instant at each tick, so a run's lateness is its place in the pass, as
+on a real wake, and the count repeats exactly (by default the telemetry clock is the
+real one while the grid's moves 1 ms a tick: every run looks ever earlier than its slot).
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import logging
 import sys
+import time
 from typing import Any
 
 import structlog
@@ -42,6 +51,7 @@ class SyncTimer:
 
     def start(self, loop: Any, on_wake: Any, first: int, interval: int) -> None:
         self.on_wake = on_wake
+        self.first = first
 
     def rearm(self, first: int, interval: int) -> None:
         pass
@@ -57,16 +67,35 @@ async def noop() -> None:
     pass
 
 
+def bare() -> None:
+    pass
+
+
 def main() -> None:
-    case, n = sys.argv[1], int(sys.argv[2])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("case", choices=["one", "fanout", "realtime", "bare"])
+    parser.add_argument("n", type=int, help="ticks to drive")
+    parser.add_argument("probe", nargs="?", choices=["probe"], help="measure the split")
+    parser.add_argument("--time", action="store_true", help="print CPU ns per tick")
+    parser.add_argument("--step-clock", action="store_true", help="see the docstring")
+    args = parser.parse_args()
+    case, n = args.case, args.n
     clock = [1_000_000_000]
     timer = SyncTimer()
-    probe = timer.probe = Probe() if sys.argv[3:] == ["probe"] else None
+    probe = timer.probe = Probe() if args.probe else None
     log = structlog.wrap_logger(
         structlog.PrintLogger(sys.stderr),
         wrapper_class=structlog.make_filtering_bound_logger(logging.CRITICAL),
     )
-    options: dict[str, Any] = {"clock": lambda: clock[0]}
+
+    def step() -> int:
+        clock[0] += 100
+        return clock[0]
+
+    if args.step_clock:
+        options: dict[str, Any] = {"clock": step, "telemetry_clock": step}
+    else:
+        options = {"clock": lambda: clock[0]}
     if case == "realtime":  # CLOCK_REALTIME read as the monotonic clock plus an offset
 
         class Wall:
@@ -80,31 +109,41 @@ def main() -> None:
     sched = gridtick.Scheduler(**options, timer=lambda: timer, log_window=None, logger=log)
     for k in range(100 if case == "fanout" else 1):
         sched.add_cyclic(noop, period_ns=P, name=f"t{k}")
+    cpu = [0, 0]
 
     async def run() -> None:
         loop = asyncio.get_running_loop()
-        task = loop.create_task(sched.run())
+        task = loop.create_task(sched.run()) if case != "bare" else None
         await asyncio.sleep(0)
         done = loop.create_future()
         left = [n]
+        on_wake = timer.on_wake if task is not None else bare
 
         def tick() -> None:
-            clock[0] += P
+            if args.step_clock:  # the tick's instant (the reads moved the clock on)
+                clock[0] = timer.first + (n - left[0]) * P
+            else:
+                clock[0] += P
             if probe is not None:
                 probe.call_ns, probe.return_ns = clock[0] - P + 200_000, clock[0] + 20_000
-            timer.on_wake()
+            on_wake()
             left[0] -= 1
             if left[0]:
                 loop.call_soon(tick)
             else:
+                cpu[1] = time.process_time_ns()
                 done.set_result(None)
 
         loop.call_soon(tick)
+        cpu[0] = time.process_time_ns()
         await done
-        sched.stop()
-        await task
+        if task is not None:
+            sched.stop()
+            await task
 
     asyncio.run(run())
+    if args.time:
+        print(f"{(cpu[1] - cpu[0]) / n:.0f}")
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ dispatch pass, a barrier it waited for) is the *dispatch* part.
 from __future__ import annotations
 
 import asyncio
-import collections
+import bisect
 import selectors
 from collections.abc import Callable
 from typing import Any
@@ -88,32 +88,70 @@ def split_wake(late_ns: int, expiry_ns: int, call_ns: int, return_ns: int) -> in
 class WakeJournal:
     """The host and loop parts of every measured tick, by expiry instant (scheduling clock).
 
+    Dense: parallel lists in tick order (``order``, ``host``, ``loop`` and their sum,
+    ``late``), and each tick's place in them. A task's ordinary runs serve slots one
+    period apart, so their ticks are one strided slice of the lists (``parts``): the
+    lookup costs a few C-level slices per batch of runs, not a dict lookup per run.
     Kept until the tasks took their runs' parts: ``trim`` drops the oldest ticks.
     """
 
-    __slots__ = ("host", "loop", "order")
+    __slots__ = ("_dropped", "_place", "host", "late", "loop", "order")
 
     def __init__(self) -> None:
-        self.host: dict[int, int] = {}
-        self.loop: dict[int, int] = {}
-        self.order: collections.deque[int] = collections.deque()  # expiries, oldest first
+        self.order: list[int] = []  # expiries, oldest first
+        self.host: list[int] = []
+        self.loop: list[int] = []
+        self.late: list[int] = []  # host + loop: the tick's lateness
+        self._place: dict[int, int] = {}  # expiry: its place, counting the trimmed ticks
+        self._dropped = 0  # ticks trimmed so far
 
     def __len__(self) -> int:
         return len(self.order)
 
     def add(self, expiry_ns: int, host_ns: int, loop_ns: int) -> None:
-        self.host[expiry_ns] = host_ns
-        self.loop[expiry_ns] = loop_ns
+        self._place[expiry_ns] = self._dropped + len(self.order)
         self.order.append(expiry_ns)
+        self.host.append(host_ns)
+        self.loop.append(loop_ns)
+        self.late.append(host_ns + loop_ns)
 
     @property
     def last_ns(self) -> int:
         """The latest tick's expiry (-1 before the first)."""
         return self.order[-1] if self.order else -1
 
+    def parts(self, expiries: list[int]) -> tuple[list[int], list[int], list[int], list[int]]:
+        """``(expiries, host, loop, late)`` of the journaled ticks among ``expiries``.
+
+        ``expiries`` ascend; those not journaled (before the measurement began, or
+        trimmed) are left out of all four lists alike.
+        """
+        place, dropped = self._place, self._dropped
+        first, last = place.get(expiries[0]), place.get(expiries[-1])
+        if first is not None and last is not None:  # one slice, if they are evenly spaced
+            n, i, j = len(expiries), first - dropped, last - dropped + 1
+            step = (j - 1 - i) // (n - 1) if n > 1 else 1
+            if step and i + (n - 1) * step == j - 1:
+                taken = slice(i, j, step)
+                if self.order[taken] == expiries:
+                    return expiries, self.host[taken], self.loop[taken], self.late[taken]
+        # runs with skips between them, or ticks not journaled: one lookup each
+        found = [(e, p - dropped) for e in expiries if (p := place.get(e)) is not None]
+        host, loop, late = self.host, self.loop, self.late
+        return (
+            [e for e, _ in found],
+            [host[k] for _, k in found],
+            [loop[k] for _, k in found],
+            [late[k] for _, k in found],
+        )
+
     def trim(self, before_ns: int) -> None:
         """Forget the ticks that expired before ``before_ns``."""
-        order, host, loop = self.order, self.host, self.loop
-        while order and order[0] < before_ns:
-            expiry = order.popleft()
-            del host[expiry], loop[expiry]
+        order, place = self.order, self._place
+        k = bisect.bisect_left(order, before_ns)
+        if not k:
+            return
+        for expiry in order[:k]:
+            place.pop(expiry, None)  # (a tick journaled twice has one place)
+        del order[:k], self.host[:k], self.loop[:k], self.late[:k]
+        self._dropped += k

@@ -17,7 +17,7 @@ import itertools
 import operator
 from bisect import bisect_right
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple, cast
+from typing import TYPE_CHECKING, NamedTuple
 
 from ._drift import MedianBlocks, drift_ci
 from ._stats import Histogram, LatenessSplit, LinearFit, TaskStats
@@ -474,17 +474,13 @@ class TaskTelemetry:
         else:
             self._sp_nom, self._sp_lat = noms[k:], lats[k:]
             noms, lats = noms[:k], lats[:k]
-        found = list(map(journal.host.get, noms))
-        if None in found:  # ticks not journaled (before the measurement began): left out
-            kept = [i for i, h in enumerate(found) if h is not None]
+        kept, host, loop, late = journal.parts(noms)
+        if len(kept) < len(noms):  # ticks not journaled (before the measurement began): left out
             if not kept:
                 return
-            noms = [noms[i] for i in kept]
-            lats = [lats[i] for i in kept]
-            found = list(map(journal.host.get, noms))
-        host = cast("list[int]", found)
-        loop = list(map(journal.loop.__getitem__, noms))  # the same ticks as host's
-        if any(map(operator.lt, lats, map(operator.add, host, loop))):
+            journaled = set(kept)
+            lats = [lat for nom, lat in zip(noms, lats, strict=True) if nom in journaled]
+        if any(map(operator.lt, lats, late)):
             # A run that started before its tick's wake was served (from a barrier that
             # closed in between, or a wake merged past its slot): its lateness is shorter
             # than the tick's, so it takes the host's part first, then the loop's, never
