@@ -10,7 +10,7 @@ import uvloop
 from structlog.testing import capture_logs
 
 import gridtick
-from gridtick._congestion import split_wake
+from gridtick._congestion import WakeJournal, split_wake
 
 P = 1_000_000
 
@@ -31,6 +31,48 @@ def test_split_wake(late: int, expiry: int, call: int, ret: int, host: int) -> N
 
 
 @pytest.mark.realtime
+def journal_of(expiries: list[int]) -> WakeJournal:
+    journal = WakeJournal()
+    for e in expiries:
+        journal.add(e, e // 10, e // 100)  # distinct parts per tick
+    return journal
+
+
+@pytest.mark.parametrize(
+    "asked",
+    [
+        [3000, 4000, 5000],  # consecutive ticks: one slice
+        [2000, 4000, 6000, 8000],  # a task of twice the base period: a strided slice
+        [2000, 3000, 6000],  # a skip between runs
+        [7000],  # one run
+        [500, 1000, 2000],  # a tick before the measurement began
+        [9000, 13000, 14000],  # a rearm changed the tick spacing (13 000 not journaled)
+    ],
+)
+def test_wake_journal_parts_are_exactly_the_asked_ticks(asked: list[int]) -> None:
+    """Each journaled tick asked for gets its own parts, in order; the others are left out."""
+    journal = journal_of(
+        [1000, 2000, 3000, 4000, 5000, 6000, 7000, 8000, 9000, 10000, 12000, 14000]
+    )
+    kept = [e for e in asked if e in journal.order]
+    assert journal.parts(asked) == (
+        kept,
+        [e // 10 for e in kept],
+        [e // 100 for e in kept],
+        [e // 10 + e // 100 for e in kept],
+    )
+
+
+def test_wake_journal_trim_keeps_the_later_ticks() -> None:
+    """Trimming drops the ticks before the instant; the rest keep their parts."""
+    journal = journal_of([1000, 2000, 3000, 4000])
+    journal.trim(2500)
+    assert (len(journal), journal.last_ns) == (2, 4000)
+    assert journal.parts([2000, 3000, 4000]) == ([3000, 4000], [300, 400], [30, 40], [330, 440])
+    journal.trim(5000)
+    assert (len(journal), journal.last_ns) == (0, -1)
+
+
 def test_busy_loop_is_reported_as_loop_congestion() -> None:
     """Callbacks blocking the loop for 2 ms make wakes late by the loop, not the host."""
 

@@ -88,28 +88,26 @@ def split_wake(late_ns: int, expiry_ns: int, call_ns: int, return_ns: int) -> in
 class WakeJournal:
     """The host and loop parts of every measured tick, by expiry instant (scheduling clock).
 
-    Dense: parallel lists in tick order (``order``, ``host``, ``loop`` and their sum,
-    ``late``), and each tick's place in them. A task's ordinary runs serve slots one
-    period apart, so their ticks are one strided slice of the lists (``parts``): the
-    lookup costs a few C-level slices per batch of runs, not a dict lookup per run.
-    Kept until the tasks took their runs' parts: ``trim`` drops the oldest ticks.
+    Dense: parallel lists in tick order (``order``, the expiries, ascending; ``host``,
+    ``loop`` and their sum ``late``). A task's ordinary runs serve slots one period
+    apart, so their ticks are one strided slice of the lists (``parts``): the lookup
+    costs two bisects and a few C-level slices per batch of runs, not a lookup per run,
+    and a tick costs four appends. Kept until the tasks took their runs' parts:
+    ``trim`` drops the oldest ticks.
     """
 
-    __slots__ = ("_dropped", "_place", "host", "late", "loop", "order")
+    __slots__ = ("host", "late", "loop", "order")
 
     def __init__(self) -> None:
         self.order: list[int] = []  # expiries, oldest first
         self.host: list[int] = []
         self.loop: list[int] = []
         self.late: list[int] = []  # host + loop: the tick's lateness
-        self._place: dict[int, int] = {}  # expiry: its place, counting the trimmed ticks
-        self._dropped = 0  # ticks trimmed so far
 
     def __len__(self) -> int:
         return len(self.order)
 
     def add(self, expiry_ns: int, host_ns: int, loop_ns: int) -> None:
-        self._place[expiry_ns] = self._dropped + len(self.order)
         self.order.append(expiry_ns)
         self.host.append(host_ns)
         self.loop.append(loop_ns)
@@ -126,17 +124,20 @@ class WakeJournal:
         ``expiries`` ascend; those not journaled (before the measurement began, or
         trimmed) are left out of all four lists alike.
         """
-        place, dropped = self._place, self._dropped
-        first, last = place.get(expiries[0]), place.get(expiries[-1])
-        if first is not None and last is not None:  # one slice, if they are evenly spaced
-            n, i, j = len(expiries), first - dropped, last - dropped + 1
-            step = (j - 1 - i) // (n - 1) if n > 1 else 1
-            if step and i + (n - 1) * step == j - 1:
-                taken = slice(i, j, step)
-                if self.order[taken] == expiries:
-                    return expiries, self.host[taken], self.loop[taken], self.late[taken]
+        order, n = self.order, len(expiries)
+        i = bisect.bisect_left(order, expiries[0])
+        j = bisect.bisect_left(order, expiries[-1], i)
+        if j < len(order) and order[j] == expiries[-1] and (j - i) % (n - 1 or 1) == 0:
+            taken = slice(i, j + 1, (j - i) // (n - 1) if n > 1 else 1)
+            if order[taken] == expiries:  # evenly spaced, all journaled: one slice
+                return expiries, self.host[taken], self.loop[taken], self.late[taken]
         # runs with skips between them, or ticks not journaled: one lookup each
-        found = [(e, p - dropped) for e in expiries if (p := place.get(e)) is not None]
+        places = [bisect.bisect_left(order, e, i) for e in expiries]
+        found = [
+            (e, k)
+            for e, k in zip(expiries, places, strict=True)
+            if k < len(order) and order[k] == e
+        ]
         host, loop, late = self.host, self.loop, self.late
         return (
             [e for e, _ in found],
@@ -147,11 +148,6 @@ class WakeJournal:
 
     def trim(self, before_ns: int) -> None:
         """Forget the ticks that expired before ``before_ns``."""
-        order, place = self.order, self._place
-        k = bisect.bisect_left(order, before_ns)
-        if not k:
-            return
-        for expiry in order[:k]:
-            place.pop(expiry, None)  # (a tick journaled twice has one place)
-        del order[:k], self.host[:k], self.loop[:k], self.late[:k]
-        self._dropped += k
+        k = bisect.bisect_left(self.order, before_ns)
+        if k:
+            del self.order[:k], self.host[:k], self.loop[:k], self.late[:k]

@@ -81,11 +81,16 @@ class CycleRecord(NamedTuple):
     """``exec_ns > period`` (cyclic tasks only)."""
 
 
-_BATCH = 64
-"""Runs buffered per task before a fold is requested (done after a later phase)."""
+_BATCH = 256
+"""Runs buffered per task before a fold is requested (done after a later phase).
+
+A fold has a fixed cost per call (a few µs: the replay, the split's journal lookup, the
+drift blocks), so larger batches are cheaper per run: 256 against 64 took 9 % off the
+in-process tick of 100 tasks (``benchmarks/dispatch_ir.py fanout``). A 1 ms task's runs
+then wait at most 256 ticks, well inside the wake journal's 1 024."""
 _HIST_BATCH = 1024
 """Values piled up per series before they go into its histogram (see fold_some)."""
-_MAX_BUFFER = 32 * _BATCH
+_MAX_BUFFER = 8 * _BATCH
 """Buffered runs at which a fold happens at once, requested or not (memory bound)."""
 
 _new_record = tuple.__new__  # CycleRecord without NamedTuple's Python-level __new__
