@@ -479,7 +479,7 @@ class TaskTelemetry:
         else:
             self._sp_nom, self._sp_lat = noms[k:], lats[k:]
             noms, lats = noms[:k], lats[:k]
-        kept, host, loop, late = journal.parts(noms)
+        kept, host, loop, late = journal.parts(noms)  # new lists: changed in place below
         if len(kept) < len(noms):  # ticks not journaled (before the measurement began): left out
             if not kept:
                 return
@@ -490,7 +490,7 @@ class TaskTelemetry:
             # closed in between, or a wake merged past its slot): its lateness is shorter
             # than the tick's, so it takes the host's part first, then the loop's, never
             # more than its own lateness.
-            host, loop = _clamped(host, loop, lats)
+            _clamped(host, loop, lats, late)
         n, total, host_sum, loop_sum = len(host), sum(lats), sum(host), sum(loop)
         split = self.split
         split[0] += n
@@ -677,11 +677,19 @@ class TaskTelemetry:
         )
 
 
-def _clamped(host: list[int], loop: list[int], lats: list[int]) -> tuple[list[int], list[int]]:
-    """Each run's host and loop parts within its own lateness (>= 0), host first."""
-    late = list(map(max, lats, itertools.repeat(0)))
-    hs = list(map(min, host, late))
-    return hs, list(map(min, loop, map(operator.sub, late, hs)))
+def _clamped(host: list[int], loop: list[int], lats: list[int], late: list[int]) -> None:
+    """Each run's host and loop parts within its own lateness (>= 0), host first, in place.
+
+    Only the runs that started earlier than their tick's lateness change (usually few).
+    """
+    for i in itertools.compress(range(len(lats)), map(operator.lt, lats, late)):
+        lat = lats[i]
+        if lat <= 0:
+            host[i] = loop[i] = 0
+        elif host[i] >= lat:
+            host[i], loop[i] = lat, 0
+        else:
+            loop[i] = lat - host[i]
 
 
 def _mean(total: int, n: int) -> int:
