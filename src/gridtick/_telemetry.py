@@ -17,7 +17,7 @@ import itertools
 import operator
 from bisect import bisect_right
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple, cast
+from typing import TYPE_CHECKING, NamedTuple
 
 from ._drift import MedianBlocks, drift_ci
 from ._stats import Histogram, LatenessSplit, LinearFit, TaskStats
@@ -81,11 +81,16 @@ class CycleRecord(NamedTuple):
     """``exec_ns > period`` (cyclic tasks only)."""
 
 
-_BATCH = 64
-"""Runs buffered per task before a fold is requested (done after a later phase)."""
+_BATCH = 256
+"""Runs buffered per task before a fold is requested (done after a later phase).
+
+A fold has a fixed cost per call (a few µs: the replay, the split's journal lookup, the
+drift blocks), so larger batches are cheaper per run: 256 against 64 took 9 % off the
+in-process tick of 100 tasks (``benchmarks/dispatch_ir.py fanout``). A 1 ms task's runs
+then wait at most 256 ticks, well inside the wake journal's 1 024."""
 _HIST_BATCH = 1024
 """Values piled up per series before they go into its histogram (see fold_some)."""
-_MAX_BUFFER = 32 * _BATCH
+_MAX_BUFFER = 8 * _BATCH
 """Buffered runs at which a fold happens at once, requested or not (memory bound)."""
 
 _new_record = tuple.__new__  # CycleRecord without NamedTuple's Python-level __new__
@@ -474,22 +479,18 @@ class TaskTelemetry:
         else:
             self._sp_nom, self._sp_lat = noms[k:], lats[k:]
             noms, lats = noms[:k], lats[:k]
-        found = list(map(journal.host.get, noms))
-        if None in found:  # ticks not journaled (before the measurement began): left out
-            kept = [i for i, h in enumerate(found) if h is not None]
+        kept, host, loop, late = journal.parts(noms)  # new lists: changed in place below
+        if len(kept) < len(noms):  # ticks not journaled (before the measurement began): left out
             if not kept:
                 return
-            noms = [noms[i] for i in kept]
-            lats = [lats[i] for i in kept]
-            found = list(map(journal.host.get, noms))
-        host = cast("list[int]", found)
-        loop = list(map(journal.loop.__getitem__, noms))  # the same ticks as host's
-        if any(map(operator.lt, lats, map(operator.add, host, loop))):
+            journaled = set(kept)
+            lats = [lat for nom, lat in zip(noms, lats, strict=True) if nom in journaled]
+        if any(map(operator.lt, lats, late)):
             # A run that started before its tick's wake was served (from a barrier that
             # closed in between, or a wake merged past its slot): its lateness is shorter
             # than the tick's, so it takes the host's part first, then the loop's, never
             # more than its own lateness.
-            host, loop = _clamped(host, loop, lats)
+            _clamped(host, loop, lats, late)
         n, total, host_sum, loop_sum = len(host), sum(lats), sum(host), sum(loop)
         split = self.split
         split[0] += n
@@ -676,11 +677,19 @@ class TaskTelemetry:
         )
 
 
-def _clamped(host: list[int], loop: list[int], lats: list[int]) -> tuple[list[int], list[int]]:
-    """Each run's host and loop parts within its own lateness (>= 0), host first."""
-    late = list(map(max, lats, itertools.repeat(0)))
-    hs = list(map(min, host, late))
-    return hs, list(map(min, loop, map(operator.sub, late, hs)))
+def _clamped(host: list[int], loop: list[int], lats: list[int], late: list[int]) -> None:
+    """Each run's host and loop parts within its own lateness (>= 0), host first, in place.
+
+    Only the runs that started earlier than their tick's lateness change (usually few).
+    """
+    for i in itertools.compress(range(len(lats)), map(operator.lt, lats, late)):
+        lat = lats[i]
+        if lat <= 0:
+            host[i] = loop[i] = 0
+        elif host[i] >= lat:
+            host[i], loop[i] = lat, 0
+        else:
+            loop[i] = lat - host[i]
 
 
 def _mean(total: int, n: int) -> int:
