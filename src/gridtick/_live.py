@@ -28,6 +28,7 @@ import asyncio
 import concurrent.futures
 import dataclasses
 import functools
+import sys
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -59,6 +60,32 @@ def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
         return False
 
 
+def _refs(future: object) -> int:
+    return sys.getrefcount(future)
+
+
+def _lone_refs() -> int:
+    future = concurrent.futures.Future[None]()
+    return _refs(future)
+
+
+_LONE_REFS = _lone_refs()
+"""``_refs`` of a future one local variable of its caller holds, and nothing else."""
+
+
+def _unobserved(future: Future) -> bool:
+    """Whether no one can ever see ``future``'s result: it has no callback and no
+    waiter, and the caller's one local variable is its only reference (the caller of
+    ``remove`` dropped it). CPython's reference counts; elsewhere never."""
+    if sys.implementation.name != "cpython":
+        return False
+    if getattr(future, "_callbacks", None) or getattr(future, "_done_callbacks", None):
+        return False  # asyncio's callbacks (an awaiting task's too), or concurrent's
+    if getattr(future, "_waiters", None):
+        return False  # concurrent.futures.wait / as_completed
+    return _refs(future) <= _LONE_REFS + 1  # + 1: our own parameter
+
+
 class LiveSet(PrecisionWake):
     """Applies changes of the task set on the loop (see the module docstring)."""
 
@@ -67,6 +94,10 @@ class LiveSet(PrecisionWake):
     _lock: threading.Lock  # the registry's: names, kinds, the base period of the set
     _gcd: GcdSet  # periods and non-zero offsets of every registered cyclic task
     _removing: set[Task]  # removed, their futures not resolved yet
+    # changes from a pass or another thread, applied in one batch (see _apply_changes)
+    _changes: list[tuple[Callable[..., None], tuple[Any, ...]]]
+    _changes_lock: threading.Lock
+    _changes_scheduled: bool  # a call of _apply_changes is on its way (or held)
 
     # -- handing a change to the loop
 
@@ -76,24 +107,58 @@ class LiveSet(PrecisionWake):
         if in_loop_thread(loop):
             current: object = asyncio.current_task(loop)
             if current is self._stand_in:  # inside a pass: right after it
-                loop.call_soon(self._apply, change, args)
+                with self._changes_lock:
+                    self._changes.append((change, args))
+                    if self._changes_scheduled:
+                        return True
+                    self._changes_scheduled = True
+                loop.call_soon(self._apply_changes)
             else:
                 if self._postponed:  # changes asked for earlier go first
                     self._run_postponed()
+                if self._changes:
+                    self._apply_changes(True)
                 change(*args)
             return True
-        try:
-            loop.call_soon_threadsafe(self._apply, change, args)
-        except RuntimeError:  # the loop is closed
-            return False
+        # Another thread: one wake-up of the loop for the changes that arrive together.
+        with self._changes_lock:
+            self._changes.append((change, args))
+            if self._changes_scheduled:
+                return True
+            self._changes_scheduled = True
+            try:
+                loop.call_soon_threadsafe(self._apply_changes)
+            except RuntimeError:  # the loop is closed
+                self._changes.pop()
+                self._changes_scheduled = False
+                return False
         return True
 
     @loop_callback
-    def _apply(self, change: Callable[..., None], args: tuple[Any, ...]) -> None:
-        # A change from a pass or another thread is background work: it yields to a
-        # grid slot that is near (see _yield_to_grid).
-        if not self._yield_to_grid(change, args):
+    def _apply_changes(self, held: bool = False) -> None:
+        """Apply the changes asked for from a pass or another thread, in order, one batch.
+
+        They are background work: they yield to a grid slot that is near (see
+        ``_yield_to_grid``), checked before each change, so a burst of changes is
+        spread over the idle time between slots. Held (after a wake, or before a change
+        made directly in the loop's thread), they are applied at once.
+        """
+        if not held and self._yield_to_grid(self._apply_changes, (True,)):
+            return  # the whole batch waits for the next wake (it keeps the flag)
+        with self._changes_lock:
+            changes, self._changes = self._changes, []
+            self._changes_scheduled = False
+        budget = self._fold_budget_ns
+        last = len(changes) - 1
+        for k, (change, args) in enumerate(changes):
             change(*args)
+            if k < last and not held and self._idle_ns() < budget:
+                with self._changes_lock:  # the rest waits for the next wake, in order
+                    self._changes[:0] = changes[k + 1 :]
+                    if not self._changes_scheduled:
+                        self._changes_scheduled = True
+                        self._postponed.append((self._apply_changes, (True,)))
+                return
 
     # -- the changes
 
@@ -132,9 +197,9 @@ class LiveSet(PrecisionWake):
             )
         self._events.defer("info", "task_added", fields)
 
-    def _leave_live(self, task: Task, cancel: bool, future: Future) -> None:
+    def _leave_live(self, task: Task, cancel: bool, box: list[Future]) -> None:
         self._removing.add(task)
-        task.removal = future
+        task.removal = box.pop()  # out of the box: no reference to it is left behind
         if self._state is not SchedulerState.RUNNING:
             self._removed(task)  # the scheduler's own account is final
             return
@@ -163,25 +228,34 @@ class LiveSet(PrecisionWake):
             self._removed(task, at)
 
     def _removed(self, task: Task, at: int | None = None) -> None:
-        """The removed task's last run is accounted: its final window, stats, event."""
+        """The removed task's last run is accounted: its final window, stats, event.
+
+        The final ``TaskStats`` (folding the buffered runs, three summaries, the drift)
+        is the dearest part of a change; it is not made for a future no one can see (see
+        ``_unobserved``). The ``task_removed`` totals come from the counters, the same
+        either way.
+        """
         self._removing.discard(task)
-        future, task.removal = task.removal, None
+        future: Future | None = task.removal
+        task.removal = None
+        if future is not None and (future.done() or _unobserved(future)):
+            future = None
         self._account_left(task)
         self._events.flush_window_of(task.telemetry)
-        stats = self._task_stats(task)
+        telemetry = task.telemetry
         self._events.defer(
             "info",
             "task_removed",
             {
                 "task": task.name,
                 "at_ns": self._now() if at is None else at,
-                "cycles": stats.cycles,
-                "skipped_slots": stats.skipped_slots,
-                "paused_slots": stats.paused_slots,
+                "cycles": telemetry.runs,
+                "skipped_slots": telemetry.skipped + task.pending_skips,
+                "paused_slots": telemetry.paused + self._paused_now(task),
             },
         )
-        if future is not None and not future.done():
-            future.set_result(stats)
+        if future is not None:
+            future.set_result(self._task_stats(task))
         self._events.forget(task.name)
         self._removals += 1
         if self._removals >= 1024 and self._removals >= len(self._by_name):
@@ -307,20 +381,21 @@ class LiveSet(PrecisionWake):
             task.telemetry.add_skipped(skipped)
         task.telemetry.add_paused(paused)
 
-    def _task_stats(self, task: Task) -> TaskStats:
-        paused = task.pending_paused if task.telemetry.anchored else 0
+    def _paused_now(self, task: Task) -> int:
+        """Paused slots not in the telemetry yet: handed to the next run, or a pause going on."""
+        if not task.telemetry.anchored:
+            return 0  # slots before a segment's first run do not count
+        paused = task.pending_paused
         grid = task.group.grid
-        if (
-            task.paused
-            and task.telemetry.anchored
-            and grid is not None
-            and task.grid_index in grid
-        ):
+        if task.paused and grid is not None and task.grid_index in grid:
             paused += grid.paused_slots(task.grid_index, self._now())
+        return paused
+
+    def _task_stats(self, task: Task) -> TaskStats:
         stats = task.telemetry.stats(
             task.fault_state or "ok",
             task.consecutive_faults,
-            paused_slots=paused,
+            paused_slots=self._paused_now(task),
             paused=task.paused,
         )
         if task.pending_skips:  # skipped while disabled, reported with its next run

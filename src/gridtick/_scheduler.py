@@ -210,6 +210,9 @@ class Scheduler(TaskSet, ClockSteps):
         self._registered = 0
         self._removing: set[Task] = set()
         self._removals = 0
+        self._changes = []
+        self._changes_lock = threading.Lock()
+        self._changes_scheduled = False
         self._groups: dict[str, Group] = {}
         self._grid_groups: list[Group] = []
         self._loop: Any = None  # the running loop, from run() on

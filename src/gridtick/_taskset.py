@@ -305,7 +305,7 @@ class TaskSet(LiveSet):
         if not running:
             self._drop_unstarted(task)
             future.set_result(self._task_stats(task))
-        elif not self._on_loop(self._leave_live, task, bool(cancel), future):
+        elif not self._on_loop(self._leave_live, task, bool(cancel), [future]):
             future.set_result(self._task_stats(task))  # the loop is gone: the account is final
         return future
 
