@@ -120,7 +120,9 @@ async def case_control(
 
     sched.add_cyclic(changer, period_ns=P, offset_ns=P // 2, name="changer", group="changes")
     async with sched:
+        cpu0 = time.thread_time_ns()  # the loop's thread: the work the set costs it
         await asyncio.sleep(duration)
+        cpu = time.thread_time_ns() - cpu0
     stats = sched.stats()["control"]
     return {
         "p50_us": stats.lateness.p50_ns / 1e3,
@@ -128,6 +130,7 @@ async def case_control(
         "skipped": stats.skipped_slots,
         "cycles": stats.cycles,
         "changes_per_s": changes / duration,
+        "cpu_ms": cpu / 1e6,
     }
 
 
@@ -167,6 +170,12 @@ def main() -> None:
     parser.add_argument("--cpus", help="Scheduler(cpus=), comma-separated")
     parser.add_argument("--loop", default="asyncio", choices=["asyncio", "uvloop"])
     parser.add_argument("--gc", default="auto", choices=["auto", "idle"], help="Scheduler(gc=)")
+    parser.add_argument(
+        "--compare",
+        metavar="SRC",
+        help="A/B: also run every case with this tree's src on the path first (A), rounds "
+        "interleaved with this tree's (B)",
+    )
     parser.add_argument("--case", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.case:
@@ -176,24 +185,54 @@ def main() -> None:
             asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
         if args.case == "cost":
             result = asyncio.run(case_cost())
+        elif args.case == "memory":
+            result = memory()
         else:
             cpus = [int(c) for c in args.cpus.split(",")] if args.cpus else None
             churn = args.case == "churn"
             result = asyncio.run(case_control(churn, args.duration, args.gc, args.priority, cpus))
         print(json.dumps({"case": args.case, **result}))
         return
-    results: dict[str, list[dict[str, Any]]] = {}
+    trees = {"": None} if args.compare is None else {"A": args.compare, "B": None}
+    results: dict[str, dict[str, list[dict[str, Any]]]] = {tree: {} for tree in trees}
     for r in range(args.rounds):
         order = ["quiet", "churn", "quiet2"] if r % 2 == 0 else ["quiet2", "churn", "quiet"]
-        for name in [*order, "cost"]:
-            extra = ["--priority", str(args.priority)] if args.priority is not None else []
-            extra += ["--cpus", args.cpus] if args.cpus else []
-            proc = subprocess.run(
-                [sys.executable, __file__, "--case", name, "--loop", args.loop,
-                 "--duration", str(args.duration), "--gc", args.gc, *extra],
-                capture_output=True, text=True, check=True,
-            )  # fmt: skip
-            results.setdefault(name, []).append(json.loads(proc.stdout))
+        labels = list(trees) if r % 2 == 0 else list(trees)[::-1]  # A B, then B A
+        for label in labels:
+            for name in [*order, "cost"]:
+                results[label].setdefault(name, []).append(_run_case(args, name, trees[label]))
+    for label in trees:
+        if label:
+            shown = args.compare if label == "A" else "this tree"
+            print(f"== {label}: {shown}")
+        _report(args, results[label], _run_case(args, "memory", trees[label]))
+    if args.compare is not None:
+        a, b = results["A"]["churn"], results["B"]["churn"]
+        ratio = [y["p99_us"] / x["p99_us"] for x, y in zip(a, b, strict=True)]
+        print(
+            f"churn p99 B/A per round: {' '.join(f'{x:.2f}' for x in ratio)}"
+            f"   median {statistics.median(ratio):.2f}"
+        )
+
+
+def _run_case(args: argparse.Namespace, name: str, src: str | None) -> dict[str, Any]:
+    """One case in a fresh process; ``src``: another tree's ``src`` on the path first."""
+    extra = ["--priority", str(args.priority)] if args.priority is not None else []
+    extra += ["--cpus", args.cpus] if args.cpus else []
+    env = dict(os.environ)
+    if src is not None:
+        env["PYTHONPATH"] = os.pathsep.join([src, *filter(None, [env.get("PYTHONPATH")])])
+    proc = subprocess.run(
+        [sys.executable, __file__, "--case", name, "--loop", args.loop,
+         "--duration", str(args.duration), "--gc", args.gc, *extra],
+        capture_output=True, text=True, check=True, env=env,
+    )  # fmt: skip
+    return dict(json.loads(proc.stdout))
+
+
+def _report(
+    args: argparse.Namespace, results: dict[str, list[dict[str, Any]]], mem: dict[str, Any]
+) -> None:
     med = statistics.median
     cost = results["cost"]
     print(f"change cost with 10 000 tasks ({args.loop}, median of {args.rounds} rounds, µs):")
@@ -213,16 +252,20 @@ def main() -> None:
             f"changes/s {rate:.0f}"
         )
     # Per round: churn against the mean of the two quiet runs beside it (A/B), and the
-    # two quiet runs against each other (A/A, the noise the A/B ratio is judged by).
-    ab, aa = [], []
+    # two quiet runs against each other (A/A, the noise the A/B ratio is judged by);
+    # the loop's CPU time per change, churn minus the mean of the two quiet runs.
+    ab, aa, per_change = [], [], []
     for c, q1, q2 in zip(results["churn"], results["quiet"], results["quiet2"], strict=True):
         ab.append(c["p99_us"] / ((q1["p99_us"] + q2["p99_us"]) / 2))
         aa.append(max(q1["p99_us"], q2["p99_us"]) / min(q1["p99_us"], q2["p99_us"]))
+        changes = max(c["changes_per_s"] * args.duration, 1)
+        per_change.append((c["cpu_ms"] - (q1["cpu_ms"] + q2["cpu_ms"]) / 2) * 1e3 / changes)
     print(f"  churn/quiet p99 per round (A/B): {' '.join(f'{x:.2f}' for x in ab)}"
           f"   median {med(ab):.2f}")  # fmt: skip
     print(f"  quiet/quiet2 p99 per round (A/A, larger/smaller): "
           f"{' '.join(f'{x:.2f}' for x in aa)}   median {med(aa):.2f}")  # fmt: skip
-    mem = memory()
+    print(f"  loop CPU per change (churn - quiet): {med(per_change):.1f} µs"
+          f"   rounds {' '.join(f'{x:.1f}' for x in per_change)}")  # fmt: skip
     print(
         f"memory (tracemalloc): {mem['base_kib']:.0f} KiB before, {mem['full_kib']:.0f} KiB "
         f"with 10 000 tasks added, {mem['after_kib']:.0f} KiB after removing them "
