@@ -6,7 +6,8 @@ import asyncio
 from typing import Any
 
 import pytest
-from structlog.testing import capture_logs
+import structlog
+from structlog.testing import CapturingLogger, capture_logs
 
 import gridtick
 from gridtick._telemetry import TaskTelemetry
@@ -134,3 +135,41 @@ async def test_a_burst_of_changes_yields_to_the_next_slot_in_order() -> None:
     assert at[:8] == [P + P // 2 + 50_000 * k for k in range(8)]
     assert all(a >= 2 * P for a in at[8:])  # after slot 2's runs started
     assert sched.stats()["control"].lateness.max_ns == 0
+
+
+async def test_a_burst_of_log_events_yields_to_the_next_slot_in_order() -> None:
+    """Ten task_removed events queued at 1.5 ms, each 50 µs to write: those that fit
+    before the fold budget are written at once, the rest after slot 2's runs started."""
+    vt = VirtualTime()
+    written: list[tuple[str, str, int]] = []
+
+    def slow_writer(_: Any, __: str, event_dict: Any) -> Any:
+        if event_dict["event"] == "task_removed":
+            written.append((event_dict["event"], event_dict["task"], vt.now_ns()))
+            vt.consume(50_000)
+        return event_dict
+
+    logger = structlog.wrap_logger(CapturingLogger(), processors=[slow_writer])
+    sched = vt.scheduler(logger=logger)
+    starts: list[int] = []
+    sched.add_cyclic(lambda: starts.append(vt.now_ns()), period_ns=P, name="control")
+    names = [f"e{k}" for k in range(10)]
+    for name in names:
+        sched.add_event(lambda: None, gridtick.Trigger(), name=name)
+
+    def changer() -> None:
+        if vt.now_ns() - (sched.epoch_ns or 0) == P + P // 2:
+            for name in names:
+                sched.remove(name)
+
+    sched.add_cyclic(changer, period_ns=P, offset_ns=P // 2, name="changer", group="changes")
+    await sched.__aenter__()
+    epoch = sched.epoch_ns
+    assert epoch is not None
+    await vt.advance_to(epoch + 3 * P)
+    await sched.__aexit__(None, None, None)
+    assert [t - epoch for t in starts] == [P, 2 * P, 3 * P]  # on time
+    assert [task for _, task, _ in written] == names  # in the order queued
+    at = [t - epoch for _, _, t in written]
+    assert at[:8] == [P + P // 2 + 50_000 * k for k in range(8)]
+    assert all(a >= 2 * P for a in at[8:])  # after slot 2's runs started

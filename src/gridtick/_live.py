@@ -117,7 +117,7 @@ class LiveSet(PrecisionWake):
                 if self._postponed:  # changes asked for earlier go first
                     self._run_postponed()
                 if self._changes:
-                    self._apply_changes(True)
+                    self._apply_changes("all")
                 change(*args)
             return True
         # Another thread: one wake-up of the loop for the changes that arrive together.
@@ -135,15 +135,18 @@ class LiveSet(PrecisionWake):
         return True
 
     @loop_callback
-    def _apply_changes(self, held: bool = False) -> None:
-        """Apply the changes asked for from a pass or another thread, in order, one batch.
+    def _apply_changes(self, when: str = "soon") -> None:
+        """Apply the changes asked for from a pass or another thread: in order, one batch.
 
-        They are background work: they yield to a grid slot that is near (see
-        ``_yield_to_grid``), checked before each change, so a burst of changes is
-        spread over the idle time between slots. Held (after a wake, or before a change
-        made directly in the loop's thread), they are applied at once.
+        They are background work that yields to the grid (see ``_yield_to_grid``):
+        ``"soon"`` (the loop's callback) holds the batch if the next slot is near;
+        ``"wake"`` (held, run after the next wake started its runs) applies at least one.
+        Then, while the scheduler runs, each further change waits for the next wake if
+        the next slot came near meanwhile, so a burst is spread over the idle time
+        between slots. ``"all"`` (before a change made in the loop's thread) applies
+        them all at once, as does the stop.
         """
-        if not held and self._yield_to_grid(self._apply_changes, (True,)):
+        if when == "soon" and self._yield_to_grid(self._apply_changes, ("wake",)):
             return  # the whole batch waits for the next wake (it keeps the flag)
         with self._changes_lock:
             changes, self._changes = self._changes, []
@@ -152,12 +155,17 @@ class LiveSet(PrecisionWake):
         last = len(changes) - 1
         for k, (change, args) in enumerate(changes):
             change(*args)
-            if k < last and not held and self._idle_ns() < budget:
+            if (
+                k < last
+                and when != "all"
+                and self._state is SchedulerState.RUNNING
+                and self._idle_ns() < budget
+            ):
                 with self._changes_lock:  # the rest waits for the next wake, in order
                     self._changes[:0] = changes[k + 1 :]
                     if not self._changes_scheduled:
                         self._changes_scheduled = True
-                        self._postponed.append((self._apply_changes, (True,)))
+                        self._postponed.append((self._apply_changes, ("wake",)))
                 return
 
     # -- the changes

@@ -83,6 +83,21 @@ class EventLog:
         for level, event, fields in queue:
             getattr(log, level)(event, **fields)
 
+    def flush_while(self, go_on: Callable[[], bool]) -> bool:
+        """Write queued events, the first at once, each further one while ``go_on()``;
+        returns whether some are left (still queued, in order, for a later flush)."""
+        self._flush_scheduled = False
+        queue, self._queue = self._queue, []
+        log = self.log
+        if log is None:
+            return False
+        for written, (level, event, fields) in enumerate(queue):
+            if written and not go_on():
+                self._queue[:0] = queue[written:]
+                return True
+            getattr(log, level)(event, **fields)
+        return False
+
     # -- throttled anomalies
 
     def _throttled(self, key: tuple[str, str]) -> bool:

@@ -285,9 +285,21 @@ class Upkeep:
     # ------------------------------------------------------------------ logging, off the hot path
 
     @loop_callback
-    def _flush_log(self) -> None:
-        if not self._yield_to_grid(self._events.flush, ()):
+    def _flush_log(self, when: str = "soon") -> None:
+        """Write the queued log events: background work that yields to the grid.
+
+        As changes do (see ``LiveSet._apply_changes``): held while the next slot is
+        near, then one event after the other while it is not (at least one after a
+        wake); at stop, all of them.
+        """
+        if self._state is not SchedulerState.RUNNING:
             self._events.flush()
+            return
+        if when == "soon" and self._yield_to_grid(self._flush_log, ("wake",)):
+            return
+        budget = self._fold_budget_ns
+        if self._events.flush_while(lambda: self._idle_ns() >= budget):
+            self._postponed.append((self._flush_log, ("wake",)))  # the rest, after the wake
 
     @loop_callback
     def _flush_windows(self) -> None:
