@@ -114,9 +114,7 @@ class LiveSet(PrecisionWake):
                     self._changes_scheduled = True
                 loop.call_soon(self._apply_changes)
             else:
-                if self._postponed:  # changes asked for earlier go first
-                    self._run_postponed()
-                if self._changes:
+                if self._changes:  # changes asked for earlier (held ones too) go first
                     self._apply_changes("all")
                 change(*args)
             return True

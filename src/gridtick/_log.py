@@ -40,7 +40,7 @@ class EventLog:
         self.throttle_ns = window_ns or _DEFAULT_THROTTLE_NS
         self.log: Any = None
         """The bound logger, from ``start`` on; for events written at once (lifecycle)."""
-        self._queue: list[tuple[str, str, dict[str, Any]]] = []
+        self._queue: collections.deque[tuple[str, str, dict[str, Any]]] = collections.deque()
         self._flush_soon: Callable[[], None] | None = None
         self._flush_scheduled = False
         self._last_logged: dict[tuple[str, str], int] = {}
@@ -76,7 +76,7 @@ class EventLog:
     def flush(self) -> None:
         """Write every queued event."""
         self._flush_scheduled = False
-        queue, self._queue = self._queue, []
+        queue, self._queue = self._queue, collections.deque()
         log = self.log
         if log is None:
             return
@@ -87,14 +87,17 @@ class EventLog:
         """Write queued events, the first at once, each further one while ``go_on()``;
         returns whether some are left (still queued, in order, for a later flush)."""
         self._flush_scheduled = False
-        queue, self._queue = self._queue, []
-        log = self.log
+        queue, log = self._queue, self.log
         if log is None:
+            queue.clear()
             return False
-        for written, (level, event, fields) in enumerate(queue):
-            if written and not go_on():
-                self._queue[:0] = queue[written:]
+        if queue:
+            level, event, fields = queue.popleft()
+            getattr(log, level)(event, **fields)
+        while queue:
+            if not go_on():
                 return True
+            level, event, fields = queue.popleft()
             getattr(log, level)(event, **fields)
         return False
 
