@@ -177,30 +177,35 @@ class LiveSet(PrecisionWake):
         task.telemetry.on_anomaly = self._on_telemetry_anomaly
         if self._probe is not None and self._mode is not DispatchMode.LEGACY:  # split too
             task.telemetry.journal = self._journal
-        fields: dict[str, Any] = {"task": task.name, "group": group.name}
-        if not task.period_ns:
-            fields.update(kind="event", period_ns=0, offset_ns=0)
+        name, period, offset = task.name, task.period_ns, task.offset_ns
+        fields: dict[str, Any]
+        if period and self._mode is not DispatchMode.LEGACY:  # the common case first
+            grid = self._grid_of(group)
+            index = task.grid_index = grid.add(period, offset, after_ns=self._now())
+            group.cyclic[index] = task
+            self._lattice_in(period, offset)
+            fields = {
+                "task": name,
+                "group": group.name,
+                "kind": "cyclic",
+                "period_ns": period,
+                "offset_ns": offset,
+                "first_slot_ns": grid.next_of(index),
+            }
+        elif period:
+            task.group = Group(f"legacy:{name}", legacy=True)
+            task.group.cyclic[0] = task
+            self._arm_legacy(task)
+            fields = {"task": name, "group": group.name, "kind": "cyclic"}
+            fields.update(period_ns=period, offset_ns=offset)
+        else:
+            fields = {"task": name, "group": group.name, "kind": "event"}
+            fields.update(period_ns=0, offset_ns=0)
             if task.fd is not None:
                 self._loop.add_reader(task.fd, self._on_fd_ready, task)
             if task.pending:
                 task.pending = False
                 self._fire(task)
-        elif self._mode is DispatchMode.LEGACY:
-            task.group = Group(f"legacy:{task.name}", legacy=True)
-            task.group.cyclic[0] = task
-            self._arm_legacy(task)
-            fields.update(kind="cyclic", period_ns=task.period_ns, offset_ns=task.offset_ns)
-        else:
-            grid = self._grid_of(group)
-            task.grid_index = grid.add(task.period_ns, task.offset_ns, after_ns=self._now())
-            group.cyclic[task.grid_index] = task
-            self._lattice_in(task.period_ns, task.offset_ns)
-            fields.update(
-                kind="cyclic",
-                period_ns=task.period_ns,
-                offset_ns=task.offset_ns,
-                first_slot_ns=grid.next_of(task.grid_index),
-            )
         self._events.defer("info", "task_added", fields)
 
     def _leave_live(self, task: Task, cancel: bool, box: list[Future]) -> None:

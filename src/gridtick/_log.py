@@ -179,14 +179,14 @@ class EventLog:
         self.flush_windows_until(telemetries, FOREVER)
 
     def flush_window_of(self, telemetry: TaskTelemetry) -> None:
-        """One task's ``cycle_window`` up to now, at once (its segment or its life ends)."""
+        """One task's ``cycle_window`` up to now (its segment or its life ends): taken at
+        once, queued behind the events already queued and written with them."""
         if not self.window_ns or self.log is None:
             return
         window = telemetry.take_window(self.window_start_ns, self._tnow())
         if window is not None:
-            self.flush()  # events queued before it come first
             wake = self.wake_fields() if self.wake_fields is not None else {}
-            self.log.info("cycle_window", task=telemetry.name, **window, **wake)
+            self.defer("info", "cycle_window", {"task": telemetry.name, **window, **wake})
 
     def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
         """Summarize the window that ended, task by task, until ``deadline_ns``.

@@ -259,9 +259,14 @@ class Upkeep:
     def _idle_ns(self) -> int:
         """Time until the master timer's next wake for a grid slot of any group (scheduling
         clock): the slot itself, or the lead before it with a precision wake."""
-        deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
-        nearest = min((d for d in deadlines if d is not None), default=None)
-        if nearest is None:
+        nearest = FOREVER
+        for group in self._grid_groups:  # one or a few: a loop, no list (it runs per change)
+            grid = group.grid
+            if grid is not None:
+                deadline = grid.next_deadline_ns()
+                if deadline is not None and deadline < nearest:
+                    nearest = deadline
+        if nearest == FOREVER:
             return FOREVER
         lead = self._lead
         return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
