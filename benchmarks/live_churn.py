@@ -39,6 +39,7 @@ from typing import Any
 import structlog
 
 P = 1_000_000
+SETTLE_S = 2.5  # the memory case's wait before its baseline and after the removals
 
 
 def _null_logger() -> Any:
@@ -141,7 +142,9 @@ def memory() -> dict[str, float]:
         sched = gridtick.Scheduler(logger=_null_logger(), log_window=None)
         sched.add_cyclic(noop, period_ns=P, name="control")
         async with sched:
-            await asyncio.sleep(0.1)
+            # The baseline in the steady state: the wake journal and the fold buffers
+            # have reached their working size (they fill and trim every ~2 s at 1 kHz).
+            await asyncio.sleep(SETTLE_S)
             gc.collect()
             base = tracemalloc.get_traced_memory()[0]
             for k in range(10_000):
@@ -150,7 +153,7 @@ def memory() -> dict[str, float]:
             full = tracemalloc.get_traced_memory()[0]
             for k in range(10_000):
                 sched.remove(f"t{k}")
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(SETTLE_S)
             gc.collect()
             after = tracemalloc.get_traced_memory()[0]
         return {"base_kib": base / 1024, "full_kib": full / 1024, "after_kib": after / 1024}
