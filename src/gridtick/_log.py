@@ -40,7 +40,7 @@ class EventLog:
         self.throttle_ns = window_ns or _DEFAULT_THROTTLE_NS
         self.log: Any = None
         """The bound logger, from ``start`` on; for events written at once (lifecycle)."""
-        self._queue: list[tuple[str, str, dict[str, Any]]] = []
+        self._queue: collections.deque[tuple[str, str, dict[str, Any]]] = collections.deque()
         self._flush_soon: Callable[[], None] | None = None
         self._flush_scheduled = False
         self._last_logged: dict[tuple[str, str], int] = {}
@@ -76,12 +76,30 @@ class EventLog:
     def flush(self) -> None:
         """Write every queued event."""
         self._flush_scheduled = False
-        queue, self._queue = self._queue, []
+        queue, self._queue = self._queue, collections.deque()
         log = self.log
         if log is None:
             return
         for level, event, fields in queue:
             getattr(log, level)(event, **fields)
+
+    def flush_while(self, go_on: Callable[[], bool]) -> bool:
+        """Write queued events, the first at once, each further one while ``go_on()``;
+        returns whether some are left (still queued, in order, for a later flush)."""
+        self._flush_scheduled = False
+        queue, log = self._queue, self.log
+        if log is None:
+            queue.clear()
+            return False
+        if queue:
+            level, event, fields = queue.popleft()
+            getattr(log, level)(event, **fields)
+        while queue:
+            if not go_on():
+                return True
+            level, event, fields = queue.popleft()
+            getattr(log, level)(event, **fields)
+        return False
 
     # -- throttled anomalies
 
@@ -161,14 +179,14 @@ class EventLog:
         self.flush_windows_until(telemetries, FOREVER)
 
     def flush_window_of(self, telemetry: TaskTelemetry) -> None:
-        """One task's ``cycle_window`` up to now, at once (its segment or its life ends)."""
+        """One task's ``cycle_window`` up to now (its segment or its life ends): taken at
+        once, queued behind the events already queued and written with them."""
         if not self.window_ns or self.log is None:
             return
         window = telemetry.take_window(self.window_start_ns, self._tnow())
         if window is not None:
-            self.flush()  # events queued before it come first
             wake = self.wake_fields() if self.wake_fields is not None else {}
-            self.log.info("cycle_window", task=telemetry.name, **window, **wake)
+            self.defer("info", "cycle_window", {"task": telemetry.name, **window, **wake})
 
     def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
         """Summarize the window that ended, task by task, until ``deadline_ns``.

@@ -259,9 +259,14 @@ class Upkeep:
     def _idle_ns(self) -> int:
         """Time until the master timer's next wake for a grid slot of any group (scheduling
         clock): the slot itself, or the lead before it with a precision wake."""
-        deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
-        nearest = min((d for d in deadlines if d is not None), default=None)
-        if nearest is None:
+        nearest = FOREVER
+        for group in self._grid_groups:  # one or a few: a loop, no list (it runs per change)
+            grid = group.grid
+            if grid is not None:
+                deadline = grid.next_deadline_ns()
+                if deadline is not None and deadline < nearest:
+                    nearest = deadline
+        if nearest == FOREVER:
             return FOREVER
         lead = self._lead
         return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
@@ -285,9 +290,21 @@ class Upkeep:
     # ------------------------------------------------------------------ logging, off the hot path
 
     @loop_callback
-    def _flush_log(self) -> None:
-        if not self._yield_to_grid(self._events.flush, ()):
+    def _flush_log(self, when: str = "soon") -> None:
+        """Write the queued log events: background work that yields to the grid.
+
+        As changes do (see ``LiveSet._apply_changes``): held while the next slot is
+        near, then one event after the other while it is not (at least one after a
+        wake); at stop, all of them.
+        """
+        if self._state is not SchedulerState.RUNNING:
             self._events.flush()
+            return
+        if when == "soon" and self._yield_to_grid(self._flush_log, ("wake",)):
+            return
+        budget = self._fold_budget_ns
+        if self._events.flush_while(lambda: self._idle_ns() >= budget):
+            self._postponed.append((self._flush_log, ("wake",)))  # the rest, after the wake
 
     @loop_callback
     def _flush_windows(self) -> None:
