@@ -1,6 +1,9 @@
 """What a metrics scrape costs the grid: 100 tasks, a 1 kHz task, scraped 5 times a second.
 
 Run: ``python benchmarks/metrics_scrape.py`` (``--rounds``, ``--seconds``, ``--variants``).
+A/B of two source trees: ``--trees old=/path/to/old/src,new=src`` runs every round in
+a fresh interpreter with that tree first on ``PYTHONPATH``, interleaved tree by tree
+and variant by variant.
 
 One scheduler per round on the standard asyncio loop of the main thread (the
 shared-loop set-up of ``examples/service.py``): a 1 kHz task ``fast`` and 99
@@ -12,8 +15,9 @@ so the machine's slow changes hit them alike:
 - ``render``: ``PrometheusCollector.render()`` (the cheap renderer; snapshot on the
   loop in 200 µs slices, text made in the scraping thread with the switch interval
   shortened to 200 µs while it runs);
-- ``render-loop``: each task's text made in its snapshot slice on the loop instead
-  (``RENDER_ON_LOOP``), the scraping thread only joins;
+- ``render-50us``: as ``render`` with a 50 µs switch interval;
+- ``render-nogate``: as ``render`` without ``GRID_GATE`` (the scraping thread does not
+  step aside before the grid's wakes);
 - ``render-fine``: as ``render`` with 100 µs slices;
 - ``render-5ms``: as ``render`` with the default 5 ms switch interval;
 - ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
@@ -33,7 +37,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
+import os
 import statistics
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -83,14 +91,14 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
     collector = PrometheusCollector(sched)
     stop = threading.Event()
     thread = None
-    saved = (
-        prom_module.SCRAPE_SWITCH_INTERVAL,
-        snapshot_module.SLICE_BUDGET_NS,
-        prom_module.RENDER_ON_LOOP,
-    )
-    prom_module.RENDER_ON_LOOP = variant == "render-loop"
+    saved = (prom_module.SCRAPE_SWITCH_INTERVAL, snapshot_module.SLICE_BUDGET_NS)
+    gate = getattr(prom_module, "GRID_GATE", None)
+    if variant == "render-nogate":
+        prom_module.GRID_GATE = False  # type: ignore[attr-defined,unused-ignore]
     if variant == "render-5ms":
         prom_module.SCRAPE_SWITCH_INTERVAL = None
+    elif variant == "render-50us":
+        prom_module.SCRAPE_SWITCH_INTERVAL = 50e-6
     elif variant == "render-fine":
         snapshot_module.SLICE_BUDGET_NS = 100_000
     try:
@@ -103,11 +111,9 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
             if thread is not None:
                 await asyncio.to_thread(thread.join)
     finally:
-        (
-            prom_module.SCRAPE_SWITCH_INTERVAL,
-            snapshot_module.SLICE_BUDGET_NS,
-            prom_module.RENDER_ON_LOOP,
-        ) = saved
+        prom_module.SCRAPE_SWITCH_INTERVAL, snapshot_module.SLICE_BUDGET_NS = saved
+        if gate is not None:
+            prom_module.GRID_GATE = gate  # type: ignore[attr-defined,unused-ignore]
     fast = sched.stats()["fast"]
     return fast.lateness.p99_ns, fast.skipped_slots
 
@@ -221,45 +227,75 @@ async def collection_cost(times: int) -> dict[str, float]:
     }
 
 
+def in_tree(src: str, *args: str) -> Any:
+    """This script's ``--one`` mode in a fresh interpreter with ``src`` first on the path."""
+    env = {**os.environ, "PYTHONPATH": os.path.abspath(src)}
+    out = subprocess.run(
+        [sys.executable, __file__, *args], env=env, check=True, capture_output=True, text=True
+    ).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def report(results: dict[str, list[tuple[int, int]]], rounds: int, seconds: float) -> None:
+    print(
+        f"{len(results)} variants x {rounds} rounds of {seconds:g} s, interleaved; "
+        f"scrape every {SCRAPE_EVERY_S * 1e3:.0f} ms; 100 tasks, 'fast' at 1 kHz"
+    )
+    print(
+        f"{'variant':<18} {'p99 µs median':>14} {'p99 µs min..max':>18} {'skipped med (max)':>18}"
+    )
+    for v, rows in results.items():
+        p99 = [p / 1e3 for p, _ in rows]
+        skipped = [s for _, s in rows]
+        print(
+            f"{v:<18} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
+            f"{statistics.median(skipped):>10g} ({max(skipped)})"
+        )
+    bases = {v: rows for v, rows in results.items() if v.split(":")[-1] == "none"}
+    for v, rows in bases.items():
+        base = statistics.median(p / 1e3 for p, _ in rows)
+        print(f"target after {v}: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=5, help="rounds per variant")
     parser.add_argument("--seconds", type=float, default=3.0, help="seconds per round")
-    parser.add_argument(
-        "--variants",
-        default="none,render,render-loop,registry",
-        help="comma-separated",
-    )
+    parser.add_argument("--variants", default="none,render,registry", help="comma-separated")
+    parser.add_argument("--trees", help="A/B: label=src,label=src (a fresh process per round)")
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # one round of a variant, as JSON
+    parser.add_argument("--cost", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--no-cost", action="store_true", help="skip the collection cost")
     args = parser.parse_args()
     # the skipped-slot warnings of a loaded machine would flood the terminal
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
     variants = args.variants.split(",")
-    results: dict[str, list[tuple[int, int]]] = {v: [] for v in variants}
+    if args.one:
+        print(json.dumps(asyncio.run(one_round(args.one, args.seconds))))
+        return
+    if args.cost:
+        print(json.dumps(asyncio.run(collection_cost(20))))
+        return
+    trees = dict(t.split("=", 1) for t in args.trees.split(",")) if args.trees else {}
+    runs = [f"{label}:{v}" for label in trees for v in variants] if trees else variants
+    results: dict[str, list[tuple[int, int]]] = {r: [] for r in runs}
     for r in range(args.rounds):
-        for v in variants if r % 2 == 0 else reversed(variants):
-            results[v].append(asyncio.run(one_round(v, args.seconds)))
+        for run in runs if r % 2 == 0 else reversed(runs):
+            if trees:
+                label, v = run.split(":", 1)
+                one = ["--one", v, "--seconds", str(args.seconds)]
+                results[run].append(tuple(in_tree(trees[label], *one)))  # type: ignore[arg-type]
+            else:
+                results[run].append(asyncio.run(one_round(run, args.seconds)))
     if args.rounds:  # --rounds 0: the collection cost only
-        print(
-            f"{len(variants)} variants x {args.rounds} rounds of {args.seconds:g} s, interleaved; "
-            f"scrape every {SCRAPE_EVERY_S * 1e3:.0f} ms; 100 tasks, 'fast' at 1 kHz"
-        )
-        print(
-            f"{'variant':<12} {'p99 µs median':>14} {'p99 µs min..max':>18} "
-            f"{'skipped med (max)':>18}"
-        )
-        for v, rows in results.items():
-            p99 = [p / 1e3 for p, _ in rows]
-            skipped = [s for _, s in rows]
-            print(
-                f"{v:<12} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
-                f"{statistics.median(skipped):>10g} ({max(skipped)})"
-            )
-        base = statistics.median(p / 1e3 for p, _ in results.get("none", [(0, 0)]))
-        if "none" in results:
-            print(f"target for a variant: p99 <= 1.3 x {base:.1f} + 50 = {1.3 * base + 50:.1f} µs")
-    print("one collection of 100 tasks:")
-    for key, value in asyncio.run(collection_cost(20)).items():
-        print(f"  {key:<54} {value:10.2f}")
+        report(results, args.rounds, args.seconds)
+    if args.no_cost:
+        return
+    for label, src in trees.items() or [("", "")]:
+        print(f"one collection of 100 tasks{f' ({label})' if label else ''}:")
+        cost = in_tree(src, "--cost") if label else asyncio.run(collection_cost(20))
+        for key, value in cost.items():
+            print(f"  {key:<54} {value:10.2f}")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ from prometheus_client.parser import text_string_to_metric_families
 import gridtick
 from gridtick import ConfigurationError, SignatureError
 from gridtick.export import PrometheusCollector
-from gridtick.export import _prometheus as prometheus_module
 from gridtick.export._prometheus import DEFAULT_BUCKETS_NS
 from gridtick.export._snapshot import take_snapshot
 from gridtick.testing import VirtualTime
@@ -209,34 +208,51 @@ async def test_snapshot_from_another_thread_is_taken_on_the_loop_in_slices() -> 
     assert collector.last_snapshot is not None and collector.last_snapshot.slices == 0
     assert await asyncio.to_thread(collector.render) == at_once
     assert collector.last_snapshot.slices >= 1
-    prometheus_module.RENDER_ON_LOOP = not prometheus_module.RENDER_ON_LOOP
-    try:  # the other way of making the text gives the same bytes
-        assert await asyncio.to_thread(collector.render) == at_once
-        assert collector.render() == at_once
-    finally:
-        prometheus_module.RENDER_ON_LOOP = not prometheus_module.RENDER_ON_LOOP
+    assert collector.render() == at_once  # the cached lines and counts: the same bytes
     await sched.__aexit__(None, None, None)
 
 
 @pytest.mark.asyncio
-async def test_pending_values_are_folded_one_series_per_slice() -> None:
-    """Values not yet in a task's histograms go in one series per loop slice (at a zero
-    budget: a slice per buffer to replay or series to fill, then one per task), and the
-    snapshot then counts every run, as stats() does."""
+async def test_snapshot_leaves_pending_values_to_the_loop() -> None:
+    """A snapshot from another thread buckets no value on the loop (the histograms and the
+    values waiting for them are left as they were, one task per slice at a zero budget),
+    yet counts every run, as stats() does."""
     vt = VirtualTime(wake_latency_ns=latency)
     sched, seen = await started(vt)
     await vt.advance(500 * P)
     fast = sched._by_name["fast"].telemetry
-    assert fast._lat and fast._exe and fast._jit  # piled up below a histogram batch
-    steps = sum(
-        bool(t._starts) + bool(t._lat or t._starts) + bool(t._exe or t._starts) + bool(t._jit)
-        for t in (task.telemetry for task in sched._by_name.values())
-    )
+    assert fast._lat or fast._starts  # piled up below a histogram batch
+    before = {n: t.telemetry.lateness.counts() for n, t in sched._by_name.items()}
+    waiting = {n: t.telemetry.pending for n, t in sched._by_name.items()}
     there = await asyncio.to_thread(take_snapshot, sched, budget_ns=0)
-    assert there.slices == len(there.tasks) + steps
+    assert there.slices == len(there.tasks)
+    assert {n: t.telemetry.lateness.counts() for n, t in sched._by_name.items()} == before
+    assert {n: t.telemetry.pending for n, t in sched._by_name.items()} == waiting
     counts = {t.name: sum(t.lateness.counts.values()) for t in there.tasks}
-    assert counts == {name: s.lateness.count for name, s in sched.stats().items()}
+    stats = sched.stats()
+    assert counts == {name: s.lateness.count for name, s in stats.items()}
     assert counts["fast"] == len(seen)
+    assert {t.name: t.drift_ns_per_cycle for t in there.tasks} == {
+        name: s.drift_ns_per_cycle for name, s in stats.items()
+    }
+    await sched.__aexit__(None, None, None)
+
+
+@pytest.mark.asyncio
+async def test_incremental_render_equals_a_fresh_one() -> None:
+    """Scrape after scrape (values pending, then moved into the histograms by the loop's
+    own batches and by stats(), a re-timing in between), the collector's cached counts give
+    the same bytes as a new collector's first render."""
+    vt = VirtualTime(wake_latency_ns=latency)
+    sched, _ = await started(vt)
+    collector = PrometheusCollector(sched)
+    for step in range(12):
+        await vt.advance((137 + 61 * step) * P)
+        if step == 4:
+            sched.stats()  # every pending value into the histograms
+        if step == 7:
+            sched.reschedule("slow", period_ns=4 * P)
+        assert collector.render() == PrometheusCollector(sched).render(), step
     await sched.__aexit__(None, None, None)
 
 
@@ -340,3 +356,48 @@ def test_importing_gridtick_export_imports_no_metrics_library() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
     )
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.asyncio
+async def test_a_missed_capture_is_taken_afresh() -> None:
+    """When the exporter's side lost what the loop's side remembers (a capture given up),
+    the next render notices it and takes everything afresh: still the fresh bytes."""
+    vt = VirtualTime(wake_latency_ns=latency)
+    sched, _ = await started(vt)
+    collector = PrometheusCollector(sched)
+    await vt.advance(200 * P)
+    collector.render()
+    collector._lines.clear()  # the loop's memory kept: the next deltas follow nothing
+    await vt.advance(100 * P)
+    assert collector.render() == PrometheusCollector(sched).render()
+    await vt.advance(100 * P)
+    assert collector.render() == PrometheusCollector(sched).render()
+    await sched.__aexit__(None, None, None)
+
+
+def test_raw_values_fall_under_the_bounds_their_buckets_do() -> None:
+    """cumulative() of pending raw values equals cumulative() of the same values bucketed
+    first, for values on, just off and between every bound (negative ones included)."""
+    import random
+
+    from gridtick._stats import Histogram
+    from gridtick.export._snapshot import HistSnapshot, cumulative, thresholds
+
+    bounds = sorted({*DEFAULT_BUCKETS_NS, 3 * P, 7_777})
+    keys_at = thresholds(bounds)
+    rng = random.Random(7)
+    values = [b + d for b in bounds for d in (-1, 0, 1, b // 300, -b // 300)]
+    values += [rng.randrange(-2_000_000, 2_000_000_000) for _ in range(3000)]
+    values += [-v for v in values[:200]] + list(range(-200, 200))
+    h = Histogram()
+    h.record_many(values)
+    folded = HistSnapshot(h.counts(), h.total)
+    raw = HistSnapshot({}, 0, pending=values)
+    half = HistSnapshot({}, 0, pending=values[:1000])
+    h2 = Histogram()
+    h2.record_many(values[1000:])
+    mixed = HistSnapshot(h2.counts(), h2.total, h2.min, h2.max, pending=values[:1000])
+    assert cumulative(raw, keys_at) == cumulative(folded, keys_at) == cumulative(mixed, keys_at)
+    assert mixed.counts == folded.counts and mixed.total_ns == folded.total_ns == sum(values)
+    assert (mixed.min_ns, mixed.max_ns) == (min(values), max(values))
+    assert cumulative(half, keys_at)[1] == 1000

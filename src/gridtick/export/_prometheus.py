@@ -12,9 +12,12 @@ would otherwise hold the lock for whole milliseconds at a time.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import threading
 import weakref
+from array import array
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -22,10 +25,14 @@ from typing import Any, ClassVar
 from .._exceptions import ConfigurationError, SignatureError
 from .._scheduler import Scheduler
 from .._thread import _SWITCH
+from ._delta import FIT as _FIT
+from ._delta import SERIES as _SERIES
+from ._delta import Capture, OutOfStep, SeriesState, capture
 from ._snapshot import (
     DEFAULT_TIMEOUT_S,
+    GridGate,
+    KeysAt,
     Snapshot,
-    TaskSnapshot,
     cumulative,
     take_snapshot,
     thresholds,
@@ -85,11 +92,10 @@ _HEADERS = [
     *(f"# HELP {n} {d}\n# TYPE {n} gauge" for n, d in (_DRIFT, _PERIOD)),
 ]
 _HEADERS_STALLS = f"# HELP {_STALLS[0]} {_STALLS[1]}\n# TYPE {_STALLS[0]} counter"
+_HEADERS_B = [h.encode() for h in _HEADERS]
 
-RENDER_ON_LOOP = False
-"""Whether ``render()`` makes each task's text in its snapshot slice on the loop, rather
-than in the calling thread after the snapshot (the default: measured better in
-``benchmarks/metrics_scrape.py``, where this switch is compared)."""
+GRID_GATE = True
+"""Whether ``render()`` keeps its per-task work away from the grid's wakes (``GridGate``)."""
 
 _IMPORT_HINT = "pip install 'gridtick[prometheus]'"
 
@@ -145,12 +151,14 @@ def _go(value: float) -> str:
 
 @dataclass(slots=True)
 class _TaskLines:
-    """One task's line prefixes (label strings built once): see ``render``."""
+    """One task's text templates (label strings built once) and series: see ``render``."""
 
     period_ns: int
-    keys_at: list[int]
-    hists: list[tuple[list[str], str, str]]  # per histogram: buckets, _count, _sum
-    simple: list[str]  # counters, then the drift and period gauges
+    segment: int
+    keys_at: KeysAt
+    templates: list[bytes]  # per histogram: its lines, %d for every count and %r for the sum
+    series: list[SeriesState]  # per histogram, in ``_HISTOGRAMS`` order
+    simple: list[bytes]  # counters, then the drift and period gauges: "name{labels} %d"
 
 
 class PrometheusCollector:
@@ -197,14 +205,26 @@ class PrometheusCollector:
             )
         self._bounds = DEFAULT_BUCKETS_NS if buckets is None else _check_buckets(buckets)
         self._sched = sched
-        self._per_period: dict[int, tuple[list[str], list[int]]] = {}
+        self._per_period: dict[int, tuple[list[str], KeysAt]] = {}
         self._lines: dict[object, _TaskLines] = {}  # by task (identity), for render()
+        self._memory: dict[object, list[list[Any]]] = {}  # the loop's side of render()
         self._render_lock = threading.Lock()
         self.timeout = DEFAULT_TIMEOUT_S
         """Seconds a scrape waits for the scheduler's loop to take its snapshot."""
         self.last_snapshot: Snapshot | None = None
         """The latest scrape's snapshot: its ``slices``, ``longest_slice_ns`` (the
-        longest time it held the loop) and ``total_ns``."""
+        longest time it held the loop) and ``total_ns`` (``render()`` keeps no tasks in
+        it: its per-task records are deltas)."""
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """The templates of the tasks there are now: built here, usually before the grid
+        runs, rather than in the first scrape (a burst of long-lived objects there would
+        set off a garbage collection while the grid runs)."""
+        with self._render_lock:
+            for task in list(self._sched._by_name.values()):
+                tel = task.telemetry
+                self._lines_of((task, task.name, task.group.name, tel.period_ns, tel.segment))
 
     def __repr__(self) -> str:
         return f"<PrometheusCollector scheduler={self._sched.name!r}>"
@@ -263,7 +283,7 @@ class PrometheusCollector:
         """The metric families without samples (for the registry's name check; cheap)."""
         return self._families()
 
-    def _bounds_of(self, period_ns: int) -> tuple[list[str], list[int]]:
+    def _bounds_of(self, period_ns: int) -> tuple[list[str], KeysAt]:
         found = self._per_period.get(period_ns)
         if found is None:
             bounds = self._bounds
@@ -280,83 +300,125 @@ class PrometheusCollector:
         """The metrics now in the Prometheus text format (0.0.4), rendered cheaply.
 
         The same samples as ``generate_latest`` over a registry holding this
-        collector (``_created`` series aside), at a fraction of the cost: each
-        task's label strings are built once, and the lines are C-level maps and
-        joins, made in the calling thread after the snapshot. Call it off the
-        event loop (a thread, ``run_in_executor``); serve it with ``CONTENT_TYPE``.
+        collector (``_created`` series aside), at a fraction of the cost: the
+        loop's part is a copy of what changed since the last scrape (``_delta``),
+        each task's lines are a template built once (filled with one ``%`` per
+        histogram), and the cumulative counts are brought up to date with the
+        new values in the calling thread, which steps aside before the grid's
+        wakes (``GridGate``). Call it off the event loop (a thread,
+        ``run_in_executor``); serve it with ``CONTENT_TYPE``.
         """
         token = object()
         if SCRAPE_SWITCH_INTERVAL is not None:
             _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
         try:
-            with self._render_lock:  # concurrent scrapes share the line cache
-                if RENDER_ON_LOOP:
-                    snap = take_snapshot(self._sched, timeout=self.timeout, then=self._chunks)
-                    chunks = snap.extra
-                else:  # the text in this thread, after the snapshot
-                    snap = take_snapshot(self._sched, timeout=self.timeout)
-                    chunks = [self._chunks(t) for t in snap.tasks]
-                self.last_snapshot = snap
-                return self._join(snap, chunks).encode()
+            with self._render_lock:  # concurrent scrapes share the state
+                try:
+                    return self._render_delta()
+                except OutOfStep:  # a capture was missed: everything afresh
+                    self._forget()
+                    return self._render_delta()
+                except BaseException:
+                    self._forget()
+                    raise
         finally:
             if SCRAPE_SWITCH_INTERVAL is not None:
                 _SWITCH.release(id(token))
 
-    def _lines_of(self, t: TaskSnapshot) -> _TaskLines:
-        """The label prefixes of one task's lines, built on its first scrape."""
-        found = self._lines.get(t.task)
-        if found is None or found.period_ns != t.period_ns:  # new, or re-timed
-            les, keys_at = self._bounds_of(t.period_ns)
+    def _forget(self) -> None:
+        self._memory = {}  # a new object: a late slice of a given-up capture writes the old
+        self._lines.clear()
+
+    def _render_delta(self) -> bytes:
+        buf: array[int] = array("q")
+        take = functools.partial(capture, self._memory, buf)
+        snap = take_snapshot(self._sched, timeout=self.timeout, capture=take)
+        captures = snap.extra
+        self.last_snapshot = dataclasses.replace(snap, extra=[])
+        live = {c[0] for c in captures}
+        for gone in [k for k in self._memory if k not in live]:
+            del self._memory[gone]  # removed tasks: forgotten on both sides
+        for gone in [k for k in self._lines if k not in live]:
+            del self._lines[gone]
+        return self._text(snap, captures, buf)
+
+    def _lines_of(self, c: Capture) -> _TaskLines:
+        """One task's templates, built on its first scrape (and again when re-timed)."""
+        task, name, group, period_ns, segment = c[:5]
+        found = self._lines.get(task)
+        if found is None or found.period_ns != period_ns or found.segment != segment:
+            les, keys_at = self._bounds_of(period_ns)
             labels = (
-                f'scheduler="{_escape(self._sched.name)}",task="{_escape(t.name)}",'
-                f'group="{_escape(t.group)}"'
-            )
-            hists = [
-                (
-                    [f'{name}_bucket{{{labels},le="{le}"}} ' for le in les],
-                    f"{name}_count{{{labels}}} ",
-                    f"{name}_sum{{{labels}}} ",
-                )
+                f'scheduler="{_escape(self._sched.name)}",task="{_escape(name)}",'
+                f'group="{_escape(group)}"'
+            ).replace("%", "%%")
+            templates = [
+                "\n".join(
+                    [
+                        *(f'{name}_bucket{{{labels},le="{le}"}} %d' for le in les),
+                        f"{name}_count{{{labels}}} %d",
+                        f"{name}_sum{{{labels}}} %r",
+                    ]
+                ).encode()
                 for name, _, _ in _HISTOGRAMS
             ]
             simple = [
-                f"{name}{{{labels}}} "
-                for name in (*(f"{n}_total" for n, _, _ in _COUNTERS), _DRIFT[0], _PERIOD[0])
+                f"{name}{{{labels}}} %d".encode()
+                for name in (f"{n}_total" for n, _, _ in _COUNTERS)
             ]
-            found = self._lines[t.task] = _TaskLines(t.period_ns, keys_at, hists, simple)
+            simple += [f"{name}{{{labels}}} %r".encode() for name in (_DRIFT[0], _PERIOD[0])]
+            series = [SeriesState() for _ in _HISTOGRAMS]
+            found = self._lines[task] = _TaskLines(
+                period_ns, segment, keys_at, templates, series, simple
+            )
         return found
 
-    def _chunks(self, t: TaskSnapshot) -> list[str]:
-        """One task's text: a chunk per metric family, in ``_FAMILIES`` order."""
-        tl = self._lines_of(t)
-        chunks = []
-        for (buckets, count, total), (_, _, field) in zip(tl.hists, _HISTOGRAMS, strict=True):
-            hist = getattr(t, field)
-            running, n = cumulative(hist, tl.keys_at)
-            running.append(n)
-            lines = list(map(str.__add__, buckets, map(str, running)))
-            lines.append(count + str(n))
-            lines.append(total + _go(hist.total_ns / 1e9))
-            chunks.append("\n".join(lines))
-        values = [str(getattr(t, field)) for _, _, field in _COUNTERS]
-        values.append(_go(t.drift_ns_per_cycle / 1e9))
-        values.append(_go(t.period_ns / 1e9))
-        chunks.extend(map(str.__add__, tl.simple, values))
-        return chunks
-
-    def _join(self, snap: Snapshot, chunks: list[list[str]]) -> str:
-        live = {t.task for t in snap.tasks}
-        for gone in [k for k in list(self._lines) if k not in live]:
-            self._lines.pop(gone, None)  # removed tasks: their series disappear
-        out: list[str] = []
-        for j, header in enumerate(_HEADERS):
+    def _text(self, snap: Snapshot, captures: list[Capture], buf: array[int]) -> bytes:
+        hist_chunks: list[list[bytes]] = [[], [], []]
+        simple_values: list[list[Any]] = [[] for _ in range(len(_COUNTERS) + 2)]
+        simple_lines: list[list[bytes]] = [[] for _ in range(len(_COUNTERS) + 2)]
+        gate = GridGate(self._sched) if GRID_GATE and snap.slices else None
+        ends = [c[i + 2] for c in captures for i in _SERIES][1:]
+        ends.append(len(buf))
+        k = 0
+        for c in captures:
+            if gate is not None:
+                gate()
+            tl = self._lines_of(c)
+            keys_at = tl.keys_at
+            lateness = tl.series[0]
+            lateness.refit(c[_FIT], c[_SERIES[0]] is not None)
+            for chunks, s, template, i in zip(
+                hist_chunks, tl.series, tl.templates, _SERIES, strict=True
+            ):
+                start, stop = c[i + 2], ends[k]
+                k += 1
+                tail = buf[start:stop] if stop > start else None
+                running, n, total = s.apply(c[i], c[i + 1], tail, c[i + 3], keys_at)
+                chunks.append(template % (*running, n, n, total / 1e9))
+            assert lateness.fit is not None
+            values = [*c[5:10], lateness.fit.slope() / 1e9, c[3] / 1e9]
+            for lines, values_of, line, value in zip(
+                simple_lines, simple_values, tl.simple, values, strict=True
+            ):
+                lines.append(line)
+                values_of.append(value)
+        out: list[bytes] = []
+        for header, chunks in zip(_HEADERS_B, hist_chunks, strict=False):
             out.append(header)
-            out.extend(c[j] for c in chunks)
+            out.extend(chunks)
+        for header, lines, values_of in zip(
+            _HEADERS_B[3:], simple_lines, simple_values, strict=True
+        ):
+            out.append(header)
+            if lines:  # one % per family
+                out.append(b"\n".join(lines) % tuple(values_of))
         name, _ = _STALLS
-        out.append(_HEADERS_STALLS)
-        out.append(f'{name}_total{{scheduler="{_escape(snap.scheduler)}"}} {snap.loop_stalls}')
-        out.append("")
-        return "\n".join(out)
+        out.append(_HEADERS_STALLS.encode())
+        label = _escape(snap.scheduler)
+        out.append(f'{name}_total{{scheduler="{label}"}} {snap.loop_stalls}'.encode())
+        out.append(b"")
+        return b"\n".join(out)
 
     def collect(self) -> Iterator[Any]:
         """The metrics now: a snapshot on the scheduler's loop, rendered in this thread."""

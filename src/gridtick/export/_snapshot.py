@@ -10,10 +10,17 @@ handed over with ``call_soon_threadsafe``, a few tasks per callback: each
 slice stops after ``SLICE_BUDGET_NS`` of work and the next one is queued
 behind whatever the loop has ready (a master-timer wake is served in between).
 
-A snapshot is cheaper than ``sched.stats()``: per histogram it copies the
-sparse bucket counts and the exact sum (no percentiles, no summaries, no
-drift interval); turning the buckets into an exporter's bounds happens later,
-off the loop, in the exporter's thread (``cumulative``).
+A snapshot does not fold: the loop's part of it is a few copies per task (each
+histogram's sparse bucket counts, its exact sum, the raw values the dispatcher
+buffered for it since its last batch, the drift fit's five integers). The
+buffered values are bucketed later, off the loop, in the exporter's thread
+(``cumulative``, ``HistSnapshot.counts``), and the histograms the loop owns are
+left as they were: they fill in their own batches, as with no exporter, and
+``sched.stats()`` returns exactly what it would have. What a snapshot reports
+(counts, sums, drift) is what ``stats()`` reports at the same instant. A slice
+starts only with a fold budget of idle time before the grid's next slot (else
+it waits for the next master-timer wake's runs, once), so it does not sit in
+front of a tick.
 
 When the scheduler's loop is not running (not started, stopped) or the caller
 is on the loop thread, the snapshot is taken at once in the caller's thread.
@@ -24,29 +31,32 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import operator
 import threading
 import time
-from bisect import bisect_right
+from bisect import bisect_left, bisect_right
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
 from .._live import in_loop_thread
-from .._stats import _bucket_value, _key_and_upper
+from .._stats import Histogram, LinearFit, _bucket_value, _key_and_upper
 
 if TYPE_CHECKING:
     from .._scheduler import Scheduler
-    from .._stats import Histogram
     from .._task import Task
-    from .._telemetry import TaskTelemetry
 
 __all__ = [
     "SLICE_BUDGET_NS",
+    "GridGate",
     "HistSnapshot",
+    "KeysAt",
     "Snapshot",
     "TaskSnapshot",
     "cumulative",
+    "cumulative_base",
+    "cumulative_raw",
     "take_snapshot",
     "thresholds",
 ]
@@ -54,18 +64,69 @@ __all__ = [
 SLICE_BUDGET_NS = 200_000
 """Work one slice of a snapshot may do on the loop before the next is queued (ns)."""
 
+_MARGIN_NS = 20_000
+"""A slice ends this long before the grid's next wake at the latest (ns)."""
+
+GATE_NEED_NS = 150_000
+"""``GridGate``: the room an exporter thread wants before the grid's next wake (ns)."""
+GATE_AFTER_NS = 60_000
+"""``GridGate``: how long after the wake it sleeps on (ns), while the loop starts its phase."""
+
 DEFAULT_TIMEOUT_S = 5.0
 """How long an exporter waits for the loop to take its snapshot (a blocked loop)."""
 
 
 @dataclass(frozen=True, slots=True)
 class HistSnapshot:
-    """One histogram: its sparse bucket counts (bucket key -> count) and exact sum (ns)."""
+    """One histogram at the snapshot: its own buckets, plus the values not bucketed yet.
 
-    counts: dict[int, int]
-    total_ns: int
-    min_ns: int = 0
-    max_ns: int = 0
+    ``base*``: a copy of the loop's histogram (sparse bucket key -> count, exact sum,
+    min and max; all 0 when empty). ``pending``: the raw values (ns) recorded since
+    the histogram's last batch, which the loop has not bucketed yet. Together they
+    are what ``sched.stats()`` would report at the snapshot.
+    """
+
+    base: dict[int, int]
+    base_total_ns: int
+    base_min_ns: int = 0
+    base_max_ns: int = 0
+    pending: list[int] = field(default_factory=list)
+
+    @property
+    def count(self) -> int:
+        """Number of values."""
+        return sum(self.base.values()) + len(self.pending)
+
+    @property
+    def total_ns(self) -> int:
+        """Exact sum of the values (ns)."""
+        return self.base_total_ns + sum(self.pending)
+
+    @property
+    def min_ns(self) -> int:
+        """Exact smallest value (ns; 0 when empty)."""
+        if not self.pending:
+            return self.base_min_ns
+        low = min(self.pending)
+        return min(low, self.base_min_ns) if self.base else low
+
+    @property
+    def max_ns(self) -> int:
+        """Exact largest value (ns; 0 when empty)."""
+        if not self.pending:
+            return self.base_max_ns
+        high = max(self.pending)
+        return max(high, self.base_max_ns) if self.base else high
+
+    @property
+    def counts(self) -> dict[int, int]:
+        """The sparse bucket counts of every value (a new dict when values were pending)."""
+        if not self.pending:
+            return self.base
+        merged = Histogram()
+        merged._counts = dict(self.base)
+        merged.record_many(self.pending)
+        return merged._counts
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,10 +144,20 @@ class TaskSnapshot:
     paused_slots: int
     overruns: int
     faults: int
-    drift_ns_per_cycle: float
+    fit: tuple[int, int, int, int, int, int]
+    """The drift fit's accumulators (n, sx, sy, sxy, sxx) and the x of the first pending
+    lateness value; see ``drift_ns_per_cycle``."""
     lateness: HistSnapshot
     jitter: HistSnapshot
     exec_time: HistSnapshot
+
+    @property
+    def drift_ns_per_cycle(self) -> float:
+        """The drift slope ``stats()`` reports: the fit with the pending lateness values."""
+        fit = LinearFit()
+        fit._n, fit._sx, fit._sy, fit._sxy, fit._sxx, x0 = self.fit
+        fit.add_run(x0, self.lateness.pending)
+        return fit.slope()
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,21 +176,24 @@ class Snapshot:
     total_ns: int
     """Wall time from asking to having the snapshot (ns)."""
     extra: list[Any] = field(default_factory=list)
-    """What ``then`` made of each task, in the same order (empty without ``then``)."""
+    """What ``capture`` took of each task, in registration order (empty without it)."""
 
 
-def _hist(h: Histogram) -> HistSnapshot:
-    return HistSnapshot(dict(h._counts), h._total, h._min, h._max)
+def _hist(h: Histogram, pending: list[int]) -> HistSnapshot:
+    return HistSnapshot(dict(h._counts), h._total, h._min, h._max, pending[:])
 
 
 def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
-    # The counts of ``Scheduler._task_stats``, without its summaries.
+    # The counts of ``Scheduler._task_stats``, without its summaries and without a fold:
+    # the buffered runs are accounted (C-level maps), their values copied, not bucketed.
     tel = task.telemetry
-    tel.fold()
+    if tel._starts:
+        tel._replay()
     paused = task.pending_paused if tel.anchored else 0
     grid = task.group.grid
     if task.paused and tel.anchored and grid is not None and task.grid_index in grid:
         paused += grid.paused_slots(task.grid_index, sched._now())
+    fit = tel.fit
     return TaskSnapshot(
         task=task,
         name=task.name,
@@ -131,32 +205,18 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
         paused_slots=tel.paused + paused,
         overruns=tel.overruns,
         faults=tel.faults,
-        drift_ns_per_cycle=tel.fit.slope(),
-        lateness=_hist(tel.lateness),
-        jitter=_hist(tel.jitter),
-        exec_time=_hist(tel.exec_time),
+        fit=(fit._n, fit._sx, fit._sy, fit._sxy, fit._sxx, tel._fit_index0),
+        lateness=_hist(tel.lateness, tel._lat),
+        jitter=_hist(tel.jitter, tel._jit),
+        exec_time=_hist(tel.exec_time, tel._exe),
     )
 
 
-def _fold_step(tel: TaskTelemetry) -> bool:
-    """Fold one series of ``tel`` (its buffered runs first); False when nothing is left."""
-    if tel._starts:
-        tel._replay()
-    elif tel._lat:
-        tel._fill_lateness()
-    elif tel._exe:
-        tel._fill_exec()
-    elif tel._jit:
-        tel._fill_jitter()
-    else:
-        return False
-    return True
-
-
-def _at_once(sched: Scheduler, then: Callable[[TaskSnapshot], Any] | None) -> Snapshot:
+def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) -> Snapshot:
     t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-    tasks = [_task_snapshot(sched, t) for t in list(sched._by_name.values())]
-    extra = [] if then is None else [then(t) for t in tasks]
+    everyone = list(sched._by_name.values())
+    tasks = [_task_snapshot(sched, t) for t in everyone] if then is None else []
+    extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
     return Snapshot(sched.name, tasks, sched._stalls, 0, took, cpu, took, extra)
 
@@ -166,68 +226,24 @@ def take_snapshot(
     *,
     budget_ns: int | None = None,
     timeout: float = DEFAULT_TIMEOUT_S,
-    then: Callable[[TaskSnapshot], Any] | None = None,
+    capture: Callable[[Scheduler, Task], Any] | None = None,
 ) -> Snapshot:
     """A snapshot of ``sched``: on its loop in slices if it runs in another thread.
 
-    ``budget_ns``: the work per slice (default ``SLICE_BUDGET_NS``). ``then``: more
-    work per task, done in the same slices (an exporter renders its text there, so
-    no other thread runs Python meanwhile); its results are ``Snapshot.extra``.
+    ``budget_ns``: the work per slice (default ``SLICE_BUDGET_NS``). ``capture``:
+    what to take of each task instead of a ``TaskSnapshot`` (an exporter's own lean
+    record); its results are ``Snapshot.extra`` and ``Snapshot.tasks`` is empty.
     """
     budget = SLICE_BUDGET_NS if budget_ns is None else budget_ns
     loop: asyncio.AbstractEventLoop | None = sched._loop
     if loop is None or loop.is_closed() or not loop.is_running() or in_loop_thread(loop):
-        return _at_once(sched, then)
-    started = time.perf_counter_ns()
-    answer: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
-    pending: list[Task] | None = None
-    done: list[TaskSnapshot] = []
-    extra: list[Any] = []
-    longest = longest_cpu = slices = 0
-
-    def step() -> None:
-        nonlocal pending, longest, longest_cpu, slices
-        if answer.done():
-            return  # the caller gave up
-        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        try:
-            if pending is None:
-                pending = list(sched._by_name.values())
-                pending.reverse()  # popped from the end: registration order
-            deadline = t0 + budget
-            while pending:
-                # Values waiting for a task's histograms (up to 1 023 per series, more
-                # if the loop was busy) go in one series per step, so a slice holds the
-                # loop for one series' batch at most, not for a whole task's.
-                if _fold_step(pending[-1].telemetry):
-                    if time.perf_counter_ns() >= deadline:
-                        break
-                    continue
-                snap = _task_snapshot(sched, pending.pop())
-                done.append(snap)
-                if then is not None:
-                    extra.append(then(snap))
-                if time.perf_counter_ns() >= deadline:
-                    break
-        except BaseException as exc:
-            _settle(answer.set_exception, exc)
-            return
-        slices += 1
-        longest = max(longest, time.perf_counter_ns() - t0)
-        longest_cpu = max(longest_cpu, time.thread_time_ns() - c0)
-        if pending:
-            loop.call_soon(step)  # behind what is ready now: a tick is served first
-        else:
-            took = time.perf_counter_ns() - started
-            result = Snapshot(
-                sched.name, done, sched._stalls, slices, longest, longest_cpu, took, extra
-            )
-            _settle(answer.set_result, result)
-
+        return _at_once(sched, capture)
+    taker = _Taker(sched, loop, budget, capture)
+    answer = taker.answer
     try:
-        loop.call_soon_threadsafe(step)
+        loop.call_soon_threadsafe(taker.step)
     except RuntimeError:  # closed meanwhile: nothing changes any more
-        return _at_once(sched, then)
+        return _at_once(sched, capture)
     deadline = time.monotonic() + timeout
     while True:
         try:
@@ -235,7 +251,7 @@ def take_snapshot(
         except concurrent.futures.TimeoutError:
             if loop.is_closed() or not loop.is_running():
                 if answer.cancel():
-                    return _at_once(sched, then)  # the loop ended before it got to it
+                    return _at_once(sched, capture)  # the loop ended before it got to it
                 continue
             if time.monotonic() >= deadline:
                 answer.cancel()
@@ -245,31 +261,165 @@ def take_snapshot(
                 ) from None
 
 
+class _Taker:
+    """One snapshot taken on the loop, a slice per ``step`` call.
+
+    An object rather than a closure: a closure that queues itself holds itself in a
+    reference cycle, which kept every snapshot alive until the cyclic garbage
+    collector ran (and made it run: one collection every other scrape).
+    """
+
+    def __init__(
+        self,
+        sched: Scheduler,
+        loop: asyncio.AbstractEventLoop,
+        budget: int,
+        capture: Callable[[Scheduler, Task], Any] | None,
+    ) -> None:
+        self.sched = sched
+        self.loop = loop
+        self.budget = budget
+        self.capture = capture
+        self.answer: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
+        self.pending: list[Task] | None = None
+        self.done: list[TaskSnapshot] = []
+        self.extra: list[Any] = []
+        self.longest = self.longest_cpu = self.slices = 0
+        self.started = time.perf_counter_ns()
+        self.yield_to_grid = getattr(sched, "_yield_to_grid", None)
+        self.idle_ns = getattr(sched, "_idle_ns", None)
+
+    def step(self, resumed: bool = False) -> None:
+        answer = self.answer
+        if answer.done():
+            return  # the caller gave up
+        # Too close to a grid slot: after the next master-timer wake's runs (once; then
+        # whatever the time, so a loop that is always late still gets its snapshot).
+        held = self.yield_to_grid
+        if not resumed and held is not None and held(self.step, (True,)):
+            return
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        sched, capture = self.sched, self.capture
+        try:
+            pending = self.pending
+            if pending is None:
+                pending = self.pending = list(sched._by_name.values())
+                pending.reverse()  # popped from the end: registration order
+            room = self.budget
+            if self.idle_ns is not None:
+                room = min(room, self.idle_ns() - _MARGIN_NS)
+            deadline = t0 + room
+            while pending:  # one task at least per slice
+                if capture is None:
+                    self.done.append(_task_snapshot(sched, pending.pop()))
+                else:
+                    self.extra.append(capture(sched, pending.pop()))
+                if time.perf_counter_ns() >= deadline:
+                    break
+        except BaseException as exc:
+            _settle(answer.set_exception, exc)
+            return
+        self.slices += 1
+        self.longest = max(self.longest, time.perf_counter_ns() - t0)
+        self.longest_cpu = max(self.longest_cpu, time.thread_time_ns() - c0)
+        if pending:
+            self.loop.call_soon(self.step)  # behind what is ready now: a tick is served first
+        else:
+            took = time.perf_counter_ns() - self.started
+            result = Snapshot(
+                sched.name,
+                self.done,
+                sched._stalls,
+                self.slices,
+                self.longest,
+                self.longest_cpu,
+                took,
+                self.extra,
+            )
+            _settle(answer.set_result, result)
+
+
+class GridGate:
+    """Keeps an exporter thread's Python work away from the grid's wakes.
+
+    Call it between pieces of work (each well under ``need_ns``): when the
+    master timer's next wake is nearer than that, it sleeps until just after
+    the wake (``after_ns``), so the loop thread finds the interpreter lock free
+    when its tick is due instead of waiting for a switch interval. It waits at
+    most once per wake: a loop that is late (or a virtual clock that does not
+    move) is not waited for again. Reading the grid from this thread is a hint
+    only (no lock); anything unexpected means "no wait".
+    """
+
+    __slots__ = ("_after_ns", "_need_ns", "_sched", "_waited", "waits")
+
+    def __init__(
+        self, sched: Scheduler, *, need_ns: int = GATE_NEED_NS, after_ns: int = GATE_AFTER_NS
+    ) -> None:
+        self._sched = sched
+        self._need_ns = need_ns
+        self._after_ns = after_ns
+        self._waited: int | None = None
+        self.waits = 0
+        """How many times it slept."""
+
+    def __call__(self) -> None:
+        sched = self._sched
+        try:
+            heads = [g.grid.next_deadline_ns() for g in sched._grid_groups if g.grid is not None]
+            nearest = min([d for d in heads if d is not None], default=None)
+            if nearest is None:
+                return
+            lead = sched._lead
+            wake = nearest - (lead.armed_ns if lead is not None else 0)
+            idle = wake - sched._now()
+        except Exception:  # the task set changed under us: no hint this time
+            return
+        if idle >= self._need_ns or wake == self._waited:
+            return
+        self._waited = wake
+        self.waits += 1
+        time.sleep((max(idle, 0) + self._after_ns) / 1e9)
+
+
 def _settle(setter: Callable[[Any], None], value: Any) -> None:
     with contextlib.suppress(concurrent.futures.InvalidStateError):  # the caller gave up
         setter(value)
 
 
-_THRESHOLDS: dict[tuple[int, ...], list[int]] = {}
+class KeysAt(list[int]):
+    """Threshold keys (see ``thresholds``), with ``uppers``: for each, the smallest
+    raw value (ns) above its bucket, to count raw values under the same bounds."""
+
+    __slots__ = ("uppers",)
+
+    def __init__(self, keys: list[int]) -> None:
+        super().__init__(keys)
+        self.uppers = [_key_and_upper(_bucket_value(k))[1] for k in keys]
+
+
+_THRESHOLDS: dict[tuple[int, ...], KeysAt] = {}
 _THRESHOLDS_LOCK = threading.Lock()
 
 
-def thresholds(bounds_ns: Sequence[int]) -> list[int]:
+def thresholds(bounds_ns: Sequence[int]) -> KeysAt:
     """For each bound ``B`` (ns, positive), the last bucket key whose value is ``<= B``.
 
     A bucket is counted under the first bound at or above its representative
     value (its midpoint), so a bound that falls inside a bucket of the
     log-linear histogram is resolved to within half that bucket (0.39 %).
-    Cached per set of bounds (a task's period makes a set of its own).
+    A raw value is counted under a bound when its bucket is. Cached per set of
+    bounds (a task's period makes a set of its own).
     """
     key = tuple(bounds_ns)
     found = _THRESHOLDS.get(key)
     if found is not None:
         return found
-    out = []
+    keys = []
     for bound in key:
         k, _ = _key_and_upper(bound)
-        out.append(k if _bucket_value(k) <= bound else k - 1)
+        keys.append(k if _bucket_value(k) <= bound else k - 1)
+    out = KeysAt(keys)
     with _THRESHOLDS_LOCK:
         if len(_THRESHOLDS) > 4096:  # many periods came and went: start again
             _THRESHOLDS.clear()
@@ -277,16 +427,35 @@ def thresholds(bounds_ns: Sequence[int]) -> list[int]:
     return out
 
 
-def cumulative(hist: HistSnapshot, keys_at: Sequence[int]) -> tuple[list[int], int]:
-    """Cumulative counts at each threshold key (see ``thresholds``), and the total count.
+def cumulative_base(counts: dict[int, int], keys_at: Sequence[int]) -> tuple[list[int], int]:
+    """Cumulative counts of sparse buckets at each threshold key, and their total.
 
-    Every step is a C-level map (no Python loop per bucket or per bound): a
-    scrape of 100 tasks does this 300 times.
+    Every step is a C-level map (no Python loop per bucket or per bound).
     """
-    counts = hist.counts
     if not counts:
         return [0] * len(keys_at), 0
     keys = sorted(counts)
     running = [0, *accumulate(map(counts.__getitem__, keys))]
     at = map(bisect_right, repeat(keys), keys_at)
     return list(map(running.__getitem__, at)), running[-1]
+
+
+def cumulative_raw(values: Sequence[int], keys_at: KeysAt) -> list[int]:
+    """Cumulative counts of raw values (ns) at each threshold key: sorted once, C-level."""
+    if not values:
+        return [0] * len(keys_at)
+    ordered = sorted(values)
+    return list(map(bisect_left, repeat(ordered), keys_at.uppers))
+
+
+def cumulative(hist: HistSnapshot, keys_at: Sequence[int]) -> tuple[list[int], int]:
+    """Cumulative counts at each threshold key (see ``thresholds``), and the total count.
+
+    The histogram's buckets and its pending raw values alike.
+    """
+    out, n = cumulative_base(hist.base, keys_at)
+    if hist.pending:
+        at = keys_at if isinstance(keys_at, KeysAt) else KeysAt(list(keys_at))
+        out = list(map(operator.add, out, cumulative_raw(hist.pending, at)))
+        n += len(hist.pending)
+    return out, n
