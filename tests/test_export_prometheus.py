@@ -375,6 +375,27 @@ async def test_a_missed_capture_is_taken_afresh() -> None:
     await sched.__aexit__(None, None, None)
 
 
+@pytest.mark.asyncio
+async def test_pending_values_only_grow_until_a_histogram_takes_them() -> None:
+    """What render()'s deltas rely on: between two fills a series' pending list is the
+    same object and only grows; a fill puts all of it into the histogram and starts a
+    new list."""
+    vt = VirtualTime(wake_latency_ns=latency)
+    sched, _ = await started(vt)
+    await vt.advance(100 * P)
+    tel = sched._by_name["slow"].telemetry
+    tel.fold_some()  # the buffered runs accounted, no histogram filled (below a batch)
+    pending, before, counts = tel._exe, list(tel._exe), tel.exec_time.counts()
+    await vt.advance(30 * P)
+    tel.fold_some()
+    assert tel._exe is pending and tel._exe[: len(before)] == before
+    assert len(tel._exe) > len(before) and tel.exec_time.counts() == counts
+    sched.stats()
+    assert tel._exe is not pending and not tel._exe
+    assert tel.exec_time.count == len(pending) + sum(counts.values())
+    await sched.__aexit__(None, None, None)
+
+
 def test_raw_values_fall_under_the_bounds_their_buckets_do() -> None:
     """cumulative() of pending raw values equals cumulative() of the same values bucketed
     first, for values on, just off and between every bound (negative ones included)."""
