@@ -137,6 +137,15 @@ def test_driver_none_warns(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> N
 _REAL = os.geteuid() == 0 and os.path.exists("/dev/cpu_dma_latency")
 
 
+def _real_driver_warning() -> contextlib.AbstractContextManager[object]:
+    """The warning a real request gives on this machine: one where its cpuidle driver is
+    ``none`` (the request is still made and undone), none elsewhere."""
+    driver = Path("/sys/devices/system/cpu/cpuidle/current_driver")
+    if driver.exists() and driver.read_text().strip() == "none":
+        return pytest.warns(RuntimeWarning, match="cpuidle driver is `none`")
+    return contextlib.nullcontext()
+
+
 @pytest.mark.realtime
 @pytest.mark.skipif(not _REAL, reason="needs root and /dev/cpu_dma_latency")
 def test_real_device_fd_held_while_running() -> None:
@@ -153,7 +162,8 @@ def test_real_device_fd_held_while_running() -> None:
     seen: list[bool] = []
     sched = gridtick.Scheduler(log_window=None, cpu_latency_us=0)
     sched.add_cyclic(lambda: seen.append(held()), period=0.01, name="t")
-    asyncio.run(sched.run(duration=0.05))
+    with _real_driver_warning():
+        asyncio.run(sched.run(duration=0.05))
     assert seen and all(seen)
     assert not held()
 
@@ -168,6 +178,7 @@ def test_real_per_cpu_request() -> None:
     seen: list[str] = []
     sched = gridtick.Scheduler(log_window=None, cpus=[cpu], cpu_latency_us=0)
     sched.add_cyclic(lambda: seen.append(path.read_text().strip()), period=0.01, name="t")
-    asyncio.run(sched.run(duration=0.05))
+    with _real_driver_warning():
+        asyncio.run(sched.run(duration=0.05))
     assert seen and set(seen) == {"n/a"}
     assert path.read_text().strip() == before
