@@ -18,7 +18,9 @@ Real timer, each case in a fresh subprocess, rounds interleaved:
                difference is the cost of the changes, not of the pollers' runs
 
 then, in this process, memory: tracemalloc's traced size on a running scheduler
-before, and after, adding and removing 10 000 tasks (after a collection).
+before, and after, adding and removing 10 000 tasks, twice (each time after the log
+events and changes left behind are written, and a collection): a leak grows from the
+first cycle to the second, the tables of dicts that once held 10 000 entries do not.
 """
 
 from __future__ import annotations
@@ -138,25 +140,41 @@ async def case_control(
 def memory() -> dict[str, float]:
     import gridtick
 
+    def backlog(sched: Any) -> int:
+        # What is still to be done after the changes: held changes and queued log events
+        # (the 20 000 task_added/task_removed/slot_skipped events of a cycle are written
+        # while the grid leaves time, a few seconds at 1 kHz, not at once).
+        return len(sched._changes) + len(sched._events._queue) + len(sched._postponed)
+
+    async def settle(sched: Any) -> tuple[int, float]:
+        t0 = time.monotonic()
+        await asyncio.sleep(SETTLE_S)
+        while backlog(sched) and time.monotonic() - t0 < 60:
+            await asyncio.sleep(0.05)
+        gc.collect()
+        return tracemalloc.get_traced_memory()[0], time.monotonic() - t0
+
     async def main() -> dict[str, float]:
         sched = gridtick.Scheduler(logger=_null_logger(), log_window=None)
         sched.add_cyclic(noop, period_ns=P, name="control")
+        out: dict[str, float] = {}
         async with sched:
             # The baseline in the steady state: the wake journal and the fold buffers
             # have reached their working size (they fill and trim every ~2 s at 1 kHz).
-            await asyncio.sleep(SETTLE_S)
-            gc.collect()
-            base = tracemalloc.get_traced_memory()[0]
-            for k in range(10_000):
-                sched.add_cyclic(noop, period_ns=(5 + k % 45) * P, name=f"t{k}")
-            await asyncio.sleep(0.1)
-            full = tracemalloc.get_traced_memory()[0]
-            for k in range(10_000):
-                sched.remove(f"t{k}")
-            await asyncio.sleep(SETTLE_S)
-            gc.collect()
-            after = tracemalloc.get_traced_memory()[0]
-        return {"base_kib": base / 1024, "full_kib": full / 1024, "after_kib": after / 1024}
+            base, _ = await settle(sched)
+            out["base_kib"] = base / 1024
+            for cycle in (1, 2):  # a leak grows cycle by cycle; a dict's table does not
+                for k in range(10_000):
+                    sched.add_cyclic(noop, period_ns=(5 + k % 45) * P, name=f"t{k}")
+                await asyncio.sleep(0.1)
+                out[f"full{cycle}_kib"] = tracemalloc.get_traced_memory()[0] / 1024
+                for k in range(10_000):
+                    sched.remove(f"t{k}")
+                after, waited = await settle(sched)
+                out[f"after{cycle}_kib"] = after / 1024
+                out[f"settle{cycle}_s"] = waited
+                out[f"backlog{cycle}"] = backlog(sched)
+        return out
 
     tracemalloc.start()
     try:
@@ -269,11 +287,14 @@ def _report(
           f"{' '.join(f'{x:.2f}' for x in aa)}   median {med(aa):.2f}")  # fmt: skip
     print(f"  loop CPU per change (churn - quiet): {med(per_change):.1f} µs"
           f"   rounds {' '.join(f'{x:.1f}' for x in per_change)}")  # fmt: skip
-    print(
-        f"memory (tracemalloc): {mem['base_kib']:.0f} KiB before, {mem['full_kib']:.0f} KiB "
-        f"with 10 000 tasks added, {mem['after_kib']:.0f} KiB after removing them "
-        f"({mem['after_kib'] - mem['base_kib']:+.1f} KiB)"
-    )
+    print(f"memory (tracemalloc): {mem['base_kib']:.0f} KiB before")
+    for c in (1, 2):
+        print(
+            f"  cycle {c}: {mem[f'full{c}_kib']:.0f} KiB with 10 000 tasks added, "
+            f"{mem[f'after{c}_kib']:.0f} KiB after removing them "
+            f"({mem[f'after{c}_kib'] - mem['base_kib']:+.1f} KiB; backlog written in "
+            f"{mem[f'settle{c}_s']:.1f} s, {mem[f'backlog{c}']:.0f} left)"
+        )
 
 
 if __name__ == "__main__":
