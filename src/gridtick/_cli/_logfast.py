@@ -5,10 +5,12 @@ comma, so a line holding two values, a value over two lines or a blank line
 cannot decode), decoded in C into ``Cycle`` structs (only the fields the audit
 reads, each with the type ``_logschema`` requires) or, for the other gridtick
 events, structs of the fields their handlers read. A block that does not
-decode (a line of another library, bad JSON, a wrong type, a value out of
-range, invalid UTF-8) returns ``None`` and is read line by line by ``_logscan``
-with the exact messages: this path only ever accepts what that one accepts,
-with the same values.
+decode as a whole (a line of another library, a blank line, bad JSON, a wrong
+type, a value out of range) is decoded line by line with the same types, and
+each line that does not decode goes, in its place in the log, to the reference
+path of ``_logscan`` (the stdlib decoder, the exact checks and messages). A
+block that is not valid UTF-8 returns ``None`` and is read line by line there
+whole. This path only ever accepts what that one accepts, with the same values.
 """
 
 from __future__ import annotations
@@ -98,38 +100,74 @@ def cycle_dict(c: Cycle) -> dict[str, Any]:
 
 Rare = Callable[[Any, dict[str, Any], Where, bool], None]
 Break = Callable[[Any, tuple[str, int, str, str], Cycle, Where, bool], CycleAcc]
+Lines = Callable[[Any, list[bytes], str, int, bool], int]
+
+_LINE_DECODER: Final = msgspec.json.Decoder(_ITEM)
 
 
 def scan_block(
-    part: Any, block: bytes, path: str, lineno: int, plot: bool, rare: Rare, first: Break
+    part: Any,
+    block: bytes,
+    path: str,
+    lineno: int,
+    plot: bool,
+    rare: Rare,
+    first: Break,
+    lines: Lines,
 ) -> int | None:
     """Scan ``block`` (whole lines, the first is line ``lineno + 1``) into ``part``;
     the last line's number, or ``None`` (nothing done) if it must be read line by line.
 
     ``rare(part, event, where, plot)`` handles an event other than ``cycle``;
     ``first(part, name, cycle, where, plot)`` a task's first record or one that
-    breaks continuity (full checks), returning its accumulator.
+    breaks continuity (full checks), returning its accumulator; ``lines(part, raws,
+    path, lineno, plot)`` reads lines that the typed decode does not take with the
+    reference path's checks and messages (it counts their events itself).
     """
     if not block.isascii():
         try:
             block.decode()
         except UnicodeDecodeError:
-            return None
+            return None  # the reference path says at which line
     body = block.replace(b"\n", b"\n,")
-    lines = len(body) - len(block)  # newlines: far cheaper than bytes.count here
+    count = len(body) - len(block)  # newlines: far cheaper than bytes.count here
     try:
         objs = _DECODER.decode(b"".join((b"[", body, b"null]")))
     except msgspec.DecodeError:  # ValidationError included
-        return None
-    if len(objs) != lines + 1:  # a line with top-level commas: two values
-        return None
-    part.events += lines - objs.count(None) + 1  # the last null closes the array
-    _rows(part, objs, path, lineno, plot, rare, first)
-    return lineno + lines
+        objs = None
+    if objs is not None and len(objs) == count + 1:  # else a line held two values
+        part.events += count - objs.count(None) + 1  # the last null closes the array
+    else:
+        objs = _each(block)
+        raws = sum(1 for obj in objs if obj.__class__ is bytes)
+        part.events += count - objs.count(None) - raws
+    _rows(part, objs, path, lineno, plot, rare, first, lines)
+    return lineno + count
+
+
+def _each(block: bytes) -> list[Any]:
+    """The lines of ``block`` decoded one at a time with the same types; a line that
+    does not decode (another library's, blank, bad JSON, a wrong type) stays ``bytes``."""
+    out: list[Any] = []
+    append = out.append
+    decode = _LINE_DECODER.decode
+    for raw in block[:-1].split(b"\n"):
+        try:
+            append(decode(raw))
+        except msgspec.DecodeError:  # ValidationError included
+            append(raw)
+    return out
 
 
 def _rows(
-    part: Any, objs: list[Any], path: str, lineno: int, plot: bool, rare: Rare, first: Break
+    part: Any,
+    objs: list[Any],
+    path: str,
+    lineno: int,
+    plot: bool,
+    rare: Rare,
+    first: Break,
+    lines: Lines,
 ) -> None:
     """The decoded block, a record at a time (columns through ``attrgetter`` and
     ``map`` measured slower: a specialized attribute load beats them)."""
@@ -170,6 +208,11 @@ def _rows(
                 t.plot.add(index, c.lateness_ns)
             if phase and t.phase is not None:
                 t.phase.add(c.nominal_ns, c.start_ns)
-        elif c is not None:
+        elif c is None:
+            continue
+        elif c.__class__ is bytes:
+            lines(part, [c], path, i - 1, plot)
+            seen.clear()
+        else:
             rare(part, as_dict(c), (path, i), plot)
             seen.clear()

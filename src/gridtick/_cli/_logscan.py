@@ -29,8 +29,9 @@ recorded in ``Partial.clashes`` and refused by the audit, never merged.
 
 Speed: the file is read in blocks, and a block is decoded at once by
 ``_logfast`` (msgspec, typed: only the fields the audit reads are built); a
-block it cannot take exactly (a line that is not a gridtick event, bad JSON, a
-type error) is read line by line here, with the stdlib decoder and the exact
+block it cannot take as a whole (a line that is not a gridtick event, bad
+JSON, a type error) is decoded line by line there, and each line it cannot
+take is read here, in its place, with the stdlib decoder and the exact
 messages. A task's first record, and any record that breaks its continuity,
 also goes through the checks here.
 """
@@ -199,7 +200,7 @@ def _bad_line(path: str, start: int, done: int) -> int:
 def _block(part: Partial, block: bytes, path: str, lineno: int, plot: bool) -> int:
     """Scan whole lines (``block`` ends with a newline) that follow line ``lineno``;
     return the last one's number."""
-    done = scan_block(part, block, path, lineno, plot, _rare, _first)
+    done = scan_block(part, block, path, lineno, plot, _rare, _first, _lines)
     if done is not None:
         return done
     return _lines(part, block[:-1].split(b"\n"), path, lineno, plot)
