@@ -14,6 +14,11 @@ timestamp, as structlog's JSONRenderer writes it. Then it times the in-process
 ``--rounds N`` runs the CLI instead, ``--jobs 1`` and the default interleaved, each in
 a fresh process (wall time, CPU time with its workers, peak RSS of the largest
 process), and prints the medians: on a shared machine one run is never enough.
+``--compare SRC`` adds, interleaved in each round, the same runs of the gridtick
+source tree at ``SRC`` (its ``src`` folder, put first on ``PYTHONPATH``): an A/B in
+one invocation, under the same load.
+
+    python benchmarks/audit_throughput.py --lines 3000000 --rounds 5 --compare /tmp/base/src
 """
 
 from __future__ import annotations
@@ -188,41 +193,53 @@ def generate(path: Path, lines: int, seed: int = 1) -> int:
     return n
 
 
-def _audit_once(path: Path, jobs: str) -> tuple[float, float, float, int]:
-    """One ``gridtick audit`` in a fresh process: wall s, CPU s (with its workers),
-    peak RSS MiB of the largest process, exit status."""
+def _audit_once(path: Path, jobs: str, src: str | None = None) -> tuple[float, float, float, int]:
+    """One ``gridtick audit`` in a fresh process (gridtick from ``src`` if given): wall s,
+    CPU s (with its workers), peak RSS MiB of the largest process, exit status."""
     argv = [sys.executable, "-m", "gridtick", "audit", str(path), "--json", os.devnull]
     if jobs != "auto":
         argv += ["--jobs", jobs]
+    env = None
+    if src is not None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([src, *filter(None, [env.get("PYTHONPATH")])])
     t = time.perf_counter()
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, env=env)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t
     proc.returncode = os.waitstatus_to_exitcode(status)
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, proc.returncode
 
 
-def _rounds(path: Path, lines: int, rounds: int, jobs: list[str]) -> None:
-    """Interleaved rounds of each ``--jobs`` setting, each run in a fresh process; medians."""
-    results: dict[str, list[tuple[float, float, float, int]]] = {j: [] for j in jobs}
+def _rounds(
+    path: Path, lines: int, rounds: int, jobs: list[str], compare: str | None = None
+) -> None:
+    """Interleaved rounds of each ``--jobs`` setting (and of the tree at ``compare``, the
+    two in alternating order), each run in a fresh process; medians."""
+    trees: list[str | None] = [None] if compare is None else [None, compare]
+    variants = [(j, src) for j in jobs for src in trees]
+    results: dict[str, list[tuple[float, float, float, int]]] = {}
     for r in range(rounds):
-        for j in jobs:
-            wall, cpu, rss, rc = _audit_once(path, j)
-            results[j].append((wall, cpu, rss, rc))
+        for j, src in variants if r % 2 == 0 else variants[::-1]:
+            label = j if src is None else f"{j} [{src}]"
+            wall, cpu, rss, rc = _audit_once(path, j, src)
+            results.setdefault(label, []).append((wall, cpu, rss, rc))
             print(
-                f"round {r + 1} --jobs {j}: exit {rc}, {wall:.2f} s = "
+                f"round {r + 1} --jobs {label}: exit {rc}, {wall:.2f} s = "
                 f"{lines / wall:,.0f} lines/s, CPU {cpu:.2f} s ({lines / cpu:,.0f} lines "
                 f"per CPU-second), peak RSS {rss:.0f} MiB",
                 flush=True,
             )
-    for j, runs in results.items():
+    for label in sorted(results):
+        runs = results[label]
         walls = [w for w, *_ in runs]
         rate = [lines / w for w in walls]
         cpus = [c for _, c, _, _ in runs]
         print(
-            f"--jobs {j}: median {lines / statistics.median(walls):,.0f} lines/s "
+            f"--jobs {label}: median {lines / statistics.median(walls):,.0f} lines/s "
             f"(rounds {min(rate):,.0f}..{max(rate):,.0f}), median CPU "
-            f"{statistics.median(cpus):.2f} s, peak RSS {max(r for _, _, r, _ in runs):.0f} MiB"
+            f"{statistics.median(cpus):.2f} s ({min(cpus):.2f}..{max(cpus):.2f}), "
+            f"peak RSS {max(r for _, _, r, _ in runs):.0f} MiB"
         )
 
 
@@ -241,6 +258,11 @@ def main() -> int:
         default=0,
         help="instead: N interleaved rounds of `--jobs 1` and the default, fresh processes",
     )
+    parser.add_argument(
+        "--compare",
+        metavar="SRC",
+        help="with --rounds: also run the gridtick tree at SRC (a `src` folder), interleaved",
+    )
     ns = parser.parse_args()
     path = Path(ns.path)
     if ns.keep and path.exists():
@@ -254,7 +276,7 @@ def main() -> int:
             f"in {time.perf_counter() - t:.1f} s -> {path}"
         )
     if ns.rounds:
-        _rounds(path, lines, ns.rounds, ["1", "auto"])
+        _rounds(path, lines, ns.rounds, ["1", "auto"], ns.compare)
         return 0
     from gridtick._cli import audit  # not before the rounds: their children start from us
 
