@@ -25,7 +25,8 @@ from collections.abc import Callable
 
 from gridtick import _telemetry
 from gridtick._drift import MedianBlocks
-from gridtick._stats import Histogram, LinearFit
+from gridtick._histogram import Histogram
+from gridtick._stats import LinearFit
 from gridtick._telemetry import TaskTelemetry
 
 ROUNDS = 7

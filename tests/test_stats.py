@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridtick._stats import Histogram, LinearFit, Summary, TaskStats
+from gridtick._histogram import Histogram, Summary
+from gridtick._stats import LinearFit, TaskStats
 
 # -- helpers ------------------------------------------------------------------
 

@@ -20,11 +20,12 @@ from ._exceptions import (
     WorkerFailedError,
 )
 from ._grid import Due, GridTimer, base_period_ns
+from ._histogram import Summary
 from ._image import ImageSide, ProcessImage
 from ._realtime import RealtimeError
 from ._runner import loop_factory, run
 from ._scheduler import DispatchMode, Scheduler, SchedulerState
-from ._stats import LatenessSplit, Summary, TaskStats, WakeStats, format_stats
+from ._stats import LatenessSplit, TaskStats, WakeStats, format_stats
 from ._telemetry import Cycle, CycleRecord
 from ._thread import ThreadRun
 from ._timer import MasterTimer, timerfd_available

@@ -38,7 +38,7 @@ from collections.abc import Callable
 from ._congestion import split_wake
 from ._dispatch import Dispatcher
 from ._exceptions import ConfigurationError
-from ._stats import Histogram
+from ._histogram import Histogram
 from ._task import exact_ns, to_ns
 
 __all__ = [

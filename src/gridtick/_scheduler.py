@@ -30,12 +30,13 @@ from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
 from ._gcdset import GcdSet
 from ._grid import GridTimer
+from ._histogram import Histogram
 from ._live import _NEVER_NS
 from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
 from ._precision import LeadState, parse_lead, spin_until
 from ._realtime import GcIdle, RealtimeSettings
-from ._stats import Histogram, TaskStats, WakeStats
+from ._stats import TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
 from ._taskset import TaskSet, in_loop_thread
 from ._telemetry import CycleRecord, TaskTelemetry

@@ -20,7 +20,8 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
 from ._drift import MedianBlocks, drift_ci
-from ._stats import Histogram, LatenessSplit, LinearFit, TaskStats
+from ._histogram import Histogram
+from ._stats import LatenessSplit, LinearFit, TaskStats
 
 if TYPE_CHECKING:
     from ._congestion import WakeJournal

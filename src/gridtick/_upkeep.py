@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from ._congestion import SelectProbe, WakeJournal, split_wake
 from ._eager import StandIn
 from ._exceptions import TaskFailedError
+from ._histogram import Histogram
 from ._log import FOREVER, EventLog
 from ._modes import SchedulerState
 from ._realtime import GcIdle, RealtimeSettings
-from ._stats import Histogram
 from ._telemetry import CycleRecord, TaskTelemetry
 from ._timer import MasterTimer
 

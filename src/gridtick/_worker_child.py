@@ -58,8 +58,9 @@ from typing import Any
 import structlog
 
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from ._histogram import Summary
 from ._realtime import RealtimeError, RealtimeSettings
-from ._stats import Summary, TaskStats
+from ._stats import TaskStats
 
 __all__ = ["ChildConfig", "child_main", "decode_stats", "encode_stats"]
 

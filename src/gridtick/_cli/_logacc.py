@@ -34,7 +34,7 @@ from operator import mul
 from typing import Any, Final
 
 from .._drift import MedianBlocks, drift_ci
-from .._stats import Histogram
+from .._histogram import Histogram
 from ._logphase import PhaseAcc
 from ._logschema import COUNT, INT, LogInputError, Where, _bad, _fits
 

@@ -14,7 +14,8 @@ bound, and a segment's drift its last window's cumulative slope and interval).
 Drift is per segment (a re-time starts a new lattice), the deciding segment's is
 reported. A task drifts only when the whole interval lies beyond ``--max-drift``;
 too few cycles for an interval is ``n/a``, never drifting. Line rules:
-``_logschema``; continuity: ``_logacc``; figures: ``_auditreport``; the interval:
+``_logschema``; continuity: ``_logacc``; figures: ``_auditreport``; output:
+``_auditout``; the interval:
 ``gridtick._drift``.
 
 Exit status: 0 every task within the thresholds; 1 a threshold exceeded, a
@@ -80,16 +81,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
 import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
 
-from . import _logphase
+from . import _auditout, _logphase
+from ._auditout import format_drift
 from ._auditreport import (
     Accounting,
     AnomalyEvents,
@@ -99,7 +99,7 @@ from ._auditreport import (
 )
 from ._auditreport import reports as _reports
 from ._logpart import clash_message
-from ._logscan import Decimator, LogInputError, Partial, default_jobs, scan
+from ._logscan import LogInputError, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
 __all__ = [
@@ -112,7 +112,6 @@ __all__ = [
     "run",
 ]
 
-SCHEMA = "gridtick.audit/1"
 DEFAULT_MAX_DRIFT = 1000.0
 """ns/cycle: 1 µs per cycle is a 1 ms loop a whole period behind after 1000 cycles."""
 
@@ -186,7 +185,7 @@ def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
     for r in reports:
         if r.verdict == "drifting" and r.drift_ns_per_cycle is not None:
             ci = r.drift_ci_ns_per_cycle
-            within = "" if ci is None else f" ± {_drift(ci, '.1f')}"
+            within = "" if ci is None else f" ± {format_drift(ci, '.1f')}"
             whole = "" if ci is None else ", the whole 95 % interval"
             out.append(
                 Violation(
@@ -194,7 +193,7 @@ def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
                     "max_drift",
                     r.drift_ns_per_cycle,
                     o.max_drift,
-                    f"drift {_drift(r.drift_ns_per_cycle, '+.1f')}{within} ns/cycle exceeds "
+                    f"drift {format_drift(r.drift_ns_per_cycle, '+.1f')}{within} ns/cycle exceeds "
                     f"--max-drift {o.max_drift:g} ns/cycle{whole}",
                 )
             )
@@ -307,272 +306,6 @@ def _options(args: argparse.Namespace) -> _Options:
 # --- output ---------------------------------------------------------------------------------
 
 
-def _drift(drift: float | None, fmt: str = "+,.1f") -> str:
-    # round(...) or 0.0: a slope of -0.01 is shown as +0.0, not the confusing -0.0
-    return "—" if drift is None else format(round(drift, 1) or 0.0, fmt)
-
-
-def _us(ns: int | None) -> str:
-    return "—" if ns is None else f"{ns / 1000:,.1f}"
-
-
-def _table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
-    from rich.table import Table
-    from rich.text import Text
-
-    hosts = any(r.host for r in reports)  # a log before 0.2 has none: its table is as it was
-    table = Table(title="gridtick audit (lateness in µs)", title_justify="left")
-    for name, justify in (
-        ("task", "left"),
-        *((("host", "left"),) if hosts else ()),
-        ("scheduler", "left"),
-        ("pid", "right"),
-        ("mode", "left"),
-        ("source", "left"),
-        ("cycles", "right"),
-        ("skipped", "right"),
-        ("paused", "right"),
-        ("segs", "right"),
-        ("overruns", "right"),
-        ("faults", "right"),
-        ("p50", "right"),
-        ("p99", "right"),
-        ("p99.9", "right"),
-        ("max", "right"),
-        ("drift ± 95 % ns/cyc", "right"),
-        ("verdict", "left"),
-        ("slots", "left"),
-        ("host part", "right"),  # of the lateness (not the host column of a fleet's logs)
-        ("loop part", "right"),
-        ("disp part", "right"),
-        ("late from", "left"),
-    ):
-        table.add_column(name, justify=justify)  # type: ignore[arg-type,unused-ignore]
-    for i, r in enumerate(reports):
-        lat = r.lateness
-        p99 = "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
-        drift = _drift(r.drift_ns_per_cycle)
-        if r.drift_ns_per_cycle is not None and r.drift_ci_ns_per_cycle is not None:
-            drift += f" ± {_drift(r.drift_ci_ns_per_cycle, ',.0f')}"
-        verdict_style = {"bounded": "green", "drifting": "bold red"}.get(r.verdict, "")
-        slots = {"ok": "ok", "violated": "VIOLATED"}.get(r.accounting.status, "n/a")
-        name = r.task + (f" #{r.instance}" if r.instance else "") + " (removed)" * r.removed
-        table.add_row(
-            # Text(), not str: names come from the log and must not be read as markup.
-            Text(name, style="bold red" if i in failed else ""),
-            *((Text(r.host or "—"),) if hosts else ()),
-            Text(r.scheduler),
-            str(r.pid),
-            Text(r.mode or "—"),
-            r.source,
-            "—" if r.cycles is None else f"{r.cycles:,}",
-            f"{r.skipped:,}",
-            f"{r.paused_slots:,}",
-            str(r.segments),
-            f"{r.overruns:,}",
-            f"{r.faults:,}",
-            _us(None if lat is None else lat.p50_ns),
-            p99,
-            _us(None if lat is None else lat.p999_ns),
-            _us(None if lat is None else lat.max_ns),
-            drift,
-            Text(r.verdict, style=verdict_style),
-            Text(slots, style="bold red" if slots == "VIOLATED" else ""),
-            *_split_cells(r),
-        )
-    return table
-
-
-def _split_cells(r: TaskReport) -> tuple[Any, ...]:
-    """The host / loop / dispatch means and what the lateness is mostly from."""
-    from rich.text import Text
-
-    parts = r.lateness_split
-    if parts is None:
-        return ("—", "—", "—", "—")
-    bound = parts.bound
-    return (
-        _us(parts.host_mean_ns),
-        _us(parts.loop_mean_ns),
-        _us(parts.dispatch_mean_ns),
-        Text(f"{bound}-bound", style="bold yellow" if bound == "loop" else ""),
-    )
-
-
-def _task_json(r: TaskReport, ok: bool, hosts: bool) -> dict[str, Any]:
-    lat = r.lateness
-    acc = r.accounting
-    a = r.anomalies
-    return {
-        **({"host": r.host or None} if hosts else {}),
-        "pid": r.pid,
-        "scheduler": r.scheduler,
-        "task": r.task,
-        "instance": r.instance,
-        "mode": r.mode,
-        "period_ns": r.period_ns,
-        "source": r.source,
-        "cycles": r.cycles,
-        "skipped": r.skipped,
-        "paused_slots": r.paused_slots,
-        "segments": r.segments,
-        "removed": r.removed,
-        "overruns": r.overruns,
-        "faults": r.faults,
-        "lateness_ns": None
-        if lat is None
-        else {
-            "min": lat.min_ns,
-            "mean": lat.mean_ns,
-            "p50": lat.p50_ns,
-            "p99": lat.p99_ns,
-            "p999": lat.p999_ns,
-            "max": lat.max_ns,
-            "p99_upper_bound": lat.p99_upper_bound,
-        },
-        "drift_ns_per_cycle": r.drift_ns_per_cycle,
-        "drift_ci_ns_per_cycle": r.drift_ci_ns_per_cycle,
-        "drift_segment": r.drift_segment,
-        "verdict": r.verdict,
-        "slot_accounting": {
-            "status": acc.status,
-            "run": acc.run,
-            "skipped": acc.skipped,
-            "paused": acc.paused,
-            "elapsed": acc.elapsed,
-            "breaks": acc.breaks,
-            "problem": acc.problem,
-        },
-        "anomaly_events": {
-            "slot_skipped": a.slot_skipped,
-            "task_overrun": a.task_overrun,
-            "task_failed": a.task_failed,
-            "last_error": a.last_error,
-        },
-        "lateness_split": None
-        if r.lateness_split is None
-        else {
-            "cycles": r.lateness_split.cycles,
-            "host_mean_ns": r.lateness_split.host_mean_ns,
-            "loop_mean_ns": r.lateness_split.loop_mean_ns,
-            "dispatch_mean_ns": r.lateness_split.dispatch_mean_ns,
-            "bound": r.lateness_split.bound,
-        },
-        "ok": ok,
-    }
-
-
-def _document(
-    o: _Options,
-    scanned: Partial,
-    reports: Sequence[TaskReport],
-    violations: Sequence[Violation],
-    phase: list[_logphase.PhasePair] | None = None,
-) -> dict[str, Any]:
-    failed = {id(v.report) for v in violations}
-    hosts = any(r.host for r in reports)  # "host" only in a document of logs that have it
-    doc: dict[str, Any] = {
-        "schema": SCHEMA,
-        "files": list(o.logs),
-        "lines": scanned.lines,
-        "events": scanned.events,
-        "thresholds": {
-            "max_drift_ns_per_cycle": o.max_drift,
-            "max_p99_ns": o.max_p99_ns,
-            "max_skipped": o.max_skipped,
-            "max_faults": o.max_faults,
-            "max_overruns": o.max_overruns,
-        },
-        "tasks": [_task_json(r, id(r) not in failed, hosts) for r in reports],
-        "violations": [
-            {
-                **({"host": v.report.host or None} if hosts else {}),
-                "pid": v.report.pid,
-                "scheduler": v.report.scheduler,
-                "task": v.report.task,
-                "instance": v.report.instance,
-                "check": v.check,
-                "value": v.value,
-                "limit": v.limit,
-                "message": v.message,
-            }
-            for v in violations
-        ],
-        "ok": not violations,
-        "exit_code": 1 if violations else 0,
-    }
-    if phase is not None:
-        doc["phase"] = _logphase.to_json(phase)
-    return doc
-
-
-def _plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
-    matplotlib: Any = importlib.import_module("matplotlib")
-    matplotlib.use("Agg")  # files only: never open a window or need a display
-    plt: Any = importlib.import_module("matplotlib.pyplot")
-    fig, axes = plt.subplots(
-        len(reports),
-        1,
-        figsize=(11, 2.6 * len(reports) + 0.6),
-        squeeze=False,
-        layout="constrained",
-    )
-    for ax, r in zip(axes[:, 0], reports, strict=True):
-        key = (r.host, r.pid, r.scheduler, r.task, r.instance)
-        c, w = scanned.cycles.get(key), scanned.windows.get(key)
-        if c is not None and c.plot is not None:
-            xs, los, his = c.plot.series()
-            ax.fill_between(xs, _to_us(los), _to_us(his), step="post", alpha=0.35, linewidth=0)
-            ax.plot(xs, _to_us(his), drawstyle="steps-post", linewidth=0.7, label="max")
-            ax.set_xlabel("cycle index (min..max per bucket)")
-        elif w is not None and w.plot_max is not None and w.plot_p99 is not None:
-            for series, label in ((w.plot_max, "window max"), (w.plot_p99, "window p99")):
-                xs, _, his = Decimator.series(series)
-                ax.plot(xs, _to_us(his), linewidth=0.8, label=label)
-            ax.set_xlabel("cycle_window number")
-        else:
-            ax.text(0.5, 0.5, "no cycle or window data", ha="center", transform=ax.transAxes)
-        ci = r.drift_ci_ns_per_cycle
-        within = "" if ci is None else f" ± {_drift(ci, ',.1f')}"
-        ax.set_title(
-            f"{r.label}: drift {_drift(r.drift_ns_per_cycle)}{within} ns/cycle, {r.verdict}"
-        )
-        ax.set_ylabel("lateness (µs)")
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(loc="upper left", fontsize=8)
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise UsageError(f"`--plot` cannot write {str(path)!r}: {exc.strerror}") from None
-    finally:
-        plt.close(fig)
-
-
-def _to_us(values: Sequence[int]) -> list[float]:
-    return [v / 1000 for v in values]
-
-
-def _write_json(target: str, doc: dict[str, Any]) -> None:
-    text = json.dumps(doc, indent=2) + "\n"
-    if target == "-":
-        sys.stdout.write(text)
-        sys.stdout.flush()
-        return
-    try:
-        Path(target).write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise UsageError(f"`--json` cannot write {target!r}: {exc.strerror}") from None
-
-
-def _console(stream: IO[str]) -> Any:
-    from rich.console import Console
-
-    # Not a terminal (CI): rich would assume 80 columns and fold the table.
-    width = None if stream.isatty() else 240
-    return Console(file=stream, width=width, highlight=False, soft_wrap=False)
-
-
 def run(args: argparse.Namespace) -> int:
     """Run ``gridtick audit``: 0 = within thresholds, 1 = violated, 2 = unreadable input."""
     try:
@@ -615,9 +348,9 @@ def _run(args: argparse.Namespace) -> int:
     violations = _violations(reports, o)
 
     human = sys.stderr if o.json_path == "-" else sys.stdout
-    console = _console(human)
+    console = _auditout.console(human)
     failed = {i for i, r in enumerate(reports) if any(v.report is r for v in violations)}
-    console.print(_table(reports, failed))
+    console.print(_auditout.table(reports, failed))
     from rich.text import Text
 
     # soft_wrap: one line per finding, whatever the width, so CI logs stay greppable.
@@ -650,7 +383,8 @@ def _run(args: argparse.Namespace) -> int:
             )
 
     if o.json_path is not None:
-        _write_json(o.json_path, _document(o, scanned, reports, violations, phase))
+        doc = _auditout.document(o, scanned, reports, violations, phase)
+        _auditout.write_json(o.json_path, doc)
     if o.plot_path is not None:
-        _plot(o.plot_path, scanned, reports)
+        _auditout.plot(o.plot_path, scanned, reports)
     return 1 if violations else 0

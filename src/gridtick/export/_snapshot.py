@@ -40,8 +40,9 @@ from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
+from .._histogram import Histogram, _bucket_value, _key_and_upper
 from .._live import in_loop_thread
-from .._stats import Histogram, LinearFit, _bucket_value, _key_and_upper
+from .._stats import LinearFit
 
 if TYPE_CHECKING:
     from .._scheduler import Scheduler
