@@ -81,6 +81,50 @@ async def test_one_spin_per_wake_whatever_the_groups() -> None:
 
 
 @pytest.mark.asyncio
+async def test_a_wake_with_nothing_due_does_not_spin() -> None:
+    """Tasks of 2 and 3 ms (base 1 ms): the spin runs in the phase that starts, so the
+    ticks at 1, 5, 7 and 11 ms, where nothing is due, spin 0; the others 70 µs each."""
+    vt = VirtualTime(wake_latency_ns=30_000)
+    sched = vt.scheduler(log_window=None, lead="100us")
+    starts: list[tuple[str, int]] = []
+    for name, k in (("a", 2), ("b", 3)):
+        sched.add_cyclic(
+            lambda name=name: starts.append((name, vt.clock.now_ns())), period_ns=k * P, name=name
+        )
+    await vt.run(sched, 12 * P)
+    epoch, wake = sched.epoch_ns, sched.wake_stats()
+    assert epoch is not None and wake.spin is not None
+    assert [(n, (t - epoch) // P) for n, t in starts] == [
+        ("a", 2), ("b", 3), ("a", 4), ("a", 6), ("b", 6), ("a", 8),
+        ("b", 9), ("a", 10), ("a", 12), ("b", 12),
+    ]  # fmt: skip
+    assert all((t - epoch) % P == 0 for _, t in starts)  # on the point, never before
+    assert wake.spin.count == 12 and wake.spin.min_ns == 0 and wake.spin.max_ns == 70_000
+    assert wake.spin.mean_ns == round(8 * 70_000 / 12)
+    assert wake.early_starts == 0
+
+
+@pytest.mark.asyncio
+async def test_the_spin_runs_in_the_first_group_that_starts() -> None:
+    """A first group still busy from the last wake (its barrier open): the next group's
+    phase spins, once, and starts on the point."""
+    vt = VirtualTime(wake_latency_ns=20_000)
+    sched = vt.scheduler(log_window=None, lead="100us")
+
+    async def slow() -> None:
+        await vt.sleep(P + P // 2)  # open across the next wake
+
+    sched.add_cyclic(slow, period_ns=P, name="slow", group="slow")
+    sched.add_cyclic(_noop, period_ns=P, name="fast", group="fast")
+    await vt.run(sched, 20 * P)
+    stats, wake = sched.stats(), sched.wake_stats()
+    assert stats["fast"].cycles == 20 and stats["fast"].lateness.max_ns == 0
+    assert stats["slow"].skipped_slots > 0  # its barrier held it over every other slot
+    assert wake.spin is not None and wake.spin.count == 20 and wake.spin.min_ns == 80_000
+    assert wake.early_starts == 0
+
+
+@pytest.mark.asyncio
 async def test_auto_lead_shrinks_then_grows_fast() -> None:
     """auto: 2 000 quiet wakes shrink the lead; a few late ones grow it back beyond them."""
     late = {"ns": 5_000}

@@ -178,6 +178,9 @@ class Dispatcher(Upkeep):
         stand_in = self._stand_in
         enter_task(loop, stand_in)  # the current task of the pass (see _eager)
         try:
+            if self._spin_to:  # a precision wake: its one spin, as near the first run as can be
+                self._spun = self._spin(self._spin_to, self._now())
+                self._spin_to = 0
             t = tnow()  # each run's end is the next one's start: one clock read per run
             if due is not None:  # no lattice, or several: submit in registration order
                 for i, (_, skipped, late_by, nominal) in sorted(

@@ -169,7 +169,6 @@ class PrecisionWake(Dispatcher):
     """The wake callback with a lead (see the module docstring)."""
 
     _lead: LeadState | None
-    _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
 
     def _wake_callback(self) -> Callable[[], None]:
         return self._on_wake if self._lead is None else self._on_wake_lead
@@ -196,9 +195,23 @@ class PrecisionWake(Dispatcher):
             ticks = self._ticks
             target = self._tick_origin_ns + (ticks + expirations) * base
             preempted = 0
-            if now < target:  # the one spin of this wake
-                now, preempted = self._spin(target, now)
-            if now < self._end_ns:
+            if now < target:
+                # The one spin of this wake runs in the first phase that starts, after
+                # its set-up and just before its first run (see _start_phase); the
+                # phases are chosen for the grid point, which no run starts before.
+                self._spun = (now, 0)
+                self._spin_to = target
+                if target < self._end_ns:
+                    for group in self._grid_groups:
+                        if not group.open:
+                            self._start_phase(group, target)
+                if self._spin_to:  # no phase started: nothing to spin for, unless ending
+                    self._spin_to = 0
+                    if target >= self._end_ns:
+                        self._spun = self._spin(target, now)
+                        self._serve(self._grid_groups, target)
+                now, preempted = self._spun
+            elif now < self._end_ns:
                 for group in self._grid_groups:
                     if not group.open:
                         self._start_phase(group, now)

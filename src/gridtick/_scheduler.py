@@ -183,6 +183,8 @@ class Scheduler(TaskSet, ClockSteps):
         # (a virtual clock moves to the target instead of being read in a loop)
         spin = getattr(clock, "spin_until", None)  # the given clock (virtual time: its own)
         self._spin = spin if callable(spin) else functools.partial(spin_until, self._now)
+        self._spin_to = 0  # set by a precision wake for its first phase (see _precision)
+        self._spun = (0, 0)
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')

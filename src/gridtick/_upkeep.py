@@ -66,6 +66,9 @@ class Upkeep:
     _mode: DispatchMode
     _now: Callable[[], int]
     _tnow: Callable[[], int]
+    _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
+    _spin_to: int  # the grid point the first phase of a precision wake spins to (0: none)
+    _spun: tuple[int, int]  # what that spin returned, (now, preempted gaps)
     _one_clock: bool
     _window_ns: int
     _stop_timeout: float
