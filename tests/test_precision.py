@@ -105,6 +105,26 @@ async def test_a_wake_with_nothing_due_does_not_spin() -> None:
 
 
 @pytest.mark.asyncio
+@pytest.mark.parametrize("probed", [True, False])
+async def test_a_wake_with_nothing_due_is_not_early_in_the_wake_lateness(probed: bool) -> None:
+    """With a probe (asyncio) or without (as on uvloop), a wake that did not spin
+    counts 0 lateness, not the lead it woke ahead of a point where nothing ran."""
+    vt = VirtualTime(wake_latency_ns=30_000)
+    sched = vt.scheduler(log_window=None, lead="100us")
+    sched.add_cyclic(_noop, period_ns=2 * P, name="a")
+    sched.add_cyclic(_noop, period_ns=3 * P, name="b")
+    await sched.__aenter__()
+    if not probed:
+        sched._probe = None
+    assert sched.epoch_ns is not None
+    await vt.advance_to(sched.epoch_ns + 12 * P)
+    await sched.__aexit__(None, None, None)
+    wake = sched.wake_stats()
+    assert wake.wakes == 12 and wake.lateness.min_ns == 0 and wake.lateness.max_ns == 0
+    assert wake.early_starts == 0
+
+
+@pytest.mark.asyncio
 async def test_the_spin_runs_in_the_first_group_that_starts() -> None:
     """A first group still busy from the last wake (its barrier open): the next group's
     phase spins, once, and starts on the point."""

@@ -246,7 +246,8 @@ class PrecisionWake(Dispatcher):
                     if late_armed - host > host and late_armed - host >= self._congestion_ns:
                         self._loop_congested(late_armed, host)
             elif woke >= armed:
-                self._wake_late.append(now - first_point)
+                late = now - first_point  # below 0 only in a wake with nothing due (no spin)
+                self._wake_late.append(late if late > 0 else 0)
             if len(lead.spins) >= 256 and not self._fold_scheduled:
                 self._fold_scheduled = True
                 self._call_soon(self._fold)
