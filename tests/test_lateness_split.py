@@ -213,9 +213,12 @@ def test_lateness_split_values() -> None:
 
 @pytest.mark.realtime
 def test_a_busy_loop_makes_tasks_loop_bound() -> None:
-    """Callbacks of 300 µs with 100 µs gaps (a busy service): every run is split, the
+    """Callbacks of 300 µs back to back (a saturated service): every run is split, the
     parts add up to its lateness and some ticks waited behind a callback.
 
+    Back to back, not with gaps: a ``call_later`` of 100 µs waits in ``epoll`` rounded
+    up to 1 ms, or until the tick's own wake, after whose callback the timer then runs,
+    so the gaps could line up with the ticks and no tick would wait (seen on 3.13).
     Which part dominates is not asserted: on a loaded host the wake latency itself can
     outgrow the callbacks (the exact cases are the virtual-time tests above).
     """
@@ -224,13 +227,13 @@ def test_a_busy_loop_makes_tasks_loop_bound() -> None:
         sched = gridtick.Scheduler(logger=NullLogger(), log_window=None)
         sched.add_cyclic(lambda: None, period_ns=P, name="t")
         loop = asyncio.get_running_loop()
-        handles: list[asyncio.TimerHandle] = []
+        handles: list[asyncio.Handle] = []
 
         def hog() -> None:
             end = time.monotonic() + 0.0003
             while time.monotonic() < end:
                 pass
-            handles.append(loop.call_later(0.0001, hog))
+            handles.append(loop.call_soon(hog))
 
         async with sched:
             hog()
