@@ -2,9 +2,13 @@
 
 The bare timerfd wake is late by the host's wake latency (idle-state exit, the
 scheduler, a vCPU's own wake-up): tens to hundreds of µs on a VM. With a
-``lead`` the master timer is armed that much **before** each grid point, and
-the wake busy-waits on the scheduling clock until the point itself; then the
-dispatch pass runs as before. Only pure spinning works (measured: a
+``lead`` the master timer is armed that much **before** each grid point. The
+wake chooses the phases of the point and the first one that starts sets itself
+up (what is due, its barrier, the current task), then busy-waits on the
+scheduling clock until the point itself (``_spin_to``, in ``_start_phase``),
+and its first run starts right after: the set-up's few µs are spent before the
+point, not after it. A wake in which no phase starts does not spin. Only pure
+spinning works (measured: a
 ``sched_yield`` or a short sleep inside the spin goes back through the same
 slow wake path); what is left of the tail is the vCPU being preempted while it
 spins, counted as ``preempted_spins`` (a gap above 20 µs between two
@@ -12,9 +16,10 @@ consecutive clock reads).
 
 Invariants:
 
-* one spin per wake, however many groups there are, and never past the grid
-  point: the pass starts at ``now >= point``, so the grid (which only hands out
-  slots whose time has come) can never start a run early; ``early_starts``
+* at most one spin per wake, however many groups there are, and never past the
+  grid point: the first run starts at ``now >= point`` and every phase is chosen
+  for the point, so the grid (which only hands out slots whose time has come)
+  can never start a run early; ``early_starts``
   counts runs whose telemetry start still lies before their nominal time
   (a clock that is not monotonic, or a bug), measured off the hot path;
 * the grid itself does not know about the lead: slot times, lateness and the
