@@ -334,7 +334,10 @@ def test_plot_writes_png(tmp_path: Path) -> None:
 def test_grid_vs_legacy(tmp_path: Path) -> None:
     """The A/B shows it: GRID does not drift, LEGACY does; both report scheduler stats."""
     out = tmp_path / "bench.json"
-    argv = ["bench", "--mode", "grid,legacy,raw", "--loop", "asyncio", "--duration", "300ms"]
+    # One round of 1 s, the length from which a LEGACY run's drift interval is promised to
+    # lie beyond the limit (rounds of 300 ms: under a loaded CI host once ±320 µs/cycle).
+    argv = ["bench", "--mode", "grid,legacy,raw", "--loop", "asyncio", "--duration", "1s"]
+    argv += ["--rounds", "1"]
     assert main([*argv, "--tasks", "3", "--json", str(out)]) == 0
     runs = {r["mode"]: r for r in json.loads(out.read_text())["runs"]}
     grid, legacy = runs["grid"], runs["legacy"]
