@@ -200,28 +200,21 @@ class PrecisionWake(Dispatcher):
             ticks = self._ticks
             target = self._tick_origin_ns + (ticks + expirations) * base
             preempted = 0
+            at = now
             if now < target:
                 # The one spin of this wake runs in the first phase that starts, after
                 # its set-up and just before its first run (see _start_phase); the
                 # phases are chosen for the grid point, which no run starts before.
-                self._spun = (now, 0)
-                self._spin_to = target
-                if target < self._end_ns:
-                    for group in self._grid_groups:
-                        if not group.open:
-                            self._start_phase(group, target)
-                if self._spin_to:  # no phase started: nothing to spin for, unless ending
-                    self._spin_to = 0
-                    if target >= self._end_ns:
-                        self._spun = self._spin(target, now)
-                        self._serve(self._grid_groups, target)
-                now, preempted = self._spun
-            elif now < self._end_ns:
+                self._spun, self._spin_to, at = (now, 0), target, target
+            if at < self._end_ns:
                 for group in self._grid_groups:
                     if not group.open:
-                        self._start_phase(group, now)
+                        self._start_phase(group, at)
             else:
-                self._serve(self._grid_groups, now)
+                self._serve(self._grid_groups, at)
+            if at != now:
+                self._spin_to = 0  # if no phase started: nothing was due, nothing to spin for
+                now, preempted = self._spun
             self._ticks = ticks + expirations
             # Accounting, after the runs started.
             first_point = self._tick_origin_ns + (ticks + 1) * base
