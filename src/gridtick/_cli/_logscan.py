@@ -44,9 +44,6 @@ import io
 import os
 import zlib
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
-from multiprocessing import get_context
 from typing import Any, Final
 
 from ._logacc import (
@@ -364,6 +361,9 @@ def _chunks(path: str, jobs: int) -> list[_Chunk]:
 def _scan_parallel(
     plan: list[_Chunk], jobs: int, plot: bool, phase: bool = False
 ) -> list[Partial]:
+    from concurrent.futures import ProcessPoolExecutor  # only for big files: keep start-up light
+    from multiprocessing import get_context
+
     # This process scans the biggest chunk itself, saving one worker's start-up.
     mine = max(range(len(plan)), key=lambda i: plan[i][3])
     # spawn, not fork: the caller may have threads, and fork would copy them half-held.
@@ -409,6 +409,8 @@ def scan(
     plan = [chunk for p in paths for chunk in _chunks(p, jobs)]
     part: Partial | None = None
     if len(plan) > len(paths):
+        from concurrent.futures.process import BrokenProcessPool
+
         # no semaphores, a worker killed, an inexact seam: one pass
         with contextlib.suppress(OSError, BrokenProcessPool, NeedSequential):
             extra = (phase,) if phase else ()
