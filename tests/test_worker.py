@@ -27,6 +27,7 @@ from gridtick import (
     SignatureError,
     WorkerFailedError,
 )
+from gridtick.testing import VirtualTime
 from helpers import NullLogger
 
 pytestmark = pytest.mark.realtime
@@ -723,34 +724,49 @@ if __name__ == "__main__":
 
 
 @pytest.mark.asyncio
-async def test_stream_piece_waits_for_the_tick_only_when_it_would_run_into_it(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """A stream piece that would still run at the next tick sleeps until it; one that fits goes."""
+async def test_stream_piece_waits_for_room_after_the_wake(virtual_time: VirtualTime) -> None:
+    """A stream piece goes at once if it fits before the next tick, else after a wake with room."""
     from gridtick import _worker_child
 
-    slept: list[float] = []
+    vt = virtual_time
+    late: dict[int, int] = {}  # wake latency by expiry (set once the epoch is known)
+    vt.wake_latency_ns = lambda expiry: late.get(expiry, 0)
+    sched = vt.scheduler(logger=NullLogger(), log_window=None)
+    runs: list[int] = []
+    sched.add_cyclic(lambda: runs.append(vt.now_ns()), period_ns=MS, name="t")
+    run = asyncio.ensure_future(sched.run(duration_ns=20 * MS))
+    await vt.settle()
+    epoch = sched.epoch_ns  # ticks at epoch + k ms, k >= 1
+    late[epoch + 5 * MS] = 600_000
+    late.update({epoch + k * MS: 400_000 for k in range(8, 12)})
+    went: list[tuple[int, int]] = []  # (when the piece went, from the epoch; runs so far)
 
-    async def sleep(seconds: float) -> None:
-        slept.append(seconds)
+    async def piece(need_ns: int) -> None:
+        await _worker_child._clear_of_ticks(sched, need_ns)
+        went.append((vt.now_ns() - epoch, len(runs)))
 
-    class Grid:
-        _base_ns, _default_clock, _tick_origin_ns = MS, True, 10**9
+    await vt.advance_to(epoch + MS + 700_000)  # 300 µs before the tick at 2 ms
+    await piece(200_000)  # fits: at once
+    pending = asyncio.ensure_future(piece(500_000))  # does not: right after the next wake
+    await vt.advance_to(epoch + 2 * MS + 500_000)
+    assert went == [(MS + 700_000, 1), (2 * MS, 2)]
 
-    now = [10**9 + 5 * MS + 700_000]  # 300 µs before a tick
-    monkeypatch.setattr(_worker_child.time, "monotonic_ns", lambda: now[0])
-    monkeypatch.setattr(_worker_child.asyncio, "sleep", sleep)
-    grid = Grid()
-    await _worker_child._clear_of_ticks(grid, 200_000)  # fits in the 300 µs left
-    assert slept == []
-    await _worker_child._clear_of_ticks(grid, 500_000)  # does not: until the tick
-    await _worker_child._clear_of_ticks(grid, 5 * MS)  # asks for 3/4 of a period, no more
-    assert slept == [300e-6, 300e-6]
-    now[0] = 10**9 + 5 * MS + 100_000  # 900 µs left: 3/4 of a period fits
-    await _worker_child._clear_of_ticks(grid, 5 * MS)
-    grid._default_clock = False  # another clock: nothing to keep clear of
-    await _worker_child._clear_of_ticks(grid, 5 * MS)
-    grid._default_clock, grid._base_ns = True, 0  # no grid
-    now[0] = 10**9 + 5 * MS + 999_000
-    await _worker_child._clear_of_ticks(grid, 5 * MS)
-    assert slept == [300e-6, 300e-6]
+    vt.consume(700_000)  # the loop held past the tick at 3 ms: it is overdue, not yet served
+    pending = asyncio.ensure_future(piece(100_000))
+    await vt.settle()
+    assert len(went) == 2  # not ahead of the overdue tick, although 100 µs would "fit"
+    await vt.advance_to(epoch + 4 * MS + 700_000)
+    assert went[2] == (3 * MS + 200_000, 3)  # after that tick's late wake: 800 µs of room
+
+    pending = asyncio.ensure_future(piece(500_000))  # 300 µs left: until a wake with room
+    await vt.advance_to(epoch + 7 * MS + 500_000)
+    assert went[3] == (6 * MS, 6)  # not after the late wake at 5.6 ms (400 µs of room)
+
+    pending = asyncio.ensure_future(piece(5 * MS))  # wakes leaving 600 µs: 3/4 ms never fits
+    await vt.advance_to(epoch + 13 * MS)
+    assert went[4] == (11 * MS + 400_000, 11)  # held for four wakes, then right after one
+    await pending
+    await vt.advance_to(epoch + 25 * MS)
+    await run
+    await piece(5 * MS)  # the scheduler is not running: nothing to wait for
+    assert went[5] == (vt.now_ns() - epoch, len(runs))

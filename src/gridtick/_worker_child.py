@@ -59,6 +59,7 @@ import structlog
 
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
 from ._histogram import Summary
+from ._modes import SchedulerState
 from ._realtime import RealtimeError, RealtimeSettings
 from ._stats import TaskStats
 
@@ -208,7 +209,7 @@ class _Failure(Exception):
 
 def _build(config: ChildConfig) -> tuple[Any, object]:
     """The image (attached) and the scheduler the target builds with it."""
-    from ._scheduler import Scheduler, SchedulerState
+    from ._scheduler import Scheduler
 
     try:
         image = pickle.loads(config.image)
@@ -309,24 +310,46 @@ _SLICE_NS = 200_000
 
 
 async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
-    """Return when ``need_ns`` fit before the next master-timer tick, or right after it.
+    """Return when ``need_ns`` fit before the scheduler's next wake, or right after one.
 
     A piece of the stream that would still run when a tick expires delays that
     tick by what is left of it (a 1 kHz task lost a slot to most snapshots taken
-    late in a period). When too little room is left, this sleeps until the tick:
-    the loop serves the tick's wake first, then the piece, in the same pass. At
-    most three quarters of a period are asked for (a piece longer than that cannot
-    fit: it starts right after a tick). Without a grid on the monotonic clock there
-    is nothing to keep clear of.
+    late in a period). The room is the scheduler's own (``_idle_ns``: to its next
+    wake for a slot); when it is too small, or gone because a tick is already
+    overdue (the previous piece ran past it and the loop has not served it yet),
+    the piece is held as the scheduler's background work is (``_postponed``, see
+    ``Upkeep._yield_to_grid``) until that wake has started its runs, and the room
+    is looked at again: after a late wake it can still be too small (a piece of
+    1.2 ms let go 0.5 ms after a late wake took the next tick past the one after
+    it, a skipped slot). A loop pass alone would not do: the piece would run
+    before the overdue tick in it. At most three quarters of a period are asked
+    for (a piece longer than that cannot fit: it starts right after a wake), and
+    after ``_MAX_HOLDS`` wakes without room it goes right after the last one (a
+    task set that leaves less room each period does not starve the stream).
+    Without a grid, or with the scheduler not running, there is nothing to keep
+    clear of. The scheduler's clock is the one that counts (virtual time included).
     """
     base: int = getattr(sched, "_base_ns", 0)
-    if not base or not getattr(sched, "_default_clock", False):
+    if not base:
         return
-    origin: int = sched._tick_origin_ns
-    now = time.monotonic_ns()
-    room = base - (now - origin) % base
-    if room < min(need_ns, base * 3 // 4):
-        await asyncio.sleep(room / 1e9)
+    need = min(need_ns, base * 3 // 4)
+    for _ in range(_MAX_HOLDS):
+        if sched.state is not SchedulerState.RUNNING:  # nothing would hand the piece back
+            return
+        if sched._idle_ns() >= need:
+            return
+        held: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        sched._postponed.append((_release, (held,)))
+        await held
+
+
+_MAX_HOLDS = 4
+"""Wakes a stream piece waits at most for room before the next tick (then goes)."""
+
+
+def _release(held: asyncio.Future[None]) -> None:
+    if not held.done():  # the stream may have been cancelled meanwhile
+        held.set_result(None)
 
 
 async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) -> None:
@@ -360,7 +383,7 @@ async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) 
             each[step] = (end - t0) / (i - first)
             spent += end - t0
             if i < len(names):
-                await asyncio.sleep(0)  # the ticks due meanwhile go first
+                await asyncio.sleep(0)  # a loop pass between slices (an overdue tick: see above)
         return spent
 
     def fold(name: str) -> None:
