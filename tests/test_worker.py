@@ -678,6 +678,21 @@ async def test_process_image_inputs_to_child_outputs_to_parent() -> None:
 
 
 @pytest.mark.asyncio
+async def test_child_start_up_heap_is_frozen_and_collection_stays_on() -> None:
+    """Once dispatching, the child's start-up objects are frozen; automatic collection stays."""
+    with gridtick.ProcessImage(
+        inputs={}, outputs={"frozen": int, "enabled": bool, "pid": int}
+    ) as image:
+        async with gridtick.Worker(
+            "worker_targets:heap_report", image=image, logger=NullLogger()
+        ) as w:
+            await wait_until(lambda: image.outputs.read()["pid"] == w.pid)
+            report = image.outputs.read()
+        assert report["frozen"] > 10_000  # the interpreter, the imports, the scheduler
+        assert report["enabled"] is True
+
+
+@pytest.mark.asyncio
 async def test_restarted_child_claims_the_image_outputs_again() -> None:
     """A child killed mid-run drops its writer claim; the restarted one writes outputs."""
     with gridtick.ProcessImage(

@@ -166,6 +166,20 @@ def image_loop(image: Any, *, die_after: int | None = None) -> gridtick.Schedule
     return sched
 
 
+def heap_report(image: Any) -> gridtick.Scheduler:
+    """A 1 ms task writing the collector's state into the image: frozen objects, enabled."""
+    import gc
+
+    sched = gridtick.Scheduler(name="child", log_window=None)
+    outputs = image.outputs
+
+    def body() -> None:
+        outputs.write(frozen=gc.get_freeze_count(), enabled=gc.isenabled(), pid=os.getpid())
+
+    sched.add_cyclic(body, period_ns=MS, name="t")
+    return sched
+
+
 def noop() -> None:
     """A task body for ``Worker.add_cyclic`` by import path."""
 

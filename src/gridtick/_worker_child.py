@@ -41,6 +41,7 @@ import asyncio
 import contextlib
 import ctypes
 import dataclasses
+import gc
 import importlib
 import os
 import pickle
@@ -273,6 +274,7 @@ async def _serve(
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)
+    gc.freeze()  # the start-up heap, collected just before (see child_main)
     cpu[2] = time.process_time_ns()
     sender.send(("started", os.getpid(), encode_stats(sched.stats())))
 
@@ -439,6 +441,14 @@ def child_main(payload: bytes, status: Connection, control: Connection) -> None:
             raise _Failure(_kind(exc), str(exc)) from exc
         from ._runner import loop_factory
 
+        # The start-up heap (the interpreter, the target's imports, the scheduler just
+        # built: ~29 000 objects for a bare target) is collected here, before any tick,
+        # and frozen once the scheduler dispatches (_serve): the collector's older
+        # generations then hold only what the run itself keeps. Left to it, the first
+        # generation-1 collection of the run traversed the start-up leftovers for
+        # 1.4-3 ms on the reference VM (a skipped slot at 1 kHz, in every run), and a
+        # full collection of that heap takes 17-27 ms.
+        gc.collect()
         with asyncio.Runner(loop_factory=loop_factory(config.loop)) as runner:
             runner.run(_serve(sched, image, config, sender, control, cpu))
         final = encode_stats(sched.stats())
