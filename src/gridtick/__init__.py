@@ -27,10 +27,10 @@ if _typing.TYPE_CHECKING:
     from ._histogram import Summary
     from ._image import ImageSide, ProcessImage
     from ._realtime import RealtimeError
+    from ._records import Cycle, CycleRecord
     from ._runner import loop_factory, run
     from ._scheduler import DispatchMode, Scheduler, SchedulerState
     from ._stats import LatenessSplit, TaskStats, WakeStats, format_stats
-    from ._telemetry import Cycle, CycleRecord
     from ._thread import ThreadRun
     from ._timer import MasterTimer, timerfd_available
     from ._trigger import Trigger
@@ -42,8 +42,8 @@ if _typing.TYPE_CHECKING:
 _LAZY: dict[str, str] = {
     "Clock": "._clock",
     "ConfigurationError": "._exceptions",
-    "Cycle": "._telemetry",
-    "CycleRecord": "._telemetry",
+    "Cycle": "._records",
+    "CycleRecord": "._records",
     "DispatchMode": "._scheduler",
     "Due": "._grid",
     "GridTimer": "._grid",

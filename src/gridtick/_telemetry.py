@@ -17,69 +17,22 @@ import itertools
 import operator
 from bisect import bisect_right
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING
 
-from ._drift import MedianBlocks, drift_ci
+from ._drift import MedianBlocks
 from ._histogram import Histogram
-from ._stats import LatenessSplit, LinearFit, TaskStats
+from ._records import Cycle, CycleRecord
+from ._stats import LinearFit
+from ._telemetry_report import TelemetryReports
 
 if TYPE_CHECKING:
     from ._congestion import WakeJournal
 
-__all__ = ["Cycle", "CycleRecord", "TaskTelemetry"]
-
-
-class Cycle(NamedTuple):
-    """What a task function taking one argument receives at the start of each run.
-
-    Instants are on the telemetry clock, in integer nanoseconds.
-    """
-
-    index: int  # type: ignore[assignment]  # the field name is fixed; shadows tuple.index
-    """Run count of this task, from 0, gap-free (faulted runs included)."""
-    slot: int
-    """Grid slot being served, from 0 (the first run) on the task's anchored grid."""
-    nominal_ns: int
-    """Where the slot starts on the anchored grid."""
-    start_ns: int
-    """When this run started."""
-    lateness_ns: int
-    """``start_ns - nominal_ns``: signed, positive = late."""
-    skipped: int
-    """Whole slots abandoned before this run (skip-realign)."""
-    period_ns: int
-    """The task's declared period (0 for event tasks)."""
-
-
-class CycleRecord(NamedTuple):
-    """One finished run of a task (SPEC §4). Integer nanoseconds, telemetry clock."""
-
-    task: str
-    """Task name."""
-    index: int  # type: ignore[assignment]  # the field name is fixed; shadows tuple.index
-    """Run count, from 0, gap-free (faulted runs included)."""
-    slot: int
-    """Grid slot served (``index`` plus every skipped slot so far)."""
-    nominal_ns: int
-    """Start of the slot on the anchored grid (event tasks: when the trigger fired)."""
-    start_ns: int
-    """When the body started."""
-    end_ns: int
-    """When the body finished (or failed)."""
-    lateness_ns: int
-    """``start_ns - nominal_ns``, signed, positive = late."""
-    actual_period_ns: int | None
-    """``start_ns`` minus the previous run's ``start_ns``; ``None`` on the first record."""
-    jitter_ns: int | None
-    """``|actual_period_ns - (1 + skipped) * period|``; ``None`` on the first record."""
-    exec_ns: int
-    """``end_ns - start_ns``."""
-    skipped: int
-    """Whole slots abandoned just before this run."""
-    faulted: bool
-    """The body raised (or was cancelled)."""
-    overrun: bool
-    """``exec_ns > period`` (cyclic tasks only)."""
+__all__ = [
+    "Cycle",
+    "CycleRecord",
+    "TaskTelemetry",
+]  # the records re-exported for the internal users
 
 
 _BATCH = 256
@@ -97,7 +50,7 @@ _MAX_BUFFER = 8 * _BATCH
 _new_record = tuple.__new__  # CycleRecord without NamedTuple's Python-level __new__
 
 
-class TaskTelemetry:
+class TaskTelemetry(TelemetryReports):
     """Running telemetry of one task.
 
     Two ways in, one account. ``push`` is the hot path for an ordinary run (no
@@ -152,18 +105,6 @@ class TaskTelemetry:
         "segment",
         "skipped",
         "split",
-        "w_base",
-        "w_cycles",
-        "w_faults",
-        "w_first_index",
-        "w_first_slot",
-        "w_max",
-        "w_min",
-        "w_overruns",
-        "w_paused",
-        "w_skipped",
-        "w_split",
-        "w_sum",
     )
 
     def __init__(
@@ -514,22 +455,6 @@ class TaskTelemetry:
             return self._grid_ns + (self._slot + 1) * self.period_ns
         return None
 
-    def lateness_split(self) -> LatenessSplit | None:
-        """The split so far (``None``: not measured for this task)."""
-        if self.journal is None or not self.period_ns:
-            return None
-        runs, total, host, loop, host_max, loop_max = self.split
-        if not runs:
-            return LatenessSplit(0, 0, 0, 0, 0, 0)
-        return LatenessSplit(
-            cycles=runs,
-            host_mean_ns=_mean(host, runs),
-            loop_mean_ns=_mean(loop, runs),
-            dispatch_mean_ns=_mean(total - host - loop, runs),
-            host_max_ns=host_max,
-            loop_max_ns=loop_max,
-        )
-
     def _fill_exec(self) -> None:
         if self._exe:
             self.exec_time.record_many(self._exe)
@@ -561,122 +486,6 @@ class TaskTelemetry:
         index = self.cycles + buffered
         return Cycle(index, slot, nominal, start_ns, start_ns - nominal, skipped, period)
 
-    def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float | None] | None:
-        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
-        # A window needs its lateness only: the other series wait for the background.
-        if self._starts:
-            self._replay()
-        if self._sp_nom:
-            self._split()
-        self._fill_lateness()
-        window: dict[str, int | float | None]
-        if not self.w_cycles:
-            if not self.w_skipped and not self.w_paused:
-                return None
-            # no run since the last window, only the final account of skipped slots
-            window = {
-                "period_ns": self.period_ns,
-                "cycles": 0,
-                "first_index": self.cycles,
-                "last_index": self.cycles - 1,
-                "first_slot": self.slot - self.w_skipped - self.w_paused + 1,
-                "last_slot": self.slot,
-                "skipped": self.w_skipped,
-                "paused": self.w_paused,
-                "segment": self.segment,
-                "overruns": 0,
-                "faults": 0,
-                "lateness_min_ns": 0,
-                "lateness_mean_ns": 0,
-                "lateness_max_ns": 0,
-                "lateness_p99_ns": 0,
-                **self._drift(),
-                "window_start_ns": start_ns,
-                "window_end_ns": end_ns,
-            }
-            self.w_skipped = self.w_paused = 0
-            return window
-        p99 = self.lateness.percentile_since(self.w_base, 99)
-        self.w_base = self.lateness.counts()
-        low, high = self.w_min or 0, self.w_max  # w_min is set: the runs were folded
-        window = {
-            "period_ns": self.period_ns,
-            "cycles": self.w_cycles,
-            "first_index": self.w_first_index,
-            "last_index": self.cycles - 1,
-            "first_slot": self.w_first_slot,
-            "last_slot": self.slot,
-            "skipped": self.w_skipped,
-            "paused": self.w_paused,
-            "segment": self.segment,
-            "overruns": self.w_overruns,
-            "faults": self.w_faults,
-            "lateness_min_ns": low,
-            "lateness_mean_ns": self.w_sum // self.w_cycles,
-            "lateness_max_ns": high,
-            "lateness_p99_ns": min(max(p99, low), high),
-            **self._drift(),
-            **self._window_split(),
-            "window_start_ns": start_ns,
-            "window_end_ns": end_ns,
-        }
-        self.w_min, self.w_sum = None, 0
-        self.w_cycles = self.w_skipped = self.w_overruns = self.w_faults = self.w_paused = 0
-        return window
-
-    def _window_split(self) -> dict[str, int]:
-        """The window's lateness split fields (none if not measured), and reset."""
-        if self.journal is None or not self.period_ns:
-            return {}
-        runs, total, host, loop = self.w_split
-        self.w_split = [0, 0, 0, 0]
-        return {
-            "split_cycles": runs,
-            "lateness_host_mean_ns": _mean(host, runs),
-            "lateness_loop_mean_ns": _mean(loop, runs),
-            "lateness_dispatch_mean_ns": _mean(total - host - loop, runs),
-        }
-
-    def _drift(self) -> dict[str, float | None]:
-        """The segment's drift fields: the least-squares slope and its interval's half-width."""
-        slope = self.fit.slope()
-        return {"drift_ns_per_cycle": slope, "drift_ci_ns_per_cycle": drift_ci(slope, self.blocks)}
-
-    def stats(
-        self,
-        fault_state: str = "ok",
-        consecutive_faults: int = 0,
-        *,
-        paused_slots: int = 0,
-        paused: bool = False,
-    ) -> TaskStats:
-        """A frozen snapshot of everything recorded so far.
-
-        ``paused_slots``: paused slots not accounted here yet (a pause in progress).
-        """
-        self.fold()
-        slope = self.fit.slope()
-        return TaskStats(
-            name=self.name,
-            period_ns=self.period_ns,
-            cycles=self.cycles,
-            skipped_slots=self.skipped,
-            overruns=self.overruns,
-            faults=self.faults,
-            lateness=self.lateness.summary(),
-            jitter=self.jitter.summary(),
-            exec_time=self.exec_time.summary(),
-            drift_ns_per_cycle=slope,
-            drift_ci_ns_per_cycle=drift_ci(slope, self.blocks),
-            last_lateness_ns=self.last_lateness,
-            fault_state=fault_state,
-            consecutive_faults=consecutive_faults,
-            paused_slots=self.paused + paused_slots,
-            segment=self.segment,
-            paused=paused,
-            lateness_split=self.lateness_split(),
-        )
-
 
 def _clamped(host: list[int], loop: list[int], lats: list[int], late: list[int]) -> None:
     """Each run's host and loop parts within its own lateness (>= 0), host first, in place.
@@ -691,8 +500,3 @@ def _clamped(host: list[int], loop: list[int], lats: list[int], late: list[int])
             host[i], loop[i] = lat, 0
         else:
             loop[i] = lat - host[i]
-
-
-def _mean(total: int, n: int) -> int:
-    """``total / n`` rounded half up to an int; 0 for ``n == 0``."""
-    return (2 * total + n) // (2 * n) if n else 0
