@@ -269,3 +269,20 @@ def test_public_names() -> None:
     assert public - modules - {"annotations"} == set(names) - {"__version__"}
     for name in names:
         assert getattr(gridtick, name) is not None
+
+
+def test_lazy_names_match_the_typing_imports() -> None:
+    """The on-demand table and the imports type checkers read name the same things."""
+    import ast
+    from pathlib import Path
+
+    tree = ast.parse(Path(gridtick.__file__).read_text())
+    guarded = next(n for n in tree.body if isinstance(n, ast.If))  # if TYPE_CHECKING:
+    imported = {
+        alias.name: f".{node.module}"
+        for node in guarded.body
+        if isinstance(node, ast.ImportFrom)
+        for alias in node.names
+    }
+    assert imported == gridtick._LAZY
+    assert set(imported) == set(gridtick.__all__) - {"__version__"}

@@ -36,10 +36,11 @@ from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
 from ._precision import LeadState, parse_lead, spin_until
 from ._realtime import GcIdle, RealtimeSettings
+from ._records import CycleRecord
 from ._stats import TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
 from ._taskset import TaskSet, in_loop_thread
-from ._telemetry import CycleRecord, TaskTelemetry
+from ._telemetry import TaskTelemetry
 from ._timebase import ClockSteps, resolve_timebase
 from ._timer import MasterTimer, RealtimeTimerFdMaster
 

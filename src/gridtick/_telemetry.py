@@ -28,11 +28,7 @@ from ._telemetry_report import TelemetryReports
 if TYPE_CHECKING:
     from ._congestion import WakeJournal
 
-__all__ = [
-    "Cycle",
-    "CycleRecord",
-    "TaskTelemetry",
-]  # the records re-exported for the internal users
+__all__ = ["TaskTelemetry"]
 
 
 _BATCH = 256

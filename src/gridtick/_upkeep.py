@@ -23,7 +23,8 @@ from ._histogram import Histogram
 from ._log import FOREVER, EventLog
 from ._modes import SchedulerState
 from ._realtime import GcIdle, RealtimeSettings
-from ._telemetry import CycleRecord, TaskTelemetry
+from ._records import CycleRecord
+from ._telemetry import TaskTelemetry
 from ._timer import MasterTimer
 
 if TYPE_CHECKING:
