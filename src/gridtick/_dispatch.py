@@ -29,7 +29,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import inspect
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any
 
 from ._congestion import split_wake
@@ -46,22 +46,10 @@ from ._exceptions import TaskFailedError
 from ._grid import GridTimer
 from ._modes import SchedulerState
 from ._task import Body, Task
-from ._upkeep import Upkeep, loop_callback
+from ._upkeep import loop_callback
+from ._wake_sources import WakeSources
 
-__all__ = ["Dispatcher", "Group", "RelativeTimer", "no_wake", "use_body"]
-
-
-class RelativeTimer:
-    """LEGACY's wake: ``loop.call_at(loop.time() + delay)``, exactly that naive."""
-
-    __slots__ = ("_loop",)
-
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._loop = loop
-
-    def call_later(self, delay_ns: int, callback: Callable[[], None]) -> asyncio.TimerHandle:
-        loop = self._loop
-        return loop.call_at(loop.time() + delay_ns / 1e9, callback)
+__all__ = ["Dispatcher", "Group", "no_wake", "use_body"]
 
 
 class Group:
@@ -91,7 +79,7 @@ def use_body(task: Task, body: Body) -> None:
     task.drive = None  # the next run drives the new body
 
 
-class Dispatcher(Upkeep):
+class Dispatcher(WakeSources):
     """The dispatch pass: wake → take_due → submit → barrier → account."""
 
     def _on_wake(self) -> None:
@@ -541,78 +529,3 @@ class Dispatcher(Upkeep):
         if now >= end:
             self._stop_reason = "duration"
             self.stop()
-
-    # ------------------------------------------------------------------ LEGACY
-
-    def _arm_legacy(self, task: Task) -> None:
-        self._legacy_handles[task] = self._relative.call_later(
-            task.period_ns, functools.partial(self._on_legacy_wake, task)
-        )
-
-    @loop_callback
-    def _on_legacy_wake(self, task: Task) -> None:
-        if self._state is not SchedulerState.RUNNING:
-            return
-        group = task.group
-        group.open = 1
-        loop = self._loop
-        enter_task(loop, self._stand_in)  # a pass of one run (see _start_phase)
-        try:
-            end = self._submit(task, 0, None, 0, self._tnow())
-        finally:
-            leave_task(loop, self._stand_in)
-        group.open -= 1
-        if not group.open:
-            self._close_barrier(group, end)
-
-    # ------------------------------------------------------------------ events
-
-    def _fire(self, task: Task) -> None:
-        if task.pending or task.held:
-            return  # merged with a fire not yet served, or paused, or removed
-        task.pending = True
-        task.fire_ns = self._tnow()
-        if self._state is not SchedulerState.RUNNING:
-            return  # kept; served at start
-        task.group.pending.append(task)
-        if not self._event_wake_scheduled:
-            self._event_wake_scheduled = True
-            assert self._loop is not None
-            self._loop.call_soon(self._on_event_wake)
-
-    def _fire_threadsafe(self, task: Task) -> None:
-        loop = self._loop
-        if loop is None:
-            task.pending = True  # not started yet: served at start
-            return
-        with self._threadsafe_lock:
-            if task.name in self._queued_threadsafe:
-                return  # a wake for this task is already on its way
-            self._queued_threadsafe.add(task.name)
-        try:
-            loop.call_soon_threadsafe(self._fire_from_thread, task)
-        except RuntimeError:  # loop closed: the scheduler is gone
-            with self._threadsafe_lock:
-                self._queued_threadsafe.discard(task.name)
-
-    @loop_callback
-    def _fire_from_thread(self, task: Task) -> None:
-        with self._threadsafe_lock:
-            self._queued_threadsafe.discard(task.name)
-        self._fire(task)
-
-    @loop_callback
-    def _on_fd_ready(self, task: Task) -> None:
-        assert self._loop is not None and task.fd is not None
-        self._loop.remove_reader(task.fd)  # level-triggered: watch again after the run
-        self._fire(task)
-
-    @loop_callback
-    def _on_event_wake(self) -> None:
-        self._event_wake_scheduled = False
-        if self._state is not SchedulerState.RUNNING:
-            return
-        now = self._now()
-        for group in self._groups.values():  # event tasks stay in their groups in LEGACY too
-            if group.pending and not group.open:
-                self._start_phase(group, now)

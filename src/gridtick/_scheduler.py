@@ -5,6 +5,8 @@ through them:
 
 * ``_upkeep.Upkeep``: the shared state, and the work that never sits inside
   a phase (folding telemetry, window summaries, log flushing, stall reports);
+* ``_wake_sources.WakeSources``: the wakes besides the master timer's, LEGACY's
+  relative timer and the event tasks' triggers;
 * ``_dispatch.Dispatcher``: the dispatch pass, wake → take_due → submit →
   barrier → account, with its barrier and fault semantics;
 * ``_taskset.TaskSet``: registration, and the changes of the task set while
@@ -25,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from ._clock import as_now_ns
 from ._congestion import SelectProbe, WakeJournal
-from ._dispatch import Group, RelativeTimer, no_wake
+from ._dispatch import Group, no_wake
 from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
 from ._gcdset import GcdSet
@@ -43,6 +45,7 @@ from ._taskset import TaskSet, in_loop_thread
 from ._telemetry import TaskTelemetry
 from ._timebase import ClockSteps, resolve_timebase
 from ._timer import MasterTimer, RealtimeTimerFdMaster
+from ._wake_sources import RelativeTimer
 
 if TYPE_CHECKING:
     from ._thread import ThreadRun
