@@ -11,15 +11,16 @@ through them:
   barrier → account, with its barrier and fault semantics;
 * ``_taskset.TaskSet``: registration, and the changes of the task set while
   the scheduler runs (add, remove, pause, resume, reschedule);
+* ``_startstop.StartStop``: what ``run`` arms before the first tick (grids,
+  timers, readers) and undoes after it, with the final account;
 * ``Scheduler`` (here): options, public state, statistics and the lifecycle
-  (run, start, stop, shutdown).
+  (run, stop, ``async with``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
-import contextvars
 import functools
 import threading
 from collections.abc import Callable, Iterable
@@ -31,19 +32,18 @@ from ._dispatch import Group, no_wake
 from ._eager import StandIn
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
 from ._gcdset import GcdSet
-from ._grid import GridTimer
 from ._histogram import Histogram
-from ._live import _NEVER_NS
 from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
 from ._precision import LeadState, parse_lead, spin_until
 from ._realtime import GcIdle, RealtimeSettings
 from ._records import CycleRecord
+from ._startstop import StartStop
 from ._stats import TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
-from ._taskset import TaskSet, in_loop_thread
+from ._taskset import in_loop_thread
 from ._telemetry import TaskTelemetry
-from ._timebase import ClockSteps, resolve_timebase
+from ._timebase import resolve_timebase
 from ._timer import MasterTimer, RealtimeTimerFdMaster
 from ._wake_sources import RelativeTimer
 
@@ -53,7 +53,7 @@ if TYPE_CHECKING:
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
 
-class Scheduler(TaskSet, ClockSteps):
+class Scheduler(StartStop):
     """Runs cyclic and event tasks in the running asyncio (or uvloop) event loop.
 
     Options (all keyword-only):
@@ -262,8 +262,6 @@ class Scheduler(TaskSet, ClockSteps):
         )
         self._default_clock = clock is None
 
-    # ------------------------------------------------------------------ registration
-
     # ------------------------------------------------------------------ public state
 
     @property
@@ -438,189 +436,3 @@ class Scheduler(TaskSet, ClockSteps):
         self.stop()
         if self._run_task is not None:
             await self._run_task
-
-    def _start(self, loop: asyncio.AbstractEventLoop, duration: int | None) -> None:
-        self._events.start(lambda: self._call_soon(self._flush_log))
-        self._realtime.apply()
-        if self._gc_idle is not None:
-            self._gc_idle.start()
-        self._base_ns = base = self.base_period_ns
-        # a quarter of the base period per fold slice, within [50 µs, 1 ms]
-        self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
-        if not self._congestion_ns:
-            self._congestion_ns = max(base // 4, 50_000)
-        if self._default_clock:  # the split needs the selector's instants on our clock
-            self._probe = SelectProbe.install(loop, self._now)
-        self._timer = timer = self._new_timer()  # closed by _close_wakes whatever happens
-        if self._probe is None and not self._default_clock:
-            # an injected clock's own probe, if its timer has one (gridtick.testing's)
-            self._probe = getattr(timer, "probe", None)
-        start = self._now()  # sampled once, before arming, so no tick lands just before a slot
-        realtime = self._wall is not None
-        if realtime:  # anchored on the CLOCK_REALTIME origin (see _timebase)
-            epoch, origin = 0, start
-        else:
-            epoch = origin = -(-start // base) * base if self._align and base else start
-        self._epoch_ns, self._start_ns = epoch, origin
-        self._end_ns = FOREVER if duration is None else origin + duration
-        tasks = self._task_list()
-
-        # One bound method for all: per-task objects made here are what every full
-        # garbage collection traverses while the scheduler runs (10 000 tasks: many).
-        on_full, on_anomaly = self._fold_soon, self._on_telemetry_anomaly
-        legacy = self._mode is DispatchMode.LEGACY  # no master-timer ticks to split by
-        for task in tasks:
-            # Each task runs in its own context, copied from run()'s and kept across runs.
-            task.context = contextvars.copy_context()
-            task.telemetry.on_full = on_full
-            task.telemetry.on_anomaly = on_anomaly
-            if self._probe is not None and not legacy:
-                task.telemetry.journal = self._journal
-        self._want_records = self._on_cycle is not None or self._log_cycles
-        for group in self._groups.values():
-            cyclic = list(group.cyclic.values())  # in registration order
-            group.cyclic = dict(enumerate(cyclic))  # by grid index from now on
-            for i, task in enumerate(cyclic):
-                task.grid_index = i
-                self._live_gcd.add(task.period_ns)
-                if task.offset_ns:
-                    self._live_gcd.add(task.offset_ns)
-            if cyclic and not legacy:
-                if realtime:  # each task from its first slot strictly after the start
-                    group.grid = GridTimer(0, [])
-                    for task in cyclic:
-                        group.grid.add(task.period_ns, task.offset_ns, after_ns=start)
-                else:
-                    group.grid = GridTimer(
-                        epoch, [t.period_ns for t in cyclic], [t.offset_ns for t in cyclic]
-                    )
-                for task in cyclic:
-                    if task.paused:  # paused before the start
-                        group.grid.pause(task.grid_index, origin)
-                self._grid_groups.append(group)
-        self._relative = self._relative_factory(loop)  # LEGACY's wakes, overrun cancels
-        if legacy:
-            for group in list(self._groups.values()):
-                for task in group.cyclic.values():
-                    task.group = Group(f"legacy:{task.name}", legacy=True)
-                    task.group.cyclic[0] = task
-                    if not task.paused:
-                        self._arm_legacy(task)
-
-        if realtime:
-            self._arm_timebase(timer)
-        self._drain = timer.drain
-        # The master timer always runs, so tasks added later only re-arm it (see _live).
-        first = (start // base + 1) * base if realtime and base else epoch + base
-        self._tick_origin_ns = first - base
-        on_wake = self._wake_callback()
-        if self._grid_groups:
-            timer.start(loop, on_wake, self._armed_first(first), base)
-        else:
-            self._base_ns = 0
-            timer.start(loop, on_wake, min(self._end_ns, _NEVER_NS), 0)
-        for task in tasks:
-            if task.fd is not None and not task.paused:
-                loop.add_reader(task.fd, self._on_fd_ready, task)
-            if task.pending:  # fired before the start
-                task.pending = False
-                self._fire(task)
-        self._events.log.info(
-            "scheduler_started",
-            mode=self._mode.value,
-            timebase=self._timebase,
-            epoch_ns=epoch,
-            start_ns=origin,
-            base_period_ns=self._base_ns,
-            tasks=len(tasks),
-            loop=type(loop).__module__.split(".")[0],
-        )
-
-    def _close_wakes(self) -> None:
-        """Remove every wake source from the loop (idempotent)."""
-        timer, self._timer = self._timer, None
-        self._drain = no_wake
-        probe, self._probe = self._probe, None
-        if probe is not None:
-            probe.remove()
-        try:
-            if timer is not None:
-                timer.close()
-        finally:
-            for handle in self._legacy_handles.values():
-                handle.cancel()
-            self._legacy_handles.clear()
-            loop = self._loop
-            if loop is not None and not loop.is_closed():
-                for task in self._task_list():
-                    if task.fd is not None:
-                        loop.remove_reader(task.fd)
-
-    async def _shutdown(self, cancelled: bool) -> None:
-        if self._state is SchedulerState.RUNNING:
-            self._state = SchedulerState.STOPPING
-        self._close_wakes()
-        self._run_postponed()  # changes held back from the grid: applied before the account
-        tasks = [*self._task_list(), *self._removing]
-        try:
-            runs = [t.run_task for t in tasks if t.run_task is not None]
-            if runs:
-                _, late = await asyncio.wait(runs, timeout=self._stop_timeout)
-                for run in late:
-                    run.cancel()
-                if late:
-                    await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
-                await asyncio.sleep(0)  # let their done callbacks close the barriers
-        finally:
-            for task in tasks:  # overrun watches still armed (runs are done now)
-                if task.cancel_handle is not None:
-                    task.cancel_handle.cancel()
-                    task.cancel_handle = None
-            for group in {t.group for t in tasks}:
-                if group.phase:  # left open by a KeyboardInterrupt/SystemExit in a body
-                    self._close_barrier(group, self._tnow())
-            for task in list(self._removing):  # removals whose last run never ended
-                self._removed(task)
-            self._realtime.restore()
-            if self._gc_idle is not None:
-                self._gc_idle.stop()
-            self._account_pending_skips()
-            self._flush_windows()
-            self._flush_log()
-            with self._lock:
-                if self._state is not SchedulerState.FAILED:
-                    self._state = SchedulerState.CLOSED
-            tasks = self._task_list()
-            self._events.log.info(  # bound: _start binds it before anything can fail
-                "scheduler_stopped",
-                reason=self._stop_reason if not cancelled else "cancelled",
-                cycles=sum(t.telemetry.runs for t in tasks),
-                skipped=sum(t.telemetry.skipped for t in tasks),
-                faults=sum(t.telemetry.faults for t in tasks),
-                overruns=sum(t.telemetry.overruns for t in tasks),
-                loop_stalls=self._stalls,
-                congested_wakes=self._congested,
-                clock_steps=self._clock_steps,
-                **self._lead_fields(),
-                **(
-                    {"early_starts": sum(t.telemetry.early_starts() for t in tasks)}
-                    if self._lead is not None
-                    else {}
-                ),
-            )
-
-    def _account_pending_skips(self) -> None:
-        # Slots abandoned just before the last run are normally reported on the next
-        # dispatch; at stop there is none, so they go into the final account here, with
-        # the slots of a pause still going on.
-        now = self._now()
-        for group in self._grid_groups:
-            grid = group.grid
-            if grid is not None:
-                for i, skipped in grid.take_pending_skips():
-                    group.cyclic[i].telemetry.add_skipped(skipped)
-                for i, task in group.cyclic.items():
-                    if task.paused and i in grid:
-                        self._account_left(task, *grid.remove(i, now))
-        for task in self._task_list():  # slots skipped while disabled, not yet reported
-            self._account_left(task)
