@@ -10,6 +10,7 @@ import uvloop
 from structlog.testing import capture_logs
 
 import gridtick
+import gridtick.testing
 from gridtick._congestion import WakeJournal, split_wake
 
 P = 1_000_000
@@ -119,3 +120,79 @@ def test_uvloop_has_no_split() -> None:
 
     stats = uvloop.run(main())
     assert (stats.split, stats.host, stats.loop, stats.wakes) == (False, None, None, 0)
+
+
+async def _stalls(**virtual: object) -> tuple[gridtick.WakeStats, list[dict[str, object]]]:
+    vt = gridtick.testing.VirtualTime(**virtual)  # type: ignore[arg-type]
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(lambda: None, period_ns=P, name="tick")
+    with capture_logs() as logs:
+        await vt.run(sched, 100 * P)
+    return sched.wake_stats(), logs
+
+
+def _late_at(slot: int, late_ns: int, usual_ns: int) -> object:
+    expiry = 1_000_000_000 + slot * P  # VirtualTime starts at 1 s; the epoch is the start
+    return lambda e: late_ns if e == expiry else usual_ns
+
+
+@pytest.mark.asyncio
+async def test_a_stall_the_host_made_is_counted_as_the_host_s() -> None:
+    """A wake the host delivered 2.5 ms late (the loop idle): a host stall, both parts logged."""
+    wakes, logs = await _stalls(wake_latency_ns=_late_at(40, 2_500_000, 20_000))
+    (stalled,) = [e for e in logs if e["event"] == "loop_stalled"]
+    assert stalled["missed_ticks"] == 2 and stalled["blocked_ns"] == 2_500_000
+    assert (stalled["host_ns"], stalled["loop_ns"]) == (2_500_000, 0)
+    assert (wakes.stalls, wakes.host_stalls) == (1, 1)
+    (stopped,) = [e for e in logs if e["event"] == "scheduler_stopped"]
+    assert (stopped["loop_stalls"], stopped["host_stalls"]) == (1, 1)
+
+
+@pytest.mark.asyncio
+async def test_a_stall_the_loop_made_is_not_the_host_s() -> None:
+    """A wake that waited 2.5 ms behind other callbacks (the host on time): the loop's."""
+    wakes, logs = await _stalls(
+        wake_latency_ns=20_000, loop_delay_ns=_late_at(40, 2_500_000, 0)
+    )
+    (stalled,) = [e for e in logs if e["event"] == "loop_stalled"]
+    assert stalled["missed_ticks"] == 2 and stalled["blocked_ns"] == 2_520_000
+    assert (stalled["host_ns"], stalled["loop_ns"]) == (20_000, 2_500_000)
+    assert (wakes.stalls, wakes.host_stalls) == (1, 0)
+    (stopped,) = [e for e in logs if e["event"] == "scheduler_stopped"]
+    assert (stopped["loop_stalls"], stopped["host_stalls"]) == (1, 0)
+
+
+@pytest.mark.realtime
+def test_uvloop_counts_stalls_but_not_whose() -> None:
+    """Without the split a stall is counted; whose it was is not said (None, no fields)."""
+
+    async def main() -> tuple[gridtick.WakeStats, list[dict[str, object]]]:
+        sched = gridtick.Scheduler(log_window=None)
+        sched.add_cyclic(lambda: time.sleep(0.004), period_ns=P, name="blocking")
+        with capture_logs() as logs:
+            await sched.run(0.05)
+        return sched.wake_stats(), logs
+
+    wakes, logs = uvloop.run(main())
+    assert wakes.stalls >= 1 and wakes.host_stalls is None
+    stalled = [e for e in logs if e["event"] == "loop_stalled"]
+    assert stalled and all("host_ns" not in e for e in stalled)
+    (stopped,) = [e for e in logs if e["event"] == "scheduler_stopped"]
+    assert "host_stalls" not in stopped
+
+
+@pytest.mark.asyncio
+async def test_a_stall_through_a_precision_wake_is_split_against_the_armed_time() -> None:
+    """With a 100 µs lead, the host part runs from the armed expiry, before the grid point."""
+    armed = 1_000_000_000 + 40 * P - 100_000  # the timer expires 100 µs before the point
+    vt = gridtick.testing.VirtualTime(
+        wake_latency_ns=lambda e: 2_500_000 if e == armed else 20_000
+    )
+    sched = vt.scheduler(log_window=None, lead="100us")
+    sched.add_cyclic(lambda: None, period_ns=P, name="tick")
+    with capture_logs() as logs:
+        await vt.run(sched, 100 * P)
+    (stalled,) = [e for e in logs if e["event"] == "loop_stalled"]
+    assert stalled["blocked_ns"] == 2_400_000  # after the grid point the tick was armed for
+    assert (stalled["host_ns"], stalled["loop_ns"]) == (2_500_000, 0)
+    assert (sched.wake_stats().stalls, sched.wake_stats().host_stalls) == (1, 1)

@@ -143,20 +143,26 @@ class EventLog:
                 {"loop_ns": loop_ns, "host_ns": host_ns, "congested_wakes": congested},
             )
 
-    def loop_stalled(self, blocked_ns: int, missed_ticks: int, stalls: int) -> None:
+    def loop_stalled(
+        self,
+        blocked_ns: int,
+        missed_ticks: int,
+        stalls: int,
+        parts: tuple[int, int] | None = None,
+    ) -> None:
         """The loop was blocked past a tick. A stall longer than the last one logged is
-        logged even inside the interval: the worst must not hide behind a small one."""
+        logged even inside the interval: the worst must not hide behind a small one.
+        ``parts``: the wake's ``(host, loop)`` parts, where measured (see ``_congestion``)."""
         key = ("", "loop_stalled")
         worse = blocked_ns > self._worst_stall_ns
         if self._throttled(key) and not worse:
             return
         self._last_logged[key] = self._tnow()
         self._worst_stall_ns = blocked_ns
-        self.defer(
-            "warning",
-            "loop_stalled",
-            {"blocked_ns": blocked_ns, "missed_ticks": missed_ticks, "stalls": stalls},
-        )
+        fields = {"blocked_ns": blocked_ns, "missed_ticks": missed_ticks, "stalls": stalls}
+        if parts is not None:
+            fields["host_ns"], fields["loop_ns"] = parts
+        self.defer("warning", "loop_stalled", fields)
 
     # -- windows
 

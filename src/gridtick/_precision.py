@@ -250,7 +250,8 @@ class PrecisionWake(Dispatcher):
                 self._fold_scheduled = True
                 self._call_soon(self._fold)
             if expirations > 1 or (self._stall_ns and woke - target > self._stall_ns):
-                self._loop_stalled(expirations, now)  # before a re-arm resets the count
+                # before a re-arm resets the count
+                self._loop_stalled(expirations, now, lead.armed_ns)
             if lead.auto and lead.learn(late_armed) and self._timer is not None:
                 self._rearm_lead(target + base)
             if self._postponed:  # background work that waited for this wake's runs

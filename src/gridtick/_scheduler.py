@@ -243,6 +243,7 @@ class Scheduler(StartStop):
         self._ticks = 0  # master timer expirations since it was armed
         self._tick_origin_ns = 0
         self._stalls = 0  # wakes that found merged ticks
+        self._host_stalls = 0
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
         self._postponed = []
@@ -320,7 +321,7 @@ class Scheduler(StartStop):
         """The master timer's wakes: lateness and, on asyncio, its host and loop parts."""
         self._fold_wakes()
         lateness, host, loop = (h.summary() for h in self._wake_hists)
-        split = self._probe is not None or bool(host.count)
+        split = self._wake_split_measured()
         lead = self._lead
         if lead is not None:
             lead.fold()
@@ -336,6 +337,8 @@ class Scheduler(StartStop):
             preempted_spins=0 if lead is None else lead.preempted,
             late_wakes=0 if lead is None else lead.late_wakes,
             early_starts=sum(t.telemetry.early_starts() for t in self._task_list()),
+            stalls=self._stalls,
+            host_stalls=self._host_stalls if split else None,
         )
 
     def run_in_thread(self, **options: Any) -> ThreadRun:

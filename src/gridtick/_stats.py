@@ -245,6 +245,14 @@ class WakeStats:
     """Wakes that arrived after the grid point despite the lead (count)."""
     early_starts: int = 0
     """Runs whose start lies before their nominal time, over every task (count; 0)."""
+    stalls: int = 0
+    """Wakes that found merged ticks, or came later than ``stall_threshold`` (count):
+    the ``loop_stalled`` events, throttled in the log, all counted here."""
+    host_stalls: int | None = None
+    """Of those, the ones the host owed: at least half of the wake's lateness was its
+    host part (the process slept through the expiry: a vCPU or CPU given to another,
+    a deep idle state), the rest the loop's (callbacks or blocking code ran through
+    it) (count; ``None`` where the split is not measured)."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts (JSON-serialisable)."""
@@ -260,6 +268,8 @@ class WakeStats:
             "preempted_spins": self.preempted_spins,
             "late_wakes": self.late_wakes,
             "early_starts": self.early_starts,
+            "stalls": self.stalls,
+            "host_stalls": self.host_stalls,
         }
 
 

@@ -107,6 +107,7 @@ class Upkeep:
     _ticks: int  # master timer expirations since it was armed
     _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
     _stalls: int
+    _host_stalls: int  # stalls whose wake was mostly the host's (see _loop_stalled)
     _to_fold: collections.deque[TaskTelemetry]
     _fold_scheduled: bool
     _fold_budget_ns: int
@@ -184,11 +185,31 @@ class Upkeep:
         self._congested += 1
         self._events.loop_congested(late - host, host, self._congested)
 
-    def _loop_stalled(self, expirations: int, now: int) -> None:
-        # The first tick of this wake was due at `first`; the loop was blocked since.
+    def _wake_split_measured(self) -> bool:
+        """Whether wakes are (or were, before the stop removed the probe) split."""
+        return self._probe is not None or bool(self._wake_host) or self._wake_hists[1].count > 0
+
+    def _loop_stalled(self, expirations: int, now: int, armed_early_ns: int = 0) -> None:
+        """Count and log a stalled wake, and say whose it was where the split is measured.
+
+        The first tick of this wake was due at ``first``; the wake came ``now - first``
+        after it. Its host part is the timer's expiry (``armed_early_ns`` before the
+        tick with a precision wake) to the selector's return, as for any wake (see
+        ``_congestion``); the stall is the host's when that part is at least half of it
+        (the process slept through the expiry), else the loop's (it was busy).
+        """
         first = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
+        blocked = now - first
         self._stalls += 1
-        self._events.loop_stalled(now - first, expirations - 1, self._stalls)
+        probe = self._probe
+        parts = None
+        if probe is not None and blocked >= 0:
+            expiry = first - armed_early_ns
+            host = split_wake(now - expiry, expiry, probe.call_ns, probe.return_ns)
+            parts = (host, now - expiry - host)
+            if host >= parts[1]:
+                self._host_stalls += 1
+        self._events.loop_stalled(blocked, expirations - 1, self._stalls, parts)
 
     def _emit(self, record: CycleRecord) -> None:
         if self._log_cycles:
