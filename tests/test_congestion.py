@@ -151,9 +151,7 @@ async def test_a_stall_the_host_made_is_counted_as_the_host_s() -> None:
 @pytest.mark.asyncio
 async def test_a_stall_the_loop_made_is_not_the_host_s() -> None:
     """A wake that waited 2.5 ms behind other callbacks (the host on time): the loop's."""
-    wakes, logs = await _stalls(
-        wake_latency_ns=20_000, loop_delay_ns=_late_at(40, 2_500_000, 0)
-    )
+    wakes, logs = await _stalls(wake_latency_ns=20_000, loop_delay_ns=_late_at(40, 2_500_000, 0))
     (stalled,) = [e for e in logs if e["event"] == "loop_stalled"]
     assert stalled["missed_ticks"] == 2 and stalled["blocked_ns"] == 2_520_000
     assert (stalled["host_ns"], stalled["loop_ns"]) == (20_000, 2_500_000)
