@@ -376,9 +376,19 @@ def test_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "thresholds",
         "tasks",
         "violations",
+        "schedulers",
         "ok",
         "exit_code",
     }
+    assert doc["schedulers"] == [
+        {
+            "pid": 100,
+            "scheduler": "main",
+            "reason": "stop",
+            "loop_stalls": None,
+            "host_stalls": None,
+        }
+    ]
     assert doc["schema"] == "gridtick.audit/1" and doc["ok"] is True and doc["exit_code"] == 0
     assert doc["thresholds"] == {
         "max_drift_ns_per_cycle": 1000.0,

@@ -113,9 +113,13 @@ def _process(rng: random.Random, pid: int, host: str | None, tasks: int, n: int)
         started(pid=pid),
         *interleave(*streams),
         *tail,
-        stopped(pid=pid),
+        {**stopped(pid=pid), **rng.choice(_STALLS)},
     ]
     return [_who(e, host) for e in events]
+
+
+_STALLS: list[dict[str, int]] = [{}, {"loop_stalls": 3}, {"loop_stalls": 5, "host_stalls": 4}]
+"""What a ``scheduler_stopped`` says of its stalls: nothing (old logs), no split, a split."""
 
 
 def mixed_log(path: Path, seed: int, *, bad: str | bytes | None = None) -> Path:

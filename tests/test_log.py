@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable
+from typing import Any
 
+import pytest
 import structlog
 
+import gridtick
 from gridtick._log import FOREVER, EventLog
 from gridtick._telemetry import TaskTelemetry
+from gridtick.testing import VirtualTime
 
 P = 1_000_000
 
@@ -39,7 +43,8 @@ def test_window_summaries_are_taken_in_slices_each_task_once() -> None:
         passes, more = 0, True
         while more:
             passes += 1
-            more = log.flush_windows_until(telemetries, tnow() + 250)
+            deadline = tnow() + 250
+            more = log.flush_windows_while(telemetries, lambda d=deadline: tnow() < d)
             # no new window is due until this one is summarized
             assert log.next_window_ns == (FOREVER if more else log.window_start_ns + 10_000)
     windows = [e for e in logs if e["event"] == "cycle_window"]
@@ -56,10 +61,59 @@ def test_final_flush_finishes_the_window_in_progress_then_the_last() -> None:
         log = EventLog(None, "s", 10_000, tnow)
         log.start(lambda: None)
         telemetries = _ran_once(4)
-        assert log.flush_windows_until(telemetries, 0)  # one task done, three left
+        assert log.flush_windows_while(telemetries, lambda: False)  # one done, three left
         for telemetry in telemetries:  # runs after the window ended
             telemetry.record(2 * P + 10, 2 * P + 20, 0, 10, 0, False, False)
         log.flush_windows(telemetries)
     windows = [(e["task"], e["cycles"]) for e in logs if e["event"] == "cycle_window"]
     # t0's first window closed before its second run; the others' took it in
     assert windows == [("t0", 1), ("t1", 2), ("t2", 2), ("t3", 2), ("t0", 1)]
+
+
+async def _summaries_costing(
+    monkeypatch: pytest.MonkeyPatch, cost_ns: int
+) -> tuple[gridtick.Scheduler, list[dict[str, Any]], list[int]]:
+    """Three 1 kHz tasks, windows every 50 ms, each summary taking ``cost_ns`` of (virtual)
+    CPU time; the instants the summaries were taken at."""
+    vt = VirtualTime(wake_latency_ns=20_000)
+    taken: list[int] = []
+    take_window = TaskTelemetry.take_window
+
+    def costly(self: TaskTelemetry, start_ns: int, end_ns: int) -> Any:
+        taken.append(vt.now_ns())
+        vt.consume(cost_ns)
+        return take_window(self, start_ns, end_ns)
+
+    monkeypatch.setattr(TaskTelemetry, "take_window", costly)
+    sched = vt.scheduler(log_window=0.05)
+    for name in ("a", "b", "c"):
+        sched.add_cyclic(lambda: None, period_ns=P, name=name)
+    with structlog.testing.capture_logs() as logs:
+        await vt.run(sched, 200 * P)
+    return sched, logs, taken
+
+
+@pytest.mark.asyncio
+async def test_window_summaries_never_run_through_a_tick(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Summaries of 0.6 ms each, three per window: one per tick gap, and no tick waits
+    (back to back, the three held the loop 1.8 ms and a tick waited 0.8 ms per window)."""
+    sched, logs, taken = await _summaries_costing(monkeypatch, 600_000)
+    windows = [e for e in logs if e["event"] == "cycle_window"]
+    assert len(windows) == 4 * 3  # 200 ms: three windows while running, one at stop
+    assert {(w["task"], w["skipped"]) for w in windows} == {(t, 0) for t in "abc"}
+    stats = sched.stats().values()
+    assert [s.skipped_slots for s in stats] == [0, 0, 0]
+    assert {s.lateness.max_ns for s in stats} == {20_000}  # no tick waited behind one
+    assert not [e for e in logs if e["event"] == "loop_stalled"]
+    running = taken[: 3 * 3]  # the final account at stop takes what is left at once
+    gaps = {(t - 1_000_000_000) // P for t in running}  # the tick gap each was taken in
+    assert len(gaps) == len(running)  # never two in one gap
+
+
+@pytest.mark.asyncio
+async def test_cheap_window_summaries_go_in_one_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Summaries that fit in the room before the next tick are all taken in one gap."""
+    _, logs, taken = await _summaries_costing(monkeypatch, 50_000)
+    assert len([e for e in logs if e["event"] == "cycle_window"]) == 12
+    window = taken[:3]
+    assert len({(t - 1_000_000_000) // P for t in window}) == 1

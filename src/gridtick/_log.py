@@ -181,8 +181,8 @@ class EventLog:
         if not self.window_ns or self.log is None:
             return
         if self._window_todo:
-            self.flush_windows_until((), FOREVER)  # the window in progress
-        self.flush_windows_until(telemetries, FOREVER)
+            self.flush_windows_while((), _always)  # the window in progress
+        self.flush_windows_while(telemetries, _always)
 
     def flush_window_of(self, telemetry: TaskTelemetry) -> None:
         """One task's ``cycle_window`` up to now (its segment or its life ends): taken at
@@ -194,14 +194,18 @@ class EventLog:
             wake = self.wake_fields() if self.wake_fields is not None else {}
             self.defer("info", "cycle_window", {"task": telemetry.name, **window, **wake})
 
-    def flush_windows_until(self, telemetries: Iterable[TaskTelemetry], deadline_ns: int) -> bool:
-        """Summarize the window that ended, task by task, until ``deadline_ns``.
+    def flush_windows_while(
+        self, telemetries: Iterable[TaskTelemetry], go_on: Callable[[], bool]
+    ) -> bool:
+        """Summarize the window that ended, task by task: the first at once, each further
+        one while ``go_on()`` (asked after each summary).
 
         The window ends when the first call is made (``telemetries`` is read then);
         every task's summary carries that end, and counts the runs accounted by the
         time its own summary is taken. Returns whether tasks are left, for a later call:
-        with many tasks, summarizing them all at once (folding and logging each) would
-        block the loop for milliseconds.
+        a summary folds the task's runs and computes its statistics (about a
+        millisecond for a 1 kHz task on a slow machine), so summarizing them all at
+        once would run through ticks.
         """
         if not self.window_ns or self.log is None:
             return False
@@ -219,8 +223,12 @@ class EventLog:
             window = telemetry.take_window(start, end)
             if window is not None:
                 self.log.info("cycle_window", task=telemetry.name, **window, **wake)
-            if todo and self._tnow() >= deadline_ns:
+            if todo and not go_on():
                 return True
         self.window_start_ns = end
         self.next_window_ns = end + self.window_ns
         return False
+
+
+def _always() -> bool:
+    return True

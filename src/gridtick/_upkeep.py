@@ -338,12 +338,29 @@ class Upkeep:
             self._events.flush_windows(t.telemetry for t in list(self._by_name.values()))
 
     @loop_callback
-    def _flush_windows_soon(self) -> None:
-        # While running: a fold budget's worth of tasks per loop pass, so summarizing
-        # many tasks never blocks a tick for long (ticks are served between passes).
+    def _flush_windows_soon(self, when: str = "soon") -> None:
+        """Log the window summaries that are due: background work that yields to the grid.
+
+        A summary costs a task's fold and statistics (~1 ms for a 1 kHz task on a slow
+        VM), more than the room before most ticks. So, as log flushes: held while the
+        next slot is near, then after a wake the first summary at once and each further
+        one while the room before the next slot holds the last one's cost (at least a
+        fold budget); the rest after the next wake. Two summaries back to back no longer
+        run through a whole tick.
+        """
         if self._state is not SchedulerState.RUNNING:
             return  # the final account at stop does what is left
-        deadline = self._tnow() + self._fold_budget_ns
+        if when == "soon" and self._yield_to_grid(self._flush_windows_soon, ("wake",)):
+            return
+        budget, tnow, idle = self._fold_budget_ns, self._tnow, self._idle_ns
+        last = tnow()
+
+        def room() -> bool:  # asked after each summary: the next one's estimated cost
+            nonlocal last
+            now = tnow()
+            cost, last = now - last, now
+            return idle() >= max(budget, cost)
+
         telemetries = [t.telemetry for t in list(self._by_name.values())]
-        if self._events.flush_windows_until(telemetries, deadline):
-            self._call_soon(self._flush_windows_soon)
+        if self._events.flush_windows_while(telemetries, room):
+            self._postponed.append((self._flush_windows_soon, ("wake",)))

@@ -22,7 +22,16 @@ from ._units import UsageError
 if TYPE_CHECKING:
     from .audit import _Options
 
-__all__ = ["SCHEMA", "console", "document", "format_drift", "plot", "table", "write_json"]
+__all__ = [
+    "SCHEMA",
+    "console",
+    "document",
+    "format_drift",
+    "plot",
+    "stall_lines",
+    "table",
+    "write_json",
+]
 
 SCHEMA = "gridtick.audit/1"
 
@@ -117,6 +126,29 @@ def _split_cells(r: TaskReport) -> tuple[Any, ...]:
         _us(parts.dispatch_mean_ns),
         Text(f"{bound}-bound", style="bold yellow" if bound == "loop" else ""),
     )
+
+
+def _stopped(scanned: Partial, reports: Sequence[TaskReport]) -> list[tuple[Any, ...]]:
+    """``(host, pid, scheduler, reason, loop_stalls, host_stalls)`` of each reported
+    task's scheduler that logged ``scheduler_stopped``, in key order."""
+    procs = sorted({(r.host, r.pid, r.scheduler) for r in reports})
+    return [(*proc, *scanned.stops[proc]) for proc in procs if proc in scanned.stops]
+
+
+def stall_lines(scanned: Partial, reports: Sequence[TaskReport]) -> list[str]:
+    """A line per scheduler whose wakes stalled, and whose the stalls were, if measured."""
+    out = []
+    for host, pid, scheduler, _reason, stalls, host_stalls in _stopped(scanned, reports):
+        if not stalls:
+            continue
+        where = f"pid {pid}" + (f", host {host}" if host else "")
+        whose = (
+            "whose not measured (no wake split: uvloop, or a log before 0.2)"
+            if host_stalls is None
+            else f"{host_stalls} the host's, {stalls - host_stalls} the loop's"
+        )
+        out.append(f"stalls: scheduler {scheduler!r} ({where}): {stalls} wake(s), {whose}")
+    return out
 
 
 def _task_json(r: TaskReport, ok: bool, hosts: bool) -> dict[str, Any]:
@@ -217,6 +249,17 @@ def document(
                 "message": v.message,
             }
             for v in violations
+        ],
+        "schedulers": [
+            {
+                **({"host": host or None} if hosts else {}),
+                "pid": pid,
+                "scheduler": scheduler,
+                "reason": reason,
+                "loop_stalls": stalls,
+                "host_stalls": host_stalls,
+            }
+            for host, pid, scheduler, reason, stalls, host_stalls in _stopped(scanned, reports)
         ],
         "ok": not violations,
         "exit_code": 1 if violations else 0,

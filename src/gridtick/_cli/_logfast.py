@@ -51,6 +51,7 @@ class Cycle(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
 
 _EXTRA: Final[dict[str, tuple[str, ...]]] = {
     "scheduler_started": ("timebase",),
+    "scheduler_stopped": ("loop_stalls", "host_stalls"),
     "cycle_window": (
         "drift_ci_ns_per_cycle",
         "split_cycles",

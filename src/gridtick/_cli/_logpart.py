@@ -20,19 +20,24 @@ from ._logschema import (
     TaskKey,
     Where,
     checked,
+    count_of,
     host_of,
     optional,
     timebase_of,
 )
 from ._logwin import WindowAcc
 
-__all__ = ["HANDLERS", "Name", "Partial", "Proc", "clash_message", "new_cycles"]
+__all__ = ["HANDLERS", "Name", "Partial", "Proc", "Stop", "clash_message", "new_cycles"]
 
 Name = tuple[str, int, str, str]
 """``(host, pid, scheduler, task)``: a task name, whichever instance."""
 
 Proc = tuple[str, int, str]
 """``(host, pid, scheduler)``: one scheduler of one process."""
+
+Stop = tuple[str, int | None, int | None]
+"""``(reason, loop_stalls, host_stalls)`` of a ``scheduler_stopped`` (``None``: not in the
+log; ``host_stalls`` only where the scheduler split its wakes, from 0.2)."""
 
 
 @dataclass(slots=True)
@@ -56,6 +61,8 @@ class Partial:
     """``(host, pid, scheduler)`` -> ``timebase`` of its ``scheduler_started``."""
     started: dict[Proc, Where] = field(default_factory=dict)
     """Where each scheduler's ``scheduler_started`` is."""
+    stops: dict[Proc, Stop] = field(default_factory=dict)
+    """Each scheduler's ``scheduler_stopped``: its reason and stalls (``Stop``)."""
     clashes: list[tuple[Proc, Where, Where]] = field(default_factory=list)
     """A ``scheduler_started`` seen again: the key, the first and the second."""
     removed: dict[Name, int] = field(default_factory=dict)
@@ -132,6 +139,7 @@ class Partial:
             self.anomalies.setdefault(mine(key), AnomalyAcc()).extend(a)
         self.modes.update(later.modes)
         self.timebases.update(later.timebases)
+        self.stops.update(later.stops)
         for proc, at in later.started.items():
             first = self.started.get(proc)
             if first is None:
@@ -193,11 +201,18 @@ def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
 
 
 def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
-    # scheduler_stopped: its totals span all tasks; task_added: a new instance shows
-    # itself by its own events (a re-added name may be logged before the old one's
-    # task_removed, so the add itself does not split instances).
+    # task_added: a new instance shows itself by its own events (a re-added name may be
+    # logged before the old one's task_removed, so the add itself does not split
+    # instances).
     checked(obj["event"], obj, *at)
     host_of(obj["event"], obj, *at)
+
+
+def _on_stopped(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, reason, _cycles = checked("scheduler_stopped", obj, *at)
+    proc = (host_of("scheduler_stopped", obj, *at), pid, scheduler)
+    stalls = count_of("scheduler_stopped", "loop_stalls", obj, *at)
+    part.stops[proc] = (reason, stalls, count_of("scheduler_stopped", "host_stalls", obj, *at))
 
 
 def _on_slot_skipped(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
@@ -297,7 +312,7 @@ Handler = Callable[[Partial, dict[str, Any], Where, bool], None]
 HANDLERS: Final[dict[str, Handler]] = {
     "cycle_window": _on_window,
     "scheduler_started": _on_started,
-    "scheduler_stopped": _on_checked,
+    "scheduler_stopped": _on_stopped,
     "slot_skipped": _on_slot_skipped,
     "task_overrun": _on_overrun,
     "task_failed": _on_failed,

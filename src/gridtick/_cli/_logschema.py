@@ -264,6 +264,14 @@ def optional(event: str, obj: dict[str, Any], path: str, line: int) -> list[Any]
     return out
 
 
+def count_of(event: str, name: str, obj: dict[str, Any], path: str, line: int) -> int | None:
+    """An optional count field (``None`` when absent: older logs, or not measured), validated."""
+    value = obj.get(name)
+    if value is not None and not _fits(value, COUNT):
+        raise _bad(event, name, COUNT, value, path, line)
+    return value
+
+
 def host_of(event: str, obj: dict[str, Any], path: str, line: int) -> str:
     """An event's ``host`` (``""`` when absent: a log written before 0.2), validated."""
     host = obj.get("host", "")

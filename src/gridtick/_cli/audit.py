@@ -58,6 +58,8 @@ is drifting when ``|drift| - drift_ci > max``),
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
+     "schedulers": [{"host": str|null, "pid": int, "scheduler": str, "reason": str,
+                     "loop_stalls": int|null, "host_stalls": int|null}],
      "ok": bool, "exit_code": 0|1,
      "phase": [{"task": str, "period_ns": int, "timebase": str,
                 "a": {"host": str|null, "pid": int, "scheduler": str}, "b": {...},
@@ -65,6 +67,11 @@ is drifting when ``|drift| - drift_ci > max``),
                 "abs_ns": {"p50": int|null, "p99": int|null, "max": int|null}}]}
 
 ``host`` only when the logs carry it; ``phase`` only with ``--phase`` (``_logphase``).
+
+``schedulers``: each reported task's scheduler that logged ``scheduler_stopped``, with
+its stalled wakes (``loop_stalls``, ``null`` if not in the log) and of those the host's
+(``host_stalls``, ``null`` where the scheduler did not split its wakes: uvloop, or a log
+before 0.2); the text output gives a line per scheduler whose wakes stalled.
 
 ``lateness_split`` (from ``cycle_window``, where the scheduler measured its wakes:
 asyncio, not uvloop) says how much of the mean lateness was the host's wake latency,
@@ -363,6 +370,8 @@ def _run(args: argparse.Namespace) -> int:
     else:
         summary = f"{len(reports)} task(s) within thresholds"
     console.print(Text(summary), soft_wrap=True)
+    for line in _auditout.stall_lines(scanned, reports):
+        console.print(Text(line), soft_wrap=True)
     phase = None
     if o.phase:
         runs = {

@@ -1,0 +1,92 @@
+"""gridtick audit: each scheduler's stalled wakes, and how many of them the host owed."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+from structlog.testing import capture_logs
+
+from auditlogs import grid_log, one_error, report, run_audit, stopped, write
+from gridtick.testing import VirtualTime
+
+P = 1_000_000
+START = 1_000_000_000  # VirtualTime's clock at the start: the epoch
+
+
+async def _stalled_log(path: Path) -> Path:
+    """200 ms of a 1 kHz task: the host delivers slot 40's wake 2.5 ms late, and the loop
+    keeps slot 120's waiting 3.5 ms behind other callbacks."""
+    vt = VirtualTime(
+        wake_latency_ns=lambda e: 2_500_000 if e == START + 40 * P else 20_000,
+        loop_delay_ns=lambda e: 3_500_000 if e == START + 120 * P else 0,
+    )
+    sched = vt.scheduler(log_window=0.05, log_cycles=True, name="main")
+    sched.add_cyclic(lambda: None, period_ns=P, name="tick")
+    with capture_logs() as logs:
+        await vt.run(sched, 200 * P)
+    pid = os.getpid()
+    events: list[dict[str, Any]] = [
+        {"pid": pid, **{k: v for k, v in e.items() if k != "log_level"}} for e in logs
+    ]
+    return write(path, events)
+
+
+@pytest.mark.asyncio
+async def test_the_report_says_whose_the_stalls_were(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """One stall the host's, one the loop's: in the JSON and as a line of the text."""
+    log = await _stalled_log(tmp_path / "run.jsonl")
+    code, doc = report(capsys, log)
+    assert code == 0
+    host = doc["tasks"][0]["host"]  # the scheduler's own (a bound field)
+    assert doc["schedulers"] == [
+        {
+            "host": host,
+            "pid": os.getpid(),
+            "scheduler": "main",
+            "reason": "duration",
+            "loop_stalls": 2,
+            "host_stalls": 1,
+        }
+    ]
+    assert run_audit(log) == 0
+    out = capsys.readouterr().out
+    assert (
+        f"stalls: scheduler 'main' (pid {os.getpid()}, host {host}): 2 wake(s), "
+        "1 the host's, 1 the loop's" in out
+    )
+
+
+def test_a_log_without_the_stall_fields_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Older logs: no counts (null) and no line; stalls without a split: not measured."""
+    code, doc = report(capsys, grid_log(tmp_path / "old.jsonl"))
+    assert code == 0
+    assert [(s["loop_stalls"], s["host_stalls"]) for s in doc["schedulers"]] == [(None, None)]
+    grid = grid_log(tmp_path / "ok.jsonl").read_text().splitlines()
+    log = write(tmp_path / "uv.jsonl", [*grid[:-1], {**stopped(), "loop_stalls": 4}])
+    assert run_audit(log) == 0
+    out = capsys.readouterr().out
+    assert "stalls: scheduler 'main' (pid 100): 4 wake(s), whose not measured" in out
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "shown"),
+    [("host_stalls", "x", '"x"'), ("loop_stalls", -1, "-1"), ("host_stalls", 1.5, "1.5")],
+)
+def test_a_bad_stall_count_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str, value: object, shown: str
+) -> None:
+    """Exit 2, the field and the rule named, the line given."""
+    grid = grid_log(tmp_path / "ok.jsonl").read_text().splitlines()
+    log = write(tmp_path / "bad.jsonl", [*grid[:-1], {**stopped(), field: value}])
+    assert run_audit(log) == 2
+    assert one_error(capsys) == (
+        f"gridtick audit: error: {log}:{len(grid)}: scheduler_stopped event: "
+        f'"{field}" must be an integer >= 0 (got {shown})'
+    )
