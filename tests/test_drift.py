@@ -283,3 +283,39 @@ async def test_legacy_drift_interval_is_tight() -> None:
     s = sched.stats()["t"]
     assert s.drift_ns_per_cycle == pytest.approx(100_000)
     assert s.drift_ci_ns_per_cycle == pytest.approx(0.0, abs=1e-6)
+
+
+def test_kept_pair_slopes_give_the_fit_of_all_pairs() -> None:
+    """The fit that reuses the last fit's pairwise slopes equals the fit of every pair afresh,
+    as the segment grows block by block and across level changes."""
+    from gridtick._drift import _theil_sen
+
+    rng = random.Random(7)
+    blocks = MedianBlocks()
+    x = 0
+    for _ in range(400):
+        ys = [
+            rng.randint(-50_000, 300_000) + (10**7 if rng.random() < 0.01 else 0)
+            for _ in range(rng.randint(1, 150))
+        ]
+        blocks.add_run(x, ys)
+        x += len(ys)
+        if blocks.count >= MIN_CYCLES:
+            assert blocks.robust() == _theil_sen(*blocks.points(), blocks.count)
+
+
+def test_rank_in_two_sorted_lists() -> None:
+    """Every rank of the union of two sorted lists, ties and empty sides included."""
+    from gridtick._drift import _kth
+
+    rng = random.Random(3)
+    for _ in range(300):
+        a = sorted(
+            rng.choice([0.5, 1.0, 2.0, 3.5]) * rng.randint(-3, 3)
+            for _ in range(rng.randint(0, 12))
+        )
+        b = sorted(
+            rng.choice([0.5, 1.0, 2.0]) * rng.randint(-3, 3) for _ in range(rng.randint(0, 6))
+        )
+        union = sorted(a + b)
+        assert [_kth(a, b, k) for k in range(len(union))] == union

@@ -72,7 +72,8 @@ x is the centre of its runs inside the segment.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 
 __all__ = ["MAX_BLOCKS", "MIN_CYCLES", "WANDER", "MedianBlocks", "drift_ci"]
 
@@ -113,7 +114,7 @@ _Entry = tuple[int, int, int]
 class MedianBlocks:
     """Block medians of one series ``y(x)`` over consecutive ``x`` (see the module docstring)."""
 
-    __slots__ = ("_cache", "_entries", "_first", "_last", "_level")
+    __slots__ = ("_cache", "_entries", "_first", "_last", "_level", "_pairs", "_points")
 
     def __init__(self) -> None:
         self._first = 0
@@ -121,6 +122,8 @@ class MedianBlocks:
         self._level = 0
         self._entries: list[_Entry] = []
         self._cache: tuple[float, float] | None = None
+        self._pairs = _PairSlopes()  # the fit's pairwise slopes, kept for the next one
+        self._points: tuple[list[int], list[int]] | None = None  # points(), until a change
 
     def __repr__(self) -> str:
         return (
@@ -157,7 +160,7 @@ class MedianBlocks:
             raise ValueError(f"`x0` must be {self._last + 1}, after the last point (got {x0})")
         last = x0 + len(ys) - 1
         level = self._level_for(last)
-        self._cache = None
+        self._cache = self._points = None
         if level != self._level:
             self._level = level
             self._entries = self._canonical(self._entries, level)
@@ -173,7 +176,7 @@ class MedianBlocks:
         if not self._entries:
             self._first, self._last, self._level = later._first, later._last, later._level
             self._entries = list(later._entries)
-            self._cache = later._cache
+            self._cache, self._points = later._cache, None
             return
         if later._first != self._last + 1:
             raise ValueError(
@@ -182,7 +185,7 @@ class MedianBlocks:
             )
         level = self._level_for(later._last)
         self._entries = self._canonical([*self._entries, *later._entries], level)
-        self._level, self._last, self._cache = level, later._last, None
+        self._level, self._last, self._cache, self._points = level, later._last, None, None
 
     def _level_for(self, last: int) -> int:
         """The lowest level at which ``[first, last]`` spans at most ``MAX_BLOCKS`` blocks."""
@@ -239,7 +242,15 @@ class MedianBlocks:
         return out
 
     def points(self) -> tuple[list[int], list[int]]:
-        """The fit's points: ``(2x, median)`` per block of the level in use, ``x`` its centre."""
+        """The fit's points: ``(2x, median)`` per block of the level in use, ``x`` its centre.
+
+        Kept until a point is added (the lists are shared: not to be changed).
+        """
+        if self._points is None:
+            self._points = self._compute_points()
+        return self._points
+
+    def _compute_points(self) -> tuple[list[int], list[int]]:
         level, first, last = self._level, self._first, self._last
         size = _FANOUT**level
         xs: list[int] = []
@@ -298,23 +309,102 @@ class MedianBlocks:
         if n < MIN_CYCLES:
             return None
         if self._cache is None:
-            self._cache = _theil_sen(*self.points(), n)
+            self._cache = _theil_sen(*self.points(), n, self._pairs)
         return self._cache
 
 
-def _theil_sen(xs2: list[int], ys: list[int], n: int) -> tuple[float, float]:
-    """Theil-Sen slope of ``(xs2 / 2, ys)``, Sen's 95 % half-width plus the wander allowance."""
+_Ranked = tuple[list[float], list[float], Callable[[int], float]]
+"""The fit's points as floats and their pairwise slopes by rank."""
+
+
+class _PairSlopes:
+    """The sorted pairwise slopes among the fit's first points, for the next fit.
+
+    Between two fits of a growing segment only the last block's median moves and
+    a block is appended now and then: the points before them are the same, and so
+    are the slopes of every pair of them. Those are kept sorted (with the points
+    they come from, to check they are still the fit's first); a fit computes the
+    pairs that involve a later point only (a rank is found by bisection between
+    the two sorted lists). The same slopes as computing all pairs
+    afresh, so the same order statistics: ~95 pairs instead of ~1 100 for 48 blocks.
+    """
+
+    __slots__ = ("_last", "fx", "fy", "sorted")
+
+    def __init__(self) -> None:
+        self.fx: list[float] = []
+        self.fy: list[float] = []
+        self.sorted: list[float] = []
+        self._last: tuple[list[int], list[int], _Ranked] | None = None  # ranked_for's last
+
+    def ranked_for(self, xs2: list[int], ys: list[int]) -> _Ranked:
+        """The points as floats and ``ranked`` of them; kept for the same point lists
+        (``MedianBlocks.points()`` gives the same lists until a point is added)."""
+        last = self._last
+        if last is not None and last[0] is xs2 and last[1] is ys:
+            return last[2]
+        fx, fy = list(map(float, xs2)), list(map(float, ys))  # float arithmetic: 3x faster
+        answer = (fx, fy, self.ranked(fx, fy))
+        self._last = (xs2, ys, answer)
+        return answer
+
+    def ranked(self, fx: list[float], fy: list[float]) -> Callable[[int], float]:
+        """The pairwise slopes of the points ``(fx, fy)`` by rank (0-based, ascending).
+
+        The kept slopes and those of the moving points are two sorted lists; a rank is
+        found by bisection between them, without merging them.
+        """
+        m = len(fx)
+        kept = len(self.fx)
+        if kept > m or fx[:kept] != self.fx or fy[:kept] != self.fy:
+            kept = 0  # the points moved (a new level, a new segment): afresh
+            self.fx, self.fy, self.sorted = [], [], []
+        stable = max(kept, m - 2)  # the last points still move: kept apart
+        if stable > kept:  # pairs that reach into the newly stable points
+            self.sorted = sorted(self.sorted + _slopes(fx, fy, kept, stable))
+            self.fx, self.fy = fx[:stable], fy[:stable]
+        return partial(_kth, self.sorted, sorted(_slopes(fx, fy, stable, m)))
+
+
+def _kth(a: list[float], b: list[float], k: int) -> float:
+    """The ``k``-th smallest (0-based) of the union of the sorted lists ``a`` and ``b``."""
+    lo, hi = max(0, k + 1 - len(a)), min(k + 1, len(b))  # how many of b come first
+    while lo < hi:
+        i = (lo + hi) // 2  # i of b and k + 1 - i of a: too few of b if b[i] < a[k - i]
+        if b[i] < a[k - i]:
+            lo = i + 1
+        else:
+            hi = i
+    i = lo
+    j = k + 1 - i  # of a
+    if i == 0:
+        return a[j - 1]
+    if j == 0:
+        return b[i - 1]
+    return max(a[j - 1], b[i - 1])
+
+
+def _slopes(fx: list[float], fy: list[float], lo: int, hi: int) -> list[float]:
+    """The slopes of the pairs ``(i, j)``, ``i < j``, ``lo <= j < hi``."""
+    return [(fy[j] - fy[i]) / (fx[j] - fx[i]) for j in range(lo, hi) for i in range(j)]
+
+
+def _theil_sen(
+    xs2: list[int], ys: list[int], n: int, kept: _PairSlopes | None = None
+) -> tuple[float, float]:
+    """Theil-Sen slope of ``(xs2 / 2, ys)``, Sen's 95 % half-width plus the wander allowance.
+
+    ``kept``: the slopes of the last fit's points, to reuse those still the same.
+    """
     m = len(xs2)
-    fx, fy = list(map(float, xs2)), list(map(float, ys))  # float arithmetic: 3x faster
-    slopes = [(fy[j] - fy[i]) / (fx[j] - fx[i]) for i in range(m - 1) for j in range(i + 1, m)]
-    slopes.sort()
-    pairs = len(slopes)
+    at = (kept or _PairSlopes()).ranked_for(xs2, ys)[2]
+    pairs = m * (m - 1) // 2
     mid = pairs // 2
-    slope = 2 * (slopes[mid] if pairs % 2 else (slopes[mid - 1] + slopes[mid]) / 2)
+    slope = 2 * (at(mid) if pairs % 2 else (at(mid - 1) + at(mid)) / 2)
     c = _Z * math.sqrt(m * (m - 1) * (2 * m + 5) / 18)
     lower = max(1, math.floor((pairs - c) / 2))  # 1-based ranks of the interval's ends
     upper = min(pairs, math.ceil((pairs + c) / 2) + 1)
-    half = max(slope - 2 * slopes[lower - 1], 2 * slopes[upper - 1] - slope)
+    half = max(slope - 2 * at(lower - 1), 2 * at(upper - 1) - slope)
     residuals = sorted(y - slope * x / 2 for x, y in zip(xs2, ys, strict=True))
     spread = residuals[math.ceil(0.9 * m) - 1] - residuals[math.ceil(0.1 * m) - 1]
     return slope, half + WANDER * spread / n
