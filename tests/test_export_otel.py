@@ -94,6 +94,7 @@ async def test_counters_gauges_and_histograms_match_stats(producer: bool) -> Non
     period = points(metrics["gridtick.task.period"])
     assert period["slow"].value == pytest.approx(0.003)
     assert points(metrics["gridtick.loop.stalls"])[""].value == 0
+    assert points(metrics["gridtick.host.stalls"])[""].value == 0  # virtual time: split
     lateness = points(metrics["gridtick.task.lateness"])["fast"]
     assert list(lateness.explicit_bounds) == [b / 1e9 for b in DEFAULT_BUCKETS_NS]
     assert lateness.count == len(seen) == stats["fast"].lateness.count

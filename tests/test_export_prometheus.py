@@ -113,6 +113,38 @@ async def test_render_matches_stats_and_known_lateness() -> None:
 
 
 @pytest.mark.asyncio
+async def test_stalls_and_the_host_s_share_of_them() -> None:
+    """Two stalls, one the host's (its wake 2.5 ms late), one the loop's (3.5 ms behind
+    other callbacks): both counters, on both paths; none for the host where not split."""
+    start = 1_000_000_000  # VirtualTime's start: the epoch
+    vt = VirtualTime(
+        wake_latency_ns=lambda e: 2_500_000 if e == start + 40 * P else 20_000,
+        loop_delay_ns=lambda e: 3_500_000 if e == start + 70 * P else 0,
+    )
+    sched, _ = await started(vt)
+    await vt.advance(100 * P)
+    collector = PrometheusCollector(sched)
+    registry = CollectorRegistry()
+    collector.register(registry)
+    key = (("scheduler", "cell"),)
+    for text in (collector.render().decode(), generate_latest(registry).decode()):
+        found = samples(text)
+        assert found[("gridtick_loop_stalls_total", key)] == 2
+        assert found[("gridtick_host_stalls_total", key)] == 1
+    assert (sched.wake_stats().stalls, sched.wake_stats().host_stalls) == (2, 1)
+    await sched.__aexit__(None, None, None)
+
+    unsplit = VirtualTime(wake_latency_ns=latency)
+    sched, _ = await started(unsplit)
+    sched._probe = None  # what uvloop gives: no wake split
+    await unsplit.advance(10 * P)
+    text = PrometheusCollector(sched).render().decode()
+    assert "# TYPE gridtick_host_stalls counter" in text
+    assert not [k for k in samples(text) if k[0] == "gridtick_host_stalls_total"]
+    await sched.__aexit__(None, None, None)
+
+
+@pytest.mark.asyncio
 async def test_registry_path_gives_the_same_samples_as_render() -> None:
     """generate_latest over a registry holding the collector == render() (``_created`` aside);
     describe() names every family without taking a snapshot."""
@@ -137,6 +169,7 @@ async def test_registry_path_gives_the_same_samples_as_render() -> None:
         "gridtick_task_drift_seconds_per_cycle",
         "gridtick_task_period_seconds",
         "gridtick_loop_stalls",
+        "gridtick_host_stalls",
     }
     assert all(not family.samples for family in collector.describe())
     await sched.__aexit__(None, None, None)

@@ -229,7 +229,8 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
     Instruments (attributes ``scheduler``, ``task``, ``group``): observable
     counters ``gridtick.task.cycles`` (``{cycle}``), ``gridtick.task.skipped_slots``,
     ``gridtick.task.paused_slots`` (``{slot}``), ``gridtick.task.overruns``,
-    ``gridtick.task.faults``, ``gridtick.loop.stalls`` (``scheduler`` only);
+    ``gridtick.task.faults``, ``gridtick.loop.stalls`` and ``gridtick.host.stalls``
+    (``scheduler`` only; the latter where wakes are split, not on uvloop);
     observable gauges ``gridtick.task.drift`` (``s/{cycle}``) and
     ``gridtick.task.period`` (``s``); histograms ``gridtick.task.lateness``,
     ``gridtick.task.jitter`` and ``gridtick.task.execution.duration`` (``s``,
@@ -302,6 +303,12 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
             snap = feed.current()
             return [metrics.Observation(snap.loop_stalls, {"scheduler": snap.scheduler})]
 
+        def host_stalls(options: Any) -> Iterable[Any]:
+            snap = feed.current()
+            if snap.host_stalls is None:  # wakes not split (uvloop): nothing to say
+                return []
+            return [metrics.Observation(snap.host_stalls, {"scheduler": snap.scheduler})]
+
         def gauge(field: str, scale: float) -> Any:
             def observe(options: Any) -> Iterable[Any]:
                 snap = feed.current()
@@ -323,6 +330,12 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
             callbacks=[stalls],
             unit="{stall}",
             description="Master-timer wakes that found merged ticks.",
+        )
+        meter.create_observable_counter(
+            "gridtick.host.stalls",
+            callbacks=[host_stalls],
+            unit="{stall}",
+            description="Of the stalled wakes, those the host owed (its part at least half).",
         )
         meter.create_observable_gauge(
             "gridtick.task.drift",

@@ -80,6 +80,10 @@ _COUNTERS = (
     ("gridtick_task_faults", "Runs whose body raised.", "faults"),
 )
 _STALLS = ("gridtick_loop_stalls", "Master-timer wakes that found merged ticks.")
+_HOST_STALLS = (
+    "gridtick_host_stalls",
+    "Of the stalled wakes, those the host owed (its part at least half of the wake).",
+)
 _DRIFT = (
     "gridtick_task_drift_seconds_per_cycle",
     "Least-squares slope of lateness over the run index, seconds per cycle.",
@@ -92,6 +96,9 @@ _HEADERS = [
     *(f"# HELP {n} {d}\n# TYPE {n} gauge" for n, d in (_DRIFT, _PERIOD)),
 ]
 _HEADERS_STALLS = f"# HELP {_STALLS[0]} {_STALLS[1]}\n# TYPE {_STALLS[0]} counter"
+_HEADERS_HOST_STALLS = (
+    f"# HELP {_HOST_STALLS[0]} {_HOST_STALLS[1]}\n# TYPE {_HOST_STALLS[0]} counter"
+)
 _HEADERS_B = [h.encode() for h in _HEADERS]
 
 GRID_GATE = True
@@ -176,12 +183,15 @@ class PrometheusCollector:
             default: 1-2-5 from 1 µs to 1 s. Each task's period is always added
             as a bound, and ``+Inf`` ends every histogram.
 
-    Metrics (labels ``scheduler``, ``task``, ``group``; ``gridtick_loop_stalls_total``
-    has ``scheduler`` only): histograms ``gridtick_task_lateness_seconds``,
+    Metrics (labels ``scheduler``, ``task``, ``group``; ``gridtick_loop_stalls_total`` and
+    ``gridtick_host_stalls_total`` have ``scheduler`` only): histograms
+    ``gridtick_task_lateness_seconds``,
     ``gridtick_task_jitter_seconds``, ``gridtick_task_execution_duration_seconds``;
     counters ``gridtick_task_cycles_total``, ``gridtick_task_skipped_slots_total``,
     ``gridtick_task_paused_slots_total``, ``gridtick_task_overruns_total``,
-    ``gridtick_task_faults_total``, ``gridtick_loop_stalls_total``; gauges
+    ``gridtick_task_faults_total``, ``gridtick_loop_stalls_total``,
+    ``gridtick_host_stalls_total`` (the stalls the host owed; no sample where wakes
+    are not split, as on uvloop); gauges
     ``gridtick_task_drift_seconds_per_cycle``, ``gridtick_task_period_seconds``.
 
     Bucket bounds are resolved to the scheduler's histogram resolution: a
@@ -277,7 +287,8 @@ class PrometheusCollector:
         counters = [core.CounterMetricFamily(n, d, labels=_LABELS) for n, d, _ in _COUNTERS]
         gauges = [core.GaugeMetricFamily(n, d, labels=_LABELS) for n, d in (_DRIFT, _PERIOD)]
         stalls = core.CounterMetricFamily(*_STALLS, labels=("scheduler",))
-        return [*hists, *counters, *gauges, stalls]
+        host_stalls = core.CounterMetricFamily(*_HOST_STALLS, labels=("scheduler",))
+        return [*hists, *counters, *gauges, stalls, host_stalls]
 
     def describe(self) -> list[Any]:
         """The metric families without samples (for the registry's name check; cheap)."""
@@ -417,6 +428,10 @@ class PrometheusCollector:
         out.append(_HEADERS_STALLS.encode())
         label = _escape(snap.scheduler)
         out.append(f'{name}_total{{scheduler="{label}"}} {snap.loop_stalls}'.encode())
+        out.append(_HEADERS_HOST_STALLS.encode())
+        if snap.host_stalls is not None:  # no sample where wakes are not split
+            name, _ = _HOST_STALLS
+            out.append(f'{name}_total{{scheduler="{label}"}} {snap.host_stalls}'.encode())
         out.append(b"")
         return b"\n".join(out)
 
@@ -436,7 +451,7 @@ class PrometheusCollector:
     def _render(self, snap: Snapshot) -> list[Any]:
         families = self._families()
         hists, counters = families[0:3], families[3:8]
-        drift, period, stalls = families[8:11]
+        drift, period, stalls, host_stalls = families[8:12]
         for t in snap.tasks:
             labels = [snap.scheduler, t.name, t.group]
             les, keys_at = self._bounds_of(t.period_ns)
@@ -452,4 +467,6 @@ class PrometheusCollector:
             drift.add_metric(labels, t.drift_ns_per_cycle / 1e9)
             period.add_metric(labels, t.period_ns / 1e9)
         stalls.add_metric([snap.scheduler], snap.loop_stalls)
+        if snap.host_stalls is not None:
+            host_stalls.add_metric([snap.scheduler], snap.host_stalls)
         return families

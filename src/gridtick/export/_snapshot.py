@@ -178,6 +178,12 @@ class Snapshot:
     """Wall time from asking to having the snapshot (ns)."""
     extra: list[Any] = field(default_factory=list)
     """What ``capture`` took of each task, in registration order (empty without it)."""
+    host_stalls: int | None = None
+    """Of ``loop_stalls``, those the host owed (``None`` where wakes are not split)."""
+
+
+def _host_stalls(sched: Scheduler) -> int | None:
+    return sched._host_stalls if sched._wake_split_measured() else None
 
 
 def _hist(h: Histogram, pending: list[int]) -> HistSnapshot:
@@ -219,7 +225,9 @@ def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) ->
     tasks = [_task_snapshot(sched, t) for t in everyone] if then is None else []
     extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
-    return Snapshot(sched.name, tasks, sched._stalls, 0, took, cpu, took, extra)
+    return Snapshot(
+        sched.name, tasks, sched._stalls, 0, took, cpu, took, extra, _host_stalls(sched)
+    )
 
 
 def take_snapshot(
@@ -336,6 +344,7 @@ class _Taker:
                 self.longest_cpu,
                 took,
                 self.extra,
+                _host_stalls(sched),
             )
             _settle(answer.set_result, result)
 
