@@ -97,6 +97,9 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
 
     starts: list[tuple[int, int, int, int]] = []  # start, select call, its return, origin
     spans: dict[str, list[tuple[int, int]]] = {"gc": [], "snapshot": [], "send": [], "fold": []}
+    pieces: list[tuple[int, int, int]] = []  # start, end, room at the start
+    folds: list[tuple[int, int, int]] = []  # the same for each background fold call
+    parts: dict[str, list[int]] = {part: [] for part in PARTS + UPKEEP_PARTS}
     now = time.monotonic_ns
     sched = gridtick.Scheduler(name="load", log_window=None)
 
@@ -118,15 +121,60 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
     sched._stats_of = timed_stats_of  # type: ignore[method-assign]
     fold = sched._fold
 
-    def timed_fold() -> None:
+    def timed_fold(*args: Any) -> None:
         t0 = now()
+        room = sched._idle_ns()
         try:
-            fold()
+            fold(*args)
         finally:
             spans["fold"].append((t0, now()))
+            folds.append((t0, now(), room))
+
+    for part in UPKEEP_PARTS:  # the scheduler's own steps of a fold
+        real_part = getattr(sched, part)
+
+        def timed_upkeep(*a: Any, _real: Any = real_part, _part: str = part) -> Any:
+            t0 = now()
+            try:
+                return _real(*a)
+            finally:
+                parts[_part].append(now() - t0)
+
+        setattr(sched, part, timed_upkeep)
 
     sched._fold = timed_fold  # type: ignore[method-assign]
     telemetry = type(sched._by_name["tick"].telemetry)
+    # the background fold's pieces (fold_some outside a query) and their parts; each piece
+    # with the room it had (to the scheduler's next wake) when it started
+    in_piece = [False]
+    fold_some = telemetry.fold_some
+
+    def timed_fold_some(self: Any, *, everything: bool = False) -> bool:
+        if everything or in_piece[0]:
+            return fold_some(self, everything=everything)
+        in_piece[0] = True
+        room = sched._idle_ns()
+        t0 = now()
+        try:
+            return fold_some(self)
+        finally:
+            pieces.append((t0, now(), room))
+            in_piece[0] = False
+
+    telemetry.fold_some = timed_fold_some  # type: ignore[method-assign]
+    for part in PARTS:
+        real = getattr(telemetry, part)
+
+        def timed_part(self: Any, *a: Any, _real: Any = real, _part: str = part) -> Any:
+            if not in_piece[0]:
+                return _real(self, *a)
+            t0 = now()
+            try:
+                return _real(self, *a)
+            finally:
+                parts[_part].append(now() - t0)
+
+        setattr(telemetry, part, timed_part)
     fold_telemetry = telemetry.fold
 
     def timed_fold_telemetry(self: Any) -> None:
@@ -164,6 +212,9 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
         trace = {
             "starts": starts,
             "spans": spans,
+            "pieces": pieces,
+            "folds": folds,
+            "parts": parts,
             "steal_ns": _steal_ns() - steal0,
             "counters": counters,
         }
@@ -181,6 +232,19 @@ def _steal_ns() -> int:
 
 
 KINDS = ("gc", "snapshot", "send", "fold")
+PARTS = ("_replay", "_split", "_fill_lateness", "_fill_exec", "_fill_jitter")
+"""The steps of a background fold piece (``TaskTelemetry.fold_some``), timed in a trace."""
+UPKEEP_PARTS = ("_fold_wakes", "_trim_journal")
+"""The scheduler's own steps of a background fold (``Upkeep._fold``), timed in a trace."""
+
+
+def _quantiles(ns: list[int]) -> dict[str, int]:
+    d = sorted(ns)
+
+    def q(p: float) -> int:
+        return d[min(len(d) - 1, int(p * len(d)))] if d else 0
+
+    return {"n": len(d), "p50": q(0.5), "p90": q(0.9), "p99": q(0.99), "max": d[-1] if d else 0}
 
 
 def explain(trace: dict[str, Any]) -> dict[str, Any]:
@@ -221,6 +285,20 @@ def explain(trace: dict[str, Any]) -> dict[str, Any]:
         out[f"{kind}_n"] = len(d)
         out[f"{kind}_max_ns"] = max(d, default=0)
         out[f"{kind}_p50_ns"] = d[len(d) // 2] if d else 0
+    folds = trace.get("folds", [])
+    if folds:  # each background fold call: durations, and the room it started with
+        out["fold"] = _quantiles([e - s for s, e, _ in folds])
+        out["fold_past_room"] = sum(1 for s, e, room in folds if e - s > room)
+        out["fold_durations_ns"] = [e - s for s, e, _ in folds]
+        out["fold_rooms_ns"] = [room for _, _, room in folds]
+    out["parts"] = {k: _quantiles(v) for k, v in trace.get("parts", {}).items() if v}
+    pieces = trace.get("pieces", [])
+    if pieces:  # the background fold's pieces: durations, and the room each started with
+        out["piece"] = _quantiles([e - s for s, e, _ in pieces])
+        out["piece_over_250us"] = sum(1 for s, e, _ in pieces if e - s > 250_000)
+        out["piece_over_500us"] = sum(1 for s, e, _ in pieces if e - s > 500_000)
+        out["piece_past_room"] = sum(1 for s, e, room in pieces if e - s > room)
+        out["piece_durations_ns"] = [e - s for s, e, _ in pieces]
     out["steal_ms"] = trace["steal_ns"] / 1e6
     out["counters"] = trace["counters"]
     return out
