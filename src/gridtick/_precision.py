@@ -163,10 +163,14 @@ class LeadState:
         armed = self.armed_ns
         return abs(lead - armed) > (armed >> 4)
 
-    def fold(self) -> None:
+    def fold(self, limit: int | None = None) -> None:
+        """Move the buffered spins into their histogram (the oldest ``limit`` of them)."""
         spins = self.spins
         if spins:
-            self.spins = []
+            if limit is None or len(spins) <= limit:
+                self.spins = []
+            else:
+                spins, self.spins = spins[:limit], spins[limit:]
             self.spin.record_many(spins)
 
 

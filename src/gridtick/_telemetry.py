@@ -40,6 +40,9 @@ in-process tick of 100 tasks (``benchmarks/dispatch_ir.py fanout``). A 1 ms task
 then wait at most 256 ticks, well inside the wake journal's 1 024."""
 _HIST_BATCH = 1024
 """Values piled up per series before they go into its histogram (see fold_some)."""
+_PIECE = 256
+"""Values one background piece (``fold_piece``) handles at most: runs replayed or split,
+or values put into one series (a piece of 1 024 took 0.4-1.3 ms under load here)."""
 _MAX_BUFFER = 8 * _BATCH
 """Buffered runs at which a fold happens at once, requested or not (memory bound)."""
 
@@ -248,11 +251,16 @@ class TaskTelemetry(TelemetryReports):
             ),
         )
 
-    def _replay(self) -> None:
+    def _replay(self, limit: int | None = None) -> None:
         # The accounting of record() for a run of ordinary runs, in C-level maps: slots
-        # are consecutive, so nominal, lateness, exec and jitter are elementwise.
+        # are consecutive, so nominal, lateness, exec and jitter are elementwise. With
+        # `limit`, of the oldest `limit` runs (the rest stay buffered, in order).
         starts, ends = self._starts, self._ends
-        self._starts, self._ends = [], []
+        if limit is None or len(starts) <= limit:
+            self._starts, self._ends = [], []
+        else:
+            starts, self._starts = starts[:limit], starts[limit:]
+            ends, self._ends = ends[:limit], ends[limit:]
         n = len(starts)
         period = self.period_ns
         assert self._epoch is not None and self._prev_start is not None  # anchored
@@ -388,10 +396,52 @@ class TaskTelemetry(TelemetryReports):
             self._fill_jitter()
         return len(self._exe) >= _HIST_BATCH or len(self._jit) >= _HIST_BATCH
 
-    def _fill_lateness(self) -> None:
+    def fold_piece(self) -> bool:
+        """One bounded piece of the background fold; True while a piece's worth is left.
+
+        A piece is due where ``_PIECE`` values wait, and handles that many: the oldest
+        buffered runs replayed, else the oldest journaled runs split, else the oldest
+        values of a series put into its histogram. When none is due, the last piece
+        replays and splits what is left (fewer than a piece of each) and returns False;
+        series below a piece wait for more (every query folds them all). Pieces give
+        the account of one ``fold`` (the histograms, the fit and the drift blocks, the
+        sums and maxima do not depend on how the values are batched), and a run that
+        comes in every tick cannot keep a piece's worth from its turn.
+        """
+        if len(self._starts) >= _PIECE:
+            self._replay(_PIECE)
+        elif self._journaled() >= _PIECE:
+            self._split(_PIECE)
+        elif len(self._lat) >= _PIECE:
+            self._fill_lateness(_PIECE)
+        elif len(self._exe) >= _PIECE:
+            self._exe = _fill(self.exec_time, self._exe, _PIECE)
+        elif len(self._jit) >= _PIECE:
+            self._jit = _fill(self.jitter, self._jit, _PIECE)
+        else:
+            if self._starts:
+                self._replay()
+            if self._journaled():
+                self._split()
+            return False
+        return True
+
+    def _journaled(self) -> int:
+        """Runs waiting for the split whose ticks are journaled (the oldest ones)."""
+        noms, journal = self._sp_nom, self.journal
+        if not noms or journal is None:
+            return 0
+        last = journal.last_ns
+        return len(noms) if noms[-1] <= last else bisect_right(noms, last)
+
+    def _fill_lateness(self, limit: int | None = None) -> None:
         lateness = self._lat
         if not lateness:
             return
+        if limit is None or len(lateness) <= limit:
+            self._lat = []
+        else:  # a new list for the rest (what the exporter's deltas look for)
+            lateness, self._lat = lateness[:limit], lateness[limit:]
         low, high, total = self.lateness.record_many(lateness) or (0, 0, 0)
         if self.w_min is None:
             self.w_min, self.w_max = low, high
@@ -400,16 +450,18 @@ class TaskTelemetry(TelemetryReports):
         self.w_sum += total
         self.fit.add_run(self._fit_index0, lateness, total)
         self._fit_index0 += len(lateness)
-        self.blocks.add_run(self.cycles - len(lateness), lateness)
-        self._lat = []
+        self.blocks.add_run(self.cycles - len(self._lat) - len(lateness), lateness)
 
-    def _split(self) -> None:
-        """Split the lateness of the runs whose ticks are journaled (see the class docstring)."""
+    def _split(self, limit: int | None = None) -> None:
+        """Split the lateness of the runs whose ticks are journaled (see the class docstring);
+        of the oldest ``limit`` of them at most."""
         journal = self.journal
         assert journal is not None
         noms, lats = self._sp_nom, self._sp_lat
         last = journal.last_ns
         k = len(noms) if noms[-1] <= last else bisect_right(noms, last)
+        if limit is not None and k > limit:
+            k = limit
         if not k:
             return  # the phase in progress: its tick is journaled after its runs
         if k == len(noms):
@@ -452,14 +504,10 @@ class TaskTelemetry(TelemetryReports):
         return None
 
     def _fill_exec(self) -> None:
-        if self._exe:
-            self.exec_time.record_many(self._exe)
-            self._exe = []
+        self._exe = _fill(self.exec_time, self._exe)
 
     def _fill_jitter(self) -> None:
-        if self._jit:
-            self.jitter.record_many(self._jit)
-            self._jit = []
+        self._jit = _fill(self.jitter, self._jit)
 
     @property
     def slot(self) -> int:
@@ -481,6 +529,18 @@ class TaskTelemetry(TelemetryReports):
         nominal = epoch + slot * period
         index = self.cycles + buffered
         return Cycle(index, slot, nominal, start_ns, start_ns - nominal, skipped, period)
+
+
+def _fill(histogram: Histogram, values: list[int], limit: int | None = None) -> list[int]:
+    """Put ``values`` (the oldest ``limit`` of them) into ``histogram``; a new list of the rest
+    (a series' pending list only grows until a fill replaces it: the exporter relies on it)."""
+    if not values:
+        return values
+    if limit is None or len(values) <= limit:
+        histogram.record_many(values)
+        return []
+    histogram.record_many(values[:limit])
+    return values[limit:]
 
 
 def _clamped(host: list[int], loop: list[int], lats: list[int], late: list[int]) -> None:

@@ -39,6 +39,10 @@ _Method = TypeVar("_Method", bound=Callable[..., None])
 
 _JOURNAL_KEEP = 1024
 """Ticks of the wake journal kept for tasks that have not taken their runs' parts yet."""
+_WAKE_PIECE = 64
+"""Wakes one background piece puts into the wake histograms (three series) at most."""
+_TRIM_PIECE = 256
+"""Ticks one background piece drops from the wake journal at most."""
 
 
 def loop_callback(method: _Method) -> _Method:
@@ -137,12 +141,17 @@ class Upkeep:
         """When the latest master-timer expiry was due."""
         return self._tick_origin_ns + self._ticks * self._base_ns
 
-    def _fold_wakes(self) -> None:
-        late, host = self._wake_late, self._wake_host
+    def _fold_wakes(self, limit: int | None = None) -> None:
+        """Move the buffered wakes into their histograms (the oldest ``limit`` of them)."""
+        late, host, loop = self._wake_late, self._wake_host, self._wake_loop
         if not late:
             return
-        loop = self._wake_loop
-        self._wake_late, self._wake_host, self._wake_loop = [], [], []
+        if limit is None or len(late) <= limit:
+            self._wake_late, self._wake_host, self._wake_loop = [], [], []
+        else:  # host and loop are as long as late, or empty (not measured): one cut
+            late, self._wake_late = late[:limit], late[limit:]
+            host, self._wake_host = host[:limit], host[limit:]
+            loop, self._wake_loop = loop[:limit], loop[limit:]
         lateness, host_hist, loop_hist = self._wake_hists
         lateness.record_many(late)
         if host:
@@ -160,11 +169,12 @@ class Upkeep:
             host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
             journal.add(expiry, host, late - host)
 
-    def _trim_journal(self) -> None:
+    def _trim_journal(self) -> bool:
         """Keep the journal short: ticks every task has taken its runs' parts of go.
 
         A task that lags (a slow one: its runs wait in its buffer for long) is folded
-        soon, in budgeted slices; its ticks stay until then.
+        soon, in budgeted slices; its ticks stay until then. At most ``_TRIM_PIECE``
+        ticks go at a time (freeing them is what costs); whether any went.
         """
         journal = self._journal
         horizon = journal.order[-_JOURNAL_KEEP]
@@ -175,7 +185,9 @@ class Upkeep:
                 keep_from = min(keep_from, oldest)
                 if task.telemetry not in self._to_fold:
                     self._fold_soon(task.telemetry)
-        journal.trim(keep_from)
+        before = len(journal)
+        journal.trim(min(keep_from, journal.order[min(_TRIM_PIECE, before - 1)]))
+        return len(journal) < before
 
     def _task_list(self) -> list[Task]:
         raise NotImplementedError
@@ -206,34 +218,64 @@ class Upkeep:
         self._loop.call_soon(callback, *args)
 
     def _fold_soon(self, telemetry: TaskTelemetry) -> None:
-        # Full buffers are folded after a phase, a bounded slice at a time, so folding
+        # Full buffers are folded after a phase, a bounded piece at a time, so folding
         # never sits inside a phase and never piles up into one long stall.
-        self._to_fold.append(telemetry)
+        if telemetry not in self._to_fold:
+            self._to_fold.append(telemetry)
         if not self._fold_scheduled:
             self._fold_scheduled = True
             self._call_soon(self._fold)
 
     @loop_callback
-    def _fold(self) -> None:
+    def _fold(self, when: str = "soon") -> None:
+        """Background folding, in bounded pieces that each start only with room for them.
+
+        A piece (``_fold_piece``) handles a bounded number of values, so it costs a
+        fraction of a fold budget. Each one starts only while the next grid slot is at
+        least a fold budget away: the room is the scheduler's own (``_idle_ns``), so a
+        piece never starts with a tick overdue either. Without room the fold is held as
+        any background work is (``_yield_to_grid``) until the next wake has started its
+        runs; then at least one piece goes, so folding keeps pace whatever the room.
+        A pass stops after a fold budget of pieces; what is left waits for the next
+        phase to close (see ``_close_barrier``).
+        """
+        if when == "soon" and self._yield_to_grid(self._fold, ("wake",)):
+            return  # still scheduled: the wake hands it back
         self._fold_scheduled = False
-        if len(self._wake_late) >= 256:
-            self._fold_wakes()
-        if len(self._journal) > 2 * _JOURNAL_KEEP:
-            self._trim_journal()
-        if self._lead is not None:
-            self._lead.fold()
-        to_fold = self._to_fold
-        deadline = self._tnow() + self._fold_budget_ns
-        while to_fold:
-            telemetry = to_fold.popleft()
-            if telemetry.fold_some():  # another series to fill: in turn, after the others
-                to_fold.append(telemetry)
+        budget = self._fold_budget_ns
+        deadline = self._tnow() + budget
+        while self._fold_piece():
             if self._tnow() >= deadline:
                 break
-        # what is left waits for the next phase to close (see _close_barrier)
+            if self._state is SchedulerState.RUNNING and self._idle_ns() < budget:
+                self._fold_scheduled = True
+                self._postponed.append((self._fold, ("wake",)))  # the rest, after the wake
+                return
         gc_idle = self._gc_idle
         if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
             gc_idle.collect()
+
+    def _fold_piece(self) -> bool:
+        """One bounded piece of the background fold; False if none was due.
+
+        The buffered wakes first (a piece's worth or more), then the journal's trim (if
+        it can drop ticks), the precision wake's spins and the tasks' telemetry
+        (``TaskTelemetry.fold_piece``), each task in turn until it has no piece's worth
+        left. Less than a piece waits for more (a query folds it all).
+        """
+        if len(self._wake_late) >= _WAKE_PIECE:
+            self._fold_wakes(_WAKE_PIECE)
+        elif len(self._journal) > 2 * _JOURNAL_KEEP and self._trim_journal():
+            pass  # (a trim that dropped nothing queued the tasks that hold it back)
+        elif self._lead is not None and len(self._lead.spins) >= _WAKE_PIECE:
+            self._lead.fold(_WAKE_PIECE)
+        elif self._to_fold:
+            telemetry = self._to_fold.popleft()
+            if telemetry.fold_piece():  # more of it: in turn, after the others
+                self._to_fold.append(telemetry)
+        else:
+            return False
+        return True
 
     def _yield_to_grid(self, job: Callable[..., None], args: tuple[Any, ...]) -> bool:
         """Hold background work that would run into the next grid slot: True if held.
