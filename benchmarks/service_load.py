@@ -142,10 +142,10 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
 
         setattr(sched, part, timed_upkeep)
 
-    sched._fold = timed_fold  # type: ignore[method-assign]
+    sched._fold = timed_fold  # type: ignore[method-assign,assignment]
     telemetry = type(sched._by_name["tick"].telemetry)
-    # the background fold's pieces (fold_some outside a query) and their parts; each piece
-    # with the room it had (to the scheduler's next wake) when it started
+    # the background fold's pieces (fold_some outside a query, or Upkeep._fold_piece where
+    # there is one) and their parts; each with the room it had (to the next wake) at its start
     in_piece = [False]
     fold_some = telemetry.fold_some
 
@@ -162,6 +162,22 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             in_piece[0] = False
 
     telemetry.fold_some = timed_fold_some  # type: ignore[method-assign]
+    fold_piece = getattr(sched, "_fold_piece", None)
+    if fold_piece is not None:  # a tree with bounded pieces: those are the pieces
+
+        def timed_fold_piece() -> bool:
+            in_piece[0] = True
+            room = sched._idle_ns()
+            t0 = now()
+            try:
+                done: bool = fold_piece()
+                return done
+            finally:
+                if done:
+                    pieces.append((t0, now(), room))
+                in_piece[0] = False
+
+        sched._fold_piece = timed_fold_piece  # type: ignore[method-assign]
     for part in PARTS:
         real = getattr(telemetry, part)
 
