@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 import pytest
@@ -34,8 +35,8 @@ def _slow_pieces(vt: VirtualTime, sched: Any, cost_ns: int) -> list[tuple[int, i
 
 @pytest.mark.asyncio
 async def test_pieces_start_with_room_and_no_tick_waits() -> None:
-    """Pieces of 200 µs beside a 1 kHz task: each starts with a fold budget of room, a pass
-    stops after a budget of them, and no wake is ever late; every run is accounted."""
+    """Pieces of 200 µs beside a 1 kHz task: one per loop pass, each started with a fold
+    budget of room (four after a wake), and no wake is ever late; every run is accounted."""
     vt = VirtualTime()
     sched = vt.scheduler(log_window=None)
     sched.add_cyclic(lambda: None, period_ns=P, name="tick")
@@ -48,7 +49,7 @@ async def test_pieces_start_with_room_and_no_tick_waits() -> None:
     per_tick: dict[int, int] = {}
     for _, ticks, _ in pieces:
         per_tick[ticks] = per_tick.get(ticks, 0) + 1
-    assert 2 in per_tick.values()  # a pass: 400 µs is past the budget after the second
+    assert max(per_tick.values()) == 4  # at 1 000, 800, 600 and 400 µs from the next slot
     tick = sched.stats()["tick"]
     assert (tick.cycles, tick.skipped_slots) == (3_000, 0)
     wakes = sched.wake_stats()
@@ -153,3 +154,34 @@ def test_a_fold_piece_handles_at_most_a_piece() -> None:
         (0, 2 * piece, 2 * piece, 2 * piece),  # the last: the 50 runs left, replayed
     ]
     assert t.pending == 51 and t.stats().lateness.count == 2 * piece + 51
+
+
+@pytest.mark.asyncio
+async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task() -> None:
+    """With the task folded elsewhere every 100 ms (a worker's stats stream), only the wakes
+    ask for folds: their pieces, then the journal's trim, keep both buffers short."""
+    vt = VirtualTime(wake_latency_ns=7_000)
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(lambda: None, period_ns=P, name="tick")
+    pieces = _slow_pieces(vt, sched, 200_000)
+    longest = [0, 0]
+
+    async def stream() -> None:
+        while True:
+            await vt.sleep(100 * P)
+            sched._by_name["tick"].telemetry.fold()
+            longest[0] = max(longest[0], len(sched._journal))
+
+    async def watch() -> None:
+        while True:
+            await vt.sleep(P)
+            longest[1] = max(longest[1], len(sched._wake_late))
+
+    loop = asyncio.get_running_loop()
+    watchers = [loop.create_task(stream()), loop.create_task(watch())]
+    await vt.run(sched, 6_000 * P, step_ns=100 * P)
+    for watcher in watchers:
+        watcher.cancel()
+    assert longest[0] <= 2 * 1_024 + 100 and longest[1] <= 256
+    assert min(room for room, _, _ in pieces) >= sched._fold_budget_ns
+    assert sched.stats()["tick"].skipped_slots == 0 and sched.wake_stats().lateness.max_ns == 7_000

@@ -228,29 +228,23 @@ class Upkeep:
 
     @loop_callback
     def _fold(self, when: str = "soon") -> None:
-        """Background folding, in bounded pieces that each start only with room for them.
+        """Background folding: one bounded piece per loop pass, started only with room.
 
         A piece (``_fold_piece``) handles a bounded number of values, so it costs a
-        fraction of a fold budget. Each one starts only while the next grid slot is at
-        least a fold budget away: the room is the scheduler's own (``_idle_ns``), so a
-        piece never starts with a tick overdue either. Without room the fold is held as
-        any background work is (``_yield_to_grid``) until the next wake has started its
-        runs; then at least one piece goes, so folding keeps pace whatever the room.
-        A pass stops after a fold budget of pieces; what is left waits for the next
-        phase to close (see ``_close_barrier``).
+        fraction of a fold budget, and the next one goes at the loop's next pass (other
+        callbacks get their turn in between). A piece starts only while the next grid
+        slot is at least a fold budget away: the room is the scheduler's own
+        (``_idle_ns``), so a piece never starts with a tick overdue either. Without room
+        the fold is held as any background work is (``_yield_to_grid``) until the next
+        wake has started its runs; that wake's piece goes whatever the room, so folding
+        keeps pace with a task set that leaves little of it.
         """
         if when == "soon" and self._yield_to_grid(self._fold, ("wake",)):
             return  # still scheduled: the wake hands it back
+        if self._fold_piece():
+            self._call_soon(self._fold)  # still scheduled: the next piece, if any
+            return
         self._fold_scheduled = False
-        budget = self._fold_budget_ns
-        deadline = self._tnow() + budget
-        while self._fold_piece():
-            if self._tnow() >= deadline:
-                break
-            if self._state is SchedulerState.RUNNING and self._idle_ns() < budget:
-                self._fold_scheduled = True
-                self._postponed.append((self._fold, ("wake",)))  # the rest, after the wake
-                return
         gc_idle = self._gc_idle
         if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
             gc_idle.collect()
