@@ -8,6 +8,7 @@ from typing import Any
 import pytest
 
 from gridtick import _telemetry as telemetry_module
+from gridtick import _upkeep
 from gridtick._congestion import WakeJournal
 from gridtick._telemetry import TaskTelemetry
 from gridtick.testing import VirtualTime
@@ -77,15 +78,16 @@ async def test_a_fold_without_room_waits_for_the_next_wake() -> None:
 
 @pytest.mark.asyncio
 async def test_wakes_are_folded_in_pieces_of_bounded_size() -> None:
-    """The wakes are folded 64 at a time (three histograms each) once 256 are buffered, not
-    256 at once; what is left below a piece is folded by the query."""
+    """The wakes are folded a piece at a time (_WAKE_PIECE, three histograms each) once 256
+    are buffered, not 256 at once; what is left below a piece is folded by the query."""
     vt = VirtualTime(wake_latency_ns=7_000)
     sched = vt.scheduler(log_window=None)
     sched.add_cyclic(lambda: None, period_ns=P, name="tick")
     pieces = _slow_pieces(vt, sched, 10_000)
     await vt.run(sched, 1_000 * P, step_ns=100 * P)
     taken = [n for _, _, n in pieces if n]
-    assert taken == [64] * 12  # passes at 256, 512 and 768 wakes, four pieces each
+    piece = _upkeep._WAKE_PIECE
+    assert piece < 256 and taken == [piece] * (3 * 256 // piece)  # at 256, 512 and 768 wakes
     wakes = sched.wake_stats()
     assert wakes.wakes == 1_000 and wakes.lateness.min_ns == wakes.lateness.max_ns == 7_000
 

@@ -39,7 +39,7 @@ _Method = TypeVar("_Method", bound=Callable[..., None])
 
 _JOURNAL_KEEP = 1024
 """Ticks of the wake journal kept for tasks that have not taken their runs' parts yet."""
-_WAKE_PIECE = 64
+_WAKE_PIECE = 32
 """Wakes one background piece puts into the wake histograms (three series) at most."""
 _TRIM_PIECE = 256
 """Ticks one background piece drops from the wake journal at most."""
