@@ -2,9 +2,10 @@
 
 The lowest layer of the scheduler (``Upkeep`` → ``Dispatcher`` → ``TaskSet`` →
 ``Scheduler``, one file each). It declares the state every layer shares and
-does the work that must never sit inside a phase: full telemetry buffers are
-folded a bounded slice at a time after phases, window summaries are taken in
-slices between ticks, and deferred log events are flushed in idle time.
+does the work that must never sit inside a phase: buffered wakes and full
+telemetry buffers are folded a bounded piece at a time, where a piece fits
+before the next slot; window summaries are taken in slices between ticks, and
+deferred log events are flushed in idle time.
 """
 
 from __future__ import annotations
@@ -173,7 +174,7 @@ class Upkeep:
         """Keep the journal short: ticks every task has taken its runs' parts of go.
 
         A task that lags (a slow one: its runs wait in its buffer for long) is folded
-        soon, in budgeted slices; its ticks stay until then. At most ``_TRIM_PIECE``
+        soon, in bounded pieces; its ticks stay until then. At most ``_TRIM_PIECE``
         ticks go at a time (freeing them is what costs); whether any went.
         """
         journal = self._journal
@@ -274,8 +275,8 @@ class Upkeep:
     def _yield_to_grid(self, job: Callable[..., None], args: tuple[Any, ...]) -> bool:
         """Hold background work that would run into the next grid slot: True if held.
 
-        Deferred live changes and log flushes are loop work the grid does not wait
-        for. Started too close to a slot (less than a fold budget before it, or
+        Deferred live changes, log flushes and the background fold are loop work the
+        grid does not wait for. Started too close to a slot (less than a fold budget before it, or
         after it was due: the loop is late), they would delay its runs, so they wait
         until the master timer's next wake has started them (``_on_wake`` hands them
         back; they then run whatever the time). Held jobs keep their order: while

@@ -2,9 +2,10 @@
 
 Theory of operation
 -------------------
-A loop histogram changes only when the loop moves *all* of a series' pending
-values into it (``TaskTelemetry._fill_*``: a new, empty pending list takes the
-old one's place); in between, its pending list only grows (appends, extends).
+A loop histogram changes only when the loop moves a series' pending values into
+it (``TaskTelemetry._fill_*``: all of them, or the oldest piece of them in the
+background fold; a new pending list, empty or of the rest, takes the old one's
+place); in between, its pending list only grows (appends, extends).
 So the loop's part of a scrape (``capture``, one task per call, in the slices
 of ``take_snapshot``) remembers per series which histogram and which pending
 list it saw, how many values that list held, and the histogram's sum and
