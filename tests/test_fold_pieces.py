@@ -6,6 +6,8 @@ import asyncio
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gridtick import _telemetry as telemetry_module
 from gridtick import _upkeep
@@ -187,3 +189,59 @@ async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task
     assert longest[0] <= 2 * 1_024 + 100 and longest[1] <= 256
     assert min(room for room, _, _ in pieces) >= sched._fold_budget_ns
     assert sched.stats()["tick"].skipped_slots == 0 and sched.wake_stats().lateness.max_ns == 7_000
+
+
+runs = st.lists(
+    st.tuples(
+        st.integers(0, 3 * P),  # wake delay after the slot
+        st.integers(0, 2 * P),  # execution time
+        st.integers(0, 3),  # skipped slots reported
+        st.booleans(),  # faulted
+        st.integers(0, 4),  # background pieces after the run
+    ),
+    min_size=1,
+    max_size=300,
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(runs, st.integers(1, 40), st.integers(0, 90_000), st.integers(0, 90_000))
+def test_any_pieces_give_the_account_of_immediate_records(
+    sequence: list[tuple[int, int, int, bool, int]], piece: int, host: int, loop: int
+) -> None:
+    """Runs buffered and folded in pieces of any size, interleaved with the runs in any
+    way, give the stats, lateness split, drift blocks and window of recording each at once."""
+    telemetry_module._PIECE = piece
+    try:
+        _pieces_against_records(sequence, host, loop)
+    finally:
+        telemetry_module._PIECE = 256
+
+
+def _pieces_against_records(
+    sequence: list[tuple[int, int, int, bool, int]], host: int, loop: int
+) -> None:
+    journal = WakeJournal()
+    immediate = TaskTelemetry("t", P)
+    pieces = TaskTelemetry("t", P, on_full=lambda _: None)
+    immediate.journal = pieces.journal = journal
+    slot = 0
+    for k, (delay, exec_ns, skipped, faulted, steps) in enumerate(sequence):
+        skipped = skipped if k else 0
+        for s in range(slot + 1, slot + 1 + skipped):
+            journal.add(s * P, host, loop)  # the skipped slots' ticks
+        slot += 1 + skipped
+        start = slot * P + delay
+        late_by = delay % P
+        immediate.record(start, start + exec_ns, skipped, late_by, slot * P, faulted, False)
+        if not skipped and not faulted and exec_ns <= P and pieces.anchored:
+            pieces.push(start, start + exec_ns)
+        else:
+            pieces.record(start, start + exec_ns, skipped, late_by, slot * P, faulted, False)
+        journal.add(slot * P, host + k % 7, loop)  # journaled after the tick's runs
+        for _ in range(steps):
+            pieces.fold_piece()
+    assert pieces.stats() == immediate.stats()
+    assert pieces.blocks.state() == immediate.blocks.state()
+    assert pieces.split == immediate.split
+    assert pieces.take_window(0, 1) == immediate.take_window(0, 1)
