@@ -243,5 +243,5 @@ def _pieces_against_records(
             pieces.fold_piece()
     assert pieces.stats() == immediate.stats()
     assert pieces.blocks.state() == immediate.blocks.state()
-    assert pieces.split == immediate.split
+    assert pieces.split == immediate.split and pieces.split[0] == len(sequence)  # all split
     assert pieces.take_window(0, 1) == immediate.take_window(0, 1)
