@@ -315,6 +315,7 @@ def explain(trace: dict[str, Any]) -> dict[str, Any]:
         out["piece_over_500us"] = sum(1 for s, e, _ in pieces if e - s > 500_000)
         out["piece_past_room"] = sum(1 for s, e, room in pieces if e - s > room)
         out["piece_durations_ns"] = [e - s for s, e, _ in pieces]
+        out["piece_rooms_ns"] = [room for _, _, room in pieces]
     out["steal_ms"] = trace["steal_ns"] / 1e6
     out["counters"] = trace["counters"]
     return out
