@@ -39,7 +39,8 @@ drift blocks), so larger batches are cheaper per run: 256 against 64 took 9 % of
 in-process tick of 100 tasks (``benchmarks/dispatch_ir.py fanout``). A 1 ms task's runs
 then wait at most 256 ticks, well inside the wake journal's 1 024."""
 _HIST_BATCH = 1024
-"""Values piled up per series before they go into its histogram (see fold_some)."""
+"""Values piled up per series before ``fold_some`` puts them into its histogram (the
+scheduler's background fold goes by ``fold_piece`` and ``_PIECE``)."""
 _PIECE = 256
 """Values one background piece (``fold_piece``) handles at most: runs replayed or split,
 or values put into one series (a piece of 1 024 took 0.4-1.3 ms under load here)."""

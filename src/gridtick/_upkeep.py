@@ -276,11 +276,11 @@ class Upkeep:
         """Hold background work that would run into the next grid slot: True if held.
 
         Deferred live changes, log flushes and the background fold are loop work the
-        grid does not wait for. Started too close to a slot (less than a fold budget before it, or
-        after it was due: the loop is late), they would delay its runs, so they wait
-        until the master timer's next wake has started them (``_on_wake`` hands them
-        back; they then run whatever the time). Held jobs keep their order: while
-        any is held, the next one queues behind it.
+        grid does not wait for. Started too close to a slot (less than a fold budget
+        before it, or after it was due: the loop is late), they would delay its runs,
+        so they wait until the master timer's next wake has started them (``_on_wake``
+        hands them back; they then run whatever the time). Held jobs keep their order:
+        while any is held, the next one queues behind it.
         """
         postponed = self._postponed
         if postponed or (
