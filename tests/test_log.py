@@ -117,3 +117,43 @@ async def test_cheap_window_summaries_go_in_one_pass(monkeypatch: pytest.MonkeyP
     assert len([e for e in logs if e["event"] == "cycle_window"]) == 12
     window = taken[:3]
     assert len({(t - 1_000_000_000) // P for t in window}) == 1
+
+
+@pytest.mark.asyncio
+async def test_a_summary_folds_the_buffered_runs_in_pieces_first(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With 900 runs buffered at the window's end (no background fold here), each costing
+    2 µs to fold, the summary's fold goes in pieces of its own, spread over tick gaps:
+    the summary itself finds less than a piece, and no tick waits behind them."""
+    from gridtick import _telemetry, _upkeep
+
+    vt = VirtualTime(wake_latency_ns=20_000)
+    monkeypatch.setattr(_upkeep.Upkeep, "_fold_soon", lambda self, telemetry: None)
+    piece = TaskTelemetry.fold_piece
+    pieces: list[int] = []
+
+    def costly_piece(self: TaskTelemetry) -> bool:
+        due = len(self._starts) + len(self._sp_nom) + len(self._lat)
+        pieces.append(vt.now_ns())
+        vt.consume(2_000 * min(due, _telemetry._PIECE))
+        return piece(self)
+
+    found: list[int] = []
+    take_window = TaskTelemetry.take_window
+
+    def seen(self: TaskTelemetry, start_ns: int, end_ns: int) -> Any:
+        found.append(len(self._starts) + len(self._lat))
+        return take_window(self, start_ns, end_ns)
+
+    monkeypatch.setattr(TaskTelemetry, "fold_piece", costly_piece)
+    monkeypatch.setattr(TaskTelemetry, "take_window", seen)
+    sched = vt.scheduler(log_window=0.9)
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    await vt.run(sched, 1000 * P)
+    assert found[0] < _telemetry._PIECE  # the window's 900 runs were folded before it
+    during = [t for t in pieces if t < 1_000_000_000 + 1000 * P]
+    gaps = {(t - 1_000_000_000) // P for t in during}  # the tick gaps the pieces went in
+    assert len(gaps) >= 900 // _telemetry._PIECE  # ~0.5 ms each: not two in one gap
+    stats = sched.stats()["t"]
+    assert stats.skipped_slots == 0 and stats.lateness.max_ns == 20_000

@@ -51,6 +51,7 @@ class EventLog:
         self._window_end_ns = 0
         self._window_todo: collections.deque[TaskTelemetry] = collections.deque()
         self.wake_fields: Callable[[], dict[str, int]] | None = None
+        self.summary_ns = 0  # what the last window summary took (telemetry clock)
         """Scheduler-wide fields every ``cycle_window`` carries (the precision wake's)."""
         self._wake_values: dict[str, int] = {}
 
@@ -195,10 +196,17 @@ class EventLog:
             self.defer("info", "cycle_window", {"task": telemetry.name, **window, **wake})
 
     def flush_windows_while(
-        self, telemetries: Iterable[TaskTelemetry], go_on: Callable[[], bool]
+        self,
+        telemetries: Iterable[TaskTelemetry],
+        go_on: Callable[[], bool],
+        ready: Callable[[TaskTelemetry], bool] = lambda telemetry: True,
     ) -> bool:
-        """Summarize the window that ended, task by task: the first at once, each further
-        one while ``go_on()`` (asked after each summary).
+        """Summarize the window that ended, task by task: the first step at once, each
+        further one while ``go_on()`` (asked after each step).
+
+        A step is a task's summary, or, when ``ready(telemetry)`` says it did some of
+        the work first and the task is not ready yet, that work (a piece of its fold);
+        ``summary_ns`` keeps what the last summary cost.
 
         The window ends when the first call is made (``telemetries`` is read then);
         every task's summary carries that end, and counts the runs accounted by the
@@ -219,10 +227,14 @@ class EventLog:
         start, end = self.window_start_ns, self._window_end_ns
         wake = self._wake_values
         while todo:
-            telemetry = todo.popleft()
-            window = telemetry.take_window(start, end)
-            if window is not None:
-                self.log.info("cycle_window", task=telemetry.name, **window, **wake)
+            telemetry = todo[0]
+            if ready(telemetry):
+                todo.popleft()
+                began = self._tnow()
+                window = telemetry.take_window(start, end)
+                if window is not None:
+                    self.log.info("cycle_window", task=telemetry.name, **window, **wake)
+                self.summary_ns = self._tnow() - began
             if todo and not go_on():
                 return True
         self.window_start_ns = end

@@ -378,26 +378,34 @@ class Upkeep:
     def _flush_windows_soon(self, when: str = "soon") -> None:
         """Log the window summaries that are due: background work that yields to the grid.
 
-        A summary costs a task's fold and statistics (~1 ms for a 1 kHz task on a slow
-        VM), more than the room before most ticks. So, as log flushes: held while the
-        next slot is near, then after a wake the first summary at once and each further
-        one while the room before the next slot holds the last one's cost (at least a
-        fold budget); the rest after the next wake. Two summaries back to back no longer
-        run through a whole tick.
+        A summary folds what the task has buffered and computes the window's figures:
+        with a second of a 1 kHz task's runs buffered that took 1.6-4.5 ms at once on a
+        slow VM. So the buffered runs are folded first, a bounded piece per step
+        (``TaskTelemetry.fold_piece``), and the summary itself is one more step. As log
+        flushes do: held while the next slot is near, then after a wake the first step
+        at once and each further one while the room before the next slot holds the last
+        step's and the last summary's cost (at least a fold budget); the rest after the
+        next wake. No step runs through a tick that had room for it.
         """
         if self._state is not SchedulerState.RUNNING:
             return  # the final account at stop does what is left
         if when == "soon" and self._yield_to_grid(self._flush_windows_soon, ("wake",)):
             return
-        budget, tnow, idle = self._fold_budget_ns, self._tnow, self._idle_ns
+        budget, tnow, idle, events = self._fold_budget_ns, self._tnow, self._idle_ns, self._events
         last = tnow()
 
-        def room() -> bool:  # asked after each summary: the next one's estimated cost
+        def room() -> bool:  # asked after each step: the next one's estimated cost
             nonlocal last
             now = tnow()
             cost, last = now - last, now
-            return idle() >= max(budget, cost)
+            return idle() >= max(budget, cost, events.summary_ns)
 
         telemetries = [t.telemetry for t in list(self._by_name.values())]
-        if self._events.flush_windows_while(telemetries, room):
+        if events.flush_windows_while(telemetries, room, _folded):
             self._postponed.append((self._flush_windows_soon, ("wake",)))
+
+
+def _folded(telemetry: TaskTelemetry) -> bool:
+    """Whether a task's buffered runs are folded, but for less than a piece (folded with
+    its summary); else one piece of them is folded now."""
+    return not telemetry.fold_piece()
