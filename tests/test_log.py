@@ -151,7 +151,7 @@ async def test_a_summary_folds_the_buffered_runs_in_pieces_first(
     sched = vt.scheduler(log_window=0.9)
     sched.add_cyclic(lambda: None, period_ns=P, name="t")
     await vt.run(sched, 1000 * P)
-    assert found[0] < _telemetry._PIECE  # the window's 900 runs were folded before it
+    assert found[0] == 0  # the window's 900 runs were folded before it, in pieces
     during = [t for t in pieces if t < 1_000_000_000 + 1000 * P]
     gaps = {(t - 1_000_000_000) // P for t in during}  # the tick gaps the pieces went in
     assert len(gaps) >= 900 // _telemetry._PIECE  # ~0.5 ms each: not two in one gap

@@ -427,6 +427,17 @@ class TaskTelemetry(TelemetryReports):
             return False
         return True
 
+    def window_piece(self) -> bool:
+        """One bounded piece of what a window summary would fold itself (the buffered runs
+        replayed and split, their lateness into its histogram), done now; False when none
+        is left, so that the summary is only its figures (see ``Upkeep._flush_windows_soon``)."""
+        if self.fold_piece():
+            return True
+        if self._lat:  # less than a piece, after the rest was replayed and split
+            self._fill_lateness()
+            return True
+        return False
+
     def _journaled(self) -> int:
         """Runs waiting for the split whose ticks are journaled (the oldest ones)."""
         noms, journal = self._sp_nom, self.journal

@@ -381,7 +381,8 @@ class Upkeep:
         A summary folds what the task has buffered and computes the window's figures:
         with a second of a 1 kHz task's runs buffered that took 1.6-4.5 ms at once on a
         slow VM. So the buffered runs are folded first, a bounded piece per step
-        (``TaskTelemetry.fold_piece``), and the summary itself is one more step. As log
+        (``TaskTelemetry.window_piece``), and the summary itself, its figures alone
+        (~0.5 ms there), is one more step. As log
         flushes do: held while the next slot is near, then after a wake the first step
         at once and each further one while the room before the next slot holds the last
         step's and the last summary's cost (at least a fold budget); the rest after the
@@ -406,6 +407,5 @@ class Upkeep:
 
 
 def _folded(telemetry: TaskTelemetry) -> bool:
-    """Whether a task's buffered runs are folded, but for less than a piece (folded with
-    its summary); else one piece of them is folded now."""
-    return not telemetry.fold_piece()
+    """Whether a task's window summary has nothing left to fold; else a piece is folded now."""
+    return not telemetry.window_piece()
