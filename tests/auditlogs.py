@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -275,6 +276,15 @@ def write(path: Path, events: Iterable[dict[str, Any] | str]) -> Path:
         for e in events:
             f.write((e if isinstance(e, str) else json.dumps(e)) + "\n")
     return path
+
+
+def write_captured(path: Path, logs: Iterable[dict[str, Any]]) -> Path:
+    """Events captured with ``structlog.testing.capture_logs`` as this process's log lines
+    (the ``pid`` a real logger binds, without capture's ``log_level``)."""
+    pid = os.getpid()
+    return write(
+        path, ({"pid": pid, **{k: v for k, v in e.items() if k != "log_level"}} for e in logs)
+    )
 
 
 def grid_log(path: Path, n: int = 300, **kw: Any) -> Path:

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
 
 import pytest
 from structlog.testing import capture_logs
 
-from auditlogs import one_error, report, run_audit, task_of, write
+from auditlogs import one_error, report, run_audit, task_of, write, write_captured
 from gridtick.testing import VirtualTime
 
 P = 1_000_000
@@ -23,11 +22,7 @@ async def _virtual_log(path: Path) -> Path:
     sched.add_cyclic(lambda: None, period_ns=P, name="second")
     with capture_logs() as logs:
         await vt.run(sched, 200 * P, step_ns=10 * P)
-    pid = os.getpid()
-    events: list[dict[str, Any]] = [
-        {"pid": pid, **{k: v for k, v in e.items() if k != "log_level"}} for e in logs
-    ]
-    return write(path, events)
+    return write_captured(path, logs)
 
 
 @pytest.mark.asyncio

@@ -136,28 +136,33 @@ def _late_at(slot: int, late_ns: int, usual_ns: int) -> object:
     return lambda e: late_ns if e == expiry else usual_ns
 
 
+@pytest.mark.parametrize(
+    ("virtual", "blocked", "parts", "host_stalls"),
+    [
+        # the host delivered slot 40's wake 2.5 ms late, the loop idle: the host's
+        ({"wake_latency_ns": _late_at(40, 2_500_000, 20_000)}, 2_500_000, (2_500_000, 0), 1),
+        # the wake, on time, waited 2.5 ms behind other callbacks: the loop's
+        (
+            {"wake_latency_ns": 20_000, "loop_delay_ns": _late_at(40, 2_500_000, 0)},
+            2_520_000,
+            (20_000, 2_500_000),
+            0,
+        ),
+    ],
+    ids=["host", "loop"],
+)
 @pytest.mark.asyncio
-async def test_a_stall_the_host_made_is_counted_as_the_host_s() -> None:
-    """A wake the host delivered 2.5 ms late (the loop idle): a host stall, both parts logged."""
-    wakes, logs = await _stalls(wake_latency_ns=_late_at(40, 2_500_000, 20_000))
+async def test_a_stall_is_the_host_s_when_its_host_part_is_at_least_half(
+    virtual: dict[str, object], blocked: int, parts: tuple[int, int], host_stalls: int
+) -> None:
+    """One stall of two missed ticks: both parts logged, counted in wake_stats and at stop."""
+    wakes, logs = await _stalls(**virtual)
     (stalled,) = [e for e in logs if e["event"] == "loop_stalled"]
-    assert stalled["missed_ticks"] == 2 and stalled["blocked_ns"] == 2_500_000
-    assert (stalled["host_ns"], stalled["loop_ns"]) == (2_500_000, 0)
-    assert (wakes.stalls, wakes.host_stalls) == (1, 1)
+    assert stalled["missed_ticks"] == 2 and stalled["blocked_ns"] == blocked
+    assert (stalled["host_ns"], stalled["loop_ns"]) == parts
+    assert (wakes.stalls, wakes.host_stalls) == (1, host_stalls)
     (stopped,) = [e for e in logs if e["event"] == "scheduler_stopped"]
-    assert (stopped["loop_stalls"], stopped["host_stalls"]) == (1, 1)
-
-
-@pytest.mark.asyncio
-async def test_a_stall_the_loop_made_is_not_the_host_s() -> None:
-    """A wake that waited 2.5 ms behind other callbacks (the host on time): the loop's."""
-    wakes, logs = await _stalls(wake_latency_ns=20_000, loop_delay_ns=_late_at(40, 2_500_000, 0))
-    (stalled,) = [e for e in logs if e["event"] == "loop_stalled"]
-    assert stalled["missed_ticks"] == 2 and stalled["blocked_ns"] == 2_520_000
-    assert (stalled["host_ns"], stalled["loop_ns"]) == (20_000, 2_500_000)
-    assert (wakes.stalls, wakes.host_stalls) == (1, 0)
-    (stopped,) = [e for e in logs if e["event"] == "scheduler_stopped"]
-    assert (stopped["loop_stalls"], stopped["host_stalls"]) == (1, 0)
+    assert (stopped["loop_stalls"], stopped["host_stalls"]) == (1, host_stalls)
 
 
 @pytest.mark.realtime
