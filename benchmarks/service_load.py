@@ -144,10 +144,10 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
 
     sched._fold = timed_fold  # type: ignore[method-assign,assignment]
     telemetry = type(sched._by_name["tick"].telemetry)
-    # the background fold's pieces (fold_some outside a query, or Upkeep._fold_piece where
-    # there is one) and their parts; each with the room it had (to the next wake) at its start
+    # the background fold's pieces (fold_some outside a query in a tree before the pieces,
+    # else Upkeep._fold_piece) and their parts; each with the room it had at its start
     in_piece = [False]
-    fold_some = telemetry.fold_some
+    fold_some = getattr(telemetry, "fold_some", None)
 
     def timed_fold_some(self: Any, *, everything: bool = False) -> bool:
         if everything or in_piece[0]:
@@ -161,7 +161,8 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             pieces.append((t0, now(), room))
             in_piece[0] = False
 
-    telemetry.fold_some = timed_fold_some  # type: ignore[method-assign]
+    if fold_some is not None:
+        telemetry.fold_some = timed_fold_some  # type: ignore[attr-defined]
     fold_piece = getattr(sched, "_fold_piece", None)
     if fold_piece is not None:  # a tree with bounded pieces: those are the pieces
 
@@ -249,7 +250,7 @@ def _steal_ns() -> int:
 
 KINDS = ("gc", "snapshot", "send", "fold")
 PARTS = ("_replay", "_split", "_fill_lateness", "_fill_exec", "_fill_jitter")
-"""The steps of a background fold piece (``TaskTelemetry.fold_some``), timed in a trace."""
+"""The steps of a background fold piece (``TaskTelemetry.fold_piece``), timed in a trace."""
 UPKEEP_PARTS = ("_fold_wakes", "_trim_journal")
 """The scheduler's own steps of a background fold (``Upkeep._fold``), timed in a trace."""
 

@@ -417,10 +417,10 @@ async def test_pending_values_only_grow_until_a_histogram_takes_them() -> None:
     sched, _ = await started(vt)
     await vt.advance(100 * P)
     tel = sched._by_name["slow"].telemetry
-    tel.fold_some()  # the buffered runs accounted, no histogram filled (below a batch)
+    tel.fold_piece()  # the buffered runs accounted, no histogram filled (below a piece)
     pending, before, counts = tel._exe, list(tel._exe), tel.exec_time.counts()
     await vt.advance(30 * P)
-    tel.fold_some()
+    tel.fold_piece()
     assert tel._exe is pending and tel._exe[: len(before)] == before
     assert len(tel._exe) > len(before) and tel.exec_time.counts() == counts
     sched.stats()

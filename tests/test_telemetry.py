@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from gridtick import _telemetry as telemetry_module
 from gridtick._telemetry import TaskTelemetry
 
-HIST_BATCH = telemetry_module._HIST_BATCH
+PIECE = telemetry_module._PIECE
 
 P = 1_000_000
 
@@ -31,11 +31,11 @@ def test_push_and_fold_equal_immediate_records(
 ) -> None:
     """Ordinary runs pushed and folded later, in background steps or all at once, give the
     same stats, and the same ``Cycle`` to a run about to start, as recording each at once."""
-    telemetry_module._HIST_BATCH = 8  # small batches, so background steps fill histograms
+    telemetry_module._PIECE = 8  # small pieces, so background steps fill histograms
     try:
         _push_and_fold(sequence, fold_every, step_every)
     finally:
-        telemetry_module._HIST_BATCH = HIST_BATCH
+        telemetry_module._PIECE = PIECE
 
 
 def _push_and_fold(
@@ -62,7 +62,7 @@ def _push_and_fold(
         if k % fold_every == 0:
             buffered.fold()
         elif k % step_every == 0:
-            buffered.fold_some()  # the scheduler's background step: one series at most
+            buffered.fold_piece()  # the scheduler's background step: one piece
     assert buffered.stats() == immediate.stats()
     assert buffered.slot == immediate.slot
     assert buffered.take_window(0, 1) == immediate.take_window(0, 1)
@@ -79,22 +79,3 @@ def test_first_record_anchors_on_late_by() -> None:
     assert (second.index, second.slot, second.lateness_ns) == (2, 3, 10)
     assert second.jitter_ns == abs((8 * P + 10) - (6 * P + 50) - 2 * P)
     assert t.stats().cycles == 3
-
-
-def test_background_fold_fills_one_series_per_step() -> None:
-    """A background step fills at most one histogram and says whether another waits."""
-    batch = HIST_BATCH
-    t = TaskTelemetry("t", P, on_full=lambda _: None)
-    t.record(P + 10, P + 20, 0, 10, 0, False, False)
-    for k in range(2, batch + 3):
-        t.push(k * P + 10, k * P + 20)
-    counts = lambda: (t.lateness.count, t.exec_time.count, t.jitter.count)  # noqa: E731
-    assert counts() == (0, 0, 0)
-    assert t.fold_some() is True  # lateness; execution time and jitter wait
-    assert counts() == (batch + 2, 0, 0)
-    assert t.fold_some() is True
-    assert counts() == (batch + 2, batch + 2, 0)
-    assert t.fold_some() is False
-    assert counts() == (batch + 2, batch + 2, batch + 1)
-    assert t.fold_some() is False  # nothing left: a no-op
-    assert t.stats().cycles == batch + 2

@@ -51,8 +51,9 @@ class EventLog:
         self._window_end_ns = 0
         self._window_todo: collections.deque[TaskTelemetry] = collections.deque()
         self.wake_fields: Callable[[], dict[str, int]] | None = None
-        self.summary_ns = 0  # what the last window summary took (telemetry clock)
         """Scheduler-wide fields every ``cycle_window`` carries (the precision wake's)."""
+        self.summary_ns = 0
+        """What the last window summary took (ns, telemetry clock)."""
         self._wake_values: dict[str, int] = {}
 
     def start(self, flush_soon: Callable[[], None]) -> None:

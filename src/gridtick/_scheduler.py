@@ -338,7 +338,7 @@ class Scheduler(StartStop):
             late_wakes=0 if lead is None else lead.late_wakes,
             early_starts=sum(t.telemetry.early_starts() for t in self._task_list()),
             stalls=self._stalls,
-            host_stalls=self._host_stalls if split else None,
+            host_stalls=self._measured_host_stalls(),
         )
 
     def run_in_thread(self, **options: Any) -> ThreadRun:

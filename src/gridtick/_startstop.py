@@ -195,7 +195,11 @@ class StartStop(TaskSet, ClockSteps):
                 faults=sum(t.telemetry.faults for t in tasks),
                 overruns=sum(t.telemetry.overruns for t in tasks),
                 loop_stalls=self._stalls,
-                **({"host_stalls": self._host_stalls} if self._wake_split_measured() else {}),
+                **(
+                    {}
+                    if (host_stalls := self._measured_host_stalls()) is None
+                    else {"host_stalls": host_stalls}
+                ),
                 congested_wakes=self._congested,
                 clock_steps=self._clock_steps,
                 **self._lead_fields(),

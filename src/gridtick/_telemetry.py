@@ -38,9 +38,6 @@ A fold has a fixed cost per call (a few µs: the replay, the split's journal loo
 drift blocks), so larger batches are cheaper per run: 256 against 64 took 9 % off the
 in-process tick of 100 tasks (``benchmarks/dispatch_ir.py fanout``). A 1 ms task's runs
 then wait at most 256 ticks, well inside the wake journal's 1 024."""
-_HIST_BATCH = 1024
-"""Values piled up per series before ``fold_some`` puts them into its histogram (the
-scheduler's background fold goes by ``fold_piece`` and ``_PIECE``)."""
 _PIECE = 256
 """Values one background piece (``fold_piece``) handles at most: runs replayed or split,
 or values put into one series (a piece of 1 024 took 0.4-1.3 ms under load here)."""
@@ -367,35 +364,15 @@ class TaskTelemetry(TelemetryReports):
         return len(self._starts) + len(self._lat)
 
     def fold(self) -> None:
-        """Account the buffered runs and move every value into the histograms and the fit."""
-        self.fold_some(everything=True)
-
-    def fold_some(self, *, everything: bool = False) -> bool:
-        """Account the buffered runs; fill a histogram once enough values piled up.
-
-        Histograms are filled in batches of ``_HIST_BATCH`` values (sorting is what
-        makes a batch cheap, and it pays only for large ones), one series per call, so
-        that no call blocks the loop for more than one series' batch (about 0.3 ms on
-        the reference VM); returns whether another series has a full batch waiting,
-        for a later call. With ``everything`` (every query asks for that) all values
-        go in at once and nothing is left.
-        """
+        """Account the buffered runs and move every value into the histograms and the fit
+        (every query does; the scheduler's background fold goes by ``fold_piece``)."""
         if self._starts:
             self._replay()
         if self._sp_nom:
             self._split()
-        if everything:
-            self._fill_lateness()
-            self._fill_exec()
-            self._fill_jitter()
-            return False
-        if len(self._lat) >= _HIST_BATCH:
-            self._fill_lateness()
-        elif len(self._exe) >= _HIST_BATCH:
-            self._fill_exec()
-        elif len(self._jit) >= _HIST_BATCH:
-            self._fill_jitter()
-        return len(self._exe) >= _HIST_BATCH or len(self._jit) >= _HIST_BATCH
+        self._fill_lateness()
+        self._fill_exec()
+        self._fill_jitter()
 
     def fold_piece(self) -> bool:
         """One bounded piece of the background fold; True while a piece's worth is left.

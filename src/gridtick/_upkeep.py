@@ -202,6 +202,10 @@ class Upkeep:
         """Whether wakes are (or were, before the stop removed the probe) split."""
         return self._probe is not None or bool(self._wake_host) or self._wake_hists[1].count > 0
 
+    def _measured_host_stalls(self) -> int | None:
+        """The stalls the host owed, or ``None`` where wakes are not split."""
+        return self._host_stalls if self._wake_split_measured() else None
+
     def _loop_stalled(self, expirations: int, now: int, armed_early_ns: int = 0) -> None:
         """Count and log a stalled wake, and say whose it was where the split is measured.
 

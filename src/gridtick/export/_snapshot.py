@@ -182,10 +182,6 @@ class Snapshot:
     """Of ``loop_stalls``, those the host owed (``None`` where wakes are not split)."""
 
 
-def _host_stalls(sched: Scheduler) -> int | None:
-    return sched._host_stalls if sched._wake_split_measured() else None
-
-
 def _hist(h: Histogram, pending: list[int]) -> HistSnapshot:
     return HistSnapshot(dict(h._counts), h._total, h._min, h._max, pending[:])
 
@@ -226,7 +222,7 @@ def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) ->
     extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
     return Snapshot(
-        sched.name, tasks, sched._stalls, 0, took, cpu, took, extra, _host_stalls(sched)
+        sched.name, tasks, sched._stalls, 0, took, cpu, took, extra, sched._measured_host_stalls()
     )
 
 
@@ -344,7 +340,7 @@ class _Taker:
                 self.longest_cpu,
                 took,
                 self.extra,
-                _host_stalls(sched),
+                sched._measured_host_stalls(),
             )
             _settle(answer.set_result, result)
 
