@@ -109,16 +109,24 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             starts.append((now(), probe.call_ns, probe.return_ns, sched._tick_origin_ns))
 
     sched.add_cyclic(tick, period_ns=MS, name="tick")
-    stats_of = sched._stats_of
+    # a statistics message's rows (a tree with the account stream), else its snapshot
+    take_row = getattr(_worker_child, "take_row", None)
+    stats_of = getattr(sched, "_stats_of", None)
 
-    def timed_stats_of(names: Any) -> Any:
-        t0 = now()
-        try:
-            return stats_of(names)
-        finally:
-            spans["snapshot"].append((t0, now()))
+    def timed(real: Any) -> Any:
+        def call(*args: Any) -> Any:
+            t0 = now()
+            try:
+                return real(*args)
+            finally:
+                spans["snapshot"].append((t0, now()))
 
-    sched._stats_of = timed_stats_of  # type: ignore[method-assign]
+        return call
+
+    if take_row is not None:
+        _worker_child.take_row = timed(take_row)  # type: ignore[attr-defined]
+    elif stats_of is not None:
+        sched._stats_of = timed(stats_of)  # type: ignore[attr-defined]
     fold = sched._fold
 
     def timed_fold(*args: Any) -> None:

@@ -613,16 +613,16 @@ async def test_stats_stream_is_sliced_and_kept_within_its_cpu_budget() -> None:
     order: list[str] = []
 
     class Costly:
-        """Ten tasks whose statistics cost 1 ms of CPU each (more than a slice)."""
+        """Ten tasks whose rows cost 1 ms of CPU each (more than a slice)."""
 
         task_names: ClassVar[list[str]] = [f"t{i}" for i in range(10)]
 
-        def _stats_of(self, names: list[str]) -> dict[str, gridtick.TaskStats]:
-            order.append("stats")
-            end = time.thread_time_ns() + MS
-            while time.thread_time_ns() < end:
-                pass
-            return {}
+    def costly_row(name: str) -> tuple[Any, ...]:
+        order.append("stats")
+        end = time.thread_time_ns() + MS
+        while time.thread_time_ns() < end:
+            pass
+        return (name,)
 
     class Sink:
         def __init__(self) -> None:
@@ -638,13 +638,14 @@ async def test_stats_stream_is_sliced_and_kept_within_its_cpu_budget() -> None:
                 order.append("tick")
 
     sink, cpu = Sink(), [0, 0, 0]
-    stream = asyncio.ensure_future(_stream(Costly(), 0.01, sink, cpu))  # type: ignore[arg-type]
+    stream = asyncio.ensure_future(_stream(Costly(), 0.01, sink, cpu, costly_row))  # type: ignore[arg-type]
     tick = asyncio.ensure_future(ticker())
     await asyncio.sleep(0.6)
     stream.cancel()
     tick.cancel()
     await asyncio.gather(stream, tick, return_exceptions=True)
     assert len(sink.sent) == 1  # ~10 ms of CPU a snapshot: the next one waits ~1 s, not 10 ms
+    assert [row[0] for row in sink.sent[0][2]] == Costly.task_names
     assert cpu[1] == 1 and 10 * MS <= cpu[0] < 30 * MS
     assert order == ["stats", "tick"] * 10  # one task per loop pass, the loop runs between
 

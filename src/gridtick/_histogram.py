@@ -200,6 +200,21 @@ class Histogram:
             i = j
         return first, last, total
 
+    def state(self) -> tuple[dict[int, int], int, int, int]:
+        """``(bucket counts, exact sum, min, max)``, copied: what ``from_state`` rebuilds."""
+        return dict(self._counts), self._total, self._min, self._max
+
+    @classmethod
+    def from_state(cls, state: tuple[dict[int, int], int, int, int]) -> Histogram:
+        """The histogram of ``state()`` (the counts are taken, not copied)."""
+        h = cls()
+        h._counts, h._total, h._min, h._max = state
+        return h
+
+    def copy(self) -> Histogram:
+        """An independent copy."""
+        return Histogram.from_state(self.state())
+
     def counts(self) -> dict[int, int]:
         """A copy of the bucket counts, to measure a later interval with ``percentile_since``."""
         return dict(self._counts)

@@ -347,10 +347,6 @@ class Scheduler(StartStop):
 
         return run_in_thread(self, **options)
 
-    def _stats_of(self, names: Iterable[str]) -> dict[str, TaskStats]:
-        """``stats()`` of some tasks (unknown names left out), for a Worker's sliced stream."""
-        return {n: self._task_stats(self._by_name[n]) for n in names if n in self._by_name}
-
     def _task_list(self) -> list[Task]:
         return list(self._by_name.values())  # a copy: another thread may change the set
 

@@ -87,6 +87,17 @@ class LinearFit:
             return 0.0
         return (n * self._sxy - sx * self._sy) / den
 
+    def state(self) -> tuple[int, int, int, int, int]:
+        """The accumulators ``(n, sx, sy, sxy, sxx)``: what ``from_state`` rebuilds."""
+        return self._n, self._sx, self._sy, self._sxy, self._sxx
+
+    @classmethod
+    def from_state(cls, state: tuple[int, int, int, int, int]) -> LinearFit:
+        """The fit of ``state()``."""
+        fit = cls()
+        fit._n, fit._sx, fit._sy, fit._sxy, fit._sxx = state
+        return fit
+
     def reset(self) -> None:
         """Forget every point."""
         self._n = self._sx = self._sy = self._sxy = self._sxx = 0

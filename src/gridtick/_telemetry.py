@@ -17,7 +17,7 @@ import itertools
 import operator
 from bisect import bisect_right
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from ._drift import MedianBlocks
 from ._histogram import Histogram
@@ -28,7 +28,7 @@ from ._telemetry_report import TelemetryReports
 if TYPE_CHECKING:
     from ._congestion import WakeJournal
 
-__all__ = ["TaskTelemetry"]
+__all__ = ["TAP_EXEC", "TAP_JITTER", "TAP_LATENESS", "TAP_SEGMENT", "TaskTelemetry"]
 
 
 _BATCH = 256
@@ -43,6 +43,14 @@ _PIECE = 256
 or values put into one series (a piece of 1 024 took 0.4-1.3 ms under load here)."""
 _MAX_BUFFER = 8 * _BATCH
 """Buffered runs at which a fold happens at once, requested or not (memory bound)."""
+
+_TAP_MAX = 64
+"""Changes a ``tap`` holds at most (a fill is at most a piece of values, or a whole
+series' pending values): past that it is dropped, and its reader takes a full copy."""
+TAP_LATENESS, TAP_EXEC, TAP_JITTER, TAP_SEGMENT = range(4)
+"""What a ``tap`` entry is: ``(TAP_LATENESS, fit x0, drift-blocks x0, values)``,
+``(TAP_EXEC, values)``, ``(TAP_JITTER, values)``, ``(TAP_SEGMENT,)`` (``new_segment``:
+lateness, jitter, the fit and the blocks start afresh)."""
 
 _new_record = tuple.__new__  # CycleRecord without NamedTuple's Python-level __new__
 
@@ -102,6 +110,7 @@ class TaskTelemetry(TelemetryReports):
         "segment",
         "skipped",
         "split",
+        "tap",
     )
 
     def __init__(
@@ -154,6 +163,9 @@ class TaskTelemetry(TelemetryReports):
         self._sp_lat: list[int] = []
         self.split = [0, 0, 0, 0, 0, 0]  # runs, lateness, host, loop (sums), host, loop max
         self.w_split = [0, 0, 0, 0]  # the window's runs and sums
+        self.tap: list[tuple[Any, ...]] | None = None
+        """Every change to the histograms, the fit and the drift blocks since it was set,
+        in order (a Worker's statistics stream, ``_worker_stream``); ``None``: not kept."""
 
     def push(self, start_ns: int, end_ns: int) -> None:
         """Buffer an ordinary run of an anchored cyclic task.
@@ -343,6 +355,8 @@ class TaskTelemetry(TelemetryReports):
         self.fit.reset()
         self.blocks = MedianBlocks()
         self._fit_index0 = 0
+        if self.tap is not None:
+            self._tapped((TAP_SEGMENT,))
         self.w_base = {}
         # a window never spans two segments (the old one's was taken before this)
         self.w_min, self.w_sum = None, 0
@@ -393,9 +407,9 @@ class TaskTelemetry(TelemetryReports):
         elif len(self._lat) >= _PIECE:
             self._fill_lateness(_PIECE)
         elif len(self._exe) >= _PIECE:
-            self._exe = _fill(self.exec_time, self._exe, _PIECE)
+            self._fill_exec(_PIECE)
         elif len(self._jit) >= _PIECE:
-            self._jit = _fill(self.jitter, self._jit, _PIECE)
+            self._fill_jitter(_PIECE)
         else:
             if self._starts:
                 self._replay()
@@ -437,9 +451,12 @@ class TaskTelemetry(TelemetryReports):
         else:
             self.w_min, self.w_max = min(self.w_min, low), max(self.w_max, high)
         self.w_sum += total
+        x0 = self.cycles - len(self._lat) - len(lateness)
         self.fit.add_run(self._fit_index0, lateness, total)
+        self.blocks.add_run(x0, lateness)
+        if self.tap is not None:
+            self._tapped((TAP_LATENESS, self._fit_index0, x0, lateness))
         self._fit_index0 += len(lateness)
-        self.blocks.add_run(self.cycles - len(self._lat) - len(lateness), lateness)
 
     def _split(self, limit: int | None = None) -> None:
         """Split the lateness of the runs whose ticks are journaled (see the class docstring);
@@ -492,11 +509,22 @@ class TaskTelemetry(TelemetryReports):
             return self._grid_ns + (self._slot + 1) * self.period_ns
         return None
 
-    def _fill_exec(self) -> None:
-        self._exe = _fill(self.exec_time, self._exe)
+    def _fill_exec(self, limit: int | None = None) -> None:
+        taken, self._exe = _fill(self.exec_time, self._exe, limit)
+        if self.tap is not None and taken:
+            self._tapped((TAP_EXEC, taken))
 
-    def _fill_jitter(self) -> None:
-        self._jit = _fill(self.jitter, self._jit)
+    def _fill_jitter(self, limit: int | None = None) -> None:
+        taken, self._jit = _fill(self.jitter, self._jit, limit)
+        if self.tap is not None and taken:
+            self._tapped((TAP_JITTER, taken))
+
+    def _tapped(self, change: tuple[Any, ...]) -> None:
+        tap = self.tap
+        assert tap is not None
+        tap.append(change)
+        if len(tap) > _TAP_MAX:  # nobody took them for long: given up (the reader starts afresh)
+            self.tap = None
 
     @property
     def slot(self) -> int:
@@ -520,16 +548,20 @@ class TaskTelemetry(TelemetryReports):
         return Cycle(index, slot, nominal, start_ns, start_ns - nominal, skipped, period)
 
 
-def _fill(histogram: Histogram, values: list[int], limit: int | None = None) -> list[int]:
-    """Put ``values`` (the oldest ``limit`` of them) into ``histogram``; a new list of the rest
-    (a series' pending list only grows until a fill replaces it: the exporter relies on it)."""
+def _fill(
+    histogram: Histogram, values: list[int], limit: int | None = None
+) -> tuple[list[int], list[int]]:
+    """Put ``values`` (the oldest ``limit`` of them) into ``histogram``: those put, and a new
+    list of the rest (a series' pending list only grows until a fill replaces it: the
+    exporter relies on it; and the list put in is never changed after: a ``tap`` keeps it)."""
     if not values:
-        return values
+        return values, values
     if limit is None or len(values) <= limit:
         histogram.record_many(values)
-        return []
-    histogram.record_many(values[:limit])
-    return values[limit:]
+        return values, []
+    taken = values[:limit]
+    histogram.record_many(taken)
+    return taken, values[limit:]
 
 
 def _clamped(host: list[int], loop: list[int], lats: list[int], late: list[int]) -> None:

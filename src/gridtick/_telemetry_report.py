@@ -8,7 +8,7 @@ last run.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 from ._drift import MedianBlocks, drift_ci
 from ._histogram import Histogram
@@ -17,7 +17,7 @@ from ._stats import LatenessSplit, LinearFit, TaskStats
 if TYPE_CHECKING:
     from ._congestion import WakeJournal
 
-__all__ = ["TelemetryReports"]
+__all__ = ["Account", "TelemetryReports", "account_stats"]
 
 
 class TelemetryReports:
@@ -173,43 +173,84 @@ class TelemetryReports:
         ``paused_slots``: paused slots not accounted here yet (a pause in progress).
         """
         self.fold()
-        slope = self.fit.slope()
-        return TaskStats(
-            name=self.name,
-            period_ns=self.period_ns,
-            cycles=self.cycles,
-            skipped_slots=self.skipped,
-            overruns=self.overruns,
-            faults=self.faults,
-            lateness=self.lateness.summary(),
-            jitter=self.jitter.summary(),
-            exec_time=self.exec_time.summary(),
-            drift_ns_per_cycle=slope,
-            drift_ci_ns_per_cycle=drift_ci(slope, self.blocks),
-            last_lateness_ns=self.last_lateness,
-            fault_state=fault_state,
-            consecutive_faults=consecutive_faults,
-            paused_slots=self.paused + paused_slots,
-            segment=self.segment,
+        return account_stats(
+            self,
+            self.journal is not None,
+            fault_state,
+            consecutive_faults,
+            paused_slots=paused_slots,
             paused=paused,
-            lateness_split=self.lateness_split(),
         )
 
-    def lateness_split(self) -> LatenessSplit | None:
-        """The split so far (``None``: not measured for this task)."""
-        if self.journal is None or not self.period_ns:
-            return None
-        runs, total, host, loop, host_max, loop_max = self.split
-        if not runs:
-            return LatenessSplit(0, 0, 0, 0, 0, 0)
-        return LatenessSplit(
-            cycles=runs,
-            host_mean_ns=_mean(host, runs),
-            loop_mean_ns=_mean(loop, runs),
-            dispatch_mean_ns=_mean(total - host - loop, runs),
-            host_max_ns=host_max,
-            loop_max_ns=loop_max,
-        )
+
+class Account(Protocol):
+    """What ``TaskStats`` is made of: a task's telemetry, folded, or a copy of it (a
+    Worker's statistics stream keeps one in the parent, ``_worker_stream``)."""
+
+    name: str
+    period_ns: int
+    segment: int
+    cycles: int
+    skipped: int
+    overruns: int
+    faults: int
+    paused: int
+    last_lateness: int | None
+    lateness: Histogram
+    jitter: Histogram
+    exec_time: Histogram
+    fit: LinearFit
+    blocks: MedianBlocks
+    split: list[int]
+
+
+def account_stats(
+    account: Account,
+    split_measured: bool,
+    fault_state: str = "ok",
+    consecutive_faults: int = 0,
+    *,
+    paused_slots: int = 0,
+    paused: bool = False,
+) -> TaskStats:
+    """The ``TaskStats`` of a folded account (``split_measured``: its wakes were split)."""
+    slope = account.fit.slope()
+    return TaskStats(
+        name=account.name,
+        period_ns=account.period_ns,
+        cycles=account.cycles,
+        skipped_slots=account.skipped,
+        overruns=account.overruns,
+        faults=account.faults,
+        lateness=account.lateness.summary(),
+        jitter=account.jitter.summary(),
+        exec_time=account.exec_time.summary(),
+        drift_ns_per_cycle=slope,
+        drift_ci_ns_per_cycle=drift_ci(slope, account.blocks),
+        last_lateness_ns=account.last_lateness,
+        fault_state=fault_state,
+        consecutive_faults=consecutive_faults,
+        paused_slots=account.paused + paused_slots,
+        segment=account.segment,
+        paused=paused,
+        lateness_split=_split_of(account.split, split_measured and bool(account.period_ns)),
+    )
+
+
+def _split_of(split: list[int], measured: bool) -> LatenessSplit | None:
+    if not measured:
+        return None
+    runs, total, host, loop, host_max, loop_max = split
+    if not runs:
+        return LatenessSplit(0, 0, 0, 0, 0, 0)
+    return LatenessSplit(
+        cycles=runs,
+        host_mean_ns=_mean(host, runs),
+        loop_mean_ns=_mean(loop, runs),
+        dispatch_mean_ns=_mean(total - host - loop, runs),
+        host_max_ns=host_max,
+        loop_max_ns=loop_max,
+    )
 
 
 def _mean(total: int, n: int) -> int:

@@ -53,6 +53,7 @@ from ._scheduler import SchedulerState
 from ._stats import TaskStats
 from ._task import to_ns
 from ._thread import _set_done
+from ._worker_stream import StreamMirror
 from ._worker_supervisor import Supervisor, set_result
 
 __all__ = ["Worker"]
@@ -187,7 +188,7 @@ class Worker(Supervisor):
         self._started: concurrent.futures.Future[None] = concurrent.futures.Future()
         self._done: concurrent.futures.Future[None] = concurrent.futures.Future()
         self._failed: WorkerFailedError | None = None
-        self._snapshot: tuple[int, dict[str, TaskStats]] = (0, {})
+        self._stream = StreamMirror()
         self._pid: int | None = None
         self._restarts = 0
         self._backoff_ns = 0
@@ -221,12 +222,12 @@ class Worker(Supervisor):
         Snapshots arrive every ``stats_interval`` (default 100 ms), and once more
         at the end; after a restart, they are the new child's.
         """
-        return dict(self._snapshot[1])
+        return self._stream.stats()
 
     @property
     def stats_ns(self) -> int:
         """When the latest snapshot was taken (CLOCK_MONOTONIC ns; 0 before the first)."""
-        return self._snapshot[0]
+        return self._stream.ns
 
     def __repr__(self) -> str:
         return (

@@ -51,7 +51,7 @@ import threading
 import time
 import traceback
 import typing
-from collections.abc import Mapping, MutableMapping
+from collections.abc import Callable, Mapping, MutableMapping
 from functools import partial
 from multiprocessing.connection import Connection
 from typing import Any
@@ -63,6 +63,7 @@ from ._histogram import Summary
 from ._modes import SchedulerState
 from ._realtime import RealtimeError, RealtimeSettings
 from ._stats import TaskStats
+from ._worker_stream import Row, take_row
 
 __all__ = ["ChildConfig", "child_main", "decode_stats", "encode_stats"]
 
@@ -354,71 +355,58 @@ def _release(held: asyncio.Future[None]) -> None:
         held.set_result(None)
 
 
-async def _stream(sched: Any, interval: float, sender: _Sender, cpu: list[int]) -> None:
-    """Send a statistics snapshot every ``interval`` s, counting its CPU time in ``cpu``.
+async def _stream(
+    sched: Any,
+    interval: float,
+    sender: _Sender,
+    cpu: list[int],
+    take: Callable[[str], Row | None] | None = None,
+) -> None:
+    """Send the statistics stream's rows every ``interval`` s, counting its CPU time in ``cpu``.
 
-    A snapshot is taken task by task, in slices of ``_SLICE_NS`` with a loop pass
-    between them, so a scheduler with many tasks is never blocked for long; the
-    interval stretches so that the stream stays within ``_STREAM_BUDGET`` on average
-    (a moving average of the cost, so one slow snapshot does not delay the next).
-    Each task's buffered runs are folded in a piece of their own before its
-    statistics are taken, and every piece starts where it fits between two ticks
-    (``_clear_of_ticks``, with the piece's cost as last measured).
+    A message is one row per task (``_worker_stream.take_row``, or ``take``): what
+    changed in its account since the last one. The rows are taken in slices of
+    ``_SLICE_NS`` with a loop pass between them, so a scheduler with many tasks is
+    never blocked for long; the interval stretches so that the stream stays within
+    ``_STREAM_BUDGET`` on average (a moving average of the cost, so one slow message
+    does not delay the next). Every slice starts where it fits between two ticks
+    (``_clear_of_ticks``, with a row's cost as last measured).
     """
     clock = time.thread_time_ns
-    stats_of = getattr(sched, "_stats_of", None)
-    tasks: Mapping[str, Any] = getattr(sched, "_by_name", {})
+    take_one = take or partial(take_row, sched)
     wait = interval
-    cost = 0.0  # moving average of a snapshot's CPU time, s
-    each = {"fold": 0.0, "stats": 0.0, "send": 0.0}  # last cost of one item, ns
-
-    async def sliced(step: str, names: list[str], work: Any) -> int:
-        spent = i = 0
-        while i < len(names):
-            await _clear_of_ticks(sched, each[step])
-            first = i
-            t0 = end = clock()
-            while i < len(names) and end - t0 < _SLICE_NS:
-                work(names[i])
-                i += 1
-                end = clock()
-            each[step] = (end - t0) / (i - first)
-            spent += end - t0
-            if i < len(names):
-                await asyncio.sleep(0)  # a loop pass between slices (an overdue tick: see above)
-        return spent
-
-    def fold(name: str) -> None:
-        task = tasks.get(name)
-        if task is not None:
-            task.telemetry.fold()
+    cost = 0.0  # moving average of a message's CPU time, s
+    each = {"take": 0.0, "send": 0.0}  # last cost of one item, ns
 
     while True:
         await asyncio.sleep(wait)
         spent = 0
-        snapshot: dict[str, TaskStats] = {}
-        if stats_of is None:  # no sliced form: the whole set at once
-            t0 = clock()
-            snapshot = sched.stats()
-            spent = clock() - t0
-        else:
-            names = sched.task_names
-            if tasks:
-                spent += await sliced("fold", names, fold)
-            spent += await sliced("stats", names, partial(_take, snapshot, stats_of))
+        rows: list[Row] = []
+        names = list(sched.task_names)
+        i = 0
+        while i < len(names):
+            await _clear_of_ticks(sched, each["take"])
+            first = i
+            t0 = end = clock()
+            while i < len(names) and end - t0 < _SLICE_NS:
+                row = take_one(names[i])
+                if row is not None:
+                    rows.append(row)
+                i += 1
+                end = clock()
+            each["take"] = (end - t0) / (i - first)
+            spent += end - t0
+            if i < len(names):
+                await asyncio.sleep(0)  # a loop pass between slices (an overdue tick: see above)
         await _clear_of_ticks(sched, each["send"])
         t0 = clock()
-        sender.send(("stats", time.monotonic_ns(), encode_stats(snapshot)))
+        sender.send(("rows", time.monotonic_ns(), rows))
         each["send"] = float(clock() - t0)
         spent += int(each["send"])
         cpu[0] += spent
         cpu[1] += 1
         cost = spent / 1e9 if cpu[1] == 1 else 0.9 * cost + 0.1 * spent / 1e9
         wait = max(interval, cost / _STREAM_BUDGET)
-
-
-def _take(snapshot: dict[str, TaskStats], stats_of: Any, name: str) -> None:
-    snapshot.update(stats_of([name]))
 
 
 def child_main(payload: bytes, status: Connection, control: Connection) -> None:

@@ -50,6 +50,7 @@ from ._modes import SchedulerState
 from ._realtime import RealtimeError
 from ._stats import TaskStats
 from ._task import inspect_callable, to_ns
+from ._worker_stream import StreamMirror
 
 __all__ = ["LiveControl", "answer_call"]
 
@@ -85,7 +86,7 @@ class LiveControl:
     _lock: threading.Lock
     _state: SchedulerState
     _control: Connection | None
-    _snapshot: tuple[int, dict[str, TaskStats]]
+    _stream: StreamMirror
     _control_timeout: float
 
     def _init_calls(self) -> None:
@@ -268,9 +269,7 @@ class LiveControl:
             error = _ERRORS.get(kind, GridtickError)(message)
         elif op == "remove":
             (result,) = decode_stats(value).values()
-            taken, snapshot = self._snapshot
-            if result.name in snapshot:  # gone from stats() at once, not at the next stream
-                self._snapshot = (taken, {k: v for k, v in snapshot.items() if k != result.name})
+            self._stream.forget(result.name)  # gone from stats() at once, not at the next row
         with contextlib.suppress(concurrent.futures.InvalidStateError):  # cancelled: nobody waits
             if error is None:
                 future.set_result(result)

@@ -247,14 +247,14 @@ class Supervisor(LiveControl):
         kind = message[0]
         if kind == "log":
             self._reemit(message[1], message[2], out.pid)
-        elif kind == "stats":
-            self._snapshot = (message[1], decode_stats(message[2]))
+        elif kind == "rows":
+            self._stream.apply(message[1], message[2])
         elif kind == "reply":
             self._on_reply(message[1], message[2], message[3])
         elif kind == "started":
             out.started = True
             self._pid = message[1]
-            self._snapshot = (time.monotonic_ns(), decode_stats(message[2]))
+            self._stream.reset(time.monotonic_ns(), decode_stats(message[2]))
             first = not self._started.done()
             with self._lock:
                 if self._state is SchedulerState.CREATED:
@@ -284,7 +284,7 @@ class Supervisor(LiveControl):
             out.failure = (message[1], message[2], message[3])
         elif kind == "stopped":
             out.clean = True
-            self._snapshot = (time.monotonic_ns(), decode_stats(message[1]))
+            self._stream.reset(time.monotonic_ns(), decode_stats(message[1]))
             out.cpu = (message[2], message[3], message[4])
 
     def _reemit(self, level: str, fields: dict[str, Any], pid: int | None) -> None:
