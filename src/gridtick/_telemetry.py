@@ -261,6 +261,16 @@ class TaskTelemetry(TelemetryReports):
             ),
         )
 
+    def replay_buffered(self) -> None:
+        """Account the buffered runs, without folding them (a reader that copies the
+        pending values); the background fold their buffer would have asked for once
+        full is asked for once a batch of values waits (else a reader that comes more
+        often than a batch fills would keep it from ever being asked for)."""
+        if self._starts:
+            self._replay()
+            if len(self._lat) >= _BATCH:
+                self.on_full(self)
+
     def _replay(self, limit: int | None = None) -> None:
         # The accounting of record() for a run of ordinary runs, in C-level maps: slots
         # are consecutive, so nominal, lateness, exec and jitter are elementwise. With

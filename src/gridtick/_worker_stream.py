@@ -68,8 +68,7 @@ def take_row(sched: Scheduler, name: str) -> Row | None:
     if task is None:
         return None
     tel = task.telemetry
-    if tel._starts:
-        tel._replay()
+    tel.replay_buffered()
     if tel._journaled():
         tel._split()
     tap = tel.tap

@@ -94,8 +94,7 @@ def capture(
     where its own start; the next one's start, or the end, is where they stop).
     """
     tel = task.telemetry
-    if tel._starts:
-        tel._replay()  # the accounting of the buffered runs (C-level maps), not a fold
+    tel.replay_buffered()  # the accounting of the buffered runs (C-level maps), not a fold
     paused = task.pending_paused if tel.anchored else 0
     grid = task.group.grid
     if task.paused and tel.anchored and grid is not None and task.grid_index in grid:

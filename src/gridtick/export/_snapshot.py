@@ -190,8 +190,7 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
     # The counts of ``Scheduler._task_stats``, without its summaries and without a fold:
     # the buffered runs are accounted (C-level maps), their values copied, not bucketed.
     tel = task.telemetry
-    if tel._starts:
-        tel._replay()
+    tel.replay_buffered()
     paused = task.pending_paused if tel.anchored else 0
     grid = task.group.grid
     if task.paused and tel.anchored and grid is not None and task.grid_index in grid:
