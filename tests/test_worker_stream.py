@@ -183,3 +183,25 @@ async def test_a_removed_task_leaves_the_parents_stats() -> None:
     while not run.done():
         await vt.advance(MS)
     await run
+
+
+@pytest.mark.asyncio
+async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
+    """Rows replay the buffered runs before its batch is full; the fold that batch would
+    have asked for is asked for once the values wait, so they do not pile up."""
+    vt = VirtualTime()
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(lambda: None, period_ns=MS, name="t")
+    run = asyncio.get_running_loop().create_task(sched.run())
+    tel = sched._by_name["t"].telemetry
+    most = 0
+    for _ in range(30):
+        await vt.advance(100 * MS)
+        take_row(sched, "t")
+        most = max(most, len(tel._lat), len(tel._exe), len(tel._jit))
+    assert most < 2 * telemetry_module._BATCH
+    assert tel.lateness.count > 3_000 - 2 * telemetry_module._BATCH  # folded as it went
+    sched.stop()
+    while not run.done():
+        await vt.advance(MS)
+    await run
