@@ -75,9 +75,10 @@ def _message(sched: Any) -> list[Any]:
 def test_the_parents_account_gives_the_childs_stats_exactly(
     steps: list[tuple[str, int, bool]], seed: int, latency: int
 ) -> None:
-    """At every message, the statistics the parent computes from the rows equal the
-    child's ``stats()`` at that instant: re-timing (a new segment), pauses, a task
-    re-added under its name, faults, skipped slots and merged wakes, the lateness split."""
+    """At every message (or after a few, queued), the statistics the parent computes from
+    the rows equal the child's ``stats()`` at that instant: re-timing (a new segment),
+    pauses, a task re-added under its name, faults, skipped slots and merged wakes, the
+    lateness split."""
 
     async def main() -> None:
         vt = VirtualTime(
@@ -88,14 +89,13 @@ def test_the_parents_account_gives_the_childs_stats_exactly(
         mirror = StreamMirror()
         run = asyncio.get_running_loop().create_task(sched.run())
         await vt.settle()
-        compared = 0
         for action, ms, take in steps:
             _act(sched, vt, state, action)
             await vt.advance(ms * MS)
             if take:
                 mirror.apply(vt.now_ns(), _message(sched))
-                assert mirror.stats() == sched.stats()
-                compared += 1
+                if ms % 2:  # else queued: taken in with the next ones
+                    assert mirror.stats() == sched.stats()
         mirror.apply(vt.now_ns(), _message(sched))
         expected = sched.stats()
         assert mirror.stats() == expected
@@ -201,6 +201,28 @@ async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
         most = max(most, len(tel._lat), len(tel._exe), len(tel._jit))
     assert most < 2 * telemetry_module._BATCH
     assert tel.lateness.count > 3_000 - 2 * telemetry_module._BATCH  # folded as it went
+    sched.stop()
+    while not run.done():
+        await vt.advance(MS)
+    await run
+
+
+@pytest.mark.asyncio
+async def test_unread_messages_are_taken_in_before_they_pile_up() -> None:
+    """Messages nobody reads wait at most ``_QUEUED`` deep; the figures stay exact."""
+    from gridtick import _worker_stream
+
+    vt = VirtualTime()
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(lambda: vt.consume(10_000), period_ns=MS, name="t")
+    mirror = StreamMirror()
+    run = asyncio.get_running_loop().create_task(sched.run())
+    for _ in range(_worker_stream._QUEUED + 5):
+        await vt.advance(100 * MS)
+        mirror.apply(vt.now_ns(), _message(sched))
+        assert len(mirror._queued) < _worker_stream._QUEUED
+    assert len(mirror._queued) == 5
+    assert mirror.stats() == sched.stats() and not mirror._queued
     sched.stop()
     while not run.done():
         await vt.advance(MS)

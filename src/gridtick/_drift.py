@@ -158,15 +158,6 @@ class MedianBlocks:
         blocks._entries = list(entries)
         return blocks
 
-    def copy(self) -> MedianBlocks:
-        """An independent copy (that shares the kept pair slopes: they are replaced, never
-        changed in place, so the next fit of either starts from them)."""
-        blocks = MedianBlocks.from_state(self.state())
-        blocks._cache = self._cache
-        pairs, kept = blocks._pairs, self._pairs
-        pairs.fx, pairs.fy, pairs.sorted = kept.fx, kept.fy, kept.sorted
-        return blocks
-
     def add_run(self, x0: int, ys: Sequence[int]) -> None:
         """Add the points ``(x0 + k, ys[k])``; ``x0`` must follow the last ``x`` added."""
         if not ys:

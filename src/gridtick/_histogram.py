@@ -211,10 +211,6 @@ class Histogram:
         h._counts, h._total, h._min, h._max = state
         return h
 
-    def copy(self) -> Histogram:
-        """An independent copy."""
-        return Histogram.from_state(self.state())
-
     def counts(self) -> dict[int, int]:
         """A copy of the bucket counts, to measure a later interval with ``percentile_since``."""
         return dict(self._counts)

@@ -28,11 +28,13 @@ statistics from its own copy of the account:
   replayed and split first (C-level maps): the child does not fold for the
   stream, its background fold goes on as without one.
 
-The parent (``StreamMirror``, on the supervisor's thread) applies each row's
-changes to its copy as they arrive; ``stats()`` computes the ``TaskStats``
-lazily, on the caller's thread, from the copy plus the row's pending values
-(``account_stats``: one definition for both sides), and keeps them until the
-next row. A task missing from a row was removed in the child.
+The parent (``StreamMirror``, on the supervisor's thread) keeps one account per
+task holding every value the rows showed, pending ones included (``_Account``: a
+value is taken once, at its place in the series), so that it needs no copy to be
+exact. It takes the messages in when statistics are asked for (or once a few
+dozen wait), and ``stats()`` computes the ``TaskStats`` from it, on the caller's
+thread (``account_stats``: one definition for both sides), and keeps them until
+the next message. A task missing from a message was removed in the child.
 """
 
 from __future__ import annotations
@@ -102,8 +104,20 @@ def take_row(sched: Scheduler, name: str) -> Row | None:
     return name, counters, state, tap, pending
 
 
+_LAT, _JIT, _EXE = range(3)
+
+
 class _Account:
-    """A task's account as the parent keeps it (the ``Account`` of ``account_stats``)."""
+    """A task's account as the parent keeps it (the ``Account`` of ``account_stats``).
+
+    Its histograms, fit and blocks hold every value the rows showed, whether the child
+    had put it in its own yet or not: a series' values are the ones put in, then the
+    pending ones, in order, and neither changes once accounted. So the parent takes
+    each value once, at its position in the series, the first time a row shows it
+    (pending in one row, and among the changes of a later one: taken the first time).
+    Positions: the fit's ``x`` for the lateness (the segment's run index), a count of
+    the values put in for the other two (``filled``).
+    """
 
     __slots__ = (
         "blocks",
@@ -112,6 +126,7 @@ class _Account:
         "exec_time",
         "fault_state",
         "faults",
+        "filled",
         "fit",
         "is_paused",
         "jitter",
@@ -121,6 +136,7 @@ class _Account:
         "overruns",
         "paused",
         "period_ns",
+        "seen",
         "segment",
         "skipped",
         "split",
@@ -135,23 +151,47 @@ class _Account:
         self.exec_time = Histogram.from_state(exe)
         self.fit = LinearFit.from_state(fit)
         self.blocks = MedianBlocks.from_state(blocks)
+        self.filled = [0, self.jitter.count, self.exec_time.count]  # lateness: by its x
+        self.seen = [self.fit.count, *self.filled[1:]]
 
-    def apply(self, changes: list[tuple[Any, ...]]) -> None:
-        """The tap's changes, in order (as the child made them)."""
-        for change in changes:
+    def take(self, changes: list[tuple[Any, ...]] | None, pending: tuple[Any, ...]) -> None:
+        """A row's changes (the tap's, in order), then its pending values."""
+        filled = self.filled
+        for change in changes or ():
             kind = change[0]
             if kind == TAP_LATENESS:
                 _, fit_x0, x0, values = change
-                self.lateness.record_many(values)
-                self.fit.add_run(fit_x0, values)
-                self.blocks.add_run(x0, values)
-            elif kind == TAP_EXEC:
-                self.exec_time.record_many(change[1])
-            elif kind == TAP_JITTER:
-                self.jitter.record_many(change[1])
+                self._series(_LAT, fit_x0, values, x0)
+            elif kind in (TAP_EXEC, TAP_JITTER):
+                series = _EXE if kind == TAP_EXEC else _JIT
+                values = change[1]
+                self._series(series, filled[series], values)
+                filled[series] += len(values)
             elif kind == TAP_SEGMENT:
                 self.lateness, self.jitter = Histogram(), Histogram()
                 self.fit, self.blocks = LinearFit(), MedianBlocks()
+                self.seen[_LAT] = self.seen[_JIT] = filled[_JIT] = 0
+        fit_x0, x0, lat, jit, exe = pending
+        self._series(_LAT, fit_x0, lat, x0)
+        self._series(_JIT, filled[_JIT], jit)
+        self._series(_EXE, filled[_EXE], exe)
+
+    def _series(self, series: int, start: int, values: list[int], x0: int = 0) -> None:
+        """``values`` at positions ``start...`` of a series: those not taken yet, taken."""
+        seen = self.seen[series]
+        skip = seen - start
+        if skip >= len(values):
+            return
+        if skip < 0:
+            raise ValueError(f"statistics stream out of step: values {start}.. after {seen}")
+        new = values[skip:] if skip else values
+        self.seen[series] = start + len(values)
+        if series == _LAT:
+            self.lateness.record_many(new)
+            self.fit.add_run(seen, new)
+            self.blocks.add_run(x0 + skip, new)
+        else:
+            (self.jitter if series == _JIT else self.exec_time).record_many(new)
 
     def count(self, counters: tuple[Any, ...]) -> None:
         (
@@ -171,37 +211,15 @@ class _Account:
         self.split_measured = split is not None
         self.split = split or [0] * 6
 
-    def stats(self, pending: tuple[Any, ...]) -> TaskStats:
-        """The task's ``TaskStats``, with the values not in the histograms yet."""
-        fit_x0, x0, lat, jit, exe = pending
-        view = self
-        if lat or jit or exe:
-            view = _Account.__new__(_Account)
-            for slot in _Account.__slots__:
-                setattr(view, slot, getattr(self, slot))
-            if lat:
-                view.lateness = _with(self.lateness, lat)
-                view.fit = LinearFit.from_state(self.fit.state())
-                view.fit.add_run(fit_x0, lat)
-                view.blocks = self.blocks.copy()
-                view.blocks.add_run(x0, lat)
-            if jit:
-                view.jitter = _with(self.jitter, jit)
-            if exe:
-                view.exec_time = _with(self.exec_time, exe)
+    def stats(self) -> TaskStats:
+        """The task's ``TaskStats``."""
         return account_stats(
-            view,
+            self,
             self.split_measured,
             self.fault_state,
             self.consecutive_faults,
             paused=self.is_paused,
         )
-
-
-def _with(hist: Histogram, values: list[int]) -> Histogram:
-    merged = hist.copy()
-    merged.record_many(values)
-    return merged
 
 
 class StreamMirror:
@@ -215,7 +233,7 @@ class StreamMirror:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._accounts: dict[str, _Account] = {}
-        self._pending: dict[str, tuple[Any, ...]] = {}
+        self._queued: list[list[Row]] = []  # messages not taken into the accounts yet
         self._stats: dict[str, TaskStats] | None = {}
         self._ns = 0
 
@@ -227,28 +245,40 @@ class StreamMirror:
     def reset(self, ns: int, stats: dict[str, TaskStats]) -> None:
         """Complete statistics: the next rows start from a state again (a new child)."""
         with self._lock:
-            self._accounts, self._pending = {}, {}
+            self._accounts, self._queued = {}, []
             self._stats, self._ns = stats, ns
 
     def apply(self, ns: int, rows: list[Row]) -> None:
-        """One message's rows (every task of the child's, in its order)."""
+        """One message's rows (every task of the child's, in its order).
+
+        Queued: taken into the accounts when statistics are asked for (a worker whose
+        statistics nobody reads costs the parent nothing more), or once ``_QUEUED``
+        messages wait (memory stays bounded).
+        """
         with self._lock:
-            accounts: dict[str, _Account] = {}
-            pending = {}
-            for name, counters, state, changes, values in rows:
-                account = self._accounts.get(name) if state is None else _Account(name, state)
+            self._queued.append(rows)
+            self._stats, self._ns = None, ns
+            if len(self._queued) >= _QUEUED:
+                self._take_queued()
+
+    def _take_queued(self) -> None:
+        accounts = self._accounts
+        for rows in self._queued:
+            taken: dict[str, _Account] = {}
+            for name, counters, state, changes, pending in rows:
+                account = accounts.get(name) if state is None else _Account(name, state)
                 if account is None:  # changes without a state: cannot happen on one pipe
                     continue
-                if changes:
-                    account.apply(changes)
+                account.take(changes, pending)
                 account.count(counters)
-                accounts[name], pending[name] = account, values
-            self._accounts, self._pending = accounts, pending
-            self._stats, self._ns = None, ns
+                taken[name] = account
+            accounts = taken
+        self._accounts, self._queued = accounts, []
 
     def forget(self, name: str) -> None:
         """A task removed in the child: gone at once, not at the next message."""
         with self._lock:
+            self._take_queued()
             self._accounts.pop(name, None)
             if self._stats is not None:
                 self._stats.pop(name, None)
@@ -257,8 +287,10 @@ class StreamMirror:
         """The statistics of the latest message (a new dict)."""
         with self._lock:
             if self._stats is None:
-                self._stats = {
-                    name: account.stats(self._pending[name])
-                    for name, account in self._accounts.items()
-                }
+                self._take_queued()
+                self._stats = {name: a.stats() for name, a in self._accounts.items()}
             return dict(self._stats)
+
+
+_QUEUED = 32
+"""Messages a ``StreamMirror`` queues at most before it takes them (~3 s at 100 ms)."""
