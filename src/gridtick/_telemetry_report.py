@@ -20,7 +20,30 @@ if TYPE_CHECKING:
 __all__ = ["Account", "TelemetryReports", "account_stats"]
 
 
-class TelemetryReports:
+class Account(Protocol):
+    """What ``TaskStats`` is made of: a task's telemetry, folded, or a copy of it (a
+    Worker's statistics stream keeps one in the parent, ``_worker_stream``)."""
+
+    __slots__ = ()
+
+    name: str
+    period_ns: int
+    segment: int
+    cycles: int
+    skipped: int
+    overruns: int
+    faults: int
+    paused: int
+    last_lateness: int | None
+    lateness: Histogram
+    jitter: Histogram
+    exec_time: Histogram
+    fit: LinearFit
+    blocks: MedianBlocks
+    split: list[int]
+
+
+class TelemetryReports(Account):
     """The reports of ``TaskTelemetry``, which keeps the account they read."""
 
     # The window's state (since the last ``cycle_window``) is this side's own.
@@ -52,21 +75,7 @@ class TelemetryReports:
     w_split: list[int]
     w_sum: int
 
-    if TYPE_CHECKING:  # the account, kept by TaskTelemetry
-        name: str
-        period_ns: int
-        segment: int
-        cycles: int
-        skipped: int
-        overruns: int
-        faults: int
-        paused: int
-        last_lateness: int | None
-        lateness: Histogram
-        jitter: Histogram
-        exec_time: Histogram
-        fit: LinearFit
-        blocks: MedianBlocks
+    if TYPE_CHECKING:  # the rest of the account, kept by TaskTelemetry
         journal: WakeJournal | None
         split: list[int]
         _starts: list[int]
@@ -181,27 +190,6 @@ class TelemetryReports:
             paused_slots=paused_slots,
             paused=paused,
         )
-
-
-class Account(Protocol):
-    """What ``TaskStats`` is made of: a task's telemetry, folded, or a copy of it (a
-    Worker's statistics stream keeps one in the parent, ``_worker_stream``)."""
-
-    name: str
-    period_ns: int
-    segment: int
-    cycles: int
-    skipped: int
-    overruns: int
-    faults: int
-    paused: int
-    last_lateness: int | None
-    lateness: Histogram
-    jitter: Histogram
-    exec_time: Histogram
-    fit: LinearFit
-    blocks: MedianBlocks
-    split: list[int]
 
 
 def account_stats(
