@@ -15,7 +15,8 @@ The first message is the outcome: ``started`` or ``failed``, so the parent's
 Messages on *status* (pickled tuples):
 
 * ``("started", pid, stats)``: dispatching; the first statistics snapshot.
-* ``("stats", taken_ns, stats)``: every ``stats_interval`` while running.
+* ``("rows", taken_ns, rows)``: every ``stats_interval`` while running, what changed
+  in each task's account (``_worker_stream``: the parent keeps the account).
 * ``("log", level, event_dict)``: one structlog event (exceptions rendered
   to text, values that do not pickle sent as their ``repr``).
 * ``("failed", kind, message, traceback_text)``: ``kind`` is the family of
@@ -26,8 +27,9 @@ Messages on *status* (pickled tuples):
   with the CPU time the statistics stream took, and the process's CPU time from
   the start of dispatch to its end.
 
-Statistics travel in a compact form (tuples of the fields, ``encode_stats``):
-building and pickling the frozen objects costs several times more.
+Complete statistics (``started``, ``stopped``, a removed task's) travel in a compact
+form (tuples of the fields, ``encode_stats``): building and pickling the frozen
+objects costs several times more.
 
 On *control*: ``("stop",)``, and ``("call", call_id, op, args)`` (a live change,
 answered on *status* with ``("reply", call_id, ok, value)``; see
@@ -306,10 +308,11 @@ async def _serve(
 
 
 _STREAM_BUDGET = 0.01
-"""Share of a core the statistics stream may use on average: with many tasks (a
-snapshot costs ~0.5 ms per task with cold caches) snapshots come less often."""
+"""Share of a core the statistics stream may use on average: with many tasks (a row
+costs 0.1-0.3 ms per busy 1 kHz task with cold caches, mostly accounting its buffered
+runs) messages come less often."""
 _SLICE_NS = 200_000
-"""CPU time a snapshot may take in one loop pass before it lets the ticks through."""
+"""CPU time a message's rows may take in one loop pass before they let the ticks through."""
 
 
 async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
