@@ -70,6 +70,14 @@ def _message(sched: Any) -> list[Any]:
     return pickle.loads(pickle.dumps([r for r in rows if r is not None]))  # it crosses a pipe
 
 
+async def _stopped(vt: VirtualTime, sched: Any, run: asyncio.Task[None]) -> None:
+    """Stop ``sched`` and let virtual time pass until its run has ended."""
+    sched.stop()
+    while not run.done():
+        await vt.advance(MS)
+    await run
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(steps=_STEPS, seed=st.integers(0, 2**16), latency=st.integers(0, 400_000))
 def test_the_parents_account_gives_the_childs_stats_exactly(
@@ -100,10 +108,7 @@ def test_the_parents_account_gives_the_childs_stats_exactly(
         expected = sched.stats()
         assert mirror.stats() == expected
         assert expected["fast"].lateness_split is not None  # the split is compared too
-        sched.stop()
-        while not run.done():
-            await vt.advance(MS)
-        await run
+        await _stopped(vt, sched, run)
 
     asyncio.run(main())
 
@@ -144,10 +149,7 @@ async def test_rows_carry_changes_not_the_account() -> None:
     assert third is not None and third[2] is not None  # the state again
     mirror.apply(vt.now_ns(), [third])
     assert mirror.stats() == sched.stats()
-    sched.stop()
-    while not run.done():
-        await vt.advance(MS)
-    await run
+    await _stopped(vt, sched, run)
 
 
 @pytest.mark.asyncio
@@ -179,10 +181,7 @@ async def test_a_removed_task_leaves_the_parents_stats() -> None:
     final = sched.stats()
     mirror.reset(123, final)
     assert mirror.stats() == final and mirror.ns == 123
-    sched.stop()
-    while not run.done():
-        await vt.advance(MS)
-    await run
+    await _stopped(vt, sched, run)
 
 
 @pytest.mark.asyncio
@@ -201,10 +200,7 @@ async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
         most = max(most, len(tel._lat), len(tel._exe), len(tel._jit))
     assert most < 2 * telemetry_module._BATCH
     assert tel.lateness.count > 3_000 - 2 * telemetry_module._BATCH  # folded as it went
-    sched.stop()
-    while not run.done():
-        await vt.advance(MS)
-    await run
+    await _stopped(vt, sched, run)
 
 
 @pytest.mark.asyncio
@@ -223,7 +219,4 @@ async def test_unread_messages_are_taken_in_before_they_pile_up() -> None:
         assert len(mirror._queued) < _worker_stream._QUEUED
     assert len(mirror._queued) == 5
     assert mirror.stats() == sched.stats() and not mirror._queued
-    sched.stop()
-    while not run.done():
-        await vt.advance(MS)
-    await run
+    await _stopped(vt, sched, run)

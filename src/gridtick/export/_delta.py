@@ -95,14 +95,9 @@ def capture(
     """
     tel = task.telemetry
     tel.replay_buffered()  # the accounting of the buffered runs (C-level maps), not a fold
-    paused = task.pending_paused if tel.anchored else 0
-    grid = task.group.grid
-    if task.paused and tel.anchored and grid is not None and task.grid_index in grid:
-        paused += grid.paused_slots(task.grid_index, sched._now())
     seen = memory.get(task)
     if seen is None:
         seen = memory[task] = [[None, None, 0, 0, 0] for _ in range(3)]
-    fit = tel.fit
     return (
         task,
         task.name,
@@ -111,14 +106,10 @@ def capture(
         tel.segment,
         tel.cycles,
         tel.skipped + task.pending_skips,
-        tel.paused + paused,
+        tel.paused + sched._paused_now(task),
         tel.overruns,
         tel.faults,
-        fit._n,
-        fit._sx,
-        fit._sy,
-        fit._sxy,
-        fit._sxx,
+        *tel.fit.state(),
         tel._fit_index0,
         *_series(seen[0], tel.lateness, tel._lat, buf),
         *_series(seen[1], tel.jitter, tel._jit, buf),
@@ -180,8 +171,8 @@ class SeriesState:
     def refit(self, state: tuple[int, ...], rebased: bool) -> None:
         """The lateness series' drift fit, before ``apply``: from ``state`` if ``rebased``."""
         if rebased:
-            fit = self.fit = LinearFit()
-            fit._n, fit._sx, fit._sy, fit._sxy, fit._sxx = state[:5]
+            n, sx, sy, sxy, sxx = state[:5]
+            self.fit = LinearFit.from_state((n, sx, sy, sxy, sxx))
             self.fit_state = state
         elif state != self.fit_state:
             raise OutOfStep

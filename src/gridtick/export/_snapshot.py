@@ -155,8 +155,8 @@ class TaskSnapshot:
     @property
     def drift_ns_per_cycle(self) -> float:
         """The drift slope ``stats()`` reports: the fit with the pending lateness values."""
-        fit = LinearFit()
-        fit._n, fit._sx, fit._sy, fit._sxy, fit._sxx, x0 = self.fit
+        n, sx, sy, sxy, sxx, x0 = self.fit
+        fit = LinearFit.from_state((n, sx, sy, sxy, sxx))
         fit.add_run(x0, self.lateness.pending)
         return fit.slope()
 
@@ -191,11 +191,6 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
     # the buffered runs are accounted (C-level maps), their values copied, not bucketed.
     tel = task.telemetry
     tel.replay_buffered()
-    paused = task.pending_paused if tel.anchored else 0
-    grid = task.group.grid
-    if task.paused and tel.anchored and grid is not None and task.grid_index in grid:
-        paused += grid.paused_slots(task.grid_index, sched._now())
-    fit = tel.fit
     return TaskSnapshot(
         task=task,
         name=task.name,
@@ -204,10 +199,10 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
         segment=tel.segment,
         cycles=tel.cycles,
         skipped_slots=tel.skipped + task.pending_skips,
-        paused_slots=tel.paused + paused,
+        paused_slots=tel.paused + sched._paused_now(task),
         overruns=tel.overruns,
         faults=tel.faults,
-        fit=(fit._n, fit._sx, fit._sy, fit._sxy, fit._sxx, tel._fit_index0),
+        fit=(*tel.fit.state(), tel._fit_index0),
         lateness=_hist(tel.lateness, tel._lat),
         jitter=_hist(tel.jitter, tel._jit),
         exec_time=_hist(tel.exec_time, tel._exe),
