@@ -2,7 +2,7 @@
 
 Generates a realistic structlog JSON-lines log into /tmp: one GRID scheduler
 with two 1 ms tasks logging per-cycle ``cycle`` events, a ``cycle_window`` per
-task per 1000 cycles, lifecycle events, the odd ``slot_skipped`` /
+task per 1000 cycles (with its lateness histogram), lifecycle events, the odd ``slot_skipped`` /
 ``task_overrun`` / ``task_failed``, and a few other-app lines. Each line is
 ``json.dumps`` of an insertion-ordered dict, event first, then level and
 timestamp, as structlog's JSONRenderer writes it. Then it times the in-process
@@ -19,6 +19,9 @@ source tree at ``SRC`` (its ``src`` folder, put first on ``PYTHONPATH``): an A/B
 one invocation, under the same load.
 
     python benchmarks/audit_throughput.py --lines 3000000 --rounds 5 --compare /tmp/base/src
+
+``--windows`` writes a default log instead (``cycle_window`` summaries only, each with
+its lateness histogram, as the scheduler writes them without ``log_cycles``).
 """
 
 from __future__ import annotations
@@ -51,6 +54,15 @@ class _Task:
         self.prev_start: int | None = None
         self.window: list[tuple[int, int, int, int, bool, bool]] = []
         self.fit = [0, 0, 0, 0, 0]  # n, Σx, Σy, Σxy, Σx²
+
+
+def _hist(values: list[int]) -> list[int]:
+    """A window's ``lateness_hist``, as the scheduler writes it."""
+    from gridtick._histogram import Histogram, encode_buckets
+
+    h = Histogram()
+    h.record_many(values)
+    return encode_buckets(h.counts_since({}))
 
 
 def generate(path: Path, lines: int, seed: int = 1) -> int:
@@ -92,6 +104,7 @@ def generate(path: Path, lines: int, seed: int = 1) -> int:
                 lateness_mean_ns=sum(lats) // c,
                 lateness_max_ns=lats[-1],
                 lateness_p99_ns=lats[max(0, -(-99 * c // 100) - 1)],
+                lateness_hist=_hist(lats),
                 drift_ns_per_cycle=(fit[0] * fit[3] - fit[1] * fit[2]) / den if den else 0.0,
                 window_start_ns=end_ns - c * PERIOD_NS,
                 window_end_ns=end_ns,
@@ -193,6 +206,65 @@ def generate(path: Path, lines: int, seed: int = 1) -> int:
     return n
 
 
+def generate_windows(path: Path, lines: int, seed: int = 1) -> int:
+    """A default log (``cycle_window`` summaries only, no ``cycle`` events) of exactly
+    ``lines`` lines: the two tasks' 1 s windows of 1000 runs each, their lateness drawn
+    like ``generate``'s (64 samples, reused in turn: the histograms are what is read)."""
+    rng = random.Random(seed)
+    samples = []
+    for _ in range(64):
+        lats = sorted(int(rng.lognormvariate(11.0, 0.35)) for _ in range(WINDOW_CYCLES))
+        samples.append((lats, _hist(lats)))
+    who = {"scheduler": "main", "pid": 4242}
+    n = 0
+    with open(path, "w", encoding="utf-8") as f:
+
+        def emit(event: str, **fields: Any) -> None:
+            nonlocal n
+            f.write(json.dumps({"event": event, **who, **fields, "level": "info"}) + "\n")
+            n += 1
+
+        emit(
+            "scheduler_started",
+            mode="grid",
+            epoch_ns=EPOCH_NS,
+            base_period_ns=PERIOD_NS,
+            tasks=len(TASKS),
+            loop="asyncio",
+        )
+        w = 0
+        while n < lines - 1:
+            for k, task in enumerate(TASKS):
+                lats, hist = samples[(w + k) % len(samples)]
+                first = w * WINDOW_CYCLES
+                emit(
+                    "cycle_window",
+                    task=task,
+                    period_ns=PERIOD_NS,
+                    cycles=WINDOW_CYCLES,
+                    first_index=first,
+                    last_index=first + WINDOW_CYCLES - 1,
+                    first_slot=first,
+                    last_slot=first + WINDOW_CYCLES - 1,
+                    skipped=0,
+                    overruns=0,
+                    faults=0,
+                    lateness_min_ns=lats[0],
+                    lateness_mean_ns=sum(lats) // WINDOW_CYCLES,
+                    lateness_max_ns=lats[-1],
+                    lateness_p99_ns=lats[989],
+                    lateness_hist=hist,
+                    drift_ns_per_cycle=0.0,
+                    window_start_ns=w * 1_000_000_000,
+                    window_end_ns=(w + 1) * 1_000_000_000,
+                )
+                if n >= lines - 1:
+                    break
+            w += 1
+        emit("scheduler_stopped", reason="duration", cycles=w * WINDOW_CYCLES * len(TASKS))
+    return n
+
+
 def _audit_once(path: Path, jobs: str, src: str | None = None) -> tuple[float, float, float, int]:
     """One ``gridtick audit`` in a fresh process (gridtick from ``src`` if given): wall s,
     CPU s (with its workers), peak RSS MiB of the largest process, exit status."""
@@ -250,6 +322,11 @@ def main() -> int:
     parser.add_argument("--path", default="/tmp/gridtick-audit-bench.log")
     parser.add_argument("--keep", action="store_true", help="reuse the log if it exists")
     parser.add_argument(
+        "--windows",
+        action="store_true",
+        help="a default log instead: cycle_window summaries only, no cycle events",
+    )
+    parser.add_argument(
         "--tracemalloc", action="store_true", help="also trace allocations (much slower)"
     )
     parser.add_argument(
@@ -270,7 +347,7 @@ def main() -> int:
             lines = sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 20), b""))
     else:
         t = time.perf_counter()
-        lines = generate(path, ns.lines)
+        lines = (generate_windows if ns.windows else generate)(path, ns.lines)
         print(
             f"generated {lines:,} lines ({path.stat().st_size / 1e6:.0f} MB) "
             f"in {time.perf_counter() - t:.1f} s -> {path}"

@@ -201,6 +201,8 @@ if __name__ == "__main__":
     assert tasks == {("service", "api_poll"), ("child", "t0")}
     assert {t["pid"] for t in report["tasks"]} == pids
     assert all(t["slot_accounting"]["status"] == "ok" for t in report["tasks"])
+    # the worker's windows carry their histograms through the pipe: exact percentiles
+    assert all(not t["lateness_ns"]["p99_upper_bound"] for t in report["tasks"])
 
 
 @pytest.mark.asyncio

@@ -40,7 +40,15 @@ from itertools import accumulate
 from operator import itemgetter
 from typing import Any, ClassVar
 
-__all__ = ["Histogram", "Summary"]
+__all__ = [
+    "MAX_BUCKET",
+    "MIN_BUCKET",
+    "Histogram",
+    "Summary",
+    "bucket_of",
+    "decode_buckets",
+    "encode_buckets",
+]
 
 _SUB_BITS = 6
 """log2 of the sub-buckets per power of two; relative error <= 2**-(_SUB_BITS + 1)."""
@@ -81,6 +89,62 @@ def _key_and_upper(value: int) -> tuple[int, int]:
     e = a.bit_length() - _SHIFT
     top = a >> e
     return -((e << _SUB_BITS) + top), 1 - (top << e)
+
+
+def bucket_of(value: int) -> int:
+    """The bucket index of ``value`` (what ``Histogram.record`` counts it under)."""
+    return _key_and_upper(value)[0]
+
+
+MIN_BUCKET = bucket_of(-(1 << 63))
+"""The bucket index of the smallest int64 value (-3712)."""
+MAX_BUCKET = bucket_of((1 << 63) - 1)
+"""The bucket index of the largest int64 value (3711)."""
+
+
+def encode_buckets(buckets: Iterable[tuple[int, int]]) -> list[int]:
+    """Sparse bucket counts, in bucket order, as one compact list of ints.
+
+    The first item is the first bucket's index; then each bucket's count (> 0), in
+    order, a negative ``-k`` standing for ``k`` empty buckets skipped between two
+    counted ones: ``[(5, 2), (6, 1), (9, 4)]`` is ``[5, 2, 1, -2, 4]``. Adjacent buckets
+    (the body of a distribution) cost a count each; ``[]`` is no value.
+    """
+    out: list[int] = []
+    append = out.append
+    following = None
+    for key, n in buckets:
+        if following is None:
+            append(key)
+        elif key != following:
+            append(following - key)
+        append(n)
+        following = key + 1
+    return out
+
+
+def decode_buckets(encoded: list[int]) -> tuple[dict[int, int], int, int]:
+    """``encode_buckets``'s list back as ``(bucket counts, first bucket, last bucket)``.
+
+    The items are not type-checked here (the caller validates them): a count must be
+    ``> 0`` and a skip ``< 0``; 0 raises ``ValueError``, and so does a list of no count.
+    """
+    if len(encoded) < 2:
+        raise ValueError("no count")
+    first = key = encoded[0]
+    counts: dict[int, int] = {}
+    n = 0
+    for n in encoded[1:]:
+        if n > 0:
+            counts[key] = n
+            key += 1
+        elif n < 0:
+            key -= n
+        else:
+            raise ValueError("a bucket count of 0")
+    if n <= 0:
+        raise ValueError("no count after the last skip")
+    return counts, first, key - 1
 
 
 def _rank(q_scaled: int, count: int) -> int:
@@ -215,17 +279,26 @@ class Histogram:
         """A copy of the bucket counts, to measure a later interval with ``percentile_since``."""
         return dict(self._counts)
 
-    def percentile_since(self, earlier: dict[int, int], q: float) -> int:
-        """The ``q`` percentile of the values recorded since ``earlier = self.counts()``.
+    def counts_since(self, earlier: dict[int, int]) -> list[tuple[int, int]]:
+        """``(bucket, count)`` of the values recorded since ``earlier = self.counts()``,
+        the non-empty buckets in order (what ``encode_buckets`` writes)."""
+        if not earlier:
+            return sorted(self._counts.items())
+        get = earlier.get
+        counts = self._counts.items()
+        return sorted((key, n - get(key, 0)) for key, n in counts if n != get(key, 0))
+
+    def percentile_since(
+        self, earlier: dict[int, int], q: float, delta: list[tuple[int, int]] | None = None
+    ) -> int:
+        """The ``q`` percentile of the values recorded since ``earlier = self.counts()``
+        (``delta``: their ``counts_since(earlier)``, if already taken).
 
         Bucket resolution (the bucket's representative value), not clamped: the
         caller knows the interval's exact min and max.
         """
-        delta = sorted(
-            (key, n - earlier.get(key, 0))
-            for key, n in self._counts.items()
-            if n != earlier.get(key, 0)
-        )
+        if delta is None:
+            delta = self.counts_since(earlier)
         total = sum(n for _, n in delta)
         if not total:
             raise ValueError(_EMPTY_MESSAGE)

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Protocol
 
 from ._drift import MedianBlocks, drift_ci
-from ._histogram import Histogram
+from ._histogram import Histogram, encode_buckets
 from ._stats import LatenessSplit, LinearFit, TaskStats
 
 if TYPE_CHECKING:
@@ -88,15 +88,21 @@ class TelemetryReports(Account):
         def _split(self) -> None: ...
         def _fill_lateness(self) -> None: ...
 
-    def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float | None] | None:
-        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
+    def take_window(
+        self, start_ns: int, end_ns: int
+    ) -> dict[str, int | float | list[int] | None] | None:
+        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty.
+
+        ``lateness_hist`` is the window's lateness histogram (``encode_buckets``), for
+        windows with runs: the audit adds them up to the run's exact percentiles.
+        """
         # A window needs its lateness only: the other series wait for the background.
         if self._starts:
             self._replay()
         if self._sp_nom:
             self._split()
         self._fill_lateness()
-        window: dict[str, int | float | None]
+        window: dict[str, int | float | list[int] | None]
         if not self.w_cycles:
             if not self.w_skipped and not self.w_paused:
                 return None
@@ -123,8 +129,10 @@ class TelemetryReports(Account):
             }
             self.w_skipped = self.w_paused = 0
             return window
-        p99 = self.lateness.percentile_since(self.w_base, 99)
-        self.w_base = self.lateness.counts()
+        lateness = self.lateness
+        buckets = lateness.counts_since(self.w_base)
+        p99 = lateness.percentile_since(self.w_base, 99, buckets)
+        self.w_base = lateness.counts()
         low, high = self.w_min or 0, self.w_max  # w_min is set: the runs were folded
         window = {
             "period_ns": self.period_ns,
@@ -142,6 +150,8 @@ class TelemetryReports(Account):
             "lateness_mean_ns": self.w_sum // self.w_cycles,
             "lateness_max_ns": high,
             "lateness_p99_ns": min(max(p99, low), high),
+            # the window's lateness histogram: the audit merges them exactly
+            "lateness_hist": encode_buckets(buckets),
             **self._drift(),
             **self._window_split(),
             "window_start_ns": start_ns,

@@ -1,7 +1,9 @@
 """What ``gridtick audit`` concludes about each task instance, from a scanned log.
 
 Per instance the figures come from its ``cycle`` events when the log has them
-(exact), else from its ``cycle_window`` summaries (p99 an upper bound), else from
+(exact), else from its ``cycle_window`` summaries (their lateness histograms added up:
+the same percentiles; in logs written before the windows carried one, p99 is the max
+of the windows' p99, an upper bound), else from
 the throttled anomaly events (lower bounds), else from its live-set events alone.
 
 Slots are accounted per lattice segment (``_logacc``): inside each, run + skipped
@@ -33,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from .._histogram import Histogram
 from ._logacc import AnomalyAcc, CycleAcc, CycleSeg, LiveAcc
 from ._logscan import Partial
 from ._logwin import WindowAcc
@@ -61,11 +64,12 @@ class Lateness:
     mean_ns: int
     """Mean, rounded to an int."""
     p50_ns: int | None
-    """Median (cycle events only; within 0.78 %)."""
+    """Median, within 0.78 % (``None``: windows without their histogram, older logs)."""
     p99_ns: int
-    """99th percentile; from windows only, the max of their p99 (an upper bound)."""
+    """99th percentile, within 0.78 %; from windows without their histogram (logs
+    written before it), the max of their p99 (an upper bound)."""
     p999_ns: int | None
-    """99.9th percentile (cycle events only)."""
+    """99.9th percentile, within 0.78 % (``None`` where ``p50_ns`` is)."""
     max_ns: int
     """Largest, exact."""
     p99_upper_bound: bool
@@ -424,15 +428,28 @@ def _from_cycles(c: CycleAcc, w: WindowAcc | None, v: LiveAcc | None, instance: 
 def _from_windows(w: WindowAcc, v: LiveAcc | None, instance: int) -> _Figures:
     lateness = None
     if w.lmin is not None and w.lmax is not None and w.p99max is not None and w.cycles:
-        lateness = Lateness(
-            min_ns=w.lmin,
-            mean_ns=(2 * w.mean_sum + w.cycles) // (2 * w.cycles),
-            p50_ns=None,
-            p99_ns=w.p99max,
-            p999_ns=None,
-            max_ns=w.lmax,
-            p99_upper_bound=True,
-        )
+        mean = (2 * w.mean_sum + w.cycles) // (2 * w.cycles)
+        if w.hist:  # every window's histogram: the run's, exactly
+            h = Histogram.from_state((w.hist, mean * w.cycles, w.lmin, w.lmax))
+            lateness = Lateness(
+                min_ns=w.lmin,
+                mean_ns=mean,
+                p50_ns=h.percentile(50),
+                p99_ns=h.percentile(99),
+                p999_ns=h.percentile(99.9),
+                max_ns=w.lmax,
+                p99_upper_bound=False,
+            )
+        else:  # a log written before the windows carried one
+            lateness = Lateness(
+                min_ns=w.lmin,
+                mean_ns=mean,
+                p50_ns=None,
+                p99_ns=w.p99max,
+                p999_ns=None,
+                max_ns=w.lmax,
+                p99_upper_bound=True,
+            )
     problems = _Problems()
     _window_problems(w, problems, instance, v)
     skipped = paused = elapsed = 0

@@ -58,6 +58,7 @@ _EXTRA: Final[dict[str, tuple[str, ...]]] = {
         "lateness_host_mean_ns",
         "lateness_loop_mean_ns",
         "lateness_dispatch_mean_ns",
+        "lateness_hist",
     ),
     "task_failed": ("exception", "error"),
 }

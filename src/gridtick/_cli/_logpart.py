@@ -25,7 +25,7 @@ from ._logschema import (
     optional,
     timebase_of,
 )
-from ._logwin import WindowAcc
+from ._logwin import WindowAcc, window_hist
 
 __all__ = ["HANDLERS", "Name", "Partial", "Proc", "Stop", "clash_message", "new_cycles"]
 
@@ -166,7 +166,8 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at))
+    hist = window_hist(obj, at, values)
+    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at), hist)
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:

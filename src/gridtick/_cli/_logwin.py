@@ -11,12 +11,69 @@ drift is its last window's (cumulative over the segment), with that window's
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
+from .._histogram import MAX_BUCKET, MIN_BUCKET, bucket_of, decode_buckets
 from ._logacc import Decimator
-from ._logschema import Where
+from ._logschema import LIMIT, LogInputError, Where
 
-__all__ = ["WinSeg", "WindowAcc"]
+__all__ = ["WinSeg", "WindowAcc", "window_hist"]
+
+_HIST_RULE = (
+    'cycle_window event: "lateness_hist" must be a list of integers: the first bucket, '
+    "then counts > 0 and skips < 0"
+)
+
+
+def window_hist(obj: dict[str, Any], at: Where, values: tuple[Any, ...]) -> dict[int, int] | None:
+    """A ``cycle_window``'s lateness histogram (``lateness_hist``, from 0.3) as bucket
+    counts, validated against the window's ``cycles``, min and max; ``None`` if absent.
+
+    Its counts must add up to the window's cycles, and its first and last buckets must
+    be those of ``lateness_min_ns`` and ``lateness_max_ns``: a histogram that does not
+    describe its own window is corruption (``LogInputError``), never merged.
+    """
+    if "lateness_hist" not in obj:
+        return None
+    encoded = obj["lateness_hist"]
+    cycles, lmin, lmax = values[4], values[12], values[14]
+    if type(encoded) is not list or not all(
+        type(v) is int and -LIMIT <= v < LIMIT for v in encoded
+    ):
+        raise LogInputError(*at, f"{_HIST_RULE} (got {json.dumps(encoded, default=repr)[:40]})")
+    if not encoded:
+        if cycles:
+            raise LogInputError(
+                *at,
+                f'cycle_window event: "lateness_hist" is empty but the window has {cycles} cycles',
+            )
+        return {}
+    try:
+        counts, first, last = decode_buckets(encoded)
+    except ValueError as exc:
+        raise LogInputError(*at, f"{_HIST_RULE} ({exc})") from None
+    if first < MIN_BUCKET or last > MAX_BUCKET:
+        raise LogInputError(
+            *at,
+            f'cycle_window event: "lateness_hist" buckets {first}..{last} lie outside '
+            f"{MIN_BUCKET}..{MAX_BUCKET} (the buckets of int64 values)",
+        )
+    n = sum(counts.values())
+    if n != cycles:
+        raise LogInputError(
+            *at,
+            f'cycle_window event: "lateness_hist" counts {n} values but the window has '
+            f"{cycles} cycles",
+        )
+    if first != bucket_of(lmin) or last != bucket_of(lmax):
+        raise LogInputError(
+            *at,
+            f'cycle_window event: "lateness_hist" spans buckets {first}..{last}, but '
+            f"lateness_min_ns {lmin} and lateness_max_ns {lmax} lie in buckets "
+            f"{bucket_of(lmin)}..{bucket_of(lmax)}",
+        )
+    return counts
 
 
 class WinSeg:
@@ -76,6 +133,7 @@ class WindowAcc:
     __slots__ = (
         "cycles",
         "faults",
+        "hist",
         "lmax",
         "lmin",
         "mean_sum",
@@ -102,6 +160,10 @@ class WindowAcc:
         self.lmin: int | None = None
         self.lmax: int | None = None
         self.p99max: int | None = None
+        self.hist: dict[int, int] | None = {}
+        """The windows' lateness histograms added up (bucket counts); ``None`` once a
+        window with cycles has none (a log written before the field): p99 is then only
+        bounded, by ``p99max``."""
         self.mean_sum = 0
         self.period_ns = 0
         self.problems = 0
@@ -159,10 +221,12 @@ class WindowAcc:
         segment: int,
         drift_ci: tuple[bool, float | None] = (False, None),
         split: list[int] | None = None,
+        hist: dict[int, int] | None = None,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
-        its lateness split sums (``_logacc.window_split``), if it has one."""
+        its lateness split sums (``_logacc.window_split``), if it has one; ``hist``: its
+        lateness histogram (``window_hist``), if it has one."""
         if split is not None:
             self._add_split(split)
         (
@@ -214,6 +278,10 @@ class WindowAcc:
             self.lmin = _opt_min(self.lmin, lmin)
             self.lmax = _opt_max(self.lmax, lmax)
             self.p99max = _opt_max(self.p99max, p99)
+            if hist is None:
+                self.hist = None
+            elif self.hist is not None:
+                _add_counts(self.hist, hist)
         self.n += 1
         seg.last_index, seg.last_slot = last_index, last_slot
         seg.cycles += cycles
@@ -264,6 +332,11 @@ class WindowAcc:
         self.lmin = _opt_min(self.lmin, later.lmin)
         self.lmax = _opt_max(self.lmax, later.lmax)
         self.p99max = _opt_max(self.p99max, later.p99max)
+        if self.hist is not None:
+            if later.hist is None:
+                self.hist = None
+            else:
+                _add_counts(self.hist, later.hist)
         self.period_ns = later.period_ns
         if self.plot_max is not None and later.plot_max is not None:
             self.plot_max.extend(later.plot_max)
@@ -284,3 +357,9 @@ def _opt_min(a: int | None, b: int | None) -> int | None:
 
 def _opt_max(a: int | None, b: int | None) -> int | None:
     return b if a is None else a if b is None else max(a, b)
+
+
+def _add_counts(into: dict[int, int], counts: dict[int, int]) -> None:
+    get = into.get
+    for key, n in counts.items():
+        into[key] = get(key, 0) + n
