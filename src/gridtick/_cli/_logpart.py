@@ -71,6 +71,9 @@ class Partial:
     """While scanning: the accumulator each name's ``cycle`` events go to."""
     phase: bool = False
     """Keep every run's instants (``--phase``)."""
+    cut: list[tuple[str, int, str]] = field(default_factory=list)
+    """``(path, line, reason)`` of each file's last line left out, cut short (a writer
+    killed mid-line)."""
 
     def key(self, host: str, pid: int, scheduler: str, task: str) -> TaskKey:
         """The instance a name's event belongs to at this point of the stream."""
@@ -88,6 +91,7 @@ class Partial:
             v.relocate(self.path, offset)
         for proc, (path, line) in self.started.items():
             self.started[proc] = (path, line + offset)
+        self.cut = [(path, line + offset, reason) for path, line, reason in self.cut]
         self.clashes = [  # both in this chunk
             (proc, (path, first + offset), (path, second + offset))
             for proc, (path, first), (_, second) in self.clashes
@@ -147,6 +151,7 @@ class Partial:
             else:
                 self.clashes.append((proc, first, at))
         self.clashes += later.clashes
+        self.cut += later.cut
         for name, count in later.removed.items():
             self.removed[name] = self.removed.get(name, 0) + count
 

@@ -120,7 +120,12 @@ def _open(path: str) -> io.BufferedIOBase:
 
 
 def scan_chunk(
-    path: str, start: int = 0, stop: int | None = None, plot: bool = False, phase: bool = False
+    path: str,
+    start: int = 0,
+    stop: int | None = None,
+    plot: bool = False,
+    phase: bool = False,
+    strict: bool = False,
 ) -> Partial:
     """Scan the lines of ``path`` that start in ``[start, stop)`` (all lines by default).
 
@@ -129,14 +134,18 @@ def scan_chunk(
     """
     part = Partial(path, phase=phase)
     try:
-        _scan_into(part, path, start, stop, plot)
+        _scan_into(part, path, start, stop, plot, strict)
     except LogInputError as exc:
         part.error = (exc.line, exc.reason)
     part.current.clear()  # scan-time only: no need to ship it back
     return part
 
 
-def _scan_into(part: Partial, path: str, start: int, stop: int | None, plot: bool) -> None:
+def _scan_into(
+    part: Partial, path: str, start: int, stop: int | None, plot: bool, strict: bool = False
+) -> None:
+    """Scan into ``part``; the file's last line, cut short (no newline, not JSON), is
+    left out and noted in ``part.cut`` unless ``strict`` (then it is an error)."""
     f = _open(path)
     lineno = 0
     with f:
@@ -158,6 +167,17 @@ def _scan_into(part: Partial, path: str, start: int, stop: int | None, plot: boo
                         carry += f.readline()  # the last line starts before `stop`: finish it
                     if carry.endswith(b"\n"):
                         carry = carry[:-1]
+                    elif carry and not strict:
+                        # the file's last line has no newline: a writer killed mid-line?
+                        *whole, last = carry.split(b"\n")
+                        if whole:
+                            lineno = _lines(part, whole, path, lineno, plot)
+                        reason = _cut_short(last)
+                        if reason is not None:
+                            lineno += 1
+                            part.cut.append((path, lineno, reason))
+                            break
+                        carry = last
                     if carry:
                         lineno = _lines(part, carry.split(b"\n"), path, lineno, plot)
                     break
@@ -176,6 +196,22 @@ def _scan_into(part: Partial, path: str, start: int, stop: int | None, plot: boo
             part.lines += lineno
             for t in part.cycles.values():
                 t.flush()
+
+
+def _cut_short(raw: bytes) -> str | None:
+    """Why a last line without its newline is not one JSON value (``None``: it is, or
+    it is blank): the line a killed writer leaves."""
+    try:
+        line = raw.decode()
+    except UnicodeDecodeError:
+        return "not valid UTF-8"
+    if not line.strip(JSON_WS):
+        return None
+    try:
+        DECODER.decode(line)
+    except (ValueError, RecursionError):
+        return not_json(line, "", 0).reason
+    return None
 
 
 def _bad_line(path: str, start: int, done: int) -> int:
@@ -359,7 +395,7 @@ def _chunks(path: str, jobs: int) -> list[_Chunk]:
 
 
 def _scan_parallel(
-    plan: list[_Chunk], jobs: int, plot: bool, phase: bool = False
+    plan: list[_Chunk], jobs: int, plot: bool, phase: bool = False, strict: bool = False
 ) -> list[Partial]:
     from concurrent.futures import ProcessPoolExecutor  # only for big files: keep start-up light
     from multiprocessing import get_context
@@ -369,12 +405,12 @@ def _scan_parallel(
     # spawn, not fork: the caller may have threads, and fork would copy them half-held.
     with ProcessPoolExecutor(max_workers=jobs - 1, mp_context=get_context("spawn")) as pool:
         futures = {
-            i: pool.submit(scan_chunk, p, start, stop, plot, phase)
+            i: pool.submit(scan_chunk, p, start, stop, plot, phase, strict)
             for i, (p, start, stop, _) in enumerate(plan)
             if i != mine
         }
         p, start, stop, _ = plan[mine]
-        own = scan_chunk(p, start, stop, plot, phase)
+        own = scan_chunk(p, start, stop, plot, phase, strict)
         return [own if i == mine else futures[i].result() for i in range(len(plan))]
 
 
@@ -396,7 +432,12 @@ def merge(plan: Sequence[_Chunk], parts: Sequence[Partial]) -> Partial:
 
 
 def scan(
-    paths: Sequence[str], *, jobs: int = 1, plot: bool = False, phase: bool = False
+    paths: Sequence[str],
+    *,
+    jobs: int = 1,
+    plot: bool = False,
+    phase: bool = False,
+    strict: bool = False,
 ) -> Partial:
     """Scan ``paths`` in order into one ``Partial``, as one stream; ``LogInputError`` on
     bad input.
@@ -404,7 +445,9 @@ def scan(
     ``jobs > 1`` splits big plain files into byte ranges, scanned by this
     process and ``jobs - 1`` workers; the merged result is the same as one
     sequential pass (which is what is done when a seam cannot be merged exactly).
-    ``phase`` keeps every run's instants for ``--phase`` (``_logphase``).
+    ``phase`` keeps every run's instants for ``--phase`` (``_logphase``). A file's last
+    line cut short (no newline, not JSON: a writer killed mid-line) is left out and
+    noted in ``Partial.cut``; with ``strict`` it is refused like any bad line.
     """
     plan = [chunk for p in paths for chunk in _chunks(p, jobs)]
     part: Partial | None = None
@@ -413,12 +456,12 @@ def scan(
 
         # no semaphores, a worker killed, an inexact seam: one pass
         with contextlib.suppress(OSError, BrokenProcessPool, NeedSequential):
-            extra = (phase,) if phase else ()
+            extra = (phase, strict) if strict else (phase,) if phase else ()
             part = merge(plan, _scan_parallel(plan, jobs, plot, *extra))
     if part is None:
         part = Partial(paths[0] if paths else "", phase=phase)
         for p in paths:
-            _scan_into(part, p, 0, None, plot)
+            _scan_into(part, p, 0, None, plot, strict)
         part.current.clear()
     order = {p: i for i, p in enumerate(paths)}
     part.clashes.sort(key=lambda c: (order.get(c[2][0], 0), c[2][1]))

@@ -167,6 +167,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="worker processes for big plain files (default: the CPUs available)",
     )
+    parser.add_argument(
+        "--strict",
+        action="store_true",
+        help="refuse a log whose last line is cut short (default: warn and leave it out)",
+    )
 
 
 # --- the report -----------------------------------------------------------------------------
@@ -185,6 +190,7 @@ class _Options:
     plot_path: Path | None
     jobs: int
     phase: bool
+    strict: bool = False
 
 
 def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
@@ -307,6 +313,7 @@ def _options(args: argparse.Namespace) -> _Options:
         plot_path=plot,
         jobs=jobs,
         phase=bool(args.phase),
+        strict=bool(getattr(args, "strict", False)),
     )
 
 
@@ -325,10 +332,18 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     o = _options(args)
     try:
-        scanned = scan(o.logs, jobs=o.jobs, plot=o.plot_path is not None, phase=o.phase)
+        scanned = scan(
+            o.logs, jobs=o.jobs, plot=o.plot_path is not None, phase=o.phase, strict=o.strict
+        )
     except LogInputError as exc:
         print(f"gridtick audit: error: {exc}", file=sys.stderr)
         return 2
+    for path, line, reason in scanned.cut:  # a writer killed mid-line: not corruption
+        print(
+            f"gridtick audit: warning: {path}:{line}: last line cut short ({reason}), left out "
+            "(--strict refuses it)",
+            file=sys.stderr,
+        )
     if scanned.clashes:
         proc, first, again = scanned.clashes[0]
         more = len(scanned.clashes) - 1
