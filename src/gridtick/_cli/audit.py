@@ -338,9 +338,9 @@ def _run(args: argparse.Namespace) -> int:
     except LogInputError as exc:
         print(f"gridtick audit: error: {exc}", file=sys.stderr)
         return 2
-    for path, line, reason in scanned.cut:  # a writer killed mid-line: not corruption
+    for path, at, reason in scanned.cut:  # a writer killed mid-line: not corruption
         print(
-            f"gridtick audit: warning: {path}:{line}: last line cut short ({reason}), left out "
+            f"gridtick audit: warning: {path}:{at}: last line cut short ({reason}), left out "
             "(--strict refuses it)",
             file=sys.stderr,
         )
