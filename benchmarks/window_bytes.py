@@ -22,7 +22,7 @@ import sys
 
 
 def _child(seconds: float) -> None:
-    """One run; prints a JSON list of ``[line bytes, histogram buckets]`` per full window."""
+    """One run; prints ``[line bytes, histogram buckets, cycles]`` per full window (JSON)."""
     import asyncio
 
     import structlog
@@ -49,8 +49,8 @@ def _child(seconds: float) -> None:
     sched.add_cyclic(lambda: None, period_ns=1_000_000, name="control")
     asyncio.run(sched.run(duration=seconds))
     windows = [json.loads(line) | {"_bytes": len(line) + 1} for line in lines]
-    windows = [w for w in windows if w["event"] == "cycle_window" and w["cycles"] >= 900]
-    out = [[w["_bytes"], _buckets(w.get("lateness_hist"))] for w in windows]
+    windows = [w for w in windows if w["event"] == "cycle_window"][:-1]  # the last: partial
+    out = [[w["_bytes"], _buckets(w.get("lateness_hist")), w["cycles"]] for w in windows]
     print(json.dumps(out))
 
 
@@ -85,9 +85,10 @@ def main() -> int:
         for src in trees if r % 2 == 0 else trees[::-1]:
             label = "this tree" if src is None else src
             rows = _run(ns.seconds, src)
-            sizes.setdefault(label, []).extend(int(b or 0) for b, _ in rows)
-            buckets.setdefault(label, []).extend(int(k) for _, k in rows if k is not None)
-            print(f"round {r + 1} {label}: bytes per window {[b for b, _ in rows]}", flush=True)
+            sizes.setdefault(label, []).extend(int(b or 0) for b, _, _ in rows)
+            buckets.setdefault(label, []).extend(int(k) for _, k, _ in rows if k is not None)
+            shown = [f"{b} B/{n} runs" for b, _, n in rows]
+            print(f"round {r + 1} {label}: {', '.join(shown)}", flush=True)
     for label, values in sizes.items():
         held = buckets.get(label) or []
         also = (

@@ -396,6 +396,7 @@ def test_json_schema(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None
         "max_skipped": None,
         "max_faults": None,
         "max_overruns": None,
+        "max_loop_stalls": None,
     }
     t = doc["tasks"][0]
     assert set(t) == {

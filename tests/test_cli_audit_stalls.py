@@ -85,3 +85,25 @@ def test_a_bad_stall_count_is_refused(
         f"gridtick audit: error: {log}:{len(grid)}: scheduler_stopped event: "
         f'"{field}" must be an integer >= 0 (got {shown})'
     )
+
+
+@pytest.mark.asyncio
+async def test_max_loop_stalls_gates_on_the_schedulers_count(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--max-loop-stalls``: a task fails when its scheduler stalled more often; a log
+    without the count is not checked; a bad value is exit 2."""
+    log = await _stalled_log(tmp_path / "run.jsonl")
+    assert run_audit(log, "--max-loop-stalls", "2") == 0
+    capsys.readouterr()
+    code, doc = report(capsys, log, "--max-loop-stalls", "1")
+    assert code == 1 and doc["thresholds"]["max_loop_stalls"] == 1
+    (v,) = doc["violations"]
+    assert (v["task"], v["check"], v["value"], v["limit"]) == ("tick", "max_loop_stalls", 2, 1)
+    assert v["message"] == "2 stalled wakes of its scheduler exceed --max-loop-stalls 1"
+    assert run_audit(log, "--max-loop-stalls", "0") == 1
+    assert "FAIL tick (host " in capsys.readouterr().out
+    assert run_audit(grid_log(tmp_path / "old.jsonl"), "--max-loop-stalls", "0") == 0
+    capsys.readouterr()
+    assert run_audit(log, "--max-loop-stalls", "-1") == 2
+    assert one_error(capsys).startswith("gridtick audit: error: `--max-loop-stalls` must be")

@@ -234,6 +234,7 @@ def document(
             "max_skipped": o.max_skipped,
             "max_faults": o.max_faults,
             "max_overruns": o.max_overruns,
+            "max_loop_stalls": o.max_loop_stalls,
         },
         "tasks": [_task_json(r, id(r) not in failed, hosts) for r in reports],
         "violations": [

@@ -9,8 +9,9 @@ cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
 (p50/p99/p99.9/max), the drift slope with the half-width of its 95 % interval and
 a verdict, and whether every grid slot of each segment is accounted for. The
 precise source is the task's per-cycle ``cycle`` events; without them its
-``cycle_window`` summaries (p99 is then the max of the windows' p99, an upper
-bound, and a segment's drift its last window's cumulative slope and interval).
+``cycle_window`` summaries (their lateness histograms added up: the same percentiles;
+in logs written before the windows carried one, p99 is the max of the windows' p99, an
+upper bound; a segment's drift is its last window's cumulative slope and interval).
 Drift is per segment (a re-time starts a new lattice), the deciding segment's is
 reported. A task drifts only when the whole interval lies beyond ``--max-drift``;
 too few cycles for an interval is ``n/a``, never drifting. Line rules:
@@ -27,14 +28,21 @@ Thresholds: ``--max-drift`` (ns/cycle, default 1000: 0.1 % of a 1 ms period;
 GRID measures ~0 and the relative-timer LEGACY loop ~150 000 on asyncio; a task
 is drifting when ``|drift| - drift_ci > max``),
 ``--max-p99`` (a duration: 250us, 1ms), ``--max-skipped``, ``--max-faults``,
-``--max-overruns`` (counts per task; unset = not checked).
+``--max-overruns`` (counts per task; unset = not checked), ``--max-loop-stalls`` (the
+stalled wakes of each task's scheduler, from its ``scheduler_stopped``: a task fails when
+its scheduler's exceed it; a scheduler that logged no count is not checked).
+
+A file's last line cut short (no newline, not JSON: a writer killed mid-line) is left
+out with a warning on stderr naming the file and line; ``--strict`` refuses it (exit 2).
+A window's ``lateness_hist`` (0.3) makes its task's percentiles exact from windows alone.
 
 ``--json FILE`` (``-`` = stdout, the table then goes to stderr) writes::
 
     {"schema": "gridtick.audit/1",
      "files": [str], "lines": int, "events": int,
      "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
-                    "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null},
+                    "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null,
+                    "max_loop_stalls": int|null},
      "tasks": [{"host": str|null, "pid": int, "scheduler": str, "task": str, "instance": int,
                 "mode": "grid"|"legacy"|null, "period_ns": int|null,
                 "source": "cycles"|"windows"|"anomalies"|"lifecycle",
@@ -56,7 +64,7 @@ is drifting when ``|drift| - drift_ci > max``),
      "violations": [{"host": str|null, "pid": int, "scheduler": str, "task": str,
                      "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
-                              "max_overruns"|"slot_accounting",
+                              "max_overruns"|"max_loop_stalls"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
      "schedulers": [{"host": str|null, "pid": int, "scheduler": str, "reason": str,
                      "loop_stalls": int|null, "host_stalls": int|null}],
@@ -105,7 +113,7 @@ from ._auditreport import (
     Violation,
 )
 from ._auditreport import reports as _reports
-from ._logpart import clash_message
+from ._logpart import Proc, Stop, clash_message
 from ._logscan import LogInputError, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
@@ -150,6 +158,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-skipped", metavar="N", help="skipped slots allowed per task")
     parser.add_argument("--max-faults", metavar="N", help="faulted cycles allowed per task")
     parser.add_argument("--max-overruns", metavar="N", help="overruns allowed per task")
+    parser.add_argument(
+        "--max-loop-stalls",
+        metavar="N",
+        help="stalled wakes allowed per scheduler (from its scheduler_stopped)",
+    )
     parser.add_argument("--json", metavar="FILE", help="write the report as JSON (- = stdout)")
     parser.add_argument(
         "--plot", metavar="FILE.png", help="draw lateness per task (needs matplotlib)"
@@ -191,9 +204,12 @@ class _Options:
     jobs: int
     phase: bool
     strict: bool = False
+    max_loop_stalls: int | None = None
 
 
-def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
+def _violations(
+    reports: Sequence[TaskReport], o: _Options, stops: dict[Proc, Stop] | None = None
+) -> list[Violation]:
     out: list[Violation] = []
     for r in reports:
         if r.verdict == "drifting" and r.drift_ns_per_cycle is not None:
@@ -234,6 +250,19 @@ def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
                 out.append(
                     Violation(r, check, value, limit, f"{value} {what} exceeds {flag} {limit}")
                 )
+        stop = None if stops is None else stops.get((r.host, r.pid, r.scheduler))
+        stalls = None if stop is None else stop[1]
+        if o.max_loop_stalls is not None and stalls is not None and stalls > o.max_loop_stalls:
+            out.append(
+                Violation(
+                    r,
+                    "max_loop_stalls",
+                    stalls,
+                    o.max_loop_stalls,
+                    f"{stalls} stalled wakes of its scheduler exceed --max-loop-stalls "
+                    f"{o.max_loop_stalls}",
+                )
+            )
         acc = r.accounting
         if acc.status == "violated":
             text = "slot accounting violated"
@@ -314,6 +343,7 @@ def _options(args: argparse.Namespace) -> _Options:
         jobs=jobs,
         phase=bool(args.phase),
         strict=bool(getattr(args, "strict", False)),
+        max_loop_stalls=_count(getattr(args, "max_loop_stalls", None), "--max-loop-stalls"),
     )
 
 
@@ -367,7 +397,7 @@ def _run(args: argparse.Namespace) -> int:
                 f"(tasks: {known})"
             )
         reports = [r for r in reports if r.task in o.tasks]
-    violations = _violations(reports, o)
+    violations = _violations(reports, o, scanned.stops)
 
     human = sys.stderr if o.json_path == "-" else sys.stdout
     console = _auditout.console(human)
