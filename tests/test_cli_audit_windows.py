@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import re
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from structlog.testing import capture_logs
 
 from auditlogs import cycles, one_error, report, run_audit, started, stopped, windows, write
@@ -271,6 +274,19 @@ def test_a_window_of_no_run_may_carry_an_empty_histogram(
     }
     code, doc = report(capsys, write(tmp_path / "w.log", [started(), w, last, stopped()]))
     assert code == 0 and _lateness(doc)["p99"] == h.percentile(99)
+
+
+_ints = st.integers(-5000, 5000) | st.integers(-(1 << 64), 1 << 64) | st.just(100)
+_odd = st.booleans() | st.floats() | st.text()
+_hists = st.lists(_ints, max_size=8) | st.lists(_odd, max_size=3)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(hist=_hists | st.integers() | st.none())
+def test_random_histograms_never_raise(hist: Any) -> None:
+    """Whatever ``lateness_hist`` holds, the audit ends in exit 0 or 2, never raises."""
+    with tempfile.TemporaryDirectory() as d:
+        assert run_audit(_window_log(Path(d), lateness_hist=hist)) in (0, 2)
 
 
 # --- the encoding ---------------------------------------------------------------------------

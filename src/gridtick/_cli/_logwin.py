@@ -27,7 +27,7 @@ _HIST_RULE = (
 
 
 def window_hist(obj: dict[str, Any], at: Where, values: tuple[Any, ...]) -> dict[int, int] | None:
-    """A ``cycle_window``'s lateness histogram (``lateness_hist``, from 0.3) as bucket
+    """A ``cycle_window``'s lateness histogram (``lateness_hist``, 0.2) as bucket
     counts, validated against the window's ``cycles``, min and max; ``None`` if absent.
 
     Its counts must add up to the window's cycles, and its first and last buckets must

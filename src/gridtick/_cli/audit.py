@@ -34,7 +34,7 @@ its scheduler's exceed it; a scheduler that logged no count is not checked).
 
 A file's last line cut short (no newline, not JSON: a writer killed mid-line) is left
 out with a warning on stderr naming the file and line; ``--strict`` refuses it (exit 2).
-A window's ``lateness_hist`` (0.3) makes its task's percentiles exact from windows alone.
+A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windows alone.
 
 ``--json FILE`` (``-`` = stdout, the table then goes to stderr) writes::
 
