@@ -12,7 +12,8 @@ before them still reads, with the documented default (``cycle_window``'s
 ``paused`` and ``segment`` are 0 in a 0.1 log). When present they are checked
 like the others. ``cycle_window``'s ``drift_ci_ns_per_cycle`` (a number >= 0 or
 null) is read by the scan itself: absent is not 0 but "not logged", which the
-report tells apart from null ("too few cycles"). Every event's ``host`` (0.2: the
+report tells apart from null ("too few cycles"); its ``lateness_hist`` (0.2) is checked
+against the window itself (``_logwin.window_hist``). Every event's ``host`` (0.2: the
 machine, bound with ``pid``) is optional too: absent is ``""``, present it must be a
 string. ``scheduler_started``'s ``timebase`` (0.2) is ``"monotonic"`` when absent.
 """

@@ -7,6 +7,10 @@ index must follow on, and the slot check restarts as at an instance's first
 window. Windows without ``paused``/``segment`` (0.1 logs) read as 0. A segment's
 drift is its last window's (cumulative over the segment), with that window's
 ``drift_ci_ns_per_cycle`` when it has the field (``None`` for too few cycles).
+Lateness is pooled over the segments: the windows' ``lateness_hist`` (0.2) are added
+up bucket by bucket, which gives the run's percentiles exactly as the scheduler's own
+histogram would (``_histogram``); one window with runs but no histogram (an older log)
+leaves only the bound, the largest window p99.
 """
 
 from __future__ import annotations
