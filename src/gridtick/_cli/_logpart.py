@@ -171,7 +171,7 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    hist = window_hist(obj, at, values)
+    hist = window_hist(obj, at)
     w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at), hist)
 
 

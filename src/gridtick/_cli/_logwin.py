@@ -16,45 +16,53 @@ leaves only the bound, the largest window p99.
 from __future__ import annotations
 
 import json
+from collections import defaultdict
 from typing import Any
 
-from .._histogram import MAX_BUCKET, MIN_BUCKET, bucket_of, decode_buckets
+from .._histogram import MAX_BUCKET, MIN_BUCKET, add_buckets, bucket_of
 from ._logacc import Decimator
 from ._logschema import LIMIT, LogInputError, Where
 
 __all__ = ["WinSeg", "WindowAcc", "window_hist"]
 
+_INT = {int}
 _HIST_RULE = (
     'cycle_window event: "lateness_hist" must be a list of integers: the first bucket, '
     "then counts > 0 and skips < 0"
 )
 
 
-def window_hist(obj: dict[str, Any], at: Where, values: tuple[Any, ...]) -> dict[int, int] | None:
-    """A ``cycle_window``'s lateness histogram (``lateness_hist``, 0.2) as bucket
-    counts, validated against the window's ``cycles``, min and max; ``None`` if absent.
-
-    Its counts must add up to the window's cycles, and its first and last buckets must
-    be those of ``lateness_min_ns`` and ``lateness_max_ns``: a histogram that does not
-    describe its own window is corruption (``LogInputError``), never merged.
-    """
+def window_hist(obj: dict[str, Any], at: Where) -> list[int] | None:
+    """A ``cycle_window``'s ``lateness_hist`` (0.2), its items checked to be ints within
+    int64 (``None`` if absent); ``WindowAcc.add`` checks it against its window."""
     if "lateness_hist" not in obj:
         return None
     encoded = obj["lateness_hist"]
-    cycles, lmin, lmax = values[4], values[12], values[14]
-    if type(encoded) is not list or not all(
-        type(v) is int and -LIMIT <= v < LIMIT for v in encoded
+    if type(encoded) is not list or (  # in C: a window's list is read per task and window
+        encoded
+        and (set(map(type, encoded)) != _INT or min(encoded) < -LIMIT or max(encoded) >= LIMIT)
     ):
         raise LogInputError(*at, f"{_HIST_RULE} (got {json.dumps(encoded, default=repr)[:40]})")
+    return encoded
+
+
+def _add_hist(
+    into: defaultdict[int, int], encoded: list[int], at: Where, values: tuple[Any, ...]
+) -> None:
+    """Add a window's histogram to ``into``: its counts must add up to the window's
+    cycles, and its first and last buckets must be those of ``lateness_min_ns`` and
+    ``lateness_max_ns``. A histogram that does not describe its own window is corruption
+    (``LogInputError``, which ends the audit: ``into`` is not used again)."""
+    cycles, lmin, lmax = values[4], values[12], values[14]
     if not encoded:
         if cycles:
             raise LogInputError(
                 *at,
                 f'cycle_window event: "lateness_hist" is empty but the window has {cycles} cycles',
             )
-        return {}
+        return
     try:
-        counts, first, last = decode_buckets(encoded)
+        n, first, last = add_buckets(into, encoded)
     except ValueError as exc:
         raise LogInputError(*at, f"{_HIST_RULE} ({exc})") from None
     if first < MIN_BUCKET or last > MAX_BUCKET:
@@ -63,7 +71,6 @@ def window_hist(obj: dict[str, Any], at: Where, values: tuple[Any, ...]) -> dict
             f'cycle_window event: "lateness_hist" buckets {first}..{last} lie outside '
             f"{MIN_BUCKET}..{MAX_BUCKET} (the buckets of int64 values)",
         )
-    n = sum(counts.values())
     if n != cycles:
         raise LogInputError(
             *at,
@@ -77,7 +84,6 @@ def window_hist(obj: dict[str, Any], at: Where, values: tuple[Any, ...]) -> dict
             f"lateness_min_ns {lmin} and lateness_max_ns {lmax} lie in buckets "
             f"{bucket_of(lmin)}..{bucket_of(lmax)}",
         )
-    return counts
 
 
 class WinSeg:
@@ -164,7 +170,7 @@ class WindowAcc:
         self.lmin: int | None = None
         self.lmax: int | None = None
         self.p99max: int | None = None
-        self.hist: dict[int, int] | None = {}
+        self.hist: defaultdict[int, int] | None = defaultdict(int)
         """The windows' lateness histograms added up (bucket counts); ``None`` once a
         window with cycles has none (a log written before the field): p99 is then only
         bounded, by ``p99max``."""
@@ -225,12 +231,12 @@ class WindowAcc:
         segment: int,
         drift_ci: tuple[bool, float | None] = (False, None),
         split: list[int] | None = None,
-        hist: dict[int, int] | None = None,
+        hist: list[int] | None = None,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
         its lateness split sums (``_logacc.window_split``), if it has one; ``hist``: its
-        lateness histogram (``window_hist``), if it has one."""
+        lateness histogram (``window_hist``), if it has one, checked here."""
         if split is not None:
             self._add_split(split)
         (
@@ -284,8 +290,8 @@ class WindowAcc:
             self.p99max = _opt_max(self.p99max, p99)
             if hist is None:
                 self.hist = None
-            elif self.hist is not None:
-                _add_counts(self.hist, hist)
+        if hist is not None:
+            _add_hist(defaultdict(int) if self.hist is None else self.hist, hist, at, values)
         self.n += 1
         seg.last_index, seg.last_slot = last_index, last_slot
         seg.cycles += cycles
@@ -340,7 +346,9 @@ class WindowAcc:
             if later.hist is None:
                 self.hist = None
             else:
-                _add_counts(self.hist, later.hist)
+                hist = self.hist
+                for key, n in later.hist.items():
+                    hist[key] += n
         self.period_ns = later.period_ns
         if self.plot_max is not None and later.plot_max is not None:
             self.plot_max.extend(later.plot_max)
@@ -361,9 +369,3 @@ def _opt_min(a: int | None, b: int | None) -> int | None:
 
 def _opt_max(a: int | None, b: int | None) -> int | None:
     return b if a is None else a if b is None else max(a, b)
-
-
-def _add_counts(into: dict[int, int], counts: dict[int, int]) -> None:
-    get = into.get
-    for key, n in counts.items():
-        into[key] = get(key, 0) + n
