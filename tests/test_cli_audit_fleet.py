@@ -121,10 +121,10 @@ def test_log_without_host_audits_as_before(
     (t_new,) = doc_new["tasks"]
     assert t_new.pop("host") == "gw-3"
     assert doc_new["tasks"] == doc_old["tasks"]
-    assert run_audit(old) == 0
+    assert run_audit(old, "--wide") == 0
     header = [c.strip() for c in capsys.readouterr().out.splitlines()[2].split("┃")]
     assert "task" in header and "host" not in header
-    assert run_audit(new) == 0
+    assert run_audit(new, "--wide") == 0
     header = [c.strip() for c in capsys.readouterr().out.splitlines()[2].split("┃")]
     assert "task" in header and "host" in header
 

@@ -372,7 +372,7 @@ def test_table_shows_instances_and_paused(
     """The text table has paused and segment columns, and marks instances and removals."""
     c, w = paused_run()
     events = [*c, *w, *removed_and_added_again()]
-    run_audit(write(tmp_path / "t.log", events))
+    run_audit(write(tmp_path / "t.log", events), "--wide")
     out = capsys.readouterr().out
     header = next(line for line in out.splitlines() if "skipped" in line)
     assert "paused" in header and "segs" in header

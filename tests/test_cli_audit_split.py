@@ -44,7 +44,7 @@ async def test_audit_reports_the_split_and_calls_the_task_loop_bound(
     }
     assert second["lateness_split"]["dispatch_mean_ns"] == 50_000  # behind the first
     assert second["lateness_ns"]["mean"] == 370_000
-    run_audit(log)
+    run_audit(log, "--wide")
     table = capsys.readouterr().out
     assert table.count("loop-bound") == 2
 

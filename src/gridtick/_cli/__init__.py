@@ -31,6 +31,61 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
+    def parse_known_args(  # type: ignore[override]
+        self, args: Sequence[str] | None = None, namespace: argparse.Namespace | None = None
+    ) -> tuple[argparse.Namespace, list[str]]:
+        words = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(self._values_kept(words), namespace)
+
+    def _values_kept(self, words: list[str]) -> list[str]:
+        """``--flag -1ms`` as ``--flag=-1ms``: argparse would take a value that starts with
+        ``-`` (other than a plain negative number) for a flag, and fail with "expected one
+        argument" instead of letting the flag's own check name the rule it breaks."""
+        out: list[str] = []
+        i = 0
+        while i < len(words):
+            word = words[i]
+            if word == "--":
+                out.extend(words[i:])
+                break
+            nxt = words[i + 1] if i + 1 < len(words) else None
+            action = self._value_flag(word)
+            if (
+                action is not None
+                and nxt is not None
+                and nxt.startswith("-")
+                and nxt != "--"
+                and len(nxt) > 1
+                and self._flag_named(nxt) is None
+            ):
+                out.append(f"{word}={nxt}")
+                i += 2
+                continue
+            out.append(word)
+            i += 1
+        return out
+
+    def _flag_named(self, word: str) -> argparse.Action | None:
+        """The action ``word`` names (exactly, or a unique ``--`` abbreviation)."""
+        flag = word.split("=", 1)[0]
+        actions = self._option_string_actions
+        if flag in actions:
+            return actions[flag]
+        if flag.startswith("--") and self.allow_abbrev:
+            hits = {id(a): a for s, a in actions.items() if s.startswith(flag)}
+            if len(hits) == 1:
+                return next(iter(hits.values()))
+        return None
+
+    def _value_flag(self, word: str) -> argparse.Action | None:
+        """The action of ``word`` if it is a flag that takes exactly one value."""
+        if "=" in word or not word.startswith("-"):
+            return None
+        action = self._flag_named(word)
+        if action is None or action.nargs is not None or not action.option_strings:
+            return None
+        return action
+
 
 def _load(command: str) -> ModuleType | None:
     """The module implementing ``command``, or None if this build does not ship it."""

@@ -14,8 +14,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from . import _logphase
+from . import _fit, _logphase
 from ._auditreport import TaskReport, Violation
+from ._fit import Column
 from ._logscan import Decimator, Partial
 from ._units import UsageError
 
@@ -24,12 +25,13 @@ if TYPE_CHECKING:
 
 __all__ = [
     "SCHEMA",
+    "columns",
     "console",
     "document",
     "format_drift",
     "plot",
+    "print_table",
     "stall_lines",
-    "table",
     "write_json",
 ]
 
@@ -45,86 +47,102 @@ def _us(ns: int | None) -> str:
     return "—" if ns is None else f"{ns / 1000:,.1f}"
 
 
-def table(reports: Sequence[TaskReport], failed: set[int]) -> Any:
-    from rich.table import Table
+def columns(reports: Sequence[TaskReport], failed: set[int]) -> list[Column]:
+    """The table's columns, in the order shown, each ranked by how soon a reader needs it
+    (``_fit``: the lowest ranks are what a narrow terminal shows)."""
     from rich.text import Text
 
-    hosts = any(r.host for r in reports)  # a log before 0.2 has none: its table is as it was
-    table = Table(title="gridtick audit (lateness in µs)", title_justify="left")
-    for name, justify in (
-        ("task", "left"),
-        *((("host", "left"),) if hosts else ()),
-        ("scheduler", "left"),
-        ("pid", "right"),
-        ("mode", "left"),
-        ("source", "left"),
-        ("cycles", "right"),
-        ("skipped", "right"),
-        ("paused", "right"),
-        ("segs", "right"),
-        ("overruns", "right"),
-        ("faults", "right"),
-        ("p50", "right"),
-        ("p99", "right"),
-        ("p99.9", "right"),
-        ("max", "right"),
-        ("drift ± 95 % ns/cyc", "right"),
-        ("verdict", "left"),
-        ("slots", "left"),
-        ("host part", "right"),  # of the lateness (not the host column of a fleet's logs)
-        ("loop part", "right"),
-        ("disp part", "right"),
-        ("late from", "left"),
-    ):
-        table.add_column(name, justify=justify)  # type: ignore[arg-type,unused-ignore]
-    for i, r in enumerate(reports):
+    rows = list(reports)
+    lat = [r.lateness for r in rows]
+
+    def each(get: Any) -> list[Any]:
+        return [get(r) for r in rows]
+
+    def varies(get: Any) -> bool:
+        return len({get(r) for r in rows}) > 1
+
+    def p99(r: TaskReport) -> str:
         lat = r.lateness
-        p99 = "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
-        drift = format_drift(r.drift_ns_per_cycle)
+        return "—" if lat is None else ("≤" * lat.p99_upper_bound) + _us(lat.p99_ns)
+
+    def drift(r: TaskReport) -> str:
+        text = format_drift(r.drift_ns_per_cycle)
         if r.drift_ns_per_cycle is not None and r.drift_ci_ns_per_cycle is not None:
-            drift += f" ± {format_drift(r.drift_ci_ns_per_cycle, ',.0f')}"
-        verdict_style = {"bounded": "green", "drifting": "bold red"}.get(r.verdict, "")
-        slots = {"ok": "ok", "violated": "VIOLATED"}.get(r.accounting.status, "n/a")
-        name = r.task + (f" #{r.instance}" if r.instance else "") + " (removed)" * r.removed
-        table.add_row(
-            # Text(), not str: names come from the log and must not be read as markup.
-            Text(name, style="bold red" if i in failed else ""),
-            *((Text(r.host or "—"),) if hosts else ()),
-            Text(r.scheduler),
-            str(r.pid),
-            Text(r.mode or "—"),
-            r.source,
-            "—" if r.cycles is None else f"{r.cycles:,}",
-            f"{r.skipped:,}",
-            f"{r.paused_slots:,}",
-            str(r.segments),
-            f"{r.overruns:,}",
-            f"{r.faults:,}",
-            _us(None if lat is None else lat.p50_ns),
-            p99,
-            _us(None if lat is None else lat.p999_ns),
-            _us(None if lat is None else lat.max_ns),
-            drift,
-            Text(r.verdict, style=verdict_style),
-            Text(slots, style="bold red" if slots == "VIOLATED" else ""),
-            *_split_cells(r),
-        )
-    return table
+            text += f" ± {format_drift(r.drift_ci_ns_per_cycle, ',.0f')}"
+        return text
+
+    def verdict(r: TaskReport) -> Any:
+        style = {"bounded": "green", "drifting": "bold red"}.get(r.verdict, "")
+        return Text(r.verdict, style=style)
+
+    def slots(r: TaskReport) -> Any:
+        shown = {"ok": "ok", "violated": "VIOLATED"}.get(r.accounting.status, "n/a")
+        return Text(shown, style="bold red" if shown == "VIOLATED" else "")
+
+    def name(i: int, r: TaskReport) -> Any:
+        label = r.task + (f" #{r.instance}" if r.instance else "") + " (removed)" * r.removed
+        # Text(), not str: names come from the log and must not be read as markup.
+        return Text(label, style="bold red" if i in failed else "")
+
+    def part(get: Any) -> list[str]:
+        return [_us(None if r.lateness_split is None else get(r.lateness_split)) for r in rows]
+
+    def bound(r: TaskReport) -> Any:
+        if r.lateness_split is None:
+            return "—"
+        b = r.lateness_split.bound
+        return Text(f"{b}-bound", style="bold yellow" if b == "loop" else "")
+
+    def host(r: TaskReport) -> str:
+        return r.host
+
+    def pid(r: TaskReport) -> int:
+        return r.pid
+
+    def scheduler(r: TaskReport) -> str:
+        return r.scheduler
+
+    hosts = any(r.host for r in rows)  # a log before 0.2 has none: no host column
+    cols = [
+        Column("task", [name(i, r) for i, r in enumerate(rows)], "left", key=True),
+        *(
+            (Column("host", each(lambda r: Text(r.host or "—")), "left", 17, varies(host)),)
+            if hosts
+            else ()
+        ),
+        # What tells the rows apart is always shown; what all rows share can give way.
+        Column("scheduler", each(lambda r: Text(r.scheduler)), "left", 18, varies(scheduler)),
+        Column("pid", each(lambda r: str(r.pid)), rank=19, key=varies(pid)),
+        Column("mode", each(lambda r: Text(r.mode or "—")), "left", 16),
+        Column("source", each(lambda r: r.source), "left", 15),
+        Column("cycles", each(lambda r: "—" if r.cycles is None else f"{r.cycles:,}"), rank=5),
+        Column("skipped", each(lambda r: f"{r.skipped:,}"), rank=4),
+        Column("paused", each(lambda r: f"{r.paused_slots:,}"), rank=13),
+        Column("segs", each(lambda r: str(r.segments)), rank=14),
+        Column("overruns", each(lambda r: f"{r.overruns:,}"), rank=10),
+        Column("faults", each(lambda r: f"{r.faults:,}"), rank=9),
+        Column("p50", [_us(None if x is None else x.p50_ns) for x in lat], rank=6),
+        Column("p99", each(p99), rank=1),
+        Column("p99.9", [_us(None if x is None else x.p999_ns) for x in lat], rank=11),
+        Column("max", [_us(None if x is None else x.max_ns) for x in lat], rank=7),
+        Column("drift ± 95 %\nns/cyc", each(drift), rank=8),
+        Column("verdict", each(verdict), "left", 2),
+        Column("slots", each(slots), "left", 3),
+        # of the lateness (not the host column of a fleet's logs)
+        Column("host\npart", part(lambda s: s.host_mean_ns), rank=20),
+        Column("loop\npart", part(lambda s: s.loop_mean_ns), rank=21),
+        Column("disp\npart", part(lambda s: s.dispatch_mean_ns), rank=22),
+        Column("late from", each(bound), "left", 12),
+    ]
+    return cols
 
 
-def _split_cells(r: TaskReport) -> tuple[Any, ...]:
-    """The host / loop / dispatch means and what the lateness is mostly from."""
-    from rich.text import Text
-
-    parts = r.lateness_split
-    if parts is None:
-        return ("—", "—", "—", "—")
-    bound = parts.bound
-    return (
-        _us(parts.host_mean_ns),
-        _us(parts.loop_mean_ns),
-        _us(parts.dispatch_mean_ns),
-        Text(f"{bound}-bound", style="bold yellow" if bound == "loop" else ""),
+def print_table(
+    out: Any, reports: Sequence[TaskReport], failed: set[int], *, wide: bool = False
+) -> None:
+    """The audit's table on the console ``out``, fitted to its width (``_fit``)."""
+    _fit.print_table(
+        out, columns(reports, failed), wide=wide, title="gridtick audit (lateness in µs)"
     )
 
 
@@ -329,8 +347,5 @@ def write_json(target: str, doc: dict[str, Any]) -> None:
 
 
 def console(stream: IO[str]) -> Any:
-    from rich.console import Console
-
-    # Not a terminal (CI): rich would assume 80 columns and fold the table.
-    width = None if stream.isatty() else 240
-    return Console(file=stream, width=width, highlight=False, soft_wrap=False)
+    """A rich console as wide as the terminal, or 100 columns (or ``COLUMNS``) when piped."""
+    return _fit.console(stream)

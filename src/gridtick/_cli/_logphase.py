@@ -30,7 +30,10 @@ from itertools import combinations
 from operator import sub
 from typing import Any
 
-__all__ = ["PhaseAcc", "PhasePair", "Process", "pairs", "table", "to_json"]
+from . import _fit
+from ._fit import Column
+
+__all__ = ["PhaseAcc", "PhasePair", "Process", "columns", "pairs", "print_table", "to_json"]
 
 Process = tuple[str, int, str]
 """``(host, pid, scheduler)``."""
@@ -162,42 +165,32 @@ def _who(p: Process) -> str:
     return (f"{host}/" if host else "") + f"{pid}/{scheduler}"
 
 
-def table(found: list[PhasePair]) -> Any:
-    """The ``--phase`` table (rich)."""
-    from rich.table import Table
+def columns(found: list[PhasePair]) -> list[Column]:
+    """The ``--phase`` table's columns (``_fit``): the task and the two processes name a
+    row; the p99 of the difference is needed first."""
     from rich.text import Text
 
-    out = Table(
-        title="gridtick audit --phase (start of the same slot, b - a, in µs)",
-        title_justify="left",
-    )
-    for name, justify in (
-        ("task", "left"),
-        ("period", "right"),
-        ("timebase", "left"),
-        ("a (host/pid/scheduler)", "left"),
-        ("b", "left"),
-        ("slots", "right"),
-        ("offset p50", "right"),
-        ("|Δ| p50", "right"),
-        ("|Δ| p99", "right"),
-        ("|Δ| max", "right"),
-    ):
-        out.add_column(name, justify=justify)  # type: ignore[arg-type]  # literal names
-    for p in found:
-        out.add_row(
-            Text(p.task),  # names come from the log: never markup
-            _us(p.period_ns),
-            p.timebase,
-            Text(_who(p.a)),
-            Text(_who(p.b)),
-            f"{p.count:,}",
-            _us(p.offset_ns),
-            _us(p.p50_ns),
-            _us(p.p99_ns),
-            _us(p.max_ns),
-        )
-    return out
+    def each(get: Any) -> list[Any]:
+        return [get(p) for p in found]
+
+    return [
+        Column("task", each(lambda p: Text(p.task)), "left", key=True),  # never markup
+        Column("period", each(lambda p: _us(p.period_ns)), rank=6),
+        Column("timebase", each(lambda p: p.timebase), "left", 7),
+        Column("a (host/\npid/scheduler)", each(lambda p: Text(_who(p.a))), "left", key=True),
+        Column("b", each(lambda p: Text(_who(p.b))), "left", key=True),
+        Column("slots", each(lambda p: f"{p.count:,}"), rank=4),
+        Column("offset\np50", each(lambda p: _us(p.offset_ns)), rank=2),
+        Column("|Δ| p50", each(lambda p: _us(p.p50_ns)), rank=5),
+        Column("|Δ| p99", each(lambda p: _us(p.p99_ns)), rank=1),
+        Column("|Δ| max", each(lambda p: _us(p.max_ns)), rank=3),
+    ]
+
+
+def print_table(out: Any, found: list[PhasePair], *, wide: bool = False) -> None:
+    """The ``--phase`` table on the console ``out``, fitted to its width."""
+    title = "gridtick audit --phase (start of the same slot, b - a, in µs)"
+    _fit.print_table(out, columns(found), wide=wide, title=title)
 
 
 def to_json(found: list[PhasePair]) -> list[dict[str, Any]]:

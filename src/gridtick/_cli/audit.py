@@ -167,6 +167,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="worker processes for big plain files (default: the CPUs available)",
     )
+    parser.add_argument(
+        "--wide",
+        action="store_true",
+        help=(
+            "print every column, in as many tables as the width needs (default: the columns "
+            "that fit the terminal, or 100 columns when piped, most needed first)"
+        ),
+    )
 
 
 # --- the report -----------------------------------------------------------------------------
@@ -185,6 +193,7 @@ class _Options:
     plot_path: Path | None
     jobs: int
     phase: bool
+    wide: bool = False
 
 
 def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
@@ -307,6 +316,7 @@ def _options(args: argparse.Namespace) -> _Options:
         plot_path=plot,
         jobs=jobs,
         phase=bool(args.phase),
+        wide=bool(getattr(args, "wide", False)),
     )
 
 
@@ -357,7 +367,7 @@ def _run(args: argparse.Namespace) -> int:
     human = sys.stderr if o.json_path == "-" else sys.stdout
     console = _auditout.console(human)
     failed = {i for i, r in enumerate(reports) if any(v.report is r for v in violations)}
-    console.print(_auditout.table(reports, failed))
+    _auditout.print_table(console, reports, failed, wide=o.wide)
     from rich.text import Text
 
     # soft_wrap: one line per finding, whatever the width, so CI logs stay greppable.
@@ -381,7 +391,7 @@ def _run(args: argparse.Namespace) -> int:
         }
         phase = _logphase.pairs(runs, scanned.timebases)
         if phase:
-            console.print(_logphase.table(phase))
+            _logphase.print_table(console, phase, wide=o.wide)
         else:
             console.print(
                 Text(

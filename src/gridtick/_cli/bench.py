@@ -22,11 +22,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from . import _fit
 from ._bench_worker import LOOPS, MODES, WorkerConfig
 from ._benchplot import plot_runs
+from ._fit import Column
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
-__all__ = ["BenchPlan", "add_arguments", "plan_from_args", "run"]
+__all__ = ["BenchPlan", "add_arguments", "plan_from_args", "print_table", "run"]
 
 _DEFAULT_MODES = ("grid", "grid+lead", "legacy", "raw")
 _DEFAULT_LOOPS = ("asyncio", "uvloop")
@@ -147,6 +149,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("auto", "idle"),
         default="auto",
         help="the scheduler's garbage-collector mode in grid/legacy runs",
+    )
+    parser.add_argument(
+        "--wide",
+        action="store_true",
+        help=(
+            "print every column, in as many tables as the width needs (default: the columns "
+            "that fit the terminal, or 100 columns when piped, most needed first)"
+        ),
     )
 
 
@@ -464,9 +474,7 @@ def _summarize(runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
-def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
-    from rich.table import Table
-
+def _title(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> str:
     python = runs[0]["python"] if runs else sys.version.split()[0]
     title = (
         f"gridtick bench: period {format_ns(plan.period_ns)}, {format_ns(plan.duration_ns)} "
@@ -486,63 +494,65 @@ def _table(plan: BenchPlan, runs: Sequence[dict[str, Any]]) -> Any:
         title += f", lead {plan.lead}"
     if plan.cpu_latency_us is not None:
         title += f", PM QoS {plan.cpu_latency_us} µs"
-    caption = "lateness = start - grid point (µs); x raw = ratio to raw on the same loop"
-    if plan.rounds > 1:
-        caption += " in the same round"
-    caption += (
-        "; host / loop / dispatch = mean parts of the lateness: the wake, callbacks ahead "
-        "of the tick, the dispatch pass (— where the loop cannot be probed)"
-    )
-    table = Table(title=title, caption=caption)
-    for header in ("mode", "loop"):
-        table.add_column(header)
-    for header in (
-        "cycles",
-        "p50 µs",
-        "p99 µs",
-        "p99.9 µs",
-        "max µs",
-        "drift ± 95 % ns/cyc",
-        "final µs",
-        "skipped",
-        "CPU µs/cyc",
-        "spin µs/cyc",
-        "preempted",
-        "early",
-        "p50 x raw",
-        "p99 x raw",
-        "host µs",
-        "loop µs",
-        "dispatch µs",
-    ):
-        table.add_column(header, justify="right")
-    for row in _summarize(runs):
-        drift, ci = row["drift"], row["drift_ci"]
-        shown = "—" if drift is None else f"{drift:+,.1f}"
-        if drift is not None and ci is not None:
+    return title
+
+
+def _columns(runs: Sequence[dict[str, Any]]) -> list[Column]:
+    """The table's columns in the order shown, ranked by how soon a reader needs them."""
+    rows = _summarize(runs)
+
+    def each(get: Callable[[dict[str, Any]], str]) -> list[str]:
+        return [get(row) for row in rows]
+
+    def drift(row: dict[str, Any]) -> str:
+        value, ci = row["drift"], row["drift_ci"]
+        shown = "—" if value is None else f"{value:+,.1f}"
+        if value is not None and ci is not None:
             shown += f" ± {ci:,.0f}"
-        table.add_row(
-            row["mode"],
-            row["loop"],
-            _count(row["cycles"]),
-            _us(row["p50"]),
-            _us(row["p99"]),
-            _us(row["p999"]),
-            _us(row["max"]),
-            shown,
-            _us(row["final"]),
-            _count(row["skipped"]),
-            _us(row["cpu"]),
-            _us(row["spin"]),
-            _count(row["preempted"]),
-            _count(row["early"]),
-            _ratio(row["p50_ratio"]),
-            _ratio(row["p99_ratio"]),
-            _us(row["host_part"]),
-            _us(row["loop_part"]),
-            _us(row["dispatch_part"]),
+        return shown
+
+    return [
+        Column("mode", each(lambda r: r["mode"]), "left", key=True),
+        Column("loop", each(lambda r: r["loop"]), "left", key=True),
+        Column("cycles", each(lambda r: _count(r["cycles"])), rank=10),
+        Column("p50\nµs", each(lambda r: _us(r["p50"])), rank=1),
+        Column("p99\nµs", each(lambda r: _us(r["p99"])), rank=2),
+        Column("p99.9\nµs", each(lambda r: _us(r["p999"])), rank=9),
+        Column("max\nµs", each(lambda r: _us(r["max"])), rank=4),
+        Column("drift ± 95 %\nns/cyc", each(drift), rank=5),
+        Column("final\nµs", each(lambda r: _us(r["final"])), rank=11),
+        Column("skipped", each(lambda r: _count(r["skipped"])), rank=7),
+        Column("CPU\nµs/cyc", each(lambda r: _us(r["cpu"])), rank=6),
+        Column("spin\nµs/cyc", each(lambda r: _us(r["spin"])), rank=12),
+        Column("preempted", each(lambda r: _count(r["preempted"])), rank=16),
+        Column("early", each(lambda r: _count(r["early"])), rank=17),
+        Column("p50\nx raw", each(lambda r: _ratio(r["p50_ratio"])), rank=8),
+        Column("p99\nx raw", each(lambda r: _ratio(r["p99_ratio"])), rank=3),
+        Column("host\nµs", each(lambda r: _us(r["host_part"])), rank=14),
+        Column("loop\nµs", each(lambda r: _us(r["loop_part"])), rank=13),
+        Column("dispatch\nµs", each(lambda r: _us(r["dispatch_part"])), rank=15),
+    ]
+
+
+def print_table(
+    out: Any, plan: BenchPlan, runs: Sequence[dict[str, Any]], *, wide: bool = False
+) -> None:
+    """The table on the console ``out``, fitted to its width (``_fit``); the caption
+    explains only the columns shown."""
+    columns = _columns(runs)
+    parts, _ = _fit.layout(columns, out.width, wide=wide)
+    shown = {c.name for part in parts for c in part}
+    caption = "lateness = start - grid point (µs)"
+    if shown & {"p50 x raw", "p99 x raw"}:
+        caption += "; x raw = ratio to raw on the same loop"
+        if plan.rounds > 1:
+            caption += " in the same round"
+    if shown & {"host µs", "loop µs", "dispatch µs"}:
+        caption += (
+            "; host / loop / dispatch = mean parts of the lateness: the wake, callbacks ahead "
+            "of the tick, the dispatch pass (— where the loop cannot be probed)"
         )
-    return table
+    _fit.print_table(out, columns, wide=wide, title=_title(plan, runs), caption=caption)
 
 
 def _write_json(path: Path, runs: Sequence[dict[str, Any]]) -> None:
@@ -567,8 +577,7 @@ def run(args: argparse.Namespace) -> int:
     except _WorkerFailed as exc:
         print(f"gridtick bench: error: {exc}", file=sys.stderr)
         return 1
-    out = Console(width=None if sys.stdout.isatty() else 200)
-    out.print(_table(plan, runs))
+    print_table(_fit.console(sys.stdout), plan, runs, wide=bool(getattr(args, "wide", False)))
     if plan.json_path is not None:
         _write_json(plan.json_path, runs)
         err.print(f"wrote {plan.json_path}", highlight=False)
