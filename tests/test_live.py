@@ -226,6 +226,30 @@ async def test_events_logged_with_first_slots() -> None:
     assert events["task_removed"]["paused_slots"] == 2
 
 
+async def test_reschedule_to_the_same_lattice_changes_nothing() -> None:
+    """A reschedule to the period and offset a task has is no change: no new segment, no
+    event, the same runs; a real change afterwards still starts segment 1."""
+    vt = VirtualTime()
+    runs = Runs(vt)
+    sched = vt.scheduler(log_window=None)
+    sched.add_cyclic(runs.body("t"), period_ns=2 * P, offset_ns=P, name="t")
+    with capture_logs() as logs:
+        await started(vt, sched)
+        epoch = runs.epoch = sched.epoch_ns or 0
+        await vt.advance_to(epoch + 4_500_000)
+        sched.reschedule("t", period="2ms")  # the offset kept: the same lattice
+        sched.reschedule("t", period_ns=2 * P, offset="1ms")
+        await vt.advance_to(epoch + 8_500_000)
+        assert sched.stats()["t"].segment == 0
+        sched.reschedule("t", period_ns=3 * P, offset_ns=0)
+        await vt.advance_to(epoch + 12_500_000)
+        await sched.__aexit__(None, None, None)
+    assert runs.at["t"] == [3.0, 5.0, 7.0, 9.0, 12.0]  # 1 ms is before the first slot
+    rescheduled = [e for e in logs if e["event"] == "task_rescheduled"]
+    assert [(e["period_ns"], e["segment"]) for e in rescheduled] == [(3 * P, 1)]
+    assert sched.stats()["t"].segment == 1
+
+
 async def test_bad_changes_leave_the_scheduler_as_it_was() -> None:
     """Unknown name, bad period, duplicate, too fine a base: clear errors, nothing changed."""
     vt = VirtualTime()

@@ -354,7 +354,9 @@ class TaskSet(LiveSet):
         current one; an omitted offset keeps the current one if it fits the
         new period. A paused task stays paused. Telemetry starts a new segment:
         lateness, jitter and drift of the old lattice are not mixed into the
-        new one; the counts go on.
+        new one; the counts go on. The lattice the task already has (the same
+        period and offset, or those of a change still on its way to the loop)
+        is no change: no new segment, no ``task_rescheduled`` event.
         """
         with self._lock:
             running = self._check_open()
@@ -374,6 +376,8 @@ class TaskSet(LiveSet):
                         f"not fit the new period (got period_ns={period_ns})"
                     )
             p, o = resolve_period(period, period_ns, offset, offset_ns)
+            if (p, o) == (old_period, old_offset):
+                return  # the lattice it has (or is about to get): nothing to re-time
             self._unregister_lattice(old_period, old_offset)
             try:
                 self._check_base([p, o] if o else [p], "period_ns" if period is None else "period")
