@@ -14,6 +14,7 @@ and go through the HTTP API (``aiohttp.web``, same event loop, ``async with sche
   ``{"paused": true}`` / ``{"paused": false}`` pauses / resumes it (both may be given);
 * ``DELETE /pollers/{name}`` removes it; the answer carries its final statistics;
 * ``GET /pollers``           each poller: device readings and task statistics;
+* ``GET /pollers/{name}``    the same for one poller;
 * ``GET /stats``             ``sched.stats()``, ``TaskStats.to_dict()`` per task (``control``
   too), with ``paused_slots`` and ``skipped_slots`` apart;
 * ``GET /devices``           the simulator's side: connections open, requests served;
@@ -22,7 +23,9 @@ and go through the HTTP API (``aiohttp.web``, same event loop, ``async with sche
 
 Rejected requests change nothing: 400 for a bad body or period (with gridtick's message:
 ``period`` must be positive, a set whose base period would fall below ``min_base_period``,
-...), 404 for an unknown poller, 409 for a name already in use.
+...), 404 for an unknown poller, 409 for a name already in use. Every error answer is a
+JSON object ``{"error": "..."}``, an unknown path (404) or method (405) too. A ``PATCH``
+with the period a poller already has changes nothing (its statistics go on as they were).
 
 Needs aiohttp and prometheus_client (``pip install 'gridtick[web]'`` installs both). Run::
 
@@ -256,6 +259,9 @@ class Gateway:
             poller.close()
         return self.view(poller, stats)
 
+    def one(self, name: str) -> dict[str, object]:
+        return self.view(self._poller(name), self.sched.stats()[name])
+
     def views(self) -> dict[str, object]:
         stats = self.sched.stats()
         return {name: self.view(p, stats[name]) for name, p in self.pollers.items()}
@@ -294,6 +300,17 @@ async def errors_as_json(request: web.Request, handler: Handler) -> web.StreamRe
         return reply({"error": str(exc)}, 400)
     except gridtick.SchedulerStateError as exc:  # the gateway is shutting down
         return reply({"error": str(exc)}, 503)
+    except web.HTTPException as exc:  # aiohttp's own answers: no route (404), no method (405)
+        if exc.status < 400:
+            raise
+        message = f"{request.method} {request.path}: {exc.reason}"
+        allowed = exc.headers.get("Allow")
+        if allowed:
+            message += f" (allowed: {allowed})"
+        answer = reply({"error": message}, exc.status)
+        if allowed:
+            answer.headers["Allow"] = allowed
+        return answer
 
 
 async def json_body(request: web.Request) -> Any:
@@ -304,7 +321,7 @@ async def json_body(request: web.Request) -> Any:
 
 
 def make_app(gateway: Gateway, simulator: DeviceSimulator) -> web.Application:
-    """The HTTP API over ``gateway`` (aiohttp itself answers 404/405 for other routes)."""
+    """The HTTP API over ``gateway`` (an unknown route is 404 or 405, in JSON too)."""
 
     async def add(request: web.Request) -> web.Response:
         return reply(await gateway.add(await json_body(request)), 201)
@@ -317,6 +334,9 @@ def make_app(gateway: Gateway, simulator: DeviceSimulator) -> web.Application:
 
     async def pollers(request: web.Request) -> web.Response:
         return reply(gateway.views())
+
+    async def poller(request: web.Request) -> web.Response:
+        return reply(gateway.one(request.match_info["name"]))
 
     async def stats(request: web.Request) -> web.Response:
         return reply({name: s.to_dict() for name, s in gateway.sched.stats().items()})
@@ -336,6 +356,7 @@ def make_app(gateway: Gateway, simulator: DeviceSimulator) -> web.Application:
         [
             web.post("/pollers", add),
             web.get("/pollers", pollers),
+            web.get("/pollers/{name}", poller),
             web.patch("/pollers/{name}", change),
             web.delete("/pollers/{name}", remove),
             web.get("/stats", stats),

@@ -60,8 +60,16 @@ class BadRequest(Exception):
 
 def parse_setpoint(body: object) -> dict[str, float | int]:
     """The image inputs to write for a ``PUT /setpoint`` body, or ``BadRequest``."""
-    if not isinstance(body, dict) or not body:
-        raise BadRequest('the body must be a JSON object like {"setpoint": 1.0}')
+    if not isinstance(body, dict):
+        raise BadRequest(
+            "the body must be a JSON object with `setpoint` and/or `mode`, like "
+            f'{{"setpoint": 1.0}} (got {body!r})'
+        )
+    if not body:
+        raise BadRequest(
+            'give `setpoint` (rad) and/or `mode` ("track" or "off"), like {"setpoint": 1.0} '
+            "(got an empty object)"
+        )
     unknown = sorted(set(body) - {"setpoint", "mode"})
     if unknown:
         raise BadRequest(f"unknown field(s) {unknown}: only setpoint and mode")

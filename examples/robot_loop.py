@@ -28,7 +28,7 @@ gridtick build has it) and exits with the audit's status.
 
 Run::
 
-    python examples/robot_loop.py                       # 5 s, log in ./robot.jsonl
+    python examples/robot_loop.py                       # 5 s, log in a new temporary directory
     python examples/robot_loop.py --duration 20 --cycles --log /tmp/robot.jsonl
     python examples/robot_loop.py --lead auto           # precision wake: control on the point
 
@@ -46,6 +46,7 @@ import math
 import random
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -213,7 +214,12 @@ def audit(log: Path) -> int:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=5.0, help="seconds (default 5)")
-    parser.add_argument("--log", type=Path, default=Path("robot.jsonl"), help="JSON-lines log")
+    parser.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help="JSON-lines log (default: in a new temporary directory)",
+    )
     parser.add_argument("--cycles", action="store_true", help="also log every run")
     parser.add_argument("--loop", choices=["auto", "asyncio", "uvloop"], default="auto")
     parser.add_argument(
@@ -223,6 +229,9 @@ def main() -> int:
     )
     args = parser.parse_args()
 
+    if args.log is None:  # not the current directory: a checkout's root stays clean
+        args.log = Path(tempfile.mkdtemp(prefix="gridtick-robot-")) / "robot.jsonl"
+        print(f"writing the log to {args.log} (--log PATH to choose)", flush=True)
     robot = Robot()
     with args.log.open("w") as log_file:
         try:

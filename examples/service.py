@@ -18,6 +18,7 @@ Needs aiohttp and prometheus_client (``pip install 'gridtick[web]'`` installs bo
     python examples/service.py                   # port 8080, until Ctrl-C
     python examples/service.py --port 0          # any free port (printed)
     python examples/service.py --duration 10 --loop uvloop
+    python examples/service.py --log /tmp/service.jsonl   # then: gridtick audit /tmp/service.jsonl
     curl -s http://127.0.0.1:8080/stats
     curl -s http://127.0.0.1:8080/metrics
 """
@@ -31,7 +32,10 @@ import math
 import random
 import signal
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
 
+import structlog
 from aiohttp import web  # optional dependency: pip install 'gridtick[web]'
 
 import gridtick
@@ -100,10 +104,28 @@ def make_app(sched: gridtick.Scheduler, sensor: SensorFilter) -> web.Application
     return app
 
 
-async def serve(port: int, duration: float | None) -> dict[str, gridtick.TaskStats]:
+def json_logger(file: TextIO) -> Any:
+    """A structlog logger writing one JSON object per line to ``file`` (no global config)."""
+    return structlog.wrap_logger(
+        structlog.WriteLogger(file),
+        processors=[
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso"),
+            structlog.processors.format_exc_info,
+            structlog.processors.JSONRenderer(),
+        ],
+    )
+
+
+async def serve(
+    port: int, duration: float | None, log_file: TextIO | None = None
+) -> dict[str, gridtick.TaskStats]:
     """Run the scheduler and the HTTP server until a signal or ``duration``."""
     sensor = SensorFilter()
-    sched = gridtick.Scheduler(name="service")
+    if log_file is None:  # structlog's default console output
+        sched = gridtick.Scheduler(name="service")
+    else:  # JSON lines for `gridtick audit`, a cycle_window per task every second
+        sched = gridtick.Scheduler(name="service", logger=json_logger(log_file), log_window=1.0)
     sched.add_cyclic(sensor.update, period=0.001, name="sensor_filter")
     runner = web.AppRunner(
         make_app(sched, sensor), access_log=None, shutdown_timeout=SHUTDOWN_TIMEOUT_S
@@ -137,6 +159,7 @@ def main() -> None:
     parser.add_argument("--port", type=int, default=8080, help="0 picks a free port")
     parser.add_argument("--duration", type=float, default=None, help="seconds (default: forever)")
     parser.add_argument("--loop", choices=["asyncio", "uvloop"], default="asyncio")
+    parser.add_argument("--log", type=Path, default=None, help="JSON-lines log for audit")
     args = parser.parse_args()
 
     loop_factory: Callable[[], asyncio.AbstractEventLoop] | None = None
@@ -146,9 +169,15 @@ def main() -> None:
         loop_factory = uvloop.new_event_loop
 
     with asyncio.Runner(loop_factory=loop_factory) as runner:
-        stats = runner.run(serve(args.port, args.duration))
+        if args.log is None:
+            stats = runner.run(serve(args.port, args.duration))
+        else:
+            with args.log.open("w") as log_file:
+                stats = runner.run(serve(args.port, args.duration, log_file))
     print("stopped; final statistics:")
     print(gridtick.format_stats(stats))
+    if args.log is not None:
+        print(f"log: {args.log} (check it with: gridtick audit {args.log})")
 
 
 if __name__ == "__main__":

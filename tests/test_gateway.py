@@ -331,3 +331,71 @@ async def test_poller_talks_to_device_and_reconnects() -> None:
     finally:
         poller.close()
         await simulator.close()
+
+
+@contextlib.asynccontextmanager
+async def in_process_gateway() -> Any:
+    """The gateway's app, scheduler (on virtual time) and simulator in this process."""
+    from aiohttp.test_utils import TestClient, TestServer
+
+    from gridtick.testing import VirtualTime
+
+    example = load_example()
+    vt = VirtualTime()
+    sched = vt.scheduler(log_window=None)
+    simulator = example.DeviceSimulator()
+    gateway = example.Gateway(sched, "127.0.0.1", await simulator.start("127.0.0.1"))
+    sched.add_cyclic(gateway.control, period_ns=MS, name="control", group="control")
+    await sched.__aenter__()
+    client = TestClient(TestServer(example.make_app(gateway, simulator)))
+    await client.start_server()
+    try:
+        yield client, sched
+    finally:
+        await client.close()
+        await sched.__aexit__(None, None, None)
+        gateway.close()
+        await simulator.close()
+
+
+async def answer(client: Any, method: str, path: str, body: object = None) -> tuple[int, Any]:
+    """One request to the in-process gateway: its status and its JSON answer."""
+    data = None if body is None else json.dumps(body)
+    async with client.request(method, path, data=data) as response:
+        assert response.content_type == "application/json", await response.text()
+        return response.status, await response.json()
+
+
+@pytest.mark.asyncio
+async def test_patch_with_the_same_period_keeps_the_segment() -> None:
+    """PATCH with the period a poller has (as text or seconds) keeps its telemetry segment;
+    a new period starts the next one."""
+    async with in_process_gateway() as (client, sched):
+        status, _ = await answer(client, "POST", "/pollers", {"name": "pump", "period": "20ms"})
+        assert status == 201
+        for period in ("20ms", 0.02, "20000us"):
+            status, pump = await answer(client, "PATCH", "/pollers/pump", {"period": period})
+            assert (status, pump["stats"]["segment"]) == (200, 0), period
+        status, pump = await answer(client, "PATCH", "/pollers/pump", {"period": "5ms"})
+        assert (status, pump["stats"]["period_ns"], pump["stats"]["segment"]) == (200, 5 * MS, 1)
+        assert sched.stats()["pump"].segment == 1
+
+
+@pytest.mark.asyncio
+async def test_get_one_poller_and_json_errors() -> None:
+    """GET /pollers/{name} answers one poller (404 for another name); an unknown path is a
+    JSON 404 and an unknown method a JSON 405 naming the allowed ones."""
+    async with in_process_gateway() as (client, _):
+        await answer(client, "POST", "/pollers", {"name": "pump", "period": "20ms"})
+        status, pump = await answer(client, "GET", "/pollers/pump")
+        assert (status, pump["name"], pump["stats"]["period_ns"]) == (200, "pump", 20 * MS)
+        assert set(pump) == {"name", "device", "stats"}
+        status, missing = await answer(client, "GET", "/pollers/valve")
+        assert (status, missing) == (404, {"error": "no poller named 'valve'"})
+        status, no_route = await answer(client, "GET", "/nope")
+        assert (status, no_route) == (404, {"error": "GET /nope: Not Found"})
+        async with client.put("/pollers") as response:
+            assert (response.status, response.content_type) == (405, "application/json")
+            error = (await response.json())["error"]
+            assert error.startswith("PUT /pollers: Method Not Allowed (allowed: ")
+            assert {"GET", "POST"} <= set(response.headers["Allow"].split(", "))
