@@ -370,7 +370,7 @@ def _run(args: argparse.Namespace) -> int:
     _auditout.print_table(console, reports, failed, wide=o.wide)
     from rich.text import Text
 
-    # soft_wrap: one line per finding, whatever the width, so CI logs stay greppable.
+    # soft_wrap: one line per finding, whatever the width, so `grep FAIL` finds it whole.
     for v in violations:
         console.print(Text(f"FAIL {v.report.label}: {v.message}", style="red"), soft_wrap=True)
     if violations:
@@ -381,7 +381,7 @@ def _run(args: argparse.Namespace) -> int:
         summary = f"{len(reports)} task(s) within thresholds"
     console.print(Text(summary), soft_wrap=True)
     for line in _auditout.stall_lines(scanned, reports):
-        console.print(Text(line), soft_wrap=True)
+        console.print(Text(line))  # wrapped at the width, like the tables
     phase = None
     if o.phase:
         runs = {
@@ -398,7 +398,6 @@ def _run(args: argparse.Namespace) -> int:
                     "--phase: no two processes to compare (the same task name and period, "
                     "with cycle events, on a realtime timebase or on one host)"
                 ),
-                soft_wrap=True,
             )
 
     if o.json_path is not None:
