@@ -306,7 +306,7 @@ async def errors_as_json(request: web.Request, handler: Handler) -> web.StreamRe
         message = f"{request.method} {request.path}: {exc.reason}"
         allowed = exc.headers.get("Allow")
         if allowed:
-            message += f" (allowed: {allowed})"
+            message += f" (allowed: {allowed.replace(',', ', ')})"
         answer = reply({"error": message}, exc.status)
         if allowed:
             answer.headers["Allow"] = allowed

@@ -7,10 +7,12 @@ import importlib.util
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -278,3 +280,50 @@ def test_robot_loop_rejects_a_bad_lead(tmp_path: Path) -> None:
     assert result.returncode == 2
     assert "`lead` must be a number with an optional unit" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_robot_loop_logs_outside_the_current_directory(tmp_path: Path) -> None:
+    """robot_loop.py without --log writes into a new temporary directory, says where, and
+    leaves nothing in the directory it was run from."""
+    result = run_example("robot_loop.py", "--duration", "0.3", cwd=tmp_path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    match = re.search(r"writing the log to (\S+) \(--log PATH to choose\)", result.stdout)
+    assert match is not None, result.stdout
+    log = Path(match[1])
+    try:
+        assert log.parent.parent == Path(tempfile.gettempdir())
+        assert log.parent.name.startswith("gridtick-robot-")
+        assert '"event": "scheduler_started"' in log.read_text()
+        assert list(tmp_path.iterdir()) == []
+    finally:
+        shutil.rmtree(log.parent)
+
+
+def test_service_log_passes_audit(tmp_path: Path) -> None:
+    """service.py --log PATH: a JSON-lines log that `gridtick audit` passes, named at exit."""
+    log = tmp_path / "service.jsonl"
+    cmd = [sys.executable, str(EXAMPLES / "service.py"), "--port", "0", "--log", str(log)]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0
+    )
+    try:
+        read_until(proc, r"listening on http://127\.0\.0\.1:(\d+)/", 10.0)
+        time.sleep(1.5)  # a cycle_window every second
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err.decode()
+    assert f"log: {log} (check it with: gridtick audit {log})" in out.decode()
+    audit = subprocess.run(
+        [sys.executable, "-m", "gridtick", "audit", str(log), "--json", "-"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert audit.returncode == 0, audit.stdout + audit.stderr
+    (task,) = json.loads(audit.stdout)["tasks"]
+    assert (task["task"], task["source"]) == ("sensor_filter", "windows")
+    assert task["cycles"] > 0 and task["slot_accounting"]["status"] == "ok"

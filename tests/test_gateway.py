@@ -356,6 +356,7 @@ async def in_process_gateway() -> Any:
         await sched.__aexit__(None, None, None)
         gateway.close()
         await simulator.close()
+        await asyncio.sleep(0.05)  # the device side's handlers see their connections close
 
 
 async def answer(client: Any, method: str, path: str, body: object = None) -> tuple[int, Any]:
@@ -398,4 +399,4 @@ async def test_get_one_poller_and_json_errors() -> None:
             assert (response.status, response.content_type) == (405, "application/json")
             error = (await response.json())["error"]
             assert error.startswith("PUT /pollers: Method Not Allowed (allowed: ")
-            assert {"GET", "POST"} <= set(response.headers["Allow"].split(", "))
+            assert {"GET", "POST"} <= set(response.headers["Allow"].split(","))
