@@ -44,6 +44,7 @@ import asyncio
 import importlib.util
 import math
 import random
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -229,8 +230,10 @@ def main() -> int:
     )
     args = parser.parse_args()
 
+    made = None
     if args.log is None:  # not the current directory: a checkout's root stays clean
-        args.log = Path(tempfile.mkdtemp(prefix="gridtick-robot-")) / "robot.jsonl"
+        made = Path(tempfile.mkdtemp(prefix="gridtick-robot-"))
+        args.log = made / "robot.jsonl"
         print(f"writing the log to {args.log} (--log PATH to choose)", flush=True)
     robot = Robot()
     with args.log.open("w") as log_file:
@@ -243,6 +246,8 @@ def main() -> int:
                 lead=args.lead,
             )
         except gridtick.ConfigurationError as exc:
+            if made is not None:
+                shutil.rmtree(made)  # nothing was logged: leave nothing behind
             parser.error(str(exc))
         sched.add_cyclic(robot.control, period=CONTROL_PERIOD_S, name="control", group="control")
         sched.add_cyclic(

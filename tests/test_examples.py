@@ -284,7 +284,7 @@ def test_robot_loop_rejects_a_bad_lead(tmp_path: Path) -> None:
 
 def test_robot_loop_logs_outside_the_current_directory(tmp_path: Path) -> None:
     """robot_loop.py without --log writes into a new temporary directory, says where, and
-    leaves nothing in the directory it was run from."""
+    leaves nothing in the directory it was run from (nor the directory, on a bad flag)."""
     result = run_example("robot_loop.py", "--duration", "0.3", cwd=tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
     match = re.search(r"writing the log to (\S+) \(--log PATH to choose\)", result.stdout)
@@ -297,6 +297,10 @@ def test_robot_loop_logs_outside_the_current_directory(tmp_path: Path) -> None:
         assert list(tmp_path.iterdir()) == []
     finally:
         shutil.rmtree(log.parent)
+    refused = run_example("robot_loop.py", "--lead", "soon", cwd=tmp_path)
+    assert refused.returncode == 2
+    match = re.search(r"writing the log to (\S+) ", refused.stdout)
+    assert match is not None and not Path(match[1]).parent.exists()  # removed again
 
 
 def test_service_log_passes_audit(tmp_path: Path) -> None:
