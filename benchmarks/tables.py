@@ -56,7 +56,13 @@ SOURCES: dict[str, dict[str, str]] = {
     },
 }
 
-DOCS = ("README.md", "docs/index.md", "docs/benchmarks.md", "docs/howto/under-load.md")
+DOCS = (
+    "README.md",
+    "docs/index.md",
+    "docs/concepts.md",
+    "docs/benchmarks.md",
+    "docs/howto/under-load.md",
+)
 """The Markdown files that hold generated blocks (paths from the repository's root)."""
 
 _BLOCK = re.compile(
@@ -225,6 +231,18 @@ def why_table(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def legacy_cost(data: dict[str, Any]) -> str:
+    """The concepts page's sentence on what LEGACY's relative re-arming costs."""
+    legacy = _row(bench_rows(data), "legacy", "asyncio")
+    period_ns = data["runs"][0]["period_ns"]
+    behind_s = legacy.drift * 60e9 / period_ns / 1e9
+    return (
+        f"Measured with {_bench_run(data)}: {drift(legacy.drift)} at a "
+        f'{period_ns / 1e6:g} ms period on asyncio, so a "{period_ns / 1e6:g} ms" loop is '
+        f"about {behind_s:.1f} s behind after a minute."
+    )
+
+
 def bench_table(data: dict[str, Any]) -> str:
     """The full table of Benchmarks, as ``gridtick bench --wide`` shows it."""
     rows = bench_rows(data)
@@ -344,6 +362,7 @@ def load_summary(name: str) -> str:
 TABLES: dict[str, Callable[[], str]] = {
     "why": lambda: why_table(load("bench.json")),
     "bench": lambda: bench_table(load("bench.json")),
+    "legacy-cost": lambda: legacy_cost(load("bench.json")),
     "service-load": lambda: service_load_table("service_load.json"),
     "service-load-rerun": lambda: service_load_table("service_load_rerun.json"),
     "load-summary": lambda: load_summary("service_load_rerun.json"),

@@ -31,6 +31,7 @@ tables = _tables()
 EXPECTED_BLOCKS = {
     "README.md": ["why", "load-summary"],
     "docs/index.md": ["why"],
+    "docs/concepts.md": ["legacy-cost"],
     "docs/benchmarks.md": ["bench"],
     "docs/howto/under-load.md": ["service-load", "service-load-rerun"],
 }

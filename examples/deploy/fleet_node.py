@@ -18,6 +18,7 @@ option                     environment                 default
 ``--priority 50``          ``GRIDTICK_PRIORITY``       none (SCHED_OTHER)
 ``--metrics-port``         ``GRIDTICK_METRICS_PORT``   none (9400 + instance in
                                                        the unit's env file)
+``--metrics-addr``         ``GRIDTICK_METRICS_ADDR``   127.0.0.1 (this host only)
 ``--log FILE``             ``GRIDTICK_LOG``            stdout (the journal)
 ``--log-cycles``           ``GRIDTICK_LOG_CYCLES=1``   off
 ``--duration 10``          ``GRIDTICK_DURATION``       until SIGTERM
@@ -54,8 +55,12 @@ def json_logger(out: TextIO, instance: int) -> Any:
     ).bind(instance=instance)
 
 
-def start_metrics(sched: gridtick.Scheduler, port: int, log: Any) -> None:
-    """Serve Prometheus metrics on ``port`` with gridtick's collector, if it is installed."""
+def start_metrics(sched: gridtick.Scheduler, port: int, addr: str, log: Any) -> None:
+    """Serve Prometheus metrics on ``addr:port`` with gridtick's collector, if installed.
+
+    ``addr`` is 127.0.0.1 unless set: a Prometheus on another host needs the address of
+    an interface it can reach (or 0.0.0.0 for all of them).
+    """
     try:
         from prometheus_client import start_http_server
 
@@ -64,8 +69,8 @@ def start_metrics(sched: gridtick.Scheduler, port: int, log: Any) -> None:
         log.warning("metrics_unavailable", port=port, reason=repr(exc))
         return
     PrometheusCollector(sched).register()  # into prometheus_client.REGISTRY
-    start_http_server(port)
-    log.info("metrics_serving", port=port)
+    start_http_server(port, addr=addr)
+    log.info("metrics_serving", port=port, addr=addr)
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
@@ -75,6 +80,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--cpus", default=env("GRIDTICK_CPUS", ""), help="e.g. 2,3")
     parser.add_argument("--priority", type=int, default=env("GRIDTICK_PRIORITY") or None)
     parser.add_argument("--metrics-port", type=int, default=env("GRIDTICK_METRICS_PORT") or None)
+    parser.add_argument(
+        "--metrics-addr",
+        default=env("GRIDTICK_METRICS_ADDR") or "127.0.0.1",
+        help="address to serve metrics on (default 127.0.0.1: this host only)",
+    )
     parser.add_argument("--log", default=env("GRIDTICK_LOG") or None, help="JSON lines file")
     parser.add_argument(
         "--log-cycles", action="store_true", default=env("GRIDTICK_LOG_CYCLES") == "1"
@@ -111,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         _ = setpoint * 2.0
 
     if args.metrics_port is not None:
-        start_metrics(sched, args.metrics_port, log)
+        start_metrics(sched, args.metrics_port, args.metrics_addr, log)
     try:
         gridtick.run(sched, duration=args.duration, loop=args.loop)
     finally:
