@@ -6,6 +6,18 @@ does the work that must never sit inside a phase: buffered wakes and full
 telemetry buffers are folded a bounded piece at a time, where a piece fits
 before the next slot; window summaries are taken in slices between ticks, and
 deferred log events are flushed in idle time.
+
+Why pieces, as measured on the reference VM (a Worker under FIFO 50 beside a
+loaded aiohttp service, traced; ``docs/benchmarks.md``, "Under load"): one
+``_fold`` used to put the 256 buffered wakes into the three wake histograms at
+once (``_fold_wakes``, 0.36-0.60 ms at a run's median, 1.5 ms at worst) and ran
+past the next expiry 11 times in ten runs. A piece now handles 32 wakes, 256
+journal ticks, 32 spins or 256 runs or values of one task
+(``TaskTelemetry.fold_piece``); one goes per loop pass while ``_idle_ns`` leaves
+a fold budget (so never with a tick overdue), else it is held by
+``_yield_to_grid`` until the next wake has started its runs, and that wake's
+piece goes whatever the room, so folding keeps pace. Traced: pieces p50 89 us,
+p99 664 us. The account is the same however the values are batched.
 """
 
 from __future__ import annotations

@@ -35,6 +35,15 @@ On *control*: ``("stop",)``, and ``("call", call_id, op, args)`` (a live change,
 answered on *status* with ``("reply", call_id, ok, value)``; see
 ``_worker_live``). End of file on it means the parent is gone (the watchdog
 beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
+
+Two things the child does for its grid, found by tracing a loaded worker
+(``docs/benchmarks.md``, "Under load"): it collects before the first tick and
+freezes its start-up heap once dispatching (the run's first generation-1
+collection otherwise traversed the ~29 000 objects start-up left young, 1.4-3 ms:
+one or two slots), and each piece of the statistics stream starts only where the
+scheduler's own room before its next tick fits the piece's last cost
+(``_clear_of_ticks``, below; a piece ahead of an overdue tick used to take it past
+the next expiry).
 """
 
 from __future__ import annotations
