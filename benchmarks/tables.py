@@ -37,8 +37,7 @@ ROOT = Path(__file__).resolve().parent.parent
 IMG = ROOT / "docs" / "img"
 
 SOURCES: dict[str, dict[str, str]] = {
-    "bench.json": {
-        "command": "gridtick bench --duration 2s --rounds 1 --json docs/img/bench.json",
+    "bench.json": {  # the command is read from the runs (bench_command)
         "date": "2026-12-13",
         "machine": "the reference VM (2-core x86-64 KVM, Linux 6.18)",
     },
@@ -175,6 +174,30 @@ def _row(rows: list[BenchRow], mode: str, loop: str) -> BenchRow:
     raise KeyError(f"no {mode}/{loop} run in the bench JSON")
 
 
+_BENCH_DEFAULTS = {"modes": "grid,grid+lead,legacy,raw", "loops": "asyncio,uvloop"}
+
+
+def bench_command(data: dict[str, Any]) -> str:
+    """The ``gridtick bench`` command line that makes runs like these (non-defaults only)."""
+    runs = data["runs"]
+    first = runs[0]
+    args = ["gridtick bench"]
+    if first["period_ns"] != 1_000_000:
+        args.append(f"--period {first['period_ns'] // 1000}us")
+    args.append(f"--duration {first['duration_ns'] / 1e9:g}s")
+    args.append(f"--rounds {max(r.get('round', 1) for r in runs)}")
+    modes = ",".join(dict.fromkeys(r["mode"] for r in runs))
+    loops = ",".join(dict.fromkeys(r["loop"] for r in runs))
+    if modes != _BENCH_DEFAULTS["modes"]:
+        args.append(f"--mode {modes}")
+    if loops != _BENCH_DEFAULTS["loops"]:
+        args.append(f"--loop {loops}")
+    tasks = max(r["tasks"] for r in runs)
+    if tasks != 1:
+        args.append(f"--tasks {tasks}")
+    return " ".join([*args, "--json docs/img/bench.json"])
+
+
 def _bench_run(data: dict[str, Any]) -> str:
     """What the bench JSON is: period, run length, rounds, Python, date and machine."""
     runs = data["runs"]
@@ -187,7 +210,7 @@ def _bench_run(data: dict[str, Any]) -> str:
         + ("one round" if rounds == 1 else f"median of {rounds} interleaved rounds")
     )
     return (
-        f"`{source['command']}` ({what}; Python {first['python']}, {source['date']}, "
+        f"`{bench_command(data)}` ({what}; Python {first['python']}, {source['date']}, "
         f"{source['machine']}; the runs are in `docs/img/bench.json`)"
     )
 

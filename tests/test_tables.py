@@ -109,3 +109,23 @@ def test_committed_json_is_what_the_tools_write() -> None:
     assert set(tables.SOURCES) == {"bench.json", "service_load.json", "service_load_rerun.json"}
     for source in tables.SOURCES.values():
         assert re.fullmatch(r"\d{4}-\d{2}-\d{2}", source["date"])
+
+
+def test_bench_command_is_read_from_the_runs() -> None:
+    """The command shown names what differs from the defaults: length, rounds, modes."""
+    runs = [
+        {
+            "mode": m,
+            "loop": "asyncio",
+            "round": k,
+            "period_ns": 500_000,
+            "tasks": 1,
+            "duration_ns": 5_000_000_000,
+        }
+        for k in (1, 2)
+        for m in ("grid", "raw")
+    ]
+    assert tables.bench_command({"runs": runs}) == (
+        "gridtick bench --period 500us --duration 5s --rounds 2 --mode grid,raw "
+        "--loop asyncio --json docs/img/bench.json"
+    )
