@@ -42,14 +42,10 @@ SOURCES: dict[str, dict[str, str]] = {
         "machine": "the reference VM (2-core x86-64 KVM, Linux 6.18)",
     },
     "service_load.json": {
-        "command": "python benchmarks/service_load.py --duration 3 --rounds 2 "
-        "--clients 0,1,4,16 --json docs/img/service_load.json",
         "date": "2026-12-16",
         "machine": "the reference VM, shared with other jobs (load average 0.5 to 3)",
     },
     "service_load_rerun.json": {
-        "command": "python benchmarks/service_load.py --duration 4 --rounds 3 --clients 0,16 "
-        "--setups shared,thread,process --priority 50 --json docs/img/service_load_rerun.json",
         "date": "2026-12-23",
         "machine": "the reference VM at a quiet moment",
     },
@@ -300,6 +296,29 @@ def _load_cell(values: list[float], fmt: Callable[[float], str]) -> str:
     return f"{fmt(med)} [{fmt(min(values))}, {fmt(max(values))}]"
 
 
+_LOAD_DEFAULTS: dict[str, Any] = {
+    "rounds": 3,
+    "clients": "1,4,16",
+    "setups": "shared,thread,process",
+    "priority": None,
+    "fifo_only": False,
+    "burn_us": 300,
+    "loop": "asyncio",
+}
+
+
+def service_load_command(name: str, options: dict[str, Any]) -> str:
+    """The ``benchmarks/service_load.py`` command line of a run, from its saved options."""
+    args = ["python benchmarks/service_load.py", f"--duration {options['duration']:g}"]
+    for key, default in _LOAD_DEFAULTS.items():
+        value = options.get(key, default)
+        flag = "--" + key.replace("_", "-")
+        if value == default:
+            continue
+        args.append(flag if value is True else f"{flag} {value}")
+    return " ".join([*args, f"--json docs/img/{name}"])
+
+
 def service_load_table(name: str) -> str:
     """``benchmarks/service_load.py --table FILE`` of a committed run, with its source."""
     data = load(name)
@@ -310,9 +329,9 @@ def service_load_table(name: str) -> str:
         if key not in keys:
             keys.append(key)
     source = SOURCES[name]
+    command = service_load_command(name, data["options"])
     lines = [
-        f"`{source['command']}`, {source['date']}, {source['machine']}; median [min, max] "
-        "over the rounds:",
+        f"`{command}`, {source['date']}, {source['machine']}; median [min, max] over the rounds:",
         "",
         "| clients | set-up | p50 | p99 | p99.9 | skipped of slots | req/s |",
         "| --- | --- | --- | --- | --- | --- | --- |",
@@ -374,7 +393,8 @@ def load_summary(name: str) -> str:
     idle = _load_medians(name, 0, "shared", None)
     return (
         f"Beside an aiohttp server with 16 clients and 300 µs of CPU per request (medians of "
-        f"`{source['command']}`, {source['date']}, {source['machine']}; the runs are in "
+        f"`{service_load_command(name, load(name)['options'])}`, {source['date']}, "
+        f"{source['machine']}; the runs are in "
         f"`docs/img/{name}`): " + "; ".join(parts) + f". The idle shared loop's p99 was "
         f"{us(idle['p99_ns'])}."
     )

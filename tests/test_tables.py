@@ -129,3 +129,13 @@ def test_bench_command_is_read_from_the_runs() -> None:
         "gridtick bench --period 500us --duration 5s --rounds 2 --mode grid,raw "
         "--loop asyncio --json docs/img/bench.json"
     )
+
+
+def test_service_load_command_is_read_from_its_options() -> None:
+    """The command shown for a service_load.py run gives the options that were not defaults."""
+    options = {"duration": 3.0, "rounds": 5, "clients": "16", "setups": "process"}
+    options |= {"priority": 50, "fifo_only": True, "burn_us": 300, "loop": "asyncio"}
+    assert tables.service_load_command("x.json", options) == (
+        "python benchmarks/service_load.py --duration 3 --rounds 5 --clients 16 "
+        "--setups process --priority 50 --fifo-only --json docs/img/x.json"
+    )
