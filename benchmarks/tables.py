@@ -17,8 +17,9 @@ block; ``--check`` only compares (exit 1 and the names of the stale blocks) and 
 - ``docs/img/service_load.json``, ``docs/img/service_load_rerun.json``:
   ``benchmarks/service_load.py --json`` (a 1 kHz task beside a loaded aiohttp service).
 
-What a file's JSON cannot say (the date and the machine of the run, the command line) is
-in ``SOURCES`` below: change it with the file.
+The command line shown is read from the runs (``bench_command``, ``service_load_command``);
+what a file's JSON cannot say, the date and the machine of the run, is in ``SOURCES``
+below: change it with the file.
 """
 
 from __future__ import annotations
