@@ -7,6 +7,7 @@ import importlib.util
 import json
 import re
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -139,3 +140,22 @@ def test_service_load_command_is_read_from_its_options() -> None:
         "python benchmarks/service_load.py --duration 3 --rounds 5 --clients 16 "
         "--setups process --priority 50 --fifo-only --json docs/img/x.json"
     )
+
+
+def test_reference_probe_writes_the_bench_shape() -> None:
+    """benchmarks/probes.py measures a way in a fresh process, in gridtick bench's JSON shape."""
+    probe = ROOT / "benchmarks" / "probes.py"
+    out = subprocess.run(
+        [sys.executable, str(probe), "--one", "absolute", "asyncio", "1000000", "30000000"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    ).stdout
+    run = json.loads(out.strip().splitlines()[-1])
+    assert (run["mode"], run["loop"], run["cycles"]) == ("absolute", "asyncio", 30)
+    bench = json.loads((ROOT / "docs/img/bench.json").read_text(encoding="utf-8"))
+    common = set(bench["runs"][0]) - {"stats", "cpu", "fifo", "slack_ns", "gc"}
+    assert common <= set(run)
+    (row,) = tables.bench_rows({"runs": [run]})
+    assert row.cycles == 30 and row.p50 == run["lateness_ns"]["p50"]
