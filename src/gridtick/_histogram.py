@@ -29,6 +29,14 @@ at least ``q`` percent of the values are ``<=`` it, i.e. the value of rank
 ``max(1, ceil(q * count / 100))`` (``q`` taken to 1e-6 %, so 99.9 means
 exactly 999/10). Querying an empty histogram raises ``ValueError``;
 ``summary()`` is the total form (all zeros when empty).
+
+The bucket counts of an interval travel in the log (``cycle_window``'s
+``lateness_hist``) as one list of ints, ``encode_buckets``: the first bucket's
+index, then the counts in bucket order, ``-k`` for ``k`` empty buckets between two
+counted ones. The body of a distribution is a run of adjacent buckets (a count
+each) and its tail a few skips, so a window of a 1 kHz task costs about 160-190
+items, 600-950 bytes; added up (``add_buckets``) they give the same percentiles as
+the histogram they were taken from, bucket for bucket.
 """
 
 from __future__ import annotations
