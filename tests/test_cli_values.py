@@ -74,3 +74,26 @@ def test_a_missing_value_is_still_missing(capsys: pytest.CaptureFixture[str]) ->
     assert main(["bench", "--period", "--duration", "1s"]) == 2
     line = one_error_line(capsys.readouterr().err)
     assert "argument --period: expected one argument" in line
+
+
+@pytest.mark.parametrize("command", ["bench", "audit"])
+def test_an_unknown_flag_names_its_subcommand(
+    tmp_path: Path, command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``gridtick audit --bogus`` is refused as the audit's error, pointing at its --help."""
+    logs = [str(grid_log(tmp_path / "g.log"))] if command == "audit" else []
+    assert main([command, *logs, "--bogus"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == (
+        f"gridtick {command}: error: unrecognized arguments: --bogus"
+        f" (see gridtick {command} --help)"
+    ), line
+
+
+def test_an_unknown_flag_before_the_subcommand_is_the_main_parsers(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``gridtick --bogus`` is refused by ``gridtick`` itself."""
+    assert main(["--bogus"]) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert line == "gridtick: error: unrecognized arguments: --bogus (see gridtick --help)"

@@ -106,15 +106,18 @@ def _chosen(argv: Sequence[str]) -> str | None:
     return None
 
 
-def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
+def _build_parser(argv: Sequence[str]) -> tuple[argparse.ArgumentParser, dict[str, _Parser]]:
+    """The ``gridtick`` parser and its subcommands' parsers, by name."""
     from .. import __version__
 
     parser = _Parser(prog="gridtick", description="Cyclic tasks on an absolute grid.")
     parser.add_argument("--version", action="version", version=f"gridtick {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     chosen = _chosen(argv)
+    subparsers: dict[str, _Parser] = {}
     for command, summary in _SUBCOMMANDS.items():
         p = sub.add_parser(command, help=summary, description=summary)
+        subparsers[command] = p
         if command != chosen:
             continue  # only the chosen subcommand's module is imported
         module = _load(command)
@@ -124,7 +127,7 @@ def _build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
         else:
             module.add_arguments(p)
             p.set_defaults(run=module.run)
-    return parser
+    return parser, subparsers
 
 
 def _missing(command: str) -> Callable[[argparse.Namespace], int]:
@@ -142,9 +145,13 @@ def _missing(command: str) -> Callable[[argparse.Namespace], int]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``gridtick`` command line; return the exit status."""
     args_list = list(sys.argv[1:] if argv is None else argv)
-    parser = _build_parser(args_list)
+    parser, subparsers = _build_parser(args_list)
     try:
-        args = parser.parse_args(args_list)
+        args, extra = parser.parse_known_args(args_list)
+        if extra:  # named by the subcommand they were given to, with its --help
+            subparsers.get(args.command, parser).error(
+                f"unrecognized arguments: {' '.join(extra)}"
+            )
     except SystemExit as exc:  # --help, --version and usage errors exit from argparse
         return exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 2
     if args.command is None:
