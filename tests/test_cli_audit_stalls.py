@@ -107,3 +107,30 @@ async def test_max_loop_stalls_gates_on_the_schedulers_count(
     capsys.readouterr()
     assert run_audit(log, "--max-loop-stalls", "-1") == 2
     assert one_error(capsys).startswith("gridtick audit: error: `--max-loop-stalls` must be")
+
+
+@pytest.mark.asyncio
+async def test_max_loop_stalls_warns_where_it_cannot_judge(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A killed process's log (no ``scheduler_stopped``) or one without the count passes
+    ``--max-loop-stalls`` with a warning naming the scheduler; one with it, without."""
+    lines = (await _stalled_log(tmp_path / "run.jsonl")).read_text().splitlines()
+    killed = tmp_path / "killed.jsonl"
+    killed.write_text("\n".join(ln for ln in lines if "scheduler_stopped" not in ln) + "\n")
+    assert run_audit(killed, "--max-loop-stalls", "0") == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gridtick audit: warning: scheduler 'main' (pid ")
+    assert err[0].endswith(
+        "logged no scheduler_stopped (killed before it stopped?): --max-loop-stalls not "
+        "checked for its tasks"
+    )
+    assert run_audit(killed) == 0  # no gate asked for: nothing to warn about
+    assert capsys.readouterr().err == ""
+    assert run_audit(grid_log(tmp_path / "old.jsonl"), "--max-loop-stalls", "0") == 0
+    assert capsys.readouterr().err == (
+        "gridtick audit: warning: scheduler 'main' (pid 100) logged scheduler_stopped without "
+        "loop_stalls: --max-loop-stalls not checked for its tasks\n"
+    )
+    assert run_audit(tmp_path / "run.jsonl", "--max-loop-stalls", "2") == 0
+    assert capsys.readouterr().err == ""

@@ -288,6 +288,27 @@ def _violations(
     return out
 
 
+def _unchecked_stalls(reports: Sequence[TaskReport], stops: dict[Proc, Stop]) -> list[str]:
+    """A line per reported scheduler whose stalls ``--max-loop-stalls`` cannot judge: no
+    ``scheduler_stopped`` (a process killed before it stopped), or one without the count
+    (a log written before 0.2). A gate that passes them must not pass them silently."""
+    out = []
+    for host, pid, scheduler in sorted({(r.host, r.pid, r.scheduler) for r in reports}):
+        stop = stops.get((host, pid, scheduler))
+        if stop is not None and stop[1] is not None:
+            continue
+        where = f"pid {pid}" + (f", host {host}" if host else "")
+        why = (
+            "logged no scheduler_stopped (killed before it stopped?)"
+            if stop is None
+            else "logged scheduler_stopped without loop_stalls"
+        )
+        out.append(
+            f"scheduler {scheduler!r} ({where}) {why}: --max-loop-stalls not checked for its tasks"
+        )
+    return out
+
+
 # --- options --------------------------------------------------------------------------------
 
 
@@ -408,6 +429,9 @@ def _run(args: argparse.Namespace) -> int:
             )
         reports = [r for r in reports if r.task in o.tasks]
     violations = _violations(reports, o, scanned.stops)
+    if o.max_loop_stalls is not None:
+        for line in _unchecked_stalls(reports, scanned.stops):
+            print(f"gridtick audit: warning: {line}", file=sys.stderr)
 
     human = sys.stderr if o.json_path == "-" else sys.stdout
     console = _auditout.console(human)
