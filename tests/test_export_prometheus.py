@@ -455,3 +455,192 @@ def test_raw_values_fall_under_the_bounds_their_buckets_do() -> None:
     assert mixed.counts == folded.counts and mixed.total_ns == folded.total_ns == sum(values)
     assert (mixed.min_ns, mixed.max_ns) == (min(values), max(values))
     assert cumulative(half, keys_at)[1] == 1000
+
+
+def test_gated_samples_step_aside_every_few_and_stay_a_list() -> None:
+    """A family's samples call the gate every GATE_EVERY items while iterated, and
+    compare, index and copy as the plain list they are."""
+    from gridtick.export._prometheus import GATE_EVERY, GatedSamples
+
+    calls: list[int] = []
+    items = list(range(2 * GATE_EVERY + 1))
+    gated = GatedSamples(items, lambda: calls.append(1))
+    assert list(gated) == items
+    assert len(calls) == 3  # before items 0, GATE_EVERY and 2 * GATE_EVERY
+    assert gated == items and gated[-1] == items[-1] and len(gated) == len(items)
+    assert [s for s in gated if s % 2] == [s for s in items if s % 2]
+
+
+async def off_the_loop(vt: VirtualTime, fn: Any, awaitable: Any = None) -> Any:
+    """``fn()`` in a thread (or ``awaitable``), virtual time moving 1 ms at a time meanwhile:
+    a snapshot held for the grid's next wake gets it."""
+    job = asyncio.ensure_future(asyncio.to_thread(fn) if awaitable is None else awaitable)
+    while not job.done():
+        await asyncio.wait([job], timeout=0.01)
+        if not job.done():
+            await vt.advance(P)
+    return job.result()
+
+
+@pytest.mark.asyncio
+async def test_registry_collection_from_another_thread_is_gated_and_incremental() -> None:
+    """collect() from a scraping thread takes render()'s deltas on the loop (in slices)
+    and hands the registry gated sample lists; repeated, its samples equal render()'s."""
+    from gridtick.export._prometheus import GatedSamples
+
+    vt = VirtualTime(wake_latency_ns=latency)
+    sched, _ = await started(vt)
+    await vt.advance(50 * P)
+    collector = PrometheusCollector(sched)
+
+    def collect() -> list[Any]:
+        return list(collector.collect())
+
+    for _ in range(3):
+        families = await off_the_loop(vt, collect)
+        assert collector.last_snapshot is not None and collector.last_snapshot.slices >= 1
+        assert all(isinstance(f.samples, GatedSamples) for f in families[:10])
+        registry = CollectorRegistry()
+        collector.register(registry)
+        assert samples(generate_latest(registry).decode()) == samples(collector.render().decode())
+        collector.unregister(registry)
+        await vt.advance(7 * P)
+    await sched.__aexit__(None, None, None)
+
+
+@pytest.mark.realtime
+@pytest.mark.asyncio
+async def test_scrapes_overlapping_the_stop_return_the_final_account_at_once() -> None:
+    """Scrapes from a thread through the stop, and while the loop is blocked after it,
+    each return within a second (no wait for the loop, no TimeoutError), the last ones
+    with the final cycle counts; both render() and the registry path."""
+    import threading
+    import time
+
+    sched = gridtick.Scheduler(name="stopping")
+    sched.add_cyclic(lambda: None, period=0.001, name="fast")
+    sched.add_cyclic(lambda: None, period=0.01, name="slow")
+    collector = PrometheusCollector(sched)
+    registry = CollectorRegistry()
+    collector.register(registry)
+    took: list[float] = []
+    errors: list[BaseException] = []
+    last: list[str] = []
+    done = threading.Event()
+
+    def scrape() -> None:
+        while not done.is_set():
+            for one in (collector.render, lambda: generate_latest(registry)):
+                t0 = time.monotonic()
+                try:
+                    text = one().decode()
+                except BaseException as exc:  # the failure this test is about
+                    errors.append(exc)
+                    return
+                took.append(time.monotonic() - t0)
+                last[:] = [text]
+
+    async with sched:
+        await asyncio.sleep(0.3)
+        thread = threading.Thread(target=scrape, daemon=True)
+        thread.start()
+        await asyncio.sleep(0.2)
+    time.sleep(1.5)  # the loop blocked after the stop: scrapes must not wait for it
+    done.set()
+    await asyncio.to_thread(thread.join, 10)
+    assert not errors, errors
+    assert took and max(took) < 1.0, max(took)
+    final = sched.stats()
+    found = samples(last[0])
+    for task in ("fast", "slow"):
+        assert of(found, "gridtick_task_cycles_total", task)[""] == final[task].cycles > 0
+
+
+def test_start_http_server_serves_render_on_loopback() -> None:
+    """gridtick.export.start_http_server answers render()'s samples to GET on 127.0.0.1
+    (port 0: a free one), 405 to POST, and stops with shutdown()."""
+    import urllib.error
+    import urllib.request
+
+    from gridtick.export import start_http_server
+
+    vt = VirtualTime()
+    sched = vt.scheduler(name="served")
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    server, thread = start_http_server(sched, 0)
+    try:
+        host, port = server.server_address[:2]
+        assert host == "127.0.0.1"
+        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        with opener.open(f"http://127.0.0.1:{port}/metrics", timeout=10) as response:
+            assert response.headers["Content-Type"] == PrometheusCollector.CONTENT_TYPE
+            text = response.read().decode()
+        assert samples(text) == samples(PrometheusCollector(sched).render().decode())
+        request = urllib.request.Request(f"http://127.0.0.1:{port}/", data=b"", method="POST")
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            opener.open(request, timeout=10)
+        assert refused.value.code == 405
+        refused.value.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+    thread.join(5)
+    assert not thread.is_alive()
+
+
+@pytest.mark.parametrize("port", [-1, 65536, "9464", 1.5, True])
+def test_start_http_server_rejects_a_bad_port(port: Any) -> None:
+    """A port that is not an integer from 0 to 65535: ConfigurationError naming it."""
+    from gridtick.export import start_http_server
+
+    sched = VirtualTime().scheduler(name="p")
+    with pytest.raises(ConfigurationError, match=r"`port` must be an integer from 0 to 65535"):
+        start_http_server(sched, port)
+
+
+def test_serving_helpers_reject_what_is_not_a_scheduler_or_buckets_twice() -> None:
+    """start_http_server/make_asgi_app: SignatureError for a non-scheduler; buckets with a
+    ready collector is a ConfigurationError (they are the collector's own)."""
+    from gridtick.export import make_asgi_app, start_http_server
+
+    with pytest.raises(SignatureError, match=r"`sched` must be a gridtick\.Scheduler or a"):
+        start_http_server("sched", 0)  # type: ignore[arg-type]
+    collector = PrometheusCollector(VirtualTime().scheduler(name="b"))
+    with pytest.raises(ConfigurationError, match="`buckets` is the collector's own"):
+        make_asgi_app(collector, buckets=[0.001])
+
+
+@pytest.mark.asyncio
+async def test_make_asgi_app_renders_in_a_thread_and_refuses_other_methods() -> None:
+    """The ASGI app answers GET with render()'s samples (rendered off the loop) and HEAD
+    with an empty body, and 405 to POST."""
+    from gridtick.export import make_asgi_app
+
+    vt = VirtualTime(wake_latency_ns=latency)
+    sched, _ = await started(vt)
+    await vt.advance(20 * P)
+    app = make_asgi_app(sched)
+
+    async def call(method: str) -> list[dict[str, Any]]:
+        sent: list[dict[str, Any]] = []
+
+        async def receive() -> dict[str, Any]:
+            return {"type": "http.request", "body": b""}
+
+        async def send(message: dict[str, Any]) -> None:
+            sent.append(message)
+
+        scope = {"type": "http", "method": method, "path": "/metrics"}
+        await off_the_loop(vt, lambda: None, app(scope, receive, send))
+        return sent
+
+    start, body = await call("GET")
+    assert start["status"] == 200
+    assert dict(start["headers"])[b"content-type"] == PrometheusCollector.CONTENT_TYPE.encode()
+    now = PrometheusCollector(sched).render()  # virtual time stands still until the next await
+    assert samples(body["body"].decode()) == samples(now.decode())
+    start, body = await call("HEAD")
+    assert start["status"] == 200 and body["body"] == b""
+    start, _ = await call("POST")
+    assert start["status"] == 405
+    await sched.__aexit__(None, None, None)

@@ -4,7 +4,8 @@ Importing this package imports neither ``prometheus_client`` nor OpenTelemetry;
 each is imported by the class or function that uses it, which raises a clear
 ``ImportError`` naming the extra to install when it is missing:
 
-* ``PrometheusCollector(sched)`` needs ``pip install 'gridtick[prometheus]'``;
+* ``PrometheusCollector(sched)``, ``start_http_server(sched, port)`` and
+  ``make_asgi_app(sched)`` need ``pip install 'gridtick[prometheus]'``;
 * ``instrument_otel(sched)`` needs ``pip install 'gridtick[otel]'``.
 
 Both export from the scheduler's own histograms when they are collected, never
@@ -14,6 +15,6 @@ one call into a metrics library per run.
 from __future__ import annotations
 
 from ._otel import instrument_otel
-from ._prometheus import PrometheusCollector
+from ._prometheus import PrometheusCollector, make_asgi_app, start_http_server
 
-__all__ = ["PrometheusCollector", "instrument_otel"]
+__all__ = ["PrometheusCollector", "instrument_otel", "make_asgi_app", "start_http_server"]

@@ -18,8 +18,9 @@ import math
 import threading
 import weakref
 from array import array
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from itertools import repeat
 from typing import Any, ClassVar
 
 from .._exceptions import ConfigurationError, SignatureError
@@ -33,12 +34,18 @@ from ._snapshot import (
     GridGate,
     KeysAt,
     Snapshot,
-    cumulative,
     take_snapshot,
     thresholds,
 )
 
-__all__ = ["CONTENT_TYPE", "DEFAULT_BUCKETS_NS", "SCRAPE_SWITCH_INTERVAL", "PrometheusCollector"]
+__all__ = [
+    "CONTENT_TYPE",
+    "DEFAULT_BUCKETS_NS",
+    "SCRAPE_SWITCH_INTERVAL",
+    "PrometheusCollector",
+    "make_asgi_app",
+    "start_http_server",
+]
 
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 """The media type of ``PrometheusCollector.render()``'s output."""
@@ -156,6 +163,36 @@ def _go(value: float) -> str:
     return repr(value)
 
 
+GATE_EVERY = 4
+"""``collect()``'s samples: how many the registry's encoder formats between two looks at
+the grid (``GridGate``); prometheus_client takes 10-25 µs a sample."""
+
+
+def _no_gate() -> None:
+    """No grid to keep clear of (a snapshot taken at once)."""
+
+
+class GatedSamples(list[Any]):
+    """A family's samples whose iteration calls ``gate`` every ``GATE_EVERY`` of them.
+
+    A list (equality, ``len``, indexing and copies are a list's), so every consumer
+    of ``Metric.samples`` works; only ``for s in samples`` steps aside for the grid.
+    """
+
+    __slots__ = ("_gate",)
+
+    def __init__(self, samples: list[Any], gate: Callable[[], None]) -> None:
+        super().__init__(samples)
+        self._gate = gate
+
+    def __iter__(self) -> Iterator[Any]:
+        gate, every = self._gate, GATE_EVERY
+        for i, s in enumerate(super().__iter__()):
+            if not i % every:
+                gate()
+            yield s
+
+
 @dataclass(slots=True)
 class _TaskLines:
     """One task's text templates (label strings built once) and series: see ``render``."""
@@ -166,6 +203,8 @@ class _TaskLines:
     templates: list[bytes]  # per histogram: its lines, %d for every count and %r for the sum
     series: list[SeriesState]  # per histogram, in ``_HISTOGRAMS`` order
     simple: list[bytes]  # counters, then the drift and period gauges: "name{labels} %d"
+    labels: dict[str, str]  # for collect(): the task's labels, one dict for its samples
+    le_labels: list[dict[str, str]]  # the same with each bucket's "le"
 
 
 class PrometheusCollector:
@@ -341,17 +380,7 @@ class PrometheusCollector:
         self._lines.clear()
 
     def _render_delta(self) -> bytes:
-        buf: array[int] = array("q")
-        take = functools.partial(capture, self._memory, buf)
-        snap = take_snapshot(self._sched, timeout=self.timeout, capture=take)
-        captures = snap.extra
-        self.last_snapshot = dataclasses.replace(snap, extra=[])
-        live = {c[0] for c in captures}
-        for gone in [k for k in self._memory if k not in live]:
-            del self._memory[gone]  # removed tasks: forgotten on both sides
-        for gone in [k for k in self._lines if k not in live]:
-            del self._lines[gone]
-        return self._text(snap, captures, buf)
+        return self._text(*self._capture())
 
     def _lines_of(self, c: Capture) -> _TaskLines:
         """One task's templates, built on its first scrape (and again when re-timed)."""
@@ -379,8 +408,16 @@ class PrometheusCollector:
             ]
             simple += [f"{name}{{{labels}}} %r".encode() for name in (_DRIFT[0], _PERIOD[0])]
             series = [SeriesState() for _ in _HISTOGRAMS]
+            plain = {"scheduler": self._sched.name, "task": name, "group": group}
             found = self._lines[task] = _TaskLines(
-                period_ns, segment, keys_at, templates, series, simple
+                period_ns,
+                segment,
+                keys_at,
+                templates,
+                series,
+                simple,
+                plain,
+                [{**plain, "le": le} for le in les],
             )
         return found
 
@@ -436,37 +473,202 @@ class PrometheusCollector:
         return b"\n".join(out)
 
     def collect(self) -> Iterator[Any]:
-        """The metrics now: a snapshot on the scheduler's loop, rendered in this thread."""
+        """The metrics now, for a ``prometheus_client`` registry, as gently as ``render()``.
+
+        The loop's part is ``render()``'s (a copy of what changed since the last
+        scrape, shared with it). The families' samples are made in this thread, a
+        task at a time, and handed out through lists whose iteration steps aside
+        before the grid's wakes (``GridGate``) every few samples: the registry's
+        encoder formats them in Python while it iterates, which would otherwise
+        hold the interpreter lock for whole milliseconds while a tick is due.
+        """
         token = object()
         if SCRAPE_SWITCH_INTERVAL is not None:
             _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
         try:
-            snap = take_snapshot(self._sched, timeout=self.timeout)
-            self.last_snapshot = snap
-            yield from self._render(snap)
+            with self._render_lock:
+                try:
+                    families = self._collect_delta()
+                except OutOfStep:
+                    self._forget()
+                    families = self._collect_delta()
+                except BaseException:
+                    self._forget()
+                    raise
+            yield from families
         finally:
             if SCRAPE_SWITCH_INTERVAL is not None:
                 _SWITCH.release(id(token))
 
-    def _render(self, snap: Snapshot) -> list[Any]:
+    def _capture(self) -> tuple[Snapshot, list[Capture], array[int]]:
+        """The loop's part of a scrape (``_delta.capture`` of each task, in slices)."""
+        buf: array[int] = array("q")
+        take = functools.partial(capture, self._memory, buf)
+        snap = take_snapshot(self._sched, timeout=self.timeout, capture=take)
+        captures = snap.extra
+        self.last_snapshot = dataclasses.replace(snap, extra=[])
+        live = {c[0] for c in captures}
+        for gone in [k for k in self._memory if k not in live]:
+            del self._memory[gone]  # removed tasks: forgotten on both sides
+        for gone in [k for k in self._lines if k not in live]:
+            del self._lines[gone]
+        return snap, captures, buf
+
+    def _collect_delta(self) -> list[Any]:
+        snap, captures, buf = self._capture()
+        gate: Callable[[], None] = GridGate(self._sched) if GRID_GATE and snap.slices else _no_gate
+        sample = self._core.Sample
         families = self._families()
         hists, counters = families[0:3], families[3:8]
         drift, period, stalls, host_stalls = families[8:12]
-        for t in snap.tasks:
-            labels = [snap.scheduler, t.name, t.group]
-            les, keys_at = self._bounds_of(t.period_ns)
-            for family, (_, _, field) in zip(hists, _HISTOGRAMS, strict=True):
-                hist = getattr(t, field)
-                running, n = cumulative(hist, keys_at)
-                running.append(n)
-                family.add_metric(
-                    labels, list(zip(les, running, strict=True)), hist.total_ns / 1e9
-                )
-            for family, (_, _, field) in zip(counters, _COUNTERS, strict=True):
-                family.add_metric(labels, getattr(t, field))
-            drift.add_metric(labels, t.drift_ns_per_cycle / 1e9)
-            period.add_metric(labels, t.period_ns / 1e9)
+        hist_samples: list[list[Any]] = [[], [], []]
+        simple_samples: list[list[Any]] = [[] for _ in range(len(_COUNTERS) + 2)]
+        simple_names = [f"{n}_total" for n, _, _ in _COUNTERS] + [_DRIFT[0], _PERIOD[0]]
+        ends = [c[i + 2] for c in captures for i in _SERIES][1:]
+        ends.append(len(buf))
+        k = 0
+        for c in captures:
+            gate()
+            tl = self._lines_of(c)
+            keys_at, labels, les = tl.keys_at, tl.labels, tl.le_labels
+            lateness = tl.series[0]
+            lateness.refit(c[_FIT], c[_SERIES[0]] is not None)
+            for out, s, (name, _, _), i in zip(
+                hist_samples, tl.series, _HISTOGRAMS, _SERIES, strict=True
+            ):
+                start, stop = c[i + 2], ends[k]
+                k += 1
+                tail = buf[start:stop] if stop > start else None
+                running, n, total = s.apply(c[i], c[i + 1], tail, c[i + 3], keys_at)
+                bucket = f"{name}_bucket"
+                out.extend(map(sample, repeat(bucket), les, (*running, n)))
+                out.append(sample(f"{name}_count", labels, n))
+                out.append(sample(f"{name}_sum", labels, total / 1e9))
+            assert lateness.fit is not None
+            values = [*c[5:10], lateness.fit.slope() / 1e9, c[3] / 1e9]
+            for out, name, value in zip(simple_samples, simple_names, values, strict=True):
+                out.append(sample(name, labels, value))
+        for family, got in zip(
+            [*hists, *counters, drift, period], [*hist_samples, *simple_samples], strict=True
+        ):
+            family.samples = GatedSamples(got, gate)
         stalls.add_metric([snap.scheduler], snap.loop_stalls)
         if snap.host_stalls is not None:
             host_stalls.add_metric([snap.scheduler], snap.host_stalls)
         return families
+
+
+def _collector_of(source: object, buckets: Sequence[float] | None) -> PrometheusCollector:
+    if isinstance(source, PrometheusCollector):
+        if buckets is not None:
+            raise ConfigurationError(
+                "`buckets` is the collector's own: give it to PrometheusCollector(...), "
+                f"not with a collector (got buckets={buckets!r})"
+            )
+        return source
+    if not isinstance(source, Scheduler):
+        raise SignatureError(
+            "`sched` must be a gridtick.Scheduler or a PrometheusCollector "
+            f"(got {type(source).__name__}: {source!r})"
+        )
+    return PrometheusCollector(source, buckets=buckets)
+
+
+def start_http_server(
+    sched: Scheduler | PrometheusCollector,
+    port: int,
+    addr: str = "127.0.0.1",
+    *,
+    buckets: Sequence[float] | None = None,
+) -> tuple[Any, threading.Thread]:
+    """Serve ``render()`` of ``sched``'s metrics over HTTP from a thread of its own.
+
+    Every ``GET`` (any path, as ``prometheus_client.start_http_server``) answers the
+    metrics in the text format; other methods get 405. ``port`` 0 picks a free port
+    (``server.server_address[1]``). Loopback by default: pass ``addr="0.0.0.0"`` to
+    be scraped from other hosts. Returns the server and its (daemon) thread; stop it
+    with ``server.shutdown()`` and ``server.server_close()``.
+
+    ``sched``: a scheduler (a collector is made for it, with ``buckets``) or a
+    ``PrometheusCollector``.
+
+    Raises:
+        ImportError: ``prometheus_client`` is not installed.
+        SignatureError: ``sched`` is neither a scheduler nor a collector.
+        ConfigurationError: ``port`` is not an integer from 0 to 65535, or bad ``buckets``.
+        OSError: the address cannot be bound (in use, not local).
+    """
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ConfigurationError(f"`port` must be an integer from 0 to 65535 (got {port!r})")
+    collector = _collector_of(sched, buckets)
+
+    class Metrics(BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            body = collector.render()
+            self.send_response(200)
+            self.send_header("Content-Type", CONTENT_TYPE)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _refuse(self) -> None:
+            self.send_response(405)
+            self.send_header("Allow", "GET")
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+
+        do_POST = do_PUT = do_DELETE = do_PATCH = _refuse
+
+        def log_message(self, format: str, *args: Any) -> None:
+            """Quiet: a scrape every few seconds is not news."""
+
+    class Server(ThreadingHTTPServer):
+        daemon_threads = True
+
+    server = Server((addr, port), Metrics)
+    thread = threading.Thread(
+        target=server.serve_forever, name=f"gridtick-metrics:{port}", daemon=True
+    )
+    thread.start()
+    return server, thread
+
+
+def make_asgi_app(
+    sched: Scheduler | PrometheusCollector, *, buckets: Sequence[float] | None = None
+) -> Callable[..., Any]:
+    """An ASGI app answering ``render()`` of ``sched``'s metrics, rendered in a thread.
+
+    Unlike ``prometheus_client.make_asgi_app``, which collects on the event loop
+    (the scheduler's, in a service that shares it), the scrape runs in a worker
+    thread (``asyncio.to_thread``) and the loop only awaits it. Mount it or add it
+    as a route (Starlette, FastAPI: ``app.mount("/metrics", make_asgi_app(sched))``).
+    ``GET`` and ``HEAD`` answer the metrics; other methods get 405.
+
+    Raises:
+        ImportError, SignatureError, ConfigurationError: as ``start_http_server``.
+    """
+    import asyncio
+
+    collector = _collector_of(sched, buckets)
+
+    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope.get("type") != "http":
+            return
+        if scope.get("method", "GET") not in ("GET", "HEAD"):
+            headers = [(b"allow", b"GET, HEAD"), (b"content-length", b"0")]
+            await send({"type": "http.response.start", "status": 405, "headers": headers})
+            await send({"type": "http.response.body", "body": b""})
+            return
+        body = await asyncio.to_thread(collector.render)
+        headers = [
+            (b"content-type", CONTENT_TYPE.encode()),
+            (b"content-length", str(len(body)).encode()),
+        ]
+        await send({"type": "http.response.start", "status": 200, "headers": headers})
+        await send(
+            {"type": "http.response.body", "body": b"" if scope["method"] == "HEAD" else body}
+        )
+
+    return app

@@ -22,8 +22,13 @@ starts only with a fold budget of idle time before the grid's next slot (else
 it waits for the next master-timer wake's runs, once), so it does not sit in
 front of a tick.
 
-When the scheduler's loop is not running (not started, stopped) or the caller
-is on the loop thread, the snapshot is taken at once in the caller's thread.
+When the scheduler's loop is not running (not started, stopped), the scheduler
+has stopped (closed or failed: its final account is made, and its loop may be
+busy with, or blocked by, whatever its owner does next), or the caller is on
+the loop thread, the snapshot is taken at once in the caller's thread. A scrape
+waiting for its snapshot when the scheduler stops takes the rest at once too
+(within ``_POLL_S``), rather than waiting ``DEFAULT_TIMEOUT_S`` for a loop that
+may not come back to it.
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from typing import TYPE_CHECKING, Any
 
 from .._histogram import Histogram, _bucket_value, _key_and_upper
 from .._live import in_loop_thread
+from .._modes import SchedulerState
 from .._stats import LinearFit
 
 if TYPE_CHECKING:
@@ -75,6 +81,12 @@ GATE_AFTER_NS = 60_000
 
 DEFAULT_TIMEOUT_S = 5.0
 """How long an exporter waits for the loop to take its snapshot (a blocked loop)."""
+
+_POLL_S = 0.02
+"""How often a waiting exporter looks whether the loop or the scheduler has ended (s)."""
+
+_FINAL = (SchedulerState.CLOSED, SchedulerState.FAILED)
+"""States whose account is final: nothing on the loop changes it any more."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -235,7 +247,13 @@ def take_snapshot(
     """
     budget = SLICE_BUDGET_NS if budget_ns is None else budget_ns
     loop: asyncio.AbstractEventLoop | None = sched._loop
-    if loop is None or loop.is_closed() or not loop.is_running() or in_loop_thread(loop):
+    if (
+        loop is None
+        or loop.is_closed()
+        or not loop.is_running()
+        or in_loop_thread(loop)
+        or sched._state in _FINAL
+    ):
         return _at_once(sched, capture)
     taker = _Taker(sched, loop, budget, capture)
     answer = taker.answer
@@ -246,11 +264,15 @@ def take_snapshot(
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return answer.result(0.05)
+            return answer.result(_POLL_S)
         except concurrent.futures.TimeoutError:
-            if loop.is_closed() or not loop.is_running():
-                if answer.cancel():
-                    return _at_once(sched, capture)  # the loop ended before it got to it
+            # The loop ended, or the scheduler did (its final account is made; the loop
+            # may be blocked by what its owner does next): the rest here, at once.
+            if loop.is_closed() or not loop.is_running() or sched._state in _FINAL:
+                with taker.lock:  # not while a slice runs on the loop
+                    given_up = answer.cancel()
+                if given_up:
+                    return _at_once(sched, capture)
                 continue
             if time.monotonic() >= deadline:
                 answer.cancel()
@@ -280,6 +302,8 @@ class _Taker:
         self.budget = budget
         self.capture = capture
         self.answer: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
+        self.lock = threading.Lock()
+        """Held by a slice on the loop, and by the caller while it gives up."""
         self.pending: list[Task] | None = None
         self.done: list[TaskSnapshot] = []
         self.extra: list[Any] = []
@@ -289,13 +313,23 @@ class _Taker:
         self.idle_ns = getattr(sched, "_idle_ns", None)
 
     def step(self, resumed: bool = False) -> None:
+        with self.lock:
+            self._step(resumed)
+
+    def _step(self, resumed: bool) -> None:
         answer = self.answer
         if answer.done():
             return  # the caller gave up
         # Too close to a grid slot: after the next master-timer wake's runs (once; then
         # whatever the time, so a loop that is always late still gets its snapshot).
+        # Only while the scheduler runs: a stopping one has no more wakes to wait for.
         held = self.yield_to_grid
-        if not resumed and held is not None and held(self.step, (True,)):
+        if (
+            not resumed
+            and held is not None
+            and self.sched._state is SchedulerState.RUNNING
+            and held(self.step, (True,))
+        ):
             return
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         sched, capture = self.sched, self.capture
