@@ -21,7 +21,19 @@ so the machine's slow changes hit them alike:
 - ``render-fine``: as ``render`` with 100 µs slices;
 - ``render-5ms``: as ``render`` with the default 5 ms switch interval;
 - ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
-  collector (the standard path, for comparison).
+  collector (the registry path: ``collect()``, its gated sample lists);
+- ``registry-nogate``: as ``registry`` without ``GRID_GATE`` (its samples formatted
+  without stepping aside for the grid);
+- ``registry-gc``: as ``registry`` without ``GC_PAUSE`` (automatic garbage collection
+  left on while its thousands of samples are alive);
+- ``registry-coarse``: as ``registry`` with 6 bounds (``buckets=``, 1-10-100… from
+  10 µs to 1 s) instead of the default 19: what the bucket count costs;
+- ``http-registry``: ``prometheus_client.start_http_server`` over a registry holding
+  the collector (``register()``, the "script" set-up), scraped over loopback by a
+  client in another process with the request headers the Prometheus server sends
+  (OpenMetrics preferred, gzip);
+- ``http-gridtick``: ``gridtick.export.start_http_server(sched, port)`` (``render()``),
+  the same client.
 
 Per variant: median and spread (min..max over rounds) of ``fast``'s p99
 lateness and skipped slots per round. Then the cost of one collection of the
@@ -49,6 +61,7 @@ from typing import Any
 
 import structlog
 from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client import start_http_server as prometheus_http_server
 
 import gridtick
 from gridtick.export import PrometheusCollector, instrument_otel
@@ -57,6 +70,24 @@ from gridtick.export import _snapshot as snapshot_module
 
 SCRAPE_EVERY_S = 0.2
 PERIODS_MS = (10, 20, 50, 100)
+COARSE_BUCKETS_S = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0)
+
+# The scraping client of the http-* variants, in a process of its own (as Prometheus is):
+# the headers Prometheus 2.x sends, one GET every SCRAPE_EVERY_S until killed.
+CLIENT = """
+import sys, time, urllib.request
+url, every = sys.argv[1], float(sys.argv[2])
+opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+headers = {
+    "Accept": "application/openmetrics-text;version=1.0.0,application/openmetrics-text;"
+    "version=0.0.1;q=0.75,text/plain;version=0.0.4;q=0.5,*/*;q=0.1",
+    "Accept-Encoding": "gzip",
+}
+while True:
+    time.sleep(every)
+    with opener.open(urllib.request.Request(url, headers=headers), timeout=30) as r:
+        r.read()
+"""
 
 
 def build(name: str) -> gridtick.Scheduler:
@@ -72,12 +103,12 @@ def scraper(
     variant: str, collector: PrometheusCollector, stop: threading.Event
 ) -> Callable[[], None]:
     registry = CollectorRegistry()
-    if variant == "registry":
+    if variant.startswith("registry"):
         collector.register(registry)
 
     def run() -> None:
         while not stop.wait(SCRAPE_EVERY_S):
-            if variant == "registry":
+            if variant.startswith("registry"):
                 generate_latest(registry)
             else:
                 collector.render()
@@ -85,15 +116,36 @@ def scraper(
     return run
 
 
+def serve(variant: str, sched: gridtick.Scheduler) -> tuple[Any, subprocess.Popen[bytes]]:
+    """An http-* variant's server (port 0) and its scraping client process."""
+    if variant == "http-registry":
+        registry = CollectorRegistry()
+        PrometheusCollector(sched).register(registry)
+        server, _ = prometheus_http_server(0, addr="127.0.0.1", registry=registry)
+    else:
+        from gridtick.export import start_http_server  # newer than the --trees A/B's old trees
+
+        server, _ = start_http_server(sched, 0)
+    url = f"http://127.0.0.1:{server.server_address[1]}/metrics"
+    client = subprocess.Popen(
+        [sys.executable, "-c", CLIENT, url, str(SCRAPE_EVERY_S)], stderr=subprocess.DEVNULL
+    )
+    return server, client
+
+
 async def one_round(variant: str, seconds: float) -> tuple[int, int]:
     """``fast``'s p99 lateness (ns) and skipped slots over one round of ``variant``."""
     sched = build(f"bench-{variant}")
-    collector = PrometheusCollector(sched)
+    coarse = variant == "registry-coarse"
+    collector = PrometheusCollector(sched, buckets=COARSE_BUCKETS_S if coarse else None)
     stop = threading.Event()
     thread = None
+    served: tuple[Any, subprocess.Popen[bytes]] | None = None
     saved = (prom_module.SCRAPE_SWITCH_INTERVAL, snapshot_module.SLICE_BUDGET_NS)
     gate = getattr(prom_module, "GRID_GATE", None)
-    if variant == "render-nogate":
+    if variant == "registry-gc":
+        prom_module.GC_PAUSE = False  # type: ignore[attr-defined,unused-ignore]
+    if variant in ("render-nogate", "registry-nogate"):
         prom_module.GRID_GATE = False  # type: ignore[attr-defined,unused-ignore]
     if variant == "render-5ms":
         prom_module.SCRAPE_SWITCH_INTERVAL = None
@@ -103,17 +155,27 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
         snapshot_module.SLICE_BUDGET_NS = 100_000
     try:
         async with sched:
-            if variant != "none":
+            if variant.startswith("http-"):
+                served = serve(variant, sched)
+            elif variant != "none":
                 thread = threading.Thread(target=scraper(variant, collector, stop), daemon=True)
                 thread.start()
             await asyncio.sleep(seconds)
             stop.set()
             if thread is not None:
                 await asyncio.to_thread(thread.join)
+            if served is not None:
+                server, client = served
+                client.kill()
+                client.wait()
+                await asyncio.to_thread(server.shutdown)
+                server.server_close()
     finally:
         prom_module.SCRAPE_SWITCH_INTERVAL, snapshot_module.SLICE_BUDGET_NS = saved
         if gate is not None:
             prom_module.GRID_GATE = gate  # type: ignore[attr-defined,unused-ignore]
+        if hasattr(prom_module, "GC_PAUSE"):
+            prom_module.GC_PAUSE = True  # type: ignore[attr-defined,unused-ignore]
     fast = sched.stats()["fast"]
     return fast.lateness.p99_ns, fast.skipped_slots
 
@@ -242,13 +304,13 @@ def report(results: dict[str, list[tuple[int, int]]], rounds: int, seconds: floa
         f"scrape every {SCRAPE_EVERY_S * 1e3:.0f} ms; 100 tasks, 'fast' at 1 kHz"
     )
     print(
-        f"{'variant':<18} {'p99 µs median':>14} {'p99 µs min..max':>18} {'skipped med (max)':>18}"
+        f"{'variant':<22} {'p99 µs median':>14} {'p99 µs min..max':>18} {'skipped med (max)':>18}"
     )
     for v, rows in results.items():
         p99 = [p / 1e3 for p, _ in rows]
         skipped = [s for _, s in rows]
         print(
-            f"{v:<18} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
+            f"{v:<22} {statistics.median(p99):>14.1f} {min(p99):>8.1f}..{max(p99):<9.1f} "
             f"{statistics.median(skipped):>10g} ({max(skipped)})"
         )
     bases = {v: rows for v, rows in results.items() if v.split(":")[-1] == "none"}

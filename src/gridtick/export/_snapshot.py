@@ -78,6 +78,11 @@ GATE_NEED_NS = 150_000
 """``GridGate``: the room an exporter thread wants before the grid's next wake (ns)."""
 GATE_AFTER_NS = 60_000
 """``GridGate``: how long after the wake it sleeps on (ns), while the loop starts its phase."""
+GATE_POLL_NS = 20_000
+"""``GridGate``: then, how often it looks whether the loop has started the wake's runs (ns)."""
+GATE_LONGEST_NS = 2_000_000
+"""``GridGate``: the longest it waits for that after the wake (a loop that is late, or a
+virtual clock that does not move: ns)."""
 
 DEFAULT_TIMEOUT_S = 5.0
 """How long an exporter waits for the loop to take its snapshot (a blocked loop)."""
@@ -413,7 +418,16 @@ class GridGate:
             return
         self._waited = wake
         self.waits += 1
+        ticks = getattr(sched, "_ticks", None)
         time.sleep((max(idle, 0) + self._after_ns) / 1e9)
+        # On until the loop has started that wake's runs (it counts the wake's ticks
+        # right after): a phase that takes longer than ``after_ns`` is not made to
+        # share the interpreter lock. At most ``GATE_LONGEST_NS`` past the wake.
+        if ticks is None:
+            return
+        give_up = time.perf_counter_ns() + GATE_LONGEST_NS
+        while getattr(sched, "_ticks", None) == ticks and time.perf_counter_ns() < give_up:
+            time.sleep(GATE_POLL_NS / 1e9)
 
 
 def _settle(setter: Callable[[Any], None], value: Any) -> None:
