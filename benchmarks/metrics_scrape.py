@@ -20,6 +20,8 @@ so the machine's slow changes hit them alike:
   step aside before the grid's wakes);
 - ``render-fine``: as ``render`` with 100 µs slices;
 - ``render-5ms``: as ``render`` with the default 5 ms switch interval;
+- ``<variant>-si<N>``: as ``<variant>`` with an N µs switch interval while scraping
+  (``registry-si200``);
 - ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
   collector (the registry path: ``collect()``, its gated sample lists);
 - ``registry-nogate``: as ``registry`` without ``GRID_GATE`` (its samples formatted
@@ -151,6 +153,8 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
         prom_module.SCRAPE_SWITCH_INTERVAL = None
     elif variant == "render-50us":
         prom_module.SCRAPE_SWITCH_INTERVAL = 50e-6
+    elif "-si" in variant:  # e.g. registry-si200: a 200 µs switch interval while scraping
+        prom_module.SCRAPE_SWITCH_INTERVAL = int(variant.rsplit("-si", 1)[1]) * 1e-6
     elif variant == "render-fine":
         snapshot_module.SLICE_BUDGET_NS = 100_000
     try:

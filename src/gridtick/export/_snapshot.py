@@ -381,16 +381,19 @@ class _Taker:
 class GridGate:
     """Keeps an exporter thread's Python work away from the grid's wakes.
 
-    Call it between pieces of work (each well under ``need_ns``): when the
-    master timer's next wake is nearer than that, it sleeps until just after
-    the wake (``after_ns``), so the loop thread finds the interpreter lock free
-    when its tick is due instead of waiting for a switch interval. It waits at
-    most once per wake: a loop that is late (or a virtual clock that does not
-    move) is not waited for again. Reading the grid from this thread is a hint
-    only (no lock); anything unexpected means "no wait".
+    Call it between pieces of work: when the master timer's next wake is
+    nearer than the room a piece needs, it sleeps until just after the wake
+    (``after_ns``, then until the loop has started that wake's runs), so the
+    loop thread finds the interpreter lock free when its tick is due instead of
+    waiting for a switch interval. The room a piece needs is ``need_ns`` or
+    twice the longest recent piece (timed between calls, decaying by an eighth a
+    call), whichever is more: on a loaded host a piece takes several times its
+    quiet cost. It waits at most once per wake: a loop that is late (or a
+    virtual clock that does not move) is not waited for again. Reading the grid
+    from this thread is a hint only (no lock); anything unexpected means "no wait".
     """
 
-    __slots__ = ("_after_ns", "_need_ns", "_sched", "_waited", "waits")
+    __slots__ = ("_after_ns", "_last", "_need_ns", "_piece", "_sched", "_waited", "waits")
 
     def __init__(
         self, sched: Scheduler, *, need_ns: int = GATE_NEED_NS, after_ns: int = GATE_AFTER_NS
@@ -399,10 +402,22 @@ class GridGate:
         self._need_ns = need_ns
         self._after_ns = after_ns
         self._waited: int | None = None
+        self._last = 0  # perf_counter_ns at the end of the last call (0: none yet)
+        self._piece = 0  # the longest recent piece of work between calls (ns, decaying)
         self.waits = 0
         """How many times it slept."""
 
     def __call__(self) -> None:
+        t = time.perf_counter_ns()
+        if self._last:
+            piece = self._piece
+            self._piece = max(t - self._last, piece - (piece >> 3))
+        try:
+            self._gate()
+        finally:
+            self._last = time.perf_counter_ns()
+
+    def _gate(self) -> None:
         sched = self._sched
         try:
             heads = [g.grid.next_deadline_ns() for g in sched._grid_groups if g.grid is not None]
@@ -414,7 +429,7 @@ class GridGate:
             idle = wake - sched._now()
         except Exception:  # the task set changed under us: no hint this time
             return
-        if idle >= self._need_ns or wake == self._waited:
+        if idle >= max(self._need_ns, 2 * self._piece) or wake == self._waited:
             return
         self._waited = wake
         self.waits += 1
