@@ -181,3 +181,84 @@ def test_gateway_metrics_follow_its_pollers(tmp_path: Path) -> None:
         assert found["control"] > 0
         assert send("DELETE", "/pollers/pump") == 200
         assert "pump" not in metrics()
+
+
+def test_real_prometheus_reads_both_serving_paths_and_the_final_account(tmp_path: Path) -> None:
+    """Prometheus scrapes gridtick.export.start_http_server and prometheus_client's server
+    over a registry (OpenMetrics negotiated) of one scheduler: after the stop both jobs
+    hold the final cycle counts, and histogram_quantile(0.99) of the lateness agrees
+    between them and falls in the bucket of the scheduler's own p99 (or, for a p99 at a
+    bound, the next one)."""
+    from prometheus_client import CollectorRegistry
+    from prometheus_client import start_http_server as registry_server
+
+    import gridtick
+    from gridtick.export import PrometheusCollector, start_http_server
+
+    binary = prometheus_binary()
+    sched = gridtick.Scheduler(name="both")
+    sched.add_cyclic(lambda: None, period=0.002, name="fast")
+    sched.add_cyclic(lambda: None, period=0.02, name="slow", group="io")
+    own, _ = start_http_server(sched, 0)
+    registry = CollectorRegistry()
+    PrometheusCollector(sched).register(registry)
+    theirs, _ = registry_server(0, addr="127.0.0.1", registry=registry)
+    config = tmp_path / "prometheus.yml"
+    targets = {"own": own.server_address[1], "registry": theirs.server_address[1]}
+    config.write_text(
+        "global:\n  scrape_interval: 1s\n"
+        "scrape_configs:\n"
+        + "".join(
+            f"  - job_name: {job}\n    static_configs:\n      - targets: ['127.0.0.1:{port}']\n"
+            for job, port in targets.items()
+        )
+    )
+    web = f"127.0.0.1:{free_port()}"
+    server = [
+        binary,
+        f"--config.file={config}",
+        f"--storage.tsdb.path={tmp_path / 'data'}",
+        f"--web.listen-address={web}",
+    ]
+    base = f"http://{web}"
+    try:
+        with (
+            (tmp_path / "prometheus.log").open("wb") as log,
+            running(server, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path),
+        ):
+            with sched.run_in_thread():
+                time.sleep(2.5)
+            final = sched.stats()
+            deadline = time.monotonic() + DEADLINE_S * 2
+            cycles: dict[str, float] = {}
+            while time.monotonic() < deadline:
+                try:
+                    rows = query(base, 'gridtick_task_cycles_total{task="fast"}')
+                except OSError:
+                    rows = []  # not listening yet
+                cycles = {r["metric"]["job"]: float(r["value"][1]) for r in rows}
+                if cycles == {job: final["fast"].cycles for job in targets}:
+                    break
+                time.sleep(0.25)
+            assert cycles == {job: final["fast"].cycles for job in targets}, (
+                cycles,
+                (tmp_path / "prometheus.log").read_text()[-2000:],
+            )
+            p99 = query(
+                base,
+                'histogram_quantile(0.99, gridtick_task_lateness_seconds_bucket{task="fast"})',
+            )
+    finally:
+        own.shutdown()
+        own.server_close()
+        theirs.shutdown()
+        theirs.server_close()
+    by_job = {r["metric"]["job"]: float(r["value"][1]) for r in p99}
+    assert set(by_job) == set(targets)
+    assert by_job["own"] == by_job["registry"]
+    # the same bucket but for a p99 within the histogram's 0.39 % of a bound
+    ours = final["fast"].lateness.p99_ns / 1e9
+    assert abs(bucket_of(by_job["own"]) - bucket_of(ours)) <= 1, (
+        by_job,
+        final["fast"].lateness.p99_ns,
+    )
