@@ -8,6 +8,12 @@ interval is shortened (as ``run_in_thread`` does) so the loop thread gets the
 interpreter lock back within ``SCRAPE_SWITCH_INTERVAL`` whenever it needs it,
 instead of after the default 5 ms: rendering 100 tasks is pure Python and
 would otherwise hold the lock for whole milliseconds at a time.
+
+``render()`` makes the text itself; ``collect()`` (the registry path) makes
+``prometheus_client`` samples from the same state, in lists whose iteration steps
+aside for the grid (``GatedSamples``), with automatic garbage collection paused
+until the registry's encoder is done with them (``_GcPause``).
+``start_http_server`` and ``make_asgi_app`` serve ``render()``.
 """
 
 from __future__ import annotations
