@@ -22,6 +22,8 @@ so the machine's slow changes hit them alike:
 - ``render-5ms``: as ``render`` with the default 5 ms switch interval;
 - ``<variant>-si<N>``: as ``<variant>`` with an N µs switch interval while scraping
   (``registry-si200``);
+- ``<variant>-nopoll``: as ``<variant>`` without the gate's wait, after a wake, for the
+  loop to start that wake's runs (``GATE_LONGEST_NS = 0``);
 - ``registry``: ``prometheus_client.generate_latest`` over a registry holding the
   collector (the registry path: ``collect()``, its gated sample lists);
 - ``registry-nogate``: as ``registry`` without ``GRID_GATE`` (its samples formatted
@@ -153,7 +155,10 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
         prom_module.SCRAPE_SWITCH_INTERVAL = None
     elif variant == "render-50us":
         prom_module.SCRAPE_SWITCH_INTERVAL = 50e-6
-    elif "-si" in variant:  # e.g. registry-si200: a 200 µs switch interval while scraping
+    if variant.endswith("-nopoll"):  # the gate's wait for the wake's runs left out
+        snapshot_module.GATE_LONGEST_NS = 0  # type: ignore[attr-defined,unused-ignore]
+        variant = variant.removesuffix("-nopoll")
+    if "-si" in variant:  # e.g. registry-si200: a 200 µs switch interval while scraping
         prom_module.SCRAPE_SWITCH_INTERVAL = int(variant.rsplit("-si", 1)[1]) * 1e-6
     elif variant == "render-fine":
         snapshot_module.SLICE_BUDGET_NS = 100_000
@@ -176,6 +181,8 @@ async def one_round(variant: str, seconds: float) -> tuple[int, int]:
                 server.server_close()
     finally:
         prom_module.SCRAPE_SWITCH_INTERVAL, snapshot_module.SLICE_BUDGET_NS = saved
+        if hasattr(snapshot_module, "GATE_LONGEST_NS"):
+            snapshot_module.GATE_LONGEST_NS = 2_000_000  # type: ignore[attr-defined,unused-ignore]
         if gate is not None:
             prom_module.GRID_GATE = gate  # type: ignore[attr-defined,unused-ignore]
         if hasattr(prom_module, "GC_PAUSE"):
