@@ -644,3 +644,98 @@ async def test_make_asgi_app_renders_in_a_thread_and_refuses_other_methods() -> 
     start, _ = await call("POST")
     assert start["status"] == 405
     await sched.__aexit__(None, None, None)
+
+
+def test_collect_pauses_automatic_collection_until_it_ends() -> None:
+    """While a registry scrape's families are handed out, the young-generation threshold
+    is 0 (no automatic collection); it is restored when the scrape ends, and nested
+    scrapes restore it only when the last one ends."""
+    import gc
+
+    sched = VirtualTime().scheduler(name="gc")
+    sched.add_cyclic(lambda: None, period_ns=P, name="t")
+    collector = PrometheusCollector(sched)
+    before = gc.get_threshold()
+    assert before[0] > 0
+    first, second = collector.collect(), collector.collect()
+    next(first)
+    assert gc.get_threshold()[0] == 0
+    next(second)
+    list(first)
+    assert gc.get_threshold()[0] == 0  # the second scrape is still going
+    list(second)
+    assert gc.get_threshold() == before
+
+
+class _Grid:
+    def __init__(self, deadline: int) -> None:
+        self.deadline = deadline
+
+    def next_deadline_ns(self) -> int:
+        return self.deadline
+
+
+class _Group:
+    def __init__(self, grid: _Grid) -> None:
+        self.grid = grid
+
+
+class _FakeSched:
+    """What GridGate reads of a scheduler: its grids, lead, clock and tick count."""
+
+    def __init__(self, now: int, deadline: int) -> None:
+        self.now = now
+        self._grid_groups = [_Group(_Grid(deadline))]
+        self._lead = None
+        self._ticks = 0
+
+    def _now(self) -> int:
+        return self.now
+
+
+def test_grid_gate_sleeps_past_a_near_wake_once_and_until_its_runs_started(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """GridGate: no sleep with room before the wake; with less, one sleep to just after
+    it, then short ones until the loop counts the wake's ticks; not again for that wake."""
+    from gridtick.export import _snapshot
+
+    sched = _FakeSched(now=1_000_000, deadline=1_100_000)  # the wake in 100 µs
+    slept: list[float] = []
+
+    def sleep(seconds: float) -> None:
+        slept.append(seconds)
+        if len(slept) == 3:
+            sched._ticks += 1  # the loop served the wake meanwhile
+
+    monkeypatch.setattr(_snapshot.time, "sleep", sleep)
+    far = _snapshot.GridGate(_FakeSched(now=0, deadline=1_000_000))  # 1 ms away
+    far()
+    assert slept == [] and far.waits == 0
+    gate = _snapshot.GridGate(sched)
+    gate()
+    assert gate.waits == 1
+    assert slept[0] == pytest.approx((100_000 + _snapshot.GATE_AFTER_NS) / 1e9)
+    assert slept[1:] == [_snapshot.GATE_POLL_NS / 1e9] * 2  # until the ticks moved
+    gate()
+    assert len(slept) == 3 and gate.waits == 1  # that wake was waited for already
+
+
+def test_grid_gate_asks_for_twice_the_longest_recent_piece(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A piece of work longer than half the default room makes the gate wait before a
+    wake it would otherwise have let the next piece run into."""
+    from gridtick.export import _snapshot
+
+    clock = [10**9]
+    monkeypatch.setattr(_snapshot.time, "perf_counter_ns", lambda: clock[0])
+    monkeypatch.setattr(_snapshot.time, "sleep", lambda seconds: None)
+    sched = _FakeSched(now=0, deadline=300_000)  # 300 µs away: room for 150 µs pieces
+    sched._ticks = None  # type: ignore[assignment]  # no tick count: no wait after the wake
+    gate = _snapshot.GridGate(sched)
+    gate()
+    assert gate.waits == 0
+    clock[0] += 200_000  # a 200 µs piece: the next one needs 400 µs
+    gate()
+    assert gate.waits == 1
