@@ -7,16 +7,83 @@ index must follow on, and the slot check restarts as at an instance's first
 window. Windows without ``paused``/``segment`` (0.1 logs) read as 0. A segment's
 drift is its last window's (cumulative over the segment), with that window's
 ``drift_ci_ns_per_cycle`` when it has the field (``None`` for too few cycles).
+Lateness is pooled over the segments: the windows' ``lateness_hist`` (0.2) are added
+up bucket by bucket, which gives the run's percentiles exactly as the scheduler's own
+histogram would (``_histogram``); one window with runs but no histogram (an older log)
+leaves only the bound, the largest window p99.
 """
 
 from __future__ import annotations
 
+import json
+from collections import defaultdict
 from typing import Any
 
+from .._histogram import MAX_BUCKET, MIN_BUCKET, add_buckets, bucket_of
 from ._logacc import Decimator
-from ._logschema import Where
+from ._logschema import LIMIT, LogInputError, Where
 
-__all__ = ["WinSeg", "WindowAcc"]
+__all__ = ["WinSeg", "WindowAcc", "window_hist"]
+
+_INT = {int}
+_HIST_RULE = (
+    'cycle_window event: "lateness_hist" must be a list of integers: the first bucket, '
+    "then counts > 0 and skips < 0"
+)
+
+
+def window_hist(obj: dict[str, Any], at: Where) -> list[int] | None:
+    """A ``cycle_window``'s ``lateness_hist`` (0.2), its items checked to be ints within
+    int64 (``None`` if absent); ``WindowAcc.add`` checks it against its window."""
+    if "lateness_hist" not in obj:
+        return None
+    encoded = obj["lateness_hist"]
+    if type(encoded) is not list or (  # in C: a window's list is read per task and window
+        encoded
+        and (set(map(type, encoded)) != _INT or min(encoded) < -LIMIT or max(encoded) >= LIMIT)
+    ):
+        raise LogInputError(*at, f"{_HIST_RULE} (got {json.dumps(encoded, default=repr)[:40]})")
+    return encoded
+
+
+def _add_hist(
+    into: defaultdict[int, int], encoded: list[int], at: Where, values: tuple[Any, ...]
+) -> None:
+    """Add a window's histogram to ``into``: its counts must add up to the window's
+    cycles, and its first and last buckets must be those of ``lateness_min_ns`` and
+    ``lateness_max_ns``. A histogram that does not describe its own window is corruption
+    (``LogInputError``, which ends the audit: ``into`` is not used again)."""
+    cycles, lmin, lmax = values[4], values[12], values[14]
+    if not encoded:
+        if cycles:
+            raise LogInputError(
+                *at,
+                f'cycle_window event: "lateness_hist" is empty but the window has {cycles} cycles',
+            )
+        return
+    try:
+        n, first, last = add_buckets(into, encoded)
+    except ValueError as exc:
+        raise LogInputError(*at, f"{_HIST_RULE} ({exc})") from None
+    if first < MIN_BUCKET or last > MAX_BUCKET:
+        raise LogInputError(
+            *at,
+            f'cycle_window event: "lateness_hist" buckets {first}..{last} lie outside '
+            f"{MIN_BUCKET}..{MAX_BUCKET} (the buckets of int64 values)",
+        )
+    if n != cycles:
+        raise LogInputError(
+            *at,
+            f'cycle_window event: "lateness_hist" counts {n} values but the window has '
+            f"{cycles} cycles",
+        )
+    if first != bucket_of(lmin) or last != bucket_of(lmax):
+        raise LogInputError(
+            *at,
+            f'cycle_window event: "lateness_hist" spans buckets {first}..{last}, but '
+            f"lateness_min_ns {lmin} and lateness_max_ns {lmax} lie in buckets "
+            f"{bucket_of(lmin)}..{bucket_of(lmax)}",
+        )
 
 
 class WinSeg:
@@ -76,6 +143,7 @@ class WindowAcc:
     __slots__ = (
         "cycles",
         "faults",
+        "hist",
         "lmax",
         "lmin",
         "mean_sum",
@@ -102,6 +170,10 @@ class WindowAcc:
         self.lmin: int | None = None
         self.lmax: int | None = None
         self.p99max: int | None = None
+        self.hist: defaultdict[int, int] | None = defaultdict(int)
+        """The windows' lateness histograms added up (bucket counts); ``None`` once a
+        window with cycles has none (a log written before the field): p99 is then only
+        bounded, by ``p99max``."""
         self.mean_sum = 0
         self.period_ns = 0
         self.problems = 0
@@ -159,10 +231,12 @@ class WindowAcc:
         segment: int,
         drift_ci: tuple[bool, float | None] = (False, None),
         split: list[int] | None = None,
+        hist: list[int] | None = None,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
-        its lateness split sums (``_logacc.window_split``), if it has one."""
+        its lateness split sums (``_logacc.window_split``), if it has one; ``hist``: its
+        lateness histogram (``window_hist``), if it has one, checked here."""
         if split is not None:
             self._add_split(split)
         (
@@ -214,6 +288,10 @@ class WindowAcc:
             self.lmin = _opt_min(self.lmin, lmin)
             self.lmax = _opt_max(self.lmax, lmax)
             self.p99max = _opt_max(self.p99max, p99)
+            if hist is None:
+                self.hist = None
+        if hist is not None:
+            _add_hist(defaultdict(int) if self.hist is None else self.hist, hist, at, values)
         self.n += 1
         seg.last_index, seg.last_slot = last_index, last_slot
         seg.cycles += cycles
@@ -264,6 +342,13 @@ class WindowAcc:
         self.lmin = _opt_min(self.lmin, later.lmin)
         self.lmax = _opt_max(self.lmax, later.lmax)
         self.p99max = _opt_max(self.p99max, later.p99max)
+        if self.hist is not None:
+            if later.hist is None:
+                self.hist = None
+            else:
+                hist = self.hist
+                for key, n in later.hist.items():
+                    hist[key] += n
         self.period_ns = later.period_ns
         if self.plot_max is not None and later.plot_max is not None:
             self.plot_max.extend(later.plot_max)
