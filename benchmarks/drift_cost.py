@@ -1,4 +1,4 @@
-"""Cost of the drift interval (``gridtick._drift``): per fold and per ``stats()``.
+"""Cost of the drift interval (``gridtick._record._drift``): per fold and per ``stats()``.
 
 Run: ``python benchmarks/drift_cost.py``. The interval's block medians are fed
 in the fold (batched, off the hot path: ``push`` is unchanged) and the Theil-Sen
@@ -23,11 +23,11 @@ import statistics
 import time
 from collections.abc import Callable
 
-from gridtick import _telemetry
-from gridtick._drift import MedianBlocks
-from gridtick._histogram import Histogram
-from gridtick._stats import LinearFit
-from gridtick._telemetry import TaskTelemetry
+from gridtick._record import _telemetry
+from gridtick._record._drift import MedianBlocks
+from gridtick._record._histogram import Histogram
+from gridtick._record._stats import LinearFit
+from gridtick._record._telemetry import TaskTelemetry
 
 ROUNDS = 7
 real_ci = vars(_telemetry)["drift_ci"]

@@ -1,4 +1,4 @@
-"""Cost of ``gridtick._histogram.Histogram.record`` and of a histogram's memory.
+"""Cost of ``gridtick._record._histogram.Histogram.record`` and of a histogram's memory.
 
 Run: ``python benchmarks/histogram_cost.py``. Compares, on realistic lateness
 values (20 µs .. 2 ms), the ns per ``record()`` of gridtick's histogram with
@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from gridtick._histogram import Histogram
+from gridtick._record._histogram import Histogram
 
 N = 100_000
 REPEATS = 7

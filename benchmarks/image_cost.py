@@ -39,7 +39,7 @@ import time
 from collections.abc import Callable
 
 import gridtick
-from gridtick._image_segment import CODES, side_offsets
+from gridtick._isolation._image_segment import CODES, side_offsets
 
 FIELDS: dict[str, type] = {}
 for i in range(16):

@@ -37,7 +37,7 @@ P = 1_000_000
 
 def case(name: str, loop_name: str, duration: float, warmup: float) -> dict[str, Any]:
     import gridtick
-    from gridtick._timer import TimerFd
+    from gridtick._wake._timer import TimerFd
 
     factory = gridtick.loop_factory(loop_name)
 

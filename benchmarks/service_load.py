@@ -93,7 +93,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
     """
     import atexit
 
-    from gridtick import _worker_child
+    from gridtick._isolation._worker import _child as _worker_child
 
     starts: list[tuple[int, int, int, int]] = []  # start, select call, its return, origin
     spans: dict[str, list[tuple[int, int]]] = {"gc": [], "snapshot": [], "send": [], "fold": []}
@@ -614,7 +614,7 @@ class BareProbe:
             raise self.error
 
     def _main(self) -> None:
-        from gridtick._timer import TimerFd
+        from gridtick._wake._timer import TimerFd
 
         try:
             self.native_id = threading.get_native_id()

@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from gridtick._cli import audit
-from gridtick._drift import MedianBlocks, drift_ci
+from gridtick._record._drift import MedianBlocks, drift_ci
 
 PERIOD = 1_000_000
 EPOCH = 10_000_000_000

@@ -11,7 +11,7 @@ from structlog.testing import capture_logs
 
 import gridtick
 import gridtick.testing
-from gridtick._congestion import WakeJournal, split_wake
+from gridtick._wake._congestion import WakeJournal, split_wake
 
 P = 1_000_000
 

@@ -12,7 +12,7 @@ import pytest
 
 import gridtick
 from gridtick import RealtimeError
-from gridtick._realtime import CpuLatency
+from gridtick._wake._realtime import CpuLatency
 from gridtick.testing import VirtualTime
 
 P = 1_000_000
@@ -40,7 +40,7 @@ def _qos(root: Path, cpu: int) -> str:
 @pytest.fixture
 def fake_sys(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     root = _fake_sys(tmp_path, [0, 1])
-    monkeypatch.setattr("gridtick._realtime.SYS_CPU", str(root))
+    monkeypatch.setattr("gridtick._wake._realtime.SYS_CPU", str(root))
     return root
 
 
@@ -101,8 +101,8 @@ async def test_missing_cpu_file_is_refused_with_nothing_left(fake_sys: Path) -> 
 
 def test_missing_device_is_refused(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """No /dev/cpu_dma_latency (not pinned): RealtimeError naming it, no fd left open."""
-    monkeypatch.setattr("gridtick._realtime.SYS_CPU", str(_fake_sys(tmp_path, [])))
-    monkeypatch.setattr("gridtick._realtime.DMA_LATENCY", str(tmp_path / "missing"))
+    monkeypatch.setattr("gridtick._wake._realtime.SYS_CPU", str(_fake_sys(tmp_path, [])))
+    monkeypatch.setattr("gridtick._wake._realtime.DMA_LATENCY", str(tmp_path / "missing"))
     request = CpuLatency(0, None)
     fds = len(os.listdir("/proc/self/fd"))
     with pytest.raises(RealtimeError, match=r"/dev/cpu_dma_latency: .*missing"):
@@ -112,10 +112,10 @@ def test_missing_device_is_refused(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
 
 def test_device_request_written_as_int32(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """Not pinned: the value goes to the device as a native 32-bit int, fd held until restore."""
-    monkeypatch.setattr("gridtick._realtime.SYS_CPU", str(_fake_sys(tmp_path, [])))
+    monkeypatch.setattr("gridtick._wake._realtime.SYS_CPU", str(_fake_sys(tmp_path, [])))
     device = tmp_path / "dma"
     device.write_bytes(b"")
-    monkeypatch.setattr("gridtick._realtime.DMA_LATENCY", str(device))
+    monkeypatch.setattr("gridtick._wake._realtime.DMA_LATENCY", str(device))
     request = CpuLatency(7, None)
     request.apply()
     assert request.applied and device.read_bytes() == (7).to_bytes(4, sys.byteorder)
@@ -126,7 +126,7 @@ def test_device_request_written_as_int32(monkeypatch: pytest.MonkeyPatch, tmp_pa
 def test_driver_none_warns(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """cpuidle driver `none`: a RuntimeWarning that the request has no effect."""
     root = _fake_sys(tmp_path, [0], driver="none")
-    monkeypatch.setattr("gridtick._realtime.SYS_CPU", str(root))
+    monkeypatch.setattr("gridtick._wake._realtime.SYS_CPU", str(root))
     request = CpuLatency(0, [0])
     with pytest.warns(RuntimeWarning, match=r"cpuidle driver is `none`"):
         request.apply()

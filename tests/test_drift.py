@@ -1,4 +1,4 @@
-"""The drift interval (``gridtick._drift``): 95 %, from a fit one stall cannot tilt."""
+"""The drift interval (``gridtick._record._drift``): 95 %, from a fit one stall cannot tilt."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gridtick import DispatchMode
-from gridtick._drift import MAX_BLOCKS, MIN_CYCLES, MedianBlocks, drift_ci
-from gridtick._stats import LinearFit
+from gridtick._record._drift import MAX_BLOCKS, MIN_CYCLES, MedianBlocks, drift_ci
+from gridtick._record._stats import LinearFit
 from gridtick.testing import VirtualTime
 
 LIMIT = 1000.0  # the audit's default --max-drift, ns/cycle
@@ -288,7 +288,7 @@ async def test_legacy_drift_interval_is_tight() -> None:
 def test_kept_pair_slopes_give_the_fit_of_all_pairs() -> None:
     """The fit that reuses the last fit's pairwise slopes equals the fit of every pair afresh,
     as the segment grows block by block and across level changes."""
-    from gridtick._drift import _theil_sen
+    from gridtick._record._drift import _theil_sen
 
     rng = random.Random(7)
     blocks = MedianBlocks()
@@ -306,7 +306,7 @@ def test_kept_pair_slopes_give_the_fit_of_all_pairs() -> None:
 
 def test_rank_in_two_sorted_lists() -> None:
     """Every rank of the union of two sorted lists, ties and empty sides included."""
-    from gridtick._drift import _kth
+    from gridtick._record._drift import _kth
 
     rng = random.Random(3)
     for _ in range(300):

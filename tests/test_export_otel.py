@@ -148,7 +148,7 @@ def test_negative_lateness_is_recorded_as_zero() -> None:
         def record(self, value: float, attributes: Any) -> None:
             self.values.append(value)
 
-    hist = gridtick._histogram.Histogram()
+    hist = gridtick._record._histogram.Histogram()
     for v in (-5_000, -5_000, 2_000):
         hist.record(v)
     rec = Recorder()

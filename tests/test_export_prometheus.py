@@ -434,7 +434,7 @@ def test_raw_values_fall_under_the_bounds_their_buckets_do() -> None:
     first, for values on, just off and between every bound (negative ones included)."""
     import random
 
-    from gridtick._histogram import Histogram
+    from gridtick._record._histogram import Histogram
     from gridtick.export._snapshot import HistSnapshot, cumulative, thresholds
 
     bounds = sorted({*DEFAULT_BUCKETS_NS, 3 * P, 7_777})

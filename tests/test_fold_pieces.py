@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridtick import _telemetry as telemetry_module
-from gridtick import _upkeep
-from gridtick._congestion import WakeJournal
-from gridtick._telemetry import TaskTelemetry
+from gridtick._core import _upkeep
+from gridtick._record import _telemetry as telemetry_module
+from gridtick._record._telemetry import TaskTelemetry
+from gridtick._wake._congestion import WakeJournal
 from gridtick.testing import VirtualTime
 
 P = 1_000_000

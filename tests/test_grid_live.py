@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gridtick import ConfigurationError, Due, GridTimer
-from gridtick._gcdset import GcdSet
+from gridtick._due._gcdset import GcdSet
 
 P = 1000
 

@@ -20,7 +20,7 @@ import pytest
 
 import gridtick
 from gridtick import ConfigurationError, ImageError, ImageFieldError, ProcessImage
-from gridtick._image import _attach
+from gridtick._isolation._image import _attach
 from helpers import NullLogger
 from image_children import (
     HAMMER_FIELDS,

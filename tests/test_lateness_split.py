@@ -14,7 +14,7 @@ from structlog.testing import capture_logs
 
 import gridtick
 import gridtick.testing
-from gridtick import _upkeep
+from gridtick._core import _upkeep
 from gridtick.testing import VirtualTime
 from helpers import NullLogger
 

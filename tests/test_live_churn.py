@@ -10,7 +10,7 @@ import structlog
 from structlog.testing import CapturingLogger, capture_logs
 
 import gridtick
-from gridtick._telemetry import TaskTelemetry
+from gridtick._record._telemetry import TaskTelemetry
 from gridtick.testing import VirtualTime
 
 pytestmark = pytest.mark.asyncio

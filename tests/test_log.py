@@ -10,8 +10,8 @@ import pytest
 import structlog
 
 import gridtick
-from gridtick._log import FOREVER, EventLog
-from gridtick._telemetry import TaskTelemetry
+from gridtick._record._log import FOREVER, EventLog
+from gridtick._record._telemetry import TaskTelemetry
 from gridtick.testing import VirtualTime
 
 P = 1_000_000
@@ -126,7 +126,8 @@ async def test_a_summary_folds_the_buffered_runs_in_pieces_first(
     """With 900 runs buffered at the window's end (no background fold here), each costing
     2 µs to fold, the summary's fold goes in pieces of its own, spread over tick gaps:
     the summary itself finds less than a piece, and no tick waits behind them."""
-    from gridtick import _telemetry, _upkeep
+    from gridtick._core import _upkeep
+    from gridtick._record import _telemetry
 
     vt = VirtualTime(wake_latency_ns=20_000)
     monkeypatch.setattr(_upkeep.Upkeep, "_fold_soon", lambda self, telemetry: None)

@@ -11,7 +11,7 @@ from structlog.testing import capture_logs
 
 import gridtick
 from gridtick import ConfigurationError, DispatchMode
-from gridtick._precision import LEAD_MIN_NS, LeadState, spin_until
+from gridtick._core._precision import LEAD_MIN_NS, LeadState, spin_until
 from gridtick.testing import VirtualClock, VirtualTime
 from helpers import loop_factories
 

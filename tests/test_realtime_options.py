@@ -8,7 +8,7 @@ import os
 import pytest
 
 import gridtick
-from gridtick import _realtime
+from gridtick._wake import _realtime
 from gridtick.testing import VirtualTime
 
 P = 1_000_000

@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridtick._histogram import Histogram, Summary
-from gridtick._stats import LinearFit, TaskStats
+from gridtick._record._histogram import Histogram, Summary
+from gridtick._record._stats import LinearFit, TaskStats
 
 # -- helpers ------------------------------------------------------------------
 

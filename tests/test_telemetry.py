@@ -5,8 +5,8 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridtick import _telemetry as telemetry_module
-from gridtick._telemetry import TaskTelemetry
+from gridtick._record import _telemetry as telemetry_module
+from gridtick._record._telemetry import TaskTelemetry
 
 PIECE = telemetry_module._PIECE
 

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from gridtick._timer import _HELD_READ, TimerFd, TimerFdMaster
+from gridtick._wake._timer import _HELD_READ, TimerFd, TimerFdMaster
 
 MS = 1_000_000
 

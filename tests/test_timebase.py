@@ -17,8 +17,8 @@ from structlog.testing import capture_logs
 
 import gridtick
 from gridtick import CycleRecord
-from gridtick._grid import GridTimer
-from gridtick._timebase import WallClock
+from gridtick._core._timebase import WallClock
+from gridtick._due._grid import GridTimer
 from gridtick.testing import DEFAULT_REALTIME_START_NS, VirtualTime
 
 P = 10_000_000  # 10 ms

@@ -12,8 +12,8 @@ import pytest
 
 import gridtick
 from gridtick import ConfigurationError, DispatchMode, TimerError
-from gridtick import _timer as timer_module
-from gridtick._timer import RealtimeTimerFdMaster, TimerFd, check_realtime_timerfd
+from gridtick._wake import _timer as timer_module
+from gridtick._wake._timer import RealtimeTimerFdMaster, TimerFd, check_realtime_timerfd
 from gridtick.testing import VirtualTime
 from helpers import LoopFactory, NullLogger, loop_factories
 

@@ -10,7 +10,7 @@ import time
 import pytest
 
 import gridtick
-from gridtick._timer import CallAtMaster, TimerFd, timerfd_available
+from gridtick._wake._timer import CallAtMaster, TimerFd, timerfd_available
 
 pytestmark = pytest.mark.skipif(not timerfd_available(), reason="timerfd is Linux-only")
 

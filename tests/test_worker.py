@@ -527,7 +527,7 @@ def test_child_never_outlives_its_parent(death_signal: bool, target: str) -> Non
 
 def test_stats_wire_form_round_trips() -> None:
     """The compact form the child sends decodes to equal TaskStats, and is smaller."""
-    from gridtick._worker_child import decode_stats, encode_stats
+    from gridtick._isolation._worker._child import decode_stats, encode_stats
 
     vt_stats = {
         "a": gridtick.TaskStats(
@@ -608,7 +608,7 @@ def test_ctrl_c_to_the_process_group_stops_the_worker_cleanly() -> None:
 @pytest.mark.asyncio
 async def test_stats_stream_is_sliced_and_kept_within_its_cpu_budget() -> None:
     """With costly snapshots the stream yields between tasks and stretches its interval."""
-    from gridtick._worker_child import _stream
+    from gridtick._isolation._worker._child import _stream
 
     order: list[str] = []
 
@@ -742,7 +742,7 @@ if __name__ == "__main__":
 @pytest.mark.asyncio
 async def test_stream_piece_waits_for_room_after_the_wake(virtual_time: VirtualTime) -> None:
     """A stream piece goes at once if it fits before the next tick, else after a wake with room."""
-    from gridtick import _worker_child
+    from gridtick._isolation._worker import _child as _worker_child
 
     vt = virtual_time
     late: dict[int, int] = {}  # wake latency by expiry (set once the epoch is known)

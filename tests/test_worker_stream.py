@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import gridtick
-from gridtick import _telemetry as telemetry_module
-from gridtick._worker_stream import StreamMirror, take_row
+from gridtick._isolation._worker._stream import StreamMirror, take_row
+from gridtick._record import _telemetry as telemetry_module
 from gridtick.testing import VirtualTime
 
 MS = 1_000_000
@@ -206,7 +206,7 @@ async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
 @pytest.mark.asyncio
 async def test_unread_messages_are_taken_in_before_they_pile_up() -> None:
     """Messages nobody reads wait at most ``_QUEUED`` deep; the figures stay exact."""
-    from gridtick import _worker_stream
+    from gridtick._isolation._worker import _stream as _worker_stream
 
     vt = VirtualTime()
     sched = vt.scheduler(log_window=None)

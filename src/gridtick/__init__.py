@@ -11,7 +11,7 @@ import typing as _typing
 from importlib import import_module as _import_module
 
 if _typing.TYPE_CHECKING:
-    from ._clock import Clock, MonotonicClock
+    from ._due._grid import Due, GridTimer, base_period_ns
     from ._exceptions import (
         ConfigurationError,
         GridtickError,
@@ -23,57 +23,57 @@ if _typing.TYPE_CHECKING:
         TimerError,
         WorkerFailedError,
     )
-    from ._grid import Due, GridTimer, base_period_ns
-    from ._histogram import Summary
-    from ._image import ImageSide, ProcessImage
-    from ._realtime import RealtimeError
+    from ._isolation._image import ImageSide, ProcessImage
+    from ._isolation._thread import ThreadRun
+    from ._isolation._worker._parent import Worker
+    from ._record._histogram import Summary
+    from ._record._stats import LatenessSplit, TaskStats, WakeStats, format_stats
     from ._records import Cycle, CycleRecord
     from ._runner import loop_factory, run
     from ._scheduler import DispatchMode, Scheduler, SchedulerState
-    from ._stats import LatenessSplit, TaskStats, WakeStats, format_stats
-    from ._thread import ThreadRun
-    from ._timer import MasterTimer, timerfd_available
-    from ._trigger import Trigger
-    from ._worker import Worker
+    from ._wake._clock import Clock, MonotonicClock
+    from ._wake._realtime import RealtimeError
+    from ._wake._timer import MasterTimer, timerfd_available
+    from ._wake._trigger import Trigger
 
 # The public names are imported on first use (PEP 562): ``gridtick audit`` and its
 # worker processes only need the log readers, not the scheduler, asyncio or structlog
 # (importing them all took most of a small audit's second).
 _LAZY: dict[str, str] = {
-    "Clock": "._clock",
+    "Clock": "._wake._clock",
     "ConfigurationError": "._exceptions",
     "Cycle": "._records",
     "CycleRecord": "._records",
     "DispatchMode": "._scheduler",
-    "Due": "._grid",
-    "GridTimer": "._grid",
+    "Due": "._due._grid",
+    "GridTimer": "._due._grid",
     "GridtickError": "._exceptions",
     "ImageError": "._exceptions",
     "ImageFieldError": "._exceptions",
-    "ImageSide": "._image",
-    "LatenessSplit": "._stats",
-    "MasterTimer": "._timer",
-    "MonotonicClock": "._clock",
-    "ProcessImage": "._image",
-    "RealtimeError": "._realtime",
+    "ImageSide": "._isolation._image",
+    "LatenessSplit": "._record._stats",
+    "MasterTimer": "._wake._timer",
+    "MonotonicClock": "._wake._clock",
+    "ProcessImage": "._isolation._image",
+    "RealtimeError": "._wake._realtime",
     "Scheduler": "._scheduler",
     "SchedulerState": "._scheduler",
     "SchedulerStateError": "._exceptions",
     "SignatureError": "._exceptions",
-    "Summary": "._histogram",
+    "Summary": "._record._histogram",
     "TaskFailedError": "._exceptions",
-    "TaskStats": "._stats",
-    "ThreadRun": "._thread",
+    "TaskStats": "._record._stats",
+    "ThreadRun": "._isolation._thread",
     "TimerError": "._exceptions",
-    "Trigger": "._trigger",
-    "WakeStats": "._stats",
-    "Worker": "._worker",
+    "Trigger": "._wake._trigger",
+    "WakeStats": "._record._stats",
+    "Worker": "._isolation._worker._parent",
     "WorkerFailedError": "._exceptions",
-    "base_period_ns": "._grid",
-    "format_stats": "._stats",
+    "base_period_ns": "._due._grid",
+    "format_stats": "._record._stats",
     "loop_factory": "._runner",
     "run": "._runner",
-    "timerfd_available": "._timer",
+    "timerfd_available": "._wake._timer",
 }
 
 

@@ -8,8 +8,8 @@ from collections.abc import Callable
 from typing import Literal
 
 from ._exceptions import ConfigurationError
+from ._record._stats import TaskStats
 from ._scheduler import Scheduler
-from ._stats import TaskStats
 
 __all__ = ["loop_factory", "run"]
 

@@ -26,29 +26,29 @@ import threading
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any
 
-from ._clock import as_now_ns
-from ._congestion import SelectProbe, WakeJournal
-from ._dispatch import Group, no_wake
-from ._eager import StandIn
+from ._core._dispatch import Group, no_wake
+from ._core._eager import StandIn
+from ._core._lifecycle import StartStop
+from ._core._precision import LeadState, parse_lead, spin_until
+from ._core._registration import in_loop_thread
+from ._core._task import Task, exact_ns, to_ns
+from ._core._timebase import resolve_timebase
+from ._core._wake_sources import RelativeTimer
+from ._due._gcdset import GcdSet
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
-from ._gcdset import GcdSet
-from ._histogram import Histogram
-from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
-from ._precision import LeadState, parse_lead, spin_until
-from ._realtime import GcIdle, RealtimeSettings
+from ._record._histogram import Histogram
+from ._record._log import FOREVER, EventLog
+from ._record._stats import TaskStats, WakeStats
+from ._record._telemetry import TaskTelemetry
 from ._records import CycleRecord
-from ._startstop import StartStop
-from ._stats import TaskStats, WakeStats
-from ._task import Task, exact_ns, to_ns
-from ._taskset import in_loop_thread
-from ._telemetry import TaskTelemetry
-from ._timebase import resolve_timebase
-from ._timer import MasterTimer, RealtimeTimerFdMaster
-from ._wake_sources import RelativeTimer
+from ._wake._clock import as_now_ns
+from ._wake._congestion import SelectProbe, WakeJournal
+from ._wake._realtime import GcIdle, RealtimeSettings
+from ._wake._timer import MasterTimer, RealtimeTimerFdMaster
 
 if TYPE_CHECKING:
-    from ._thread import ThreadRun
+    from ._isolation._thread import ThreadRun
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
@@ -343,7 +343,7 @@ class Scheduler(StartStop):
 
     def run_in_thread(self, **options: Any) -> ThreadRun:
         """Run on a new event loop in a dedicated thread (see ``gridtick.ThreadRun``)."""
-        from ._thread import run_in_thread
+        from ._isolation._thread import run_in_thread
 
         return run_in_thread(self, **options)
 

@@ -45,7 +45,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ._scheduler import Scheduler
-from ._timer import ClockedMaster
+from ._wake._timer import ClockedMaster
 
 __all__ = [
     "DEFAULT_REALTIME_START_NS",

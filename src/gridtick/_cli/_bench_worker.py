@@ -35,11 +35,11 @@ import structlog
 
 import gridtick
 
-from .._drift import MedianBlocks, drift_ci
 from .._exceptions import ConfigurationError
-from .._realtime import CpuLatency, RealtimeError, set_timer_slack_ns
-from .._stats import LinearFit
-from .._timer import TimerFd
+from .._record._drift import MedianBlocks, drift_ci
+from .._record._stats import LinearFit
+from .._wake._realtime import CpuLatency, RealtimeError, set_timer_slack_ns
+from .._wake._timer import TimerFd
 
 __all__ = ["MODES", "WorkerConfig", "WorkerError", "downsample", "main", "run_worker", "summarize"]
 
@@ -282,7 +282,7 @@ def _run(loop: str, coro: Callable[[], Coroutine[Any, Any, _Measured]]) -> _Meas
 
 def summarize(lateness: Sequence[int]) -> dict[str, Any]:
     """Exact nearest-rank p50/p99/p99.9/max, least-squares drift with the half-width of its
-    95 % interval (``gridtick._drift``, as in ``TaskStats``) and final lateness."""
+    95 % interval (``gridtick._record._drift``, as in ``TaskStats``) and final lateness."""
     n = len(lateness)
     if not n:
         return {

@@ -33,8 +33,8 @@ from dataclasses import dataclass
 from operator import mul
 from typing import Any, Final
 
-from .._drift import MedianBlocks, drift_ci
-from .._histogram import Histogram
+from .._record._drift import MedianBlocks, drift_ci
+from .._record._histogram import Histogram
 from ._logphase import PhaseAcc
 from ._logschema import COUNT, INT, LogInputError, Where, _bad, _fits
 

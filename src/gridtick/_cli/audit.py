@@ -16,7 +16,7 @@ reported. A task drifts only when the whole interval lies beyond ``--max-drift``
 too few cycles for an interval is ``n/a``, never drifting. Line rules:
 ``_logschema``; continuity: ``_logacc``; figures: ``_auditreport``; output:
 ``_auditout``; the interval:
-``gridtick._drift``.
+``gridtick._record._drift``.
 
 Exit status: 0 every task within the thresholds; 1 a threshold exceeded, a
 task drifting or its slot accounting violated (each printed: task, check, value

@@ -33,12 +33,12 @@ from array import array
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from .._stats import LinearFit
+from .._record._stats import LinearFit
 from ._snapshot import KeysAt, cumulative_base, cumulative_raw
 
 if TYPE_CHECKING:
+    from .._core._task import Task
     from .._scheduler import Scheduler
-    from .._task import Task
 
 __all__ = ["Capture", "OutOfStep", "SeriesState", "capture"]
 

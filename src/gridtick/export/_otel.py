@@ -33,9 +33,9 @@ from collections.abc import Iterable
 from typing import Any
 
 from .._exceptions import ConfigurationError, SignatureError
-from .._histogram import _bucket_value
+from .._isolation._thread import _SWITCH
+from .._record._histogram import _bucket_value
 from .._scheduler import Scheduler
-from .._thread import _SWITCH
 from ._prometheus import DEFAULT_BUCKETS_NS, SCRAPE_SWITCH_INTERVAL
 from ._snapshot import (
     HistSnapshot,

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from .._exceptions import ConfigurationError, SignatureError
+from .._isolation._thread import _SWITCH
 from .._scheduler import Scheduler
-from .._thread import _SWITCH
 from ._delta import FIT as _FIT
 from ._delta import SERIES as _SERIES
 from ._delta import Capture, OutOfStep, SeriesState, capture

@@ -40,13 +40,13 @@ from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
-from .._histogram import Histogram, _bucket_value, _key_and_upper
-from .._live import in_loop_thread
-from .._stats import LinearFit
+from .._core._live import in_loop_thread
+from .._record._histogram import Histogram, _bucket_value, _key_and_upper
+from .._record._stats import LinearFit
 
 if TYPE_CHECKING:
+    from .._core._task import Task
     from .._scheduler import Scheduler
-    from .._task import Task
 
 __all__ = [
     "SLICE_BUDGET_NS",

@@ -68,7 +68,7 @@ import math
 from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
-from ._exceptions import ConfigurationError
+from .._exceptions import ConfigurationError
 
 __all__ = ["Due", "GridTimer", "Upcoming", "base_period_ns"]
 

@@ -15,7 +15,7 @@ from ._histogram import Histogram
 from ._stats import LatenessSplit, LinearFit, TaskStats
 
 if TYPE_CHECKING:
-    from ._congestion import WakeJournal
+    from .._wake._congestion import WakeJournal
 
 __all__ = ["Account", "TelemetryReports", "account_stats"]
 

@@ -191,7 +191,7 @@ class TaskStats:
     """Whether the task is paused now."""
     drift_ci_ns_per_cycle: float | None = None
     """Half-width of a 95 % interval around ``drift_ns_per_cycle``, ns per cycle, from a
-    robust fit one stall cannot tilt (``gridtick._drift``); ``None`` below 20 cycles."""
+    robust fit one stall cannot tilt (``gridtick._record._drift``); ``None`` below 20 cycles."""
     lateness_split: LatenessSplit | None = None
     """Its lateness split into host, loop and dispatch parts; ``None`` where the wakes are
     not measured (uvloop, LEGACY, an injected clock without a probe) and for event tasks."""

@@ -8,7 +8,7 @@ zombie) and, with ``restart="on-failure"``, starts it again after a back-off.
 What it saw of one child is an ``_Outcome``; a failure becomes the exception
 that ``start()`` or ``stop()``/``wait()`` raises in the caller's thread.
 
-A mixin of ``Worker`` (``gridtick._worker``): the state is the worker's, set up
+A mixin of ``Worker`` (``gridtick._isolation._worker._parent``): the state is the worker's, set up
 in ``Worker.__init__``; the public methods there hand requests to this thread.
 """
 
@@ -28,16 +28,16 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from ._exceptions import (
+from ..._exceptions import (
     ConfigurationError,
     SchedulerStateError,
     SignatureError,
     WorkerFailedError,
 )
-from ._modes import SchedulerState
-from ._realtime import RealtimeError
-from ._worker_child import ChildConfig, child_main, decode_stats
-from ._worker_live import LiveControl
+from ..._modes import SchedulerState
+from ..._wake._realtime import RealtimeError
+from ._child import ChildConfig, child_main, decode_stats
+from ._live import LiveControl
 
 __all__ = ["Supervisor", "set_result"]
 

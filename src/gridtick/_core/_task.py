@@ -13,13 +13,13 @@ from datetime import timedelta
 from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
-from ._exceptions import ConfigurationError, SignatureError
-from ._telemetry import TaskTelemetry
-from ._units import parse_duration_text
+from .._exceptions import ConfigurationError, SignatureError
+from .._record._telemetry import TaskTelemetry
+from .._units import parse_duration_text
 
 if TYPE_CHECKING:
+    from .._wake._trigger import Trigger
     from ._dispatch import Group
-    from ._trigger import Trigger
 
 __all__ = [
     "Body",

@@ -32,7 +32,10 @@ import inspect
 from collections.abc import Iterable
 from typing import Any
 
-from ._congestion import split_wake
+from .._due._grid import GridTimer
+from .._exceptions import TaskFailedError
+from .._modes import SchedulerState
+from .._wake._congestion import split_wake
 from ._eager import (
     RUN_DONE,
     StandIn,
@@ -42,9 +45,6 @@ from ._eager import (
     new_driver,
     one_run,
 )
-from ._exceptions import TaskFailedError
-from ._grid import GridTimer
-from ._modes import SchedulerState
 from ._task import Body, Task
 from ._upkeep import loop_callback
 from ._wake_sources import WakeSources

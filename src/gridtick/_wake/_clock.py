@@ -27,7 +27,7 @@ class MonotonicClock:
 
 def as_now_ns(clock: object, argument: str) -> object:
     """The bound ``now_ns`` of a clock, accepting an object with ``now_ns`` or a callable."""
-    from ._exceptions import SignatureError
+    from .._exceptions import SignatureError
 
     if clock is None:
         return time.monotonic_ns

@@ -6,7 +6,7 @@ child process has its own interpreter: only the kernel's scheduler stands
 between its timer and its tasks, and ``priority=`` (SCHED_FIFO) puts it first.
 
 The parent side is one *supervisor* thread per worker
-(``gridtick._worker_supervisor``). It starts the child
+(``gridtick._isolation._worker._supervisor``). It starts the child
 (the ``spawn`` method: a fresh interpreter, never a copy of a parent that has
 an event loop and threads), reads the child's status pipe (statistics
 snapshots, forwarded structlog events, the start-up and final outcome), reaps
@@ -41,20 +41,20 @@ from typing import Any, Literal
 
 import structlog
 
-from ._exceptions import (
+from ..._core._task import to_ns
+from ..._exceptions import (
     ConfigurationError,
     GridtickError,
     SchedulerStateError,
     WorkerFailedError,
 )
-from ._realtime import RealtimeSettings
-from ._runner import loop_factory
-from ._scheduler import SchedulerState
-from ._stats import TaskStats
-from ._task import to_ns
-from ._thread import _set_done
-from ._worker_stream import StreamMirror
-from ._worker_supervisor import Supervisor, set_result
+from ..._record._stats import TaskStats
+from ..._runner import loop_factory
+from ..._scheduler import SchedulerState
+from ..._wake._realtime import RealtimeSettings
+from .._thread import _set_done
+from ._stream import StreamMirror
+from ._supervisor import Supervisor, set_result
 
 __all__ = ["Worker"]
 
@@ -107,7 +107,7 @@ class Worker(Supervisor):
     Live changes name the child's tasks (a task body cannot cross the process
     boundary; ``add_cyclic`` takes an import path): the child's scheduler
     applies them and answers, and what it refuses is raised here as the same
-    exception, with nothing changed (see ``gridtick._worker_live``).
+    exception, with nothing changed (see ``gridtick._isolation._worker._live``).
 
     The child configures structlog to forward its events; a ``build`` that
     calls ``structlog.configure()`` itself, or gives its scheduler a logger of

@@ -19,14 +19,14 @@ from bisect import bisect_right
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+from .._records import Cycle, CycleRecord
 from ._drift import MedianBlocks
 from ._histogram import Histogram
-from ._records import Cycle, CycleRecord
+from ._reports import TelemetryReports
 from ._stats import LinearFit
-from ._telemetry_report import TelemetryReports
 
 if TYPE_CHECKING:
-    from ._congestion import WakeJournal
+    from .._wake._congestion import WakeJournal
 
 __all__ = ["TAP_EXEC", "TAP_JITTER", "TAP_LATENESS", "TAP_SEGMENT", "TaskTelemetry"]
 

@@ -53,12 +53,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from .._exceptions import ConfigurationError
+from .._modes import DispatchMode
+from .._wake._timer import check_realtime_timerfd
 from ._dispatch import Dispatcher
-from ._exceptions import ConfigurationError
 from ._live import _NEVER_NS, LiveSet
-from ._modes import DispatchMode
 from ._task import Task
-from ._timer import check_realtime_timerfd
 
 __all__ = ["TIMEBASES", "ClockSteps", "WallClock", "resolve_timebase"]
 

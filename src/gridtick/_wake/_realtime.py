@@ -35,7 +35,7 @@ import sys
 import warnings
 from collections.abc import Iterable
 
-from ._exceptions import ConfigurationError, GridtickError
+from .._exceptions import ConfigurationError, GridtickError
 
 __all__ = ["CpuLatency", "GcIdle", "RealtimeError", "RealtimeSettings"]
 

@@ -37,7 +37,8 @@ from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection
 from typing import Any, TypeVar
 
-from ._exceptions import (
+from ..._core._task import inspect_callable, to_ns
+from ..._exceptions import (
     ConfigurationError,
     GridtickError,
     ImageError,
@@ -46,11 +47,10 @@ from ._exceptions import (
     SignatureError,
     TimerError,
 )
-from ._modes import SchedulerState
-from ._realtime import RealtimeError
-from ._stats import TaskStats
-from ._task import inspect_callable, to_ns
-from ._worker_stream import StreamMirror
+from ..._modes import SchedulerState
+from ..._record._stats import TaskStats
+from ..._wake._realtime import RealtimeError
+from ._stream import StreamMirror
 
 __all__ = ["LiveControl", "answer_call"]
 
@@ -254,7 +254,7 @@ class LiveControl:
 
     def _on_reply(self, call: int, ok: bool, value: Any) -> None:
         """A reply from the child (the supervisor thread)."""
-        from ._worker_child import decode_stats
+        from ._child import decode_stats
 
         with self._lock:
             entry = self._calls.pop(call, None)
@@ -318,7 +318,7 @@ def _picklable(value: _V, argument: str) -> _V:
 def _add_args(
     target: object, factory: object, kwargs: object, options: dict[str, Any]
 ) -> tuple[Any, ...]:
-    from ._worker import _TARGET
+    from ._parent import _TARGET
 
     if not isinstance(target, str) or not _TARGET.match(target):
         raise ConfigurationError(
@@ -360,7 +360,7 @@ def answer_call(
     reply: Callable[[tuple[Any, ...]], None],
 ) -> None:
     """Apply one call in the child's loop thread, and send its reply (now, or when done)."""
-    from ._worker_child import encode_stats
+    from ._child import encode_stats
 
     _, call, op, args = message
     value: Any = None

@@ -8,7 +8,7 @@ side's payload packed with one native ``struct`` format. ``Segment`` owns the
 mapping, the memoryviews into it and the write-claim descriptors, and closes
 them without the image (it is what the image's finalizer calls); only the
 creating object in the creating process unlinks. The protocol over the two
-copies is in ``gridtick._image``.
+copies is in ``gridtick._isolation._image``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping
 from multiprocessing import shared_memory
 from typing import Any, TypeAlias, cast
 
-from ._exceptions import ConfigurationError, ImageError
+from .._exceptions import ConfigurationError, ImageError
 
 __all__ = [
     "ALIGN",

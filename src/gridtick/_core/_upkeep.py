@@ -17,20 +17,20 @@ import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from ._congestion import SelectProbe, WakeJournal, split_wake
+from .._exceptions import TaskFailedError
+from .._modes import SchedulerState
+from .._record._histogram import Histogram
+from .._record._log import FOREVER, EventLog
+from .._record._telemetry import TaskTelemetry
+from .._records import CycleRecord
+from .._wake._congestion import SelectProbe, WakeJournal, split_wake
+from .._wake._realtime import GcIdle, RealtimeSettings
+from .._wake._timer import MasterTimer
 from ._eager import StandIn
-from ._exceptions import TaskFailedError
-from ._histogram import Histogram
-from ._log import FOREVER, EventLog
-from ._modes import SchedulerState
-from ._realtime import GcIdle, RealtimeSettings
-from ._records import CycleRecord
-from ._telemetry import TaskTelemetry
-from ._timer import MasterTimer
 
 if TYPE_CHECKING:
+    from .._modes import DispatchMode
     from ._dispatch import Group
-    from ._modes import DispatchMode
     from ._precision import LeadState
     from ._task import Task
 

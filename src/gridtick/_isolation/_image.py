@@ -5,7 +5,7 @@ One segment of POSIX shared memory (``multiprocessing.shared_memory``, under
 a fixed set of fields of type ``float`` (IEEE f64), ``int`` (signed 64-bit) or
 ``bool``, declared as a mapping of field name to type. Every field starts at
 zero (``0.0``, ``0``, ``False``). The segment's layout, header and mapping are in
-``gridtick._image_segment``; this module is the protocol and the public classes.
+``gridtick._isolation._image_segment``; this module is the protocol and the public classes.
 
 Theory of operation: a sequence counter over two copies
 --------------------------------------------------------
@@ -102,7 +102,7 @@ from multiprocessing import shared_memory
 from types import MappingProxyType
 from typing import Any
 
-from ._exceptions import ConfigurationError, ImageError, ImageFieldError
+from .._exceptions import ConfigurationError, ImageError, ImageFieldError
 from ._image_segment import (
     CODES,
     HEADER,
@@ -436,7 +436,7 @@ class ProcessImage:
     and never unlinks it. The creator unlinks it on ``close()`` (idempotent), on
     leaving ``with``, when collected, or at interpreter exit. The full contract
     and the memory-ordering assumptions are in the module docstring of
-    ``gridtick._image``. Linux only (``/dev/shm``).
+    ``gridtick._isolation._image``. Linux only (``/dev/shm``).
     """
 
     inputs: ImageSide

@@ -5,8 +5,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from ._dispatch import Dispatcher
-    from ._task import Task
+    from .._core._dispatch import Dispatcher
+    from .._core._task import Task
 
 __all__ = ["Trigger"]
 

@@ -40,10 +40,10 @@ import datetime
 import numbers
 from collections.abc import Callable
 
-from ._congestion import split_wake
+from .._exceptions import ConfigurationError
+from .._record._histogram import Histogram
+from .._wake._congestion import split_wake
 from ._dispatch import Dispatcher
-from ._exceptions import ConfigurationError
-from ._histogram import Histogram
 from ._task import exact_ns, to_ns
 
 __all__ = [

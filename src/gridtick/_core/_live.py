@@ -33,15 +33,15 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from .._due._gcdset import GcdSet
+from .._due._grid import GridTimer
+from .._modes import DispatchMode, SchedulerState
+from .._record._log import FOREVER
+from .._record._stats import TaskStats
+from .._wake._timer import MasterTimer, default_master_timer
 from ._dispatch import Group
-from ._gcdset import GcdSet
-from ._grid import GridTimer
-from ._log import FOREVER
-from ._modes import DispatchMode, SchedulerState
 from ._precision import PrecisionWake
-from ._stats import TaskStats
 from ._task import Task
-from ._timer import MasterTimer, default_master_timer
 from ._upkeep import loop_callback
 
 __all__ = ["LiveSet", "in_loop_thread"]

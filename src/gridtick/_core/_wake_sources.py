@@ -16,8 +16,8 @@ import functools
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from .._modes import SchedulerState
 from ._eager import enter_task, leave_task
-from ._modes import SchedulerState
 from ._upkeep import Upkeep, loop_callback
 
 if TYPE_CHECKING:

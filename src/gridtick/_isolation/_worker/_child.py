@@ -60,12 +60,12 @@ from typing import Any
 
 import structlog
 
-from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
-from ._histogram import Summary
-from ._modes import SchedulerState
-from ._realtime import RealtimeError, RealtimeSettings
-from ._stats import TaskStats
-from ._worker_stream import Row, take_row
+from ..._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from ..._modes import SchedulerState
+from ..._record._histogram import Summary
+from ..._record._stats import TaskStats
+from ..._wake._realtime import RealtimeError, RealtimeSettings
+from ._stream import Row, take_row
 
 __all__ = ["ChildConfig", "child_main", "decode_stats", "encode_stats"]
 
@@ -213,7 +213,7 @@ class _Failure(Exception):
 
 def _build(config: ChildConfig) -> tuple[Any, object]:
     """The image (attached) and the scheduler the target builds with it."""
-    from ._scheduler import Scheduler
+    from ..._scheduler import Scheduler
 
     try:
         image = pickle.loads(config.image)
@@ -272,8 +272,8 @@ async def _serve(
     control: Connection,
     cpu: list[int],
 ) -> None:
-    from ._thread import start_dispatch
-    from ._worker_live import answer_call
+    from .._thread import start_dispatch
+    from ._live import answer_call
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)
@@ -430,7 +430,7 @@ def child_main(payload: bytes, status: Connection, control: Connection) -> None:
             raise _Failure("realtime", str(exc)) from exc
         except ConfigurationError as exc:
             raise _Failure(_kind(exc), str(exc)) from exc
-        from ._runner import loop_factory
+        from ..._runner import loop_factory
 
         # The start-up heap (the interpreter, the target's imports, the scheduler just
         # built: ~29 000 objects for a bare target) is collected here, before any tick,

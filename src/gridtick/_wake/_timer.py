@@ -50,7 +50,7 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from ._exceptions import TimerError
+from .._exceptions import TimerError
 
 __all__ = [
     "CallAtMaster",

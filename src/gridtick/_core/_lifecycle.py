@@ -16,13 +16,13 @@ from __future__ import annotations
 import asyncio
 import contextvars
 
-from ._congestion import SelectProbe
+from .._due._grid import GridTimer
+from .._modes import DispatchMode, SchedulerState
+from .._record._log import FOREVER
+from .._wake._congestion import SelectProbe
 from ._dispatch import Group, no_wake
-from ._grid import GridTimer
 from ._live import _NEVER_NS
-from ._log import FOREVER
-from ._modes import DispatchMode, SchedulerState
-from ._taskset import TaskSet
+from ._registration import TaskSet
 from ._timebase import ClockSteps
 
 __all__ = ["StartStop"]

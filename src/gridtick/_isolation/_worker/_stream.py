@@ -42,14 +42,14 @@ from __future__ import annotations
 import threading
 from typing import TYPE_CHECKING, Any
 
-from ._drift import MedianBlocks
-from ._histogram import Histogram
-from ._stats import LinearFit, TaskStats
-from ._telemetry import TAP_EXEC, TAP_JITTER, TAP_LATENESS, TAP_SEGMENT
-from ._telemetry_report import account_stats
+from ..._record._drift import MedianBlocks
+from ..._record._histogram import Histogram
+from ..._record._reports import account_stats
+from ..._record._stats import LinearFit, TaskStats
+from ..._record._telemetry import TAP_EXEC, TAP_JITTER, TAP_LATENESS, TAP_SEGMENT
 
 if TYPE_CHECKING:
-    from ._scheduler import Scheduler
+    from ..._scheduler import Scheduler
 
 __all__ = ["Row", "StreamMirror", "take_row"]
 

@@ -15,12 +15,12 @@ import contextvars
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from .._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from .._modes import SchedulerState
+from .._wake._trigger import Trigger
 from ._dispatch import Group, use_body
-from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
 from ._live import Future, LiveSet, in_loop_thread
-from ._modes import SchedulerState
 from ._task import Body, Task, inspect_callable, resolve_fault_options, resolve_period
-from ._trigger import Trigger
 
 __all__ = ["TaskSet", "in_loop_thread"]
 

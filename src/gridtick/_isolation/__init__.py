@@ -1,0 +1,1 @@
+"""Isolation: the dispatch thread, the worker process and the shared process image."""

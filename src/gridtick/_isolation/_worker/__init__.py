@@ -1,0 +1,1 @@
+"""The worker process: parent handle, supervisor, child, live calls, statistics stream."""

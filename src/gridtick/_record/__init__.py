@@ -1,0 +1,1 @@
+"""The record: per-task telemetry and reports, statistics, histograms, drift, the event log."""

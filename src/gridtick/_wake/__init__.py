@@ -1,0 +1,1 @@
+"""The wake: clocks, the master timer, triggers, loop congestion and the jitter knobs."""
