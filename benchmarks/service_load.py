@@ -104,7 +104,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
     sched = gridtick.Scheduler(name="load", log_window=None)
 
     def tick() -> None:
-        probe = sched._probe
+        probe = sched._wakes.probe
         if probe is not None:
             starts.append((now(), probe.call_ns, probe.return_ns, sched._tick_origin_ns))
 
@@ -139,7 +139,11 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             folds.append((t0, now(), room))
 
     for part in UPKEEP_PARTS:  # the scheduler's own steps of a fold
-        real_part = getattr(sched, part)
+        owner: Any = sched
+        *path, attr = part.split(".")
+        for step in path:  # a collaborator's method: patched on the collaborator
+            owner = getattr(owner, step)
+        real_part = getattr(owner, attr)
 
         def timed_upkeep(*a: Any, _real: Any = real_part, _part: str = part) -> Any:
             t0 = now()
@@ -148,7 +152,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             finally:
                 parts[_part].append(now() - t0)
 
-        setattr(sched, part, timed_upkeep)
+        setattr(owner, attr, timed_upkeep)
 
     sched._fold = timed_fold  # type: ignore[method-assign,assignment]
     telemetry = type(sched._by_name["tick"].telemetry)
@@ -259,7 +263,7 @@ def _steal_ns() -> int:
 KINDS = ("gc", "snapshot", "send", "fold")
 PARTS = ("_replay", "_split", "_fill_lateness", "_fill_exec", "_fill_jitter")
 """The steps of a background fold piece (``TaskTelemetry.fold_piece``), timed in a trace."""
-UPKEEP_PARTS = ("_fold_wakes", "_trim_journal")
+UPKEEP_PARTS = ("_wakes.fold", "_trim_journal")
 """The scheduler's own steps of a background fold (``Upkeep._fold``), timed in a trace."""
 
 
@@ -703,7 +707,7 @@ def _trace_drain(sched: Any, timeline: Timeline) -> None:
         r0 = now()
         n: int = real()
         if n:
-            probe = sched._probe
+            probe = sched._wakes.probe
             rows.append((expiry, n, probe.return_ns if probe is not None else r0, r0, now()))
             if probe is not None and probe.call_ns > expiry:
                 timeline.busy += 1

@@ -136,7 +136,7 @@ async def test_stalls_and_the_host_s_share_of_them() -> None:
 
     unsplit = VirtualTime(wake_latency_ns=latency)
     sched, _ = await started(unsplit)
-    sched._probe = None  # what uvloop gives: no wake split
+    sched._wakes.probe = None  # what uvloop gives: no wake split
     await unsplit.advance(10 * P)
     text = PrometheusCollector(sched).render().decode()
     assert "# TYPE gridtick_host_stalls counter" in text

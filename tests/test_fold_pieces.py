@@ -25,10 +25,10 @@ def _slow_pieces(vt: VirtualTime, sched: Any, cost_ns: int) -> list[tuple[int, i
     real = sched._fold_piece
 
     def piece() -> bool:
-        room, ticks, wakes = sched._idle_ns(), sched._ticks, len(sched._wake_late)
+        room, ticks, wakes = sched._idle_ns(), sched._ticks, len(sched._wakes.late)
         done: bool = real()
         if done:
-            pieces.append((room, ticks, wakes - len(sched._wake_late)))
+            pieces.append((room, ticks, wakes - len(sched._wakes.late)))
             vt.consume(cost_ns)
         return done
 
@@ -174,12 +174,12 @@ async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task
         while True:
             await vt.sleep(100 * P)
             sched._by_name["tick"].telemetry.fold()
-            longest[0] = max(longest[0], len(sched._journal))
+            longest[0] = max(longest[0], len(sched._wakes.journal))
 
     async def watch() -> None:
         while True:
             await vt.sleep(P)
-            longest[1] = max(longest[1], len(sched._wake_late))
+            longest[1] = max(longest[1], len(sched._wakes.late))
 
     loop = asyncio.get_running_loop()
     watchers = [loop.create_task(stream()), loop.create_task(watch())]

@@ -141,7 +141,7 @@ async def test_a_slow_task_keeps_its_split_while_the_journal_is_trimmed(
         nonlocal longest
         while True:
             await vt.sleep(P)
-            longest = max(longest, len(sched._journal))
+            longest = max(longest, len(sched._wakes.journal))
 
     watcher = asyncio.get_running_loop().create_task(watch())
     await vt.run(sched, 2000 * P)

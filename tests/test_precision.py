@@ -11,7 +11,7 @@ from structlog.testing import capture_logs
 
 import gridtick
 from gridtick import ConfigurationError, DispatchMode
-from gridtick._core._precision import LEAD_MIN_NS, LeadState, spin_until
+from gridtick._wake._lead import LEAD_MIN_NS, LeadState, spin_until
 from gridtick.testing import VirtualClock, VirtualTime
 from helpers import loop_factories
 
@@ -115,7 +115,7 @@ async def test_a_wake_with_nothing_due_is_not_early_in_the_wake_lateness(probed:
     sched.add_cyclic(_noop, period_ns=3 * P, name="b")
     await sched.__aenter__()
     if not probed:
-        sched._probe = None
+        sched._wakes.probe = None
     assert sched.epoch_ns is not None
     await vt.advance_to(sched.epoch_ns + 12 * P)
     await sched.__aexit__(None, None, None)

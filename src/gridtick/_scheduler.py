@@ -29,23 +29,22 @@ from typing import TYPE_CHECKING, Any
 from ._core._dispatch import Group, no_wake
 from ._core._eager import StandIn
 from ._core._lifecycle import StartStop
-from ._core._precision import LeadState, parse_lead, spin_until
 from ._core._registration import in_loop_thread
-from ._core._task import Task, exact_ns, to_ns
+from ._core._task import Task
 from ._core._timebase import resolve_timebase
-from ._core._wake_sources import RelativeTimer
+from ._core._wakes import WakeAccount
 from ._due._gcdset import GcdSet
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
 from ._modes import DispatchMode, SchedulerState
-from ._record._histogram import Histogram
 from ._record._log import FOREVER, EventLog
 from ._record._stats import TaskStats, WakeStats
 from ._record._telemetry import TaskTelemetry
 from ._records import CycleRecord
+from ._units import exact_ns, to_ns
 from ._wake._clock import as_now_ns
-from ._wake._congestion import SelectProbe, WakeJournal
+from ._wake._lead import LeadState, parse_lead, spin_until
 from ._wake._realtime import GcIdle, RealtimeSettings
-from ._wake._timer import MasterTimer, RealtimeTimerFdMaster
+from ._wake._timer import MasterTimer, RealtimeTimerFdMaster, RelativeTimer
 
 if TYPE_CHECKING:
     from ._isolation._thread import ThreadRun
@@ -98,7 +97,7 @@ class Scheduler(StartStop):
       loop was busy with other callbacks logs ``loop_congested`` (default: a
       quarter of the base period, at least 50 µs). See ``wake_stats()``.
     * ``lead`` (``None``, ``"auto"``, or a duration: seconds, a ``timedelta`` or text
-      such as ``"150us"``) / ``lead_ns``: precision wake (see ``_precision``): arm the
+      such as ``"150us"``) / ``lead_ns``: precision wake (see ``_wake._lead``): arm the
       master timer this much before each grid point and spin on the clock to the
       point itself; ``"auto"`` learns it from the timer's own wake lateness. GRID
       only, and below the base period. Its cost is in ``wake_stats()``.
@@ -171,9 +170,7 @@ class Scheduler(StartStop):
         self._one_clock = self._now == self._tnow
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
-        self._stall_ns = (
-            0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
-        )
+        stall_ns = 0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
         lead_setting = parse_lead(lead, lead_ns)
         if lead_setting is not None and mode is DispatchMode.LEGACY:
             argument = "lead" if lead is not None else "lead_ns"
@@ -187,7 +184,7 @@ class Scheduler(StartStop):
         # (a virtual clock moves to the target instead of being read in a loop)
         spin = getattr(clock, "spin_until", None)  # the given clock (virtual time: its own)
         self._spin = spin if callable(spin) else functools.partial(spin_until, self._now)
-        self._spin_to = 0  # set by a precision wake for its first phase (see _precision)
+        self._spin_to = 0  # set by a precision wake for its first phase (see _wake._lead)
         self._spun = (0, 0)
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
@@ -206,7 +203,7 @@ class Scheduler(StartStop):
         self._relative_factory = relative_timer or RelativeTimer
         self._events = EventLog(logger, name, self._window_ns, self._tnow)
         if self._lead is not None:
-            self._events.wake_fields = self._lead_fields
+            self._events.wake_fields = self._lead.fields
 
         self._state = SchedulerState.CREATED
         self._by_name: dict[str, Task] = {}  # the registry, in registration order
@@ -242,24 +239,17 @@ class Scheduler(StartStop):
         self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
         self._ticks = 0  # master timer expirations since it was armed
         self._tick_origin_ns = 0
-        self._stalls = 0  # wakes that found merged ticks
-        self._host_stalls = 0
         self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
         self._fold_scheduled = False
         self._postponed = []
         self._fold_budget_ns = 250_000
         self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
-        self._probe: SelectProbe | None = None
-        self._journal = WakeJournal()
-        self._wake_late: list[int] = []
-        self._wake_host: list[int] = []
-        self._wake_loop: list[int] = []  # with a lead: the loop part of each wake
-        self._wake_hists = (Histogram(), Histogram(), Histogram())
-        self._congested = 0
-        self._congestion_ns = (
+        self._wakes = WakeAccount(
+            self._events,
+            stall_ns,
             0
             if congestion_threshold is None
-            else to_ns(congestion_threshold, "congestion_threshold")
+            else to_ns(congestion_threshold, "congestion_threshold"),
         )
         self._default_clock = clock is None
 
@@ -319,9 +309,10 @@ class Scheduler(StartStop):
 
     def wake_stats(self) -> WakeStats:
         """The master timer's wakes: lateness and, on asyncio, its host and loop parts."""
-        self._fold_wakes()
-        lateness, host, loop = (h.summary() for h in self._wake_hists)
-        split = self._wake_split_measured()
+        wakes = self._wakes
+        wakes.fold()
+        lateness, host, loop = (h.summary() for h in wakes.hists)
+        split = wakes.measured()
         lead = self._lead
         if lead is not None:
             lead.fold()
@@ -330,15 +321,15 @@ class Scheduler(StartStop):
             lateness=lateness,
             host=host if split else None,
             loop=loop if split else None,
-            congested_wakes=self._congested,
+            congested_wakes=wakes.congested,
             split=split,
             lead_ns=None if lead is None else lead.lead_ns,
             spin=None if lead is None else lead.spin.summary(),
             preempted_spins=0 if lead is None else lead.preempted,
             late_wakes=0 if lead is None else lead.late_wakes,
             early_starts=sum(t.telemetry.early_starts() for t in self._task_list()),
-            stalls=self._stalls,
-            host_stalls=self._measured_host_stalls(),
+            stalls=wakes.stalls,
+            host_stalls=wakes.measured_host_stalls(),
         )
 
     def run_in_thread(self, **options: Any) -> ThreadRun:

@@ -29,13 +29,12 @@ from __future__ import annotations
 import asyncio
 import functools
 import inspect
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from .._due._grid import GridTimer
 from .._exceptions import TaskFailedError
 from .._modes import SchedulerState
-from .._wake._congestion import split_wake
 from ._eager import (
     RUN_DONE,
     StandIn,
@@ -46,8 +45,8 @@ from ._eager import (
     one_run,
 )
 from ._task import Body, Task
-from ._upkeep import loop_callback
-from ._wake_sources import WakeSources
+from ._upkeep import Upkeep, loop_callback
+from ._wakes import FOLD_AT
 
 __all__ = ["Dispatcher", "Group", "no_wake", "use_body"]
 
@@ -79,51 +78,225 @@ def use_body(task: Task, body: Body) -> None:
     task.drive = None  # the next run drives the new body
 
 
-class Dispatcher(WakeSources):
-    """The dispatch pass: wake → take_due → submit → barrier → account."""
+class Dispatcher(Upkeep):
+    """The dispatch pass: wake → take_due → submit → barrier → close."""
+
+    # ------------------------------------------------------------------ the wake
+
+    def _wake_callback(self) -> Callable[[], None]:
+        """The master timer's callback: the plain wake, or the precision wake with a lead."""
+        return self._on_wake if self._lead is None else self._on_wake_lead
 
     def _on_wake(self) -> None:
-        # The guard of _loop_callback, inlined: this runs once per tick.
+        # The guard of loop_callback, inlined: this runs once per tick.
         try:
             expirations = self._drain()
             if not expirations:
                 return  # spurious, or already drained
             now = self._now()
+            wakes = self._wakes
+            probe = wakes.probe  # read first: the last wake is measured too (the stop drops it)
             if now < self._end_ns:  # _serve, inlined for the common tick
                 for group in self._grid_groups:
                     if not group.open:
                         self._start_phase(group, now)
-                probe = self._probe
             else:
-                probe = self._probe  # the last wake is measured too (the stop drops it)
                 self._serve(self._grid_groups, now)
             # The wake is accounted after its runs started, off the wake-to-start path.
             self._ticks += expirations
-            if probe is not None and self._base_ns:  # why it was late (see _congestion)
+            if probe is not None and self._base_ns:  # why it was late (see _wakes)
                 # late since the first tick this wake drained: merged ticks count in full
-                expiry = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
-                late = now - expiry
+                tick = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
+                late = now - tick
                 if late >= 0:
-                    host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
-                    self._wake_late.append(late)
-                    self._wake_host.append(host)
-                    if expirations == 1:  # the tick, for its tasks' runs (see _congestion)
-                        self._journal.add(expiry, host, late - host)
-                    else:
-                        self._journal_merged(expiry, expirations, now, probe)
-                    if late - host > host and late - host >= self._congestion_ns:
-                        self._loop_congested(late, host)
-                    if len(self._wake_late) >= 256 and not self._fold_scheduled:
+                    folds = wakes.split(
+                        probe, late, tick, late, tick, expirations, now, self._base_ns
+                    )
+                    if folds and not self._fold_scheduled:
                         self._fold_scheduled = True
                         self._call_soon(self._fold)
             if expirations > 1 or (
-                self._stall_ns and now - self._last_tick_ns() > self._stall_ns
+                wakes.stall_ns and now - self._last_tick_ns() > wakes.stall_ns
             ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
-                self._loop_stalled(expirations, now)
+                self._stalled(expirations, now)
             if self._postponed:  # background work that waited for this wake's runs
                 self._call_soon(self._run_postponed)
         except Exception as exc:
             self._fail(exc)
+
+    def _on_wake_lead(self) -> None:
+        """The precision wake: the timer came ``lead`` early; the first run spins to the tick.
+
+        The one spin of this wake runs in the first phase that starts, after its set-up
+        and just before its first run (``_start_phase``); the phases are chosen for the
+        grid point, which no run starts before (see ``_wake._lead``).
+        """
+        lead = self._lead
+        base = self._base_ns
+        if lead is None or not base or not lead.armed_ns:
+            self._on_wake()  # no grid (one shot at the end): as without a lead
+            return
+        try:
+            expirations = self._drain()
+            if not expirations:
+                return
+            woke = now = self._now()
+            ticks = self._ticks
+            target = self._tick_origin_ns + (ticks + expirations) * base
+            preempted = 0
+            at = now
+            if now < target:
+                self._spun, self._spin_to, at = (now, 0), target, target
+            if at < self._end_ns:
+                for group in self._grid_groups:
+                    if not group.open:
+                        self._start_phase(group, at)
+            else:
+                self._serve(self._grid_groups, at)
+            if at != now:
+                self._spin_to = 0  # if no phase started: nothing was due, nothing to spin for
+                now, preempted = self._spun
+            self._ticks = ticks + expirations
+            # Accounting, after the runs started.
+            tick = self._tick_origin_ns + (ticks + 1) * base
+            armed = tick - lead.armed_ns
+            late_armed = woke - armed  # the timer's own lateness
+            lead.spun(now - woke, preempted, woke > target)
+            wakes = self._wakes
+            probe = wakes.probe
+            late = now - tick  # what the tasks see; below 0 only in a wake with nothing due
+            if probe is not None:
+                if late_armed >= 0:  # the tick's parts: its runs take at most their lateness
+                    wakes.split(
+                        probe,
+                        late if late > 0 else 0,
+                        armed,
+                        late_armed,
+                        tick,
+                        expirations,
+                        now,
+                        base,
+                    )
+            elif woke >= armed:
+                wakes.late_only(late if late > 0 else 0)
+            if len(lead.spins) >= FOLD_AT and not self._fold_scheduled:
+                self._fold_scheduled = True
+                self._call_soon(self._fold)
+            if expirations > 1 or (wakes.stall_ns and woke - target > wakes.stall_ns):
+                # before a re-arm resets the count
+                self._stalled(expirations, now, lead.armed_ns)
+            if lead.auto and lead.learn(late_armed) and self._timer is not None:
+                self._rearm_lead(target + base)
+            if self._postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._run_postponed)
+        except Exception as exc:
+            self._fail(exc)
+
+    def _stalled(self, expirations: int, now: int, armed_early_ns: int = 0) -> None:
+        """A wake that found merged ticks, or came past the stall threshold: counted, logged."""
+        first = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
+        self._wakes.stalled(first, expirations, now, armed_early_ns)
+
+    def _last_tick_ns(self) -> int:
+        """When the latest master-timer expiry was due."""
+        return self._tick_origin_ns + self._ticks * self._base_ns
+
+    def _armed_first(self, first_ns: int) -> int:
+        """The armed time of grid point ``first_ns`` (base period set), recording the lead."""
+        lead = self._lead
+        if lead is None:
+            return first_ns
+        lead.armed_ns = lead.for_base(self._base_ns)
+        return first_ns - lead.armed_ns
+
+    def _rearm_lead(self, next_point: int) -> None:
+        """Arm the timer with the lead learnt, from grid point ``next_point`` on."""
+        lead = self._lead
+        timer = self._timer
+        assert lead is not None and timer is not None
+        lead.armed_ns = lead.lead_ns
+        base = self._base_ns
+        self._tick_origin_ns, self._ticks = next_point - base, 0
+        timer.rearm(next_point - lead.armed_ns, base)
+
+    def _arm_legacy(self, task: Task) -> None:
+        """LEGACY's wake: a relative timer per task, re-armed after each run (it drifts)."""
+        self._legacy_handles[task] = self._relative.call_later(
+            task.period_ns, functools.partial(self._on_legacy_wake, task)
+        )
+
+    @loop_callback
+    def _on_legacy_wake(self, task: Task) -> None:
+        if self._state is not SchedulerState.RUNNING:
+            return
+        group = task.group
+        group.open = 1
+        loop = self._loop
+        enter_task(loop, self._stand_in)  # a pass of one run (see _start_phase)
+        try:
+            end = self._submit(task, 0, None, 0, self._tnow())
+        finally:
+            leave_task(loop, self._stand_in)
+        group.open -= 1
+        if not group.open:
+            self._close_barrier(group, end)
+
+    # An event task is woken by Trigger.fire (the loop's thread), Trigger.fire_threadsafe
+    # (any thread: one wake in flight per task) or its file descriptor becoming readable;
+    # fires merge until the task runs, and the pending tasks of a group start a phase of
+    # their own once its barrier is closed.
+
+    def _fire(self, task: Task) -> None:
+        if task.pending or task.held:
+            return  # merged with a fire not yet served, or paused, or removed
+        task.pending = True
+        task.fire_ns = self._tnow()
+        if self._state is not SchedulerState.RUNNING:
+            return  # kept; served at start
+        task.group.pending.append(task)
+        if not self._event_wake_scheduled:
+            self._event_wake_scheduled = True
+            assert self._loop is not None
+            self._loop.call_soon(self._on_event_wake)
+
+    def _fire_threadsafe(self, task: Task) -> None:
+        loop = self._loop
+        if loop is None:
+            task.pending = True  # not started yet: served at start
+            return
+        with self._threadsafe_lock:
+            if task.name in self._queued_threadsafe:
+                return  # a wake for this task is already on its way
+            self._queued_threadsafe.add(task.name)
+        try:
+            loop.call_soon_threadsafe(self._fire_from_thread, task)
+        except RuntimeError:  # loop closed: the scheduler is gone
+            with self._threadsafe_lock:
+                self._queued_threadsafe.discard(task.name)
+
+    @loop_callback
+    def _fire_from_thread(self, task: Task) -> None:
+        with self._threadsafe_lock:
+            self._queued_threadsafe.discard(task.name)
+        self._fire(task)
+
+    @loop_callback
+    def _on_fd_ready(self, task: Task) -> None:
+        assert self._loop is not None and task.fd is not None
+        self._loop.remove_reader(task.fd)  # level-triggered: watch again after the run
+        self._fire(task)
+
+    @loop_callback
+    def _on_event_wake(self) -> None:
+        self._event_wake_scheduled = False
+        if self._state is not SchedulerState.RUNNING:
+            return
+        now = self._now()
+        for group in self._groups.values():  # event tasks stay in their groups in LEGACY too
+            if group.pending and not group.open:
+                self._start_phase(group, now)
+
+    # ------------------------------------------------------------------ take_due, submit
 
     def _after_barrier(self, task: Task) -> None:
         raise NotImplementedError  # the live task set's (see _live)

@@ -43,14 +43,15 @@ class StartStop(TaskSet, ClockSteps):
         self._base_ns = base = self._gcd.gcd  # base_period_ns
         # a quarter of the base period per fold slice, within [50 µs, 1 ms]
         self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
-        if not self._congestion_ns:
-            self._congestion_ns = max(base // 4, 50_000)
+        wakes = self._wakes
+        if not wakes.congestion_ns:
+            wakes.congestion_ns = max(base // 4, 50_000)
         if self._default_clock:  # the split needs the selector's instants on our clock
-            self._probe = SelectProbe.install(loop, self._now)
+            wakes.probe = SelectProbe.install(loop, self._now)
         self._timer = timer = self._new_timer()  # closed by _close_wakes whatever happens
-        if self._probe is None and not self._default_clock:
+        if wakes.probe is None and not self._default_clock:
             # an injected clock's own probe, if its timer has one (gridtick.testing's)
-            self._probe = getattr(timer, "probe", None)
+            wakes.probe = getattr(timer, "probe", None)
         start = self._now()  # sampled once, before arming, so no tick lands just before a slot
         realtime = self._wall is not None
         if realtime:  # anchored on the CLOCK_REALTIME origin (see _timebase)
@@ -70,8 +71,8 @@ class StartStop(TaskSet, ClockSteps):
             task.context = contextvars.copy_context()
             task.telemetry.on_full = on_full
             task.telemetry.on_anomaly = on_anomaly
-            if self._probe is not None and not legacy:
-                task.telemetry.journal = self._journal
+            if wakes.probe is not None and not legacy:
+                task.telemetry.journal = wakes.journal
         self._want_records = self._on_cycle is not None or self._log_cycles
         for group in self._groups.values():
             cyclic = list(group.cyclic.values())  # in registration order
@@ -136,7 +137,7 @@ class StartStop(TaskSet, ClockSteps):
         """Remove every wake source from the loop (idempotent)."""
         timer, self._timer = self._timer, None
         self._drain = no_wake
-        probe, self._probe = self._probe, None
+        probe, self._wakes.probe = self._wakes.probe, None
         if probe is not None:
             probe.remove()
         try:
@@ -194,15 +195,15 @@ class StartStop(TaskSet, ClockSteps):
                 skipped=sum(t.telemetry.skipped for t in tasks),
                 faults=sum(t.telemetry.faults for t in tasks),
                 overruns=sum(t.telemetry.overruns for t in tasks),
-                loop_stalls=self._stalls,
+                loop_stalls=self._wakes.stalls,
                 **(
                     {}
-                    if (host_stalls := self._measured_host_stalls()) is None
+                    if (host_stalls := self._wakes.measured_host_stalls()) is None
                     else {"host_stalls": host_stalls}
                 ),
-                congested_wakes=self._congested,
+                congested_wakes=self._wakes.congested,
                 clock_steps=self._clock_steps,
-                **self._lead_fields(),
+                **({} if self._lead is None else self._lead.fields()),
                 **(
                     {"early_starts": sum(t.telemetry.early_starts() for t in tasks)}
                     if self._lead is not None

@@ -39,8 +39,7 @@ from .._modes import DispatchMode, SchedulerState
 from .._record._log import FOREVER
 from .._record._stats import TaskStats
 from .._wake._timer import MasterTimer, default_master_timer
-from ._dispatch import Group
-from ._precision import PrecisionWake
+from ._dispatch import Dispatcher, Group
 from ._task import Task
 from ._upkeep import loop_callback
 
@@ -86,7 +85,7 @@ def _unobserved(future: Future) -> bool:
     return _refs(future) <= _LONE_REFS + 1  # + 1: our own parameter
 
 
-class LiveSet(PrecisionWake):
+class LiveSet(Dispatcher):
     """Applies changes of the task set on the loop (see the module docstring)."""
 
     _live_gcd: GcdSet  # periods and non-zero offsets of the tasks on the loop's grids
@@ -175,8 +174,8 @@ class LiveSet(PrecisionWake):
         task.group = group
         task.telemetry.on_full = self._fold_soon
         task.telemetry.on_anomaly = self._on_telemetry_anomaly
-        if self._probe is not None and self._mode is not DispatchMode.LEGACY:  # split too
-            task.telemetry.journal = self._journal
+        if self._wakes.probe is not None and self._mode is not DispatchMode.LEGACY:  # split
+            task.telemetry.journal = self._wakes.journal
         name, period, offset = task.name, task.period_ns, task.offset_ns
         fields: dict[str, Any]
         if period and self._mode is not DispatchMode.LEGACY:  # the common case first
@@ -453,7 +452,7 @@ class LiveSet(PrecisionWake):
         self._tick_origin_ns, self._ticks = first - base, 0
         timer = self._timer
         rearm = getattr(timer, "rearm", None)
-        armed = self._armed_first(first)  # a lead follows the new base (see _precision)
+        armed = self._armed_first(first)  # a lead follows the new base (see _wake._lead)
         if rearm is not None:
             rearm(armed, interval)
         else:  # a timer that cannot re-arm: a fresh one from the factory

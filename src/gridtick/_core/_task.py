@@ -5,17 +5,14 @@ from __future__ import annotations
 import contextvars
 import functools
 import inspect
-import numbers
 import types
 import weakref
 from collections.abc import Callable
-from datetime import timedelta
-from fractions import Fraction
 from typing import TYPE_CHECKING, Any
 
 from .._exceptions import ConfigurationError, SignatureError
 from .._record._telemetry import TaskTelemetry
-from .._units import parse_duration_text
+from .._units import exact_ns, to_ns
 
 if TYPE_CHECKING:
     from .._wake._trigger import Trigger
@@ -24,66 +21,10 @@ if TYPE_CHECKING:
 __all__ = [
     "Body",
     "Task",
-    "exact_ns",
     "inspect_callable",
     "resolve_fault_options",
     "resolve_period",
-    "to_ns",
 ]
-
-_NS_PER_S = 1_000_000_000
-
-
-MAX_NS = 2**63 - 1
-"""The largest duration accepted (about 292 years): what a signed 64-bit timer holds."""
-
-
-def to_ns(value: object, argument: str, *, allow_zero: bool = False) -> int:
-    """Seconds (int, float, any Real), a ``timedelta`` or text with a unit (``"20ms"``)
-    as exact integer nanoseconds."""
-    if isinstance(value, str):
-        ns = parse_duration_text(value, argument=argument, allow_zero=allow_zero)
-    elif isinstance(value, timedelta):
-        ns = ((value.days * 86_400 + value.seconds) * 1_000_000 + value.microseconds) * 1000
-    elif isinstance(value, numbers.Integral) and not isinstance(value, bool):
-        ns = int(value) * _NS_PER_S  # exact, never through a float
-    elif isinstance(value, numbers.Real) and not isinstance(value, bool):
-        try:
-            exact = Fraction(value)  # type: ignore[call-overload]  # a float: its exact value
-        except (ValueError, OverflowError, TypeError):  # nan, inf, or not convertible
-            raise ConfigurationError(
-                f"`{argument}` must be a finite number (got {value!r})"
-            ) from None
-        scaled = exact * _NS_PER_S
-        ns = round(scaled)
-        if ns == 0 and scaled > 0:
-            raise ConfigurationError(
-                f"`{argument}` must be at least 1 ns (got {value!r} s, sub-nanosecond)"
-            )
-        if ns == 0 and scaled < 0:
-            ns = -1  # a negative value is refused as negative, however small
-    else:
-        raise ConfigurationError(
-            f"`{argument}` must be seconds (int or float), a timedelta or text with a unit "
-            f"such as '20ms' (got {value!r})"
-        )
-    _check_ns_value(ns, argument, value, allow_zero=allow_zero)
-    return ns
-
-
-def _check_ns_value(ns: int, argument: str, shown: object, *, allow_zero: bool) -> None:
-    if ns < 0 or (ns == 0 and not allow_zero):
-        rule = "must not be negative" if allow_zero else "must be positive"
-        raise ConfigurationError(f"`{argument}` {rule} (got {shown!r})")
-    if ns > MAX_NS:
-        raise ConfigurationError(f"`{argument}` must be at most 2**63 - 1 ns (got {shown!r})")
-
-
-def exact_ns(value: object, argument: str, *, allow_zero: bool) -> int:
-    if type(value) is not int:
-        raise ConfigurationError(f"`{argument}` must be an int of nanoseconds (got {value!r})")
-    _check_ns_value(value, argument, value, allow_zero=allow_zero)
-    return value
 
 
 def resolve_period(

@@ -213,7 +213,7 @@ class ClockSteps(LiveSet):
         if base:
             first = (now // base + 1) * base  # the epoch is 0 on the realtime timebase
             self._tick_origin_ns, self._ticks = first - base, 0
-            timer.rearm(self._armed_first(first), base)  # a lead follows (see _precision)
+            timer.rearm(self._armed_first(first), base)  # a lead follows (see _wake._lead)
         else:
             self._tick_origin_ns, self._ticks = now, 0
             timer.rearm(min(self._end_ns, _NEVER_NS), 0)

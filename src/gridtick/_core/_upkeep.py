@@ -31,20 +31,19 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from .._exceptions import TaskFailedError
 from .._modes import SchedulerState
-from .._record._histogram import Histogram
 from .._record._log import FOREVER, EventLog
 from .._record._telemetry import TaskTelemetry
 from .._records import CycleRecord
-from .._wake._congestion import SelectProbe, WakeJournal, split_wake
 from .._wake._realtime import GcIdle, RealtimeSettings
 from .._wake._timer import MasterTimer
 from ._eager import StandIn
 
 if TYPE_CHECKING:
     from .._modes import DispatchMode
+    from .._wake._lead import LeadState
     from ._dispatch import Group
-    from ._precision import LeadState
     from ._task import Task
+    from ._wakes import WakeAccount
 
 __all__ = ["Upkeep", "loop_callback"]
 
@@ -90,7 +89,6 @@ class Upkeep:
     _one_clock: bool
     _window_ns: int
     _stop_timeout: float
-    _stall_ns: int
     _realtime: RealtimeSettings
     _gc_idle: GcIdle | None
     _align: bool
@@ -123,23 +121,13 @@ class Upkeep:
     _failure: TaskFailedError | None
     _ticks: int  # master timer expirations since it was armed
     _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
-    _stalls: int
-    _host_stalls: int  # stalls whose wake was mostly the host's (see _loop_stalled)
     _to_fold: collections.deque[TaskTelemetry]
     _fold_scheduled: bool
     _fold_budget_ns: int
     _postponed: list[tuple[Callable[..., None], tuple[Any, ...]]]  # see _yield_to_grid
     _stand_in: StandIn
-    # wakes (see _congestion): buffered lateness and host part, folded off the hot path
-    _probe: SelectProbe | None
-    _journal: WakeJournal  # every tick's split, for the tasks' runs
-    _wake_late: list[int]
-    _wake_host: list[int]
-    _wake_loop: list[int]  # with a lead: the loop part, measured against the armed time
+    _wakes: WakeAccount  # the master timer's wakes: their figures (see _wakes)
     _lead: LeadState | None
-    _wake_hists: tuple[Histogram, Histogram, Histogram]  # lateness, host, loop
-    _congested: int
-    _congestion_ns: int
 
     # Provided by the layers above.
     def stop(self) -> None:
@@ -151,38 +139,6 @@ class Upkeep:
     def _close_wakes(self) -> None:
         raise NotImplementedError
 
-    def _last_tick_ns(self) -> int:
-        """When the latest master-timer expiry was due."""
-        return self._tick_origin_ns + self._ticks * self._base_ns
-
-    def _fold_wakes(self, limit: int | None = None) -> None:
-        """Move the buffered wakes into their histograms (the oldest ``limit`` of them)."""
-        late, host, loop = self._wake_late, self._wake_host, self._wake_loop
-        if not late:
-            return
-        if limit is None or len(late) <= limit:
-            self._wake_late, self._wake_host, self._wake_loop = [], [], []
-        else:  # host and loop are as long as late, or empty (not measured): one cut
-            late, self._wake_late = late[:limit], late[limit:]
-            host, self._wake_host = host[:limit], host[limit:]
-            loop, self._wake_loop = loop[:limit], loop[limit:]
-        lateness, host_hist, loop_hist = self._wake_hists
-        lateness.record_many(late)
-        if host:
-            host_hist.record_many(host)
-            loop_hist.record_many(loop or [a - b for a, b in zip(late, host, strict=True)])
-
-    def _journal_merged(
-        self, first_ns: int, expirations: int, now: int, probe: SelectProbe
-    ) -> None:
-        # A wake that drained merged ticks: each is split against its own expiry.
-        base, journal = self._base_ns, self._journal
-        for k in range(expirations):
-            expiry = first_ns + k * base
-            late = now - expiry
-            host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
-            journal.add(expiry, host, late - host)
-
     def _trim_journal(self) -> bool:
         """Keep the journal short: ticks every task has taken its runs' parts of go.
 
@@ -190,7 +146,7 @@ class Upkeep:
         soon, in bounded pieces; its ticks stay until then. At most ``_TRIM_PIECE``
         ticks go at a time (freeing them is what costs); whether any went.
         """
-        journal = self._journal
+        journal = self._wakes.journal
         horizon = journal.order[-_JOURNAL_KEEP]
         keep_from = horizon
         for task in self._task_list():
@@ -205,40 +161,6 @@ class Upkeep:
 
     def _task_list(self) -> list[Task]:
         raise NotImplementedError
-
-    def _loop_congested(self, late: int, host: int) -> None:
-        self._congested += 1
-        self._events.loop_congested(late - host, host, self._congested)
-
-    def _wake_split_measured(self) -> bool:
-        """Whether wakes are (or were, before the stop removed the probe) split."""
-        return self._probe is not None or bool(self._wake_host) or self._wake_hists[1].count > 0
-
-    def _measured_host_stalls(self) -> int | None:
-        """The stalls the host owed, or ``None`` where wakes are not split."""
-        return self._host_stalls if self._wake_split_measured() else None
-
-    def _loop_stalled(self, expirations: int, now: int, armed_early_ns: int = 0) -> None:
-        """Count and log a stalled wake, and say whose it was where the split is measured.
-
-        The first tick of this wake was due at ``first``; the wake came ``now - first``
-        after it. Its host part is the timer's expiry (``armed_early_ns`` before the
-        tick with a precision wake) to the selector's return, as for any wake (see
-        ``_congestion``); the stall is the host's when that part is at least half of it
-        (the process slept through the expiry), else the loop's (it was busy).
-        """
-        first = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
-        blocked = now - first
-        self._stalls += 1
-        probe = self._probe
-        parts = None
-        if probe is not None and blocked >= 0:
-            expiry = first - armed_early_ns
-            host = split_wake(now - expiry, expiry, probe.call_ns, probe.return_ns)
-            parts = (host, now - expiry - host)
-            if host >= parts[1]:
-                self._host_stalls += 1
-        self._events.loop_stalled(blocked, expirations - 1, self._stalls, parts)
 
     def _emit(self, record: CycleRecord) -> None:
         if self._log_cycles:
@@ -295,9 +217,9 @@ class Upkeep:
         (``TaskTelemetry.fold_piece``), each task in turn until it has no piece's worth
         left. Less than a piece waits for more (a query folds it all).
         """
-        if len(self._wake_late) >= _WAKE_PIECE:
-            self._fold_wakes(_WAKE_PIECE)
-        elif len(self._journal) > 2 * _JOURNAL_KEEP and self._trim_journal():
+        if len(self._wakes.late) >= _WAKE_PIECE:
+            self._wakes.fold(_WAKE_PIECE)
+        elif len(self._wakes.journal) > 2 * _JOURNAL_KEEP and self._trim_journal():
             pass  # (a trim that dropped nothing queued the tasks that hold it back)
         elif self._lead is not None and len(self._lead.spins) >= _WAKE_PIECE:
             self._lead.fold(_WAKE_PIECE)

@@ -40,11 +40,11 @@ from collections.abc import Callable
 from types import TracebackType
 from typing import Literal
 
-from .._core._task import to_ns
 from .._exceptions import ConfigurationError, SchedulerStateError
 from .._record._stats import TaskStats
 from .._runner import loop_factory
 from .._scheduler import Scheduler, SchedulerState
+from .._units import to_ns
 
 __all__ = ["ThreadRun", "run_in_thread", "start_dispatch"]
 

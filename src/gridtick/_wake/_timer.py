@@ -57,6 +57,7 @@ __all__ = [
     "ClockedMaster",
     "MasterTimer",
     "RealtimeTimerFdMaster",
+    "RelativeTimer",
     "TimerFd",
     "TimerFdMaster",
     "check_realtime_timerfd",
@@ -483,3 +484,16 @@ def default_master_timer(now_ns: Callable[[], int] = time.monotonic_ns) -> Maste
     if timerfd_available():
         return TimerFdMaster()
     return CallAtMaster(now_ns)
+
+
+class RelativeTimer:
+    """LEGACY's wake: ``loop.call_at(loop.time() + delay)``, exactly that naive."""
+
+    __slots__ = ("_loop",)
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def call_later(self, delay_ns: int, callback: Callable[[], None]) -> asyncio.TimerHandle:
+        loop = self._loop
+        return loop.call_at(loop.time() + delay_ns / 1e9, callback)

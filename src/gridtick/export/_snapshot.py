@@ -216,7 +216,15 @@ def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) ->
     extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
     return Snapshot(
-        sched.name, tasks, sched._stalls, 0, took, cpu, took, extra, sched._measured_host_stalls()
+        sched.name,
+        tasks,
+        sched._wakes.stalls,
+        0,
+        took,
+        cpu,
+        took,
+        extra,
+        sched._wakes.measured_host_stalls(),
     )
 
 
@@ -328,13 +336,13 @@ class _Taker:
             result = Snapshot(
                 sched.name,
                 self.done,
-                sched._stalls,
+                sched._wakes.stalls,
                 self.slices,
                 self.longest,
                 self.longest_cpu,
                 took,
                 self.extra,
-                sched._measured_host_stalls(),
+                sched._wakes.measured_host_stalls(),
             )
             _settle(answer.set_result, result)
 

@@ -37,7 +37,7 @@ from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection
 from typing import Any, TypeVar
 
-from ..._core._task import inspect_callable, to_ns
+from ..._core._task import inspect_callable
 from ..._exceptions import (
     ConfigurationError,
     GridtickError,
@@ -49,6 +49,7 @@ from ..._exceptions import (
 )
 from ..._modes import SchedulerState
 from ..._record._stats import TaskStats
+from ..._units import to_ns
 from ..._wake._realtime import RealtimeError
 from ._stream import StreamMirror
 

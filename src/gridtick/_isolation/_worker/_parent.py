@@ -41,7 +41,6 @@ from typing import Any, Literal
 
 import structlog
 
-from ..._core._task import to_ns
 from ..._exceptions import (
     ConfigurationError,
     GridtickError,
@@ -51,6 +50,7 @@ from ..._exceptions import (
 from ..._record._stats import TaskStats
 from ..._runner import loop_factory
 from ..._scheduler import SchedulerState
+from ..._units import to_ns
 from ..._wake._realtime import RealtimeSettings
 from .._thread import _set_done
 from ._stream import StreamMirror

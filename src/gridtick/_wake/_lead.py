@@ -42,15 +42,12 @@ from collections.abc import Callable
 
 from .._exceptions import ConfigurationError
 from .._record._histogram import Histogram
-from .._wake._congestion import split_wake
-from ._dispatch import Dispatcher
-from ._task import exact_ns, to_ns
+from .._units import exact_ns, to_ns
 
 __all__ = [
     "LEAD_MIN_NS",
     "PREEMPT_GAP_NS",
     "LeadState",
-    "PrecisionWake",
     "parse_lead",
     "spin_until",
 ]
@@ -163,6 +160,27 @@ class LeadState:
         armed = self.armed_ns
         return abs(lead - armed) > (armed >> 4)
 
+    def spun(self, spin_ns: int, preempted: int, late: bool) -> None:
+        """One precision wake's spin: its length, whether it was preempted, whether the
+        wake came after the grid point despite the lead."""
+        self.spins.append(spin_ns)
+        if preempted:
+            self.preempted += 1
+        if late:
+            self.late_wakes += 1
+
+    def fields(self) -> dict[str, int]:
+        """The lead's figures for ``scheduler_stopped`` and ``cycle_window``."""
+        self.fold()
+        spin = self.spin.summary()
+        return {
+            "lead_ns": self.lead_ns,
+            "spin_mean_ns": spin.mean_ns,
+            "spin_p99_ns": spin.p99_ns,
+            "preempted_spins": self.preempted,
+            "late_wakes": self.late_wakes,
+        }
+
     def fold(self, limit: int | None = None) -> None:
         """Move the buffered spins into their histogram (the oldest ``limit`` of them)."""
         spins = self.spins
@@ -172,118 +190,3 @@ class LeadState:
             else:
                 spins, self.spins = spins[:limit], spins[limit:]
             self.spin.record_many(spins)
-
-
-class PrecisionWake(Dispatcher):
-    """The wake callback with a lead (see the module docstring)."""
-
-    _lead: LeadState | None
-
-    def _wake_callback(self) -> Callable[[], None]:
-        return self._on_wake if self._lead is None else self._on_wake_lead
-
-    def _armed_first(self, first_ns: int) -> int:
-        """The armed time of grid point ``first_ns`` (base period set), recording the lead."""
-        lead = self._lead
-        if lead is None:
-            return first_ns
-        lead.armed_ns = lead.for_base(self._base_ns)
-        return first_ns - lead.armed_ns
-
-    def _on_wake_lead(self) -> None:
-        lead = self._lead
-        base = self._base_ns
-        if lead is None or not base or not lead.armed_ns:
-            self._on_wake()  # no grid (one shot at the end): as without a lead
-            return
-        try:
-            expirations = self._drain()
-            if not expirations:
-                return
-            woke = now = self._now()
-            ticks = self._ticks
-            target = self._tick_origin_ns + (ticks + expirations) * base
-            preempted = 0
-            at = now
-            if now < target:
-                # The one spin of this wake runs in the first phase that starts, after
-                # its set-up and just before its first run (see _start_phase); the
-                # phases are chosen for the grid point, which no run starts before.
-                self._spun, self._spin_to, at = (now, 0), target, target
-            if at < self._end_ns:
-                for group in self._grid_groups:
-                    if not group.open:
-                        self._start_phase(group, at)
-            else:
-                self._serve(self._grid_groups, at)
-            if at != now:
-                self._spin_to = 0  # if no phase started: nothing was due, nothing to spin for
-                now, preempted = self._spun
-            self._ticks = ticks + expirations
-            # Accounting, after the runs started.
-            first_point = self._tick_origin_ns + (ticks + 1) * base
-            armed = first_point - lead.armed_ns
-            late_armed = woke - armed  # the timer's own lateness
-            lead.spins.append(now - woke)
-            if preempted:
-                lead.preempted += 1
-            if woke > target:
-                lead.late_wakes += 1
-            probe = self._probe
-            if probe is not None:
-                late = now - first_point  # what the tasks see
-                if late_armed >= 0:
-                    # The host part against the armed time; the loop part is what
-                    # remains of the timer's lateness (see _congestion).
-                    host = split_wake(late_armed, armed, probe.call_ns, probe.return_ns)
-                    self._wake_late.append(late if late > 0 else 0)
-                    self._wake_host.append(host)
-                    self._wake_loop.append(late_armed - host)
-                    # the tick's parts for its tasks' runs, which take at most their own
-                    # lateness of them (the spin absorbed the rest; see _congestion)
-                    if expirations == 1:
-                        self._journal.add(first_point, host, late_armed - host)
-                    else:
-                        self._journal_merged(first_point, expirations, now, probe)
-                    if late_armed - host > host and late_armed - host >= self._congestion_ns:
-                        self._loop_congested(late_armed, host)
-            elif woke >= armed:
-                late = now - first_point  # below 0 only in a wake with nothing due (no spin)
-                self._wake_late.append(late if late > 0 else 0)
-            if len(lead.spins) >= 256 and not self._fold_scheduled:
-                self._fold_scheduled = True
-                self._call_soon(self._fold)
-            if expirations > 1 or (self._stall_ns and woke - target > self._stall_ns):
-                # before a re-arm resets the count
-                self._loop_stalled(expirations, now, lead.armed_ns)
-            if lead.auto and lead.learn(late_armed) and self._timer is not None:
-                self._rearm_lead(target + base)
-            if self._postponed:  # background work that waited for this wake's runs
-                self._call_soon(self._run_postponed)
-        except Exception as exc:
-            self._fail(exc)
-
-    def _lead_fields(self) -> dict[str, int]:
-        """The lead's figures for ``scheduler_stopped`` and ``cycle_window`` (none without)."""
-        lead = self._lead
-        if lead is None:
-            return {}
-        lead.fold()
-        spin = lead.spin.summary()
-        return {
-            "lead_ns": lead.lead_ns,
-            "spin_mean_ns": spin.mean_ns,
-            "spin_p99_ns": spin.p99_ns,
-            "preempted_spins": lead.preempted,
-            "late_wakes": lead.late_wakes,
-        }
-
-    def _rearm_lead(self, next_point: int) -> None:
-        """Arm the timer with the lead learnt, from grid point ``next_point`` on."""
-        lead = self._lead
-        timer = self._timer
-        assert lead is not None and timer is not None
-        lead.armed_ns = lead.lead_ns
-        base = self._base_ns
-        self._tick_origin_ns, self._ticks = next_point - base, 0
-        timer.rearm(next_point - lead.armed_ns, base)
