@@ -155,7 +155,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
         setattr(owner, attr, timed_upkeep)
 
     sched._fold = timed_fold  # type: ignore[method-assign,assignment]
-    telemetry = type(sched._by_name["tick"].telemetry)
+    telemetry = type(sched._tasks.by_name["tick"].telemetry)
     # the background fold's pieces (fold_some outside a query in a tree before the pieces,
     # else Upkeep._fold_piece) and their parts; each with the room it had at its start
     in_piece = [False]

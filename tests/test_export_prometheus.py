@@ -253,14 +253,14 @@ async def test_snapshot_leaves_pending_values_to_the_loop() -> None:
     vt = VirtualTime(wake_latency_ns=latency)
     sched, seen = await started(vt)
     await vt.advance(500 * P)
-    fast = sched._by_name["fast"].telemetry
+    fast = sched._tasks.by_name["fast"].telemetry
     assert fast._lat or fast._starts  # piled up below a histogram batch
-    before = {n: t.telemetry.lateness.counts() for n, t in sched._by_name.items()}
-    waiting = {n: t.telemetry.pending for n, t in sched._by_name.items()}
+    before = {n: t.telemetry.lateness.counts() for n, t in sched._tasks.by_name.items()}
+    waiting = {n: t.telemetry.pending for n, t in sched._tasks.by_name.items()}
     there = await asyncio.to_thread(take_snapshot, sched, budget_ns=0)
     assert there.slices == len(there.tasks)
-    assert {n: t.telemetry.lateness.counts() for n, t in sched._by_name.items()} == before
-    assert {n: t.telemetry.pending for n, t in sched._by_name.items()} == waiting
+    assert {n: t.telemetry.lateness.counts() for n, t in sched._tasks.by_name.items()} == before
+    assert {n: t.telemetry.pending for n, t in sched._tasks.by_name.items()} == waiting
     counts = {t.name: sum(t.lateness.counts.values()) for t in there.tasks}
     stats = sched.stats()
     assert counts == {name: s.lateness.count for name, s in stats.items()}
@@ -416,7 +416,7 @@ async def test_pending_values_only_grow_until_a_histogram_takes_them() -> None:
     vt = VirtualTime(wake_latency_ns=latency)
     sched, _ = await started(vt)
     await vt.advance(100 * P)
-    tel = sched._by_name["slow"].telemetry
+    tel = sched._tasks.by_name["slow"].telemetry
     tel.fold_piece()  # the buffered runs accounted, no histogram filled (below a piece)
     pending, before, counts = tel._exe, list(tel._exe), tel.exec_time.counts()
     await vt.advance(30 * P)

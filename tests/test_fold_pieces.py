@@ -173,7 +173,7 @@ async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task
     async def stream() -> None:
         while True:
             await vt.sleep(100 * P)
-            sched._by_name["tick"].telemetry.fold()
+            sched._tasks.by_name["tick"].telemetry.fold()
             longest[0] = max(longest[0], len(sched._wakes.journal))
 
     async def watch() -> None:

@@ -141,7 +141,7 @@ async def test_rows_carry_changes_not_the_account() -> None:
     assert len(lateness) + len(second[4][2]) == 600 + len(first[4][2])
     mirror.apply(vt.now_ns(), [second])
     assert mirror.stats() == sched.stats()
-    tel = sched._by_name["t"].telemetry
+    tel = sched._tasks.by_name["t"].telemetry
     tel.tap = [(telemetry_module.TAP_EXEC, [])] * telemetry_module._TAP_MAX  # a full tap
     await vt.advance(300 * MS)
     assert tel.tap is None  # dropped at its next change
@@ -192,7 +192,7 @@ async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
     sched = vt.scheduler(log_window=None)
     sched.add_cyclic(lambda: None, period_ns=MS, name="t")
     run = asyncio.get_running_loop().create_task(sched.run())
-    tel = sched._by_name["t"].telemetry
+    tel = sched._tasks.by_name["t"].telemetry
     most = 0
     for _ in range(30):
         await vt.advance(100 * MS)

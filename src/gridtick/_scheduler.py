@@ -21,16 +21,18 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import functools
 import threading
 from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from ._core._dispatch import Group, no_wake
+from ._core._dispatch import Group, no_wake, use_body
 from ._core._eager import StandIn
 from ._core._lifecycle import StartStop
-from ._core._registration import in_loop_thread
-from ._core._task import Task
+from ._core._live import Future, in_loop_thread
+from ._core._registration import Registry, resolve_trigger
+from ._core._task import Task, resolve_fault_options, resolve_period
 from ._core._timebase import resolve_timebase
 from ._core._wakes import WakeAccount
 from ._due._gcdset import GcdSet
@@ -45,11 +47,14 @@ from ._wake._clock import as_now_ns
 from ._wake._lead import LeadState, parse_lead, spin_until
 from ._wake._realtime import GcIdle, RealtimeSettings
 from ._wake._timer import MasterTimer, RealtimeTimerFdMaster, RelativeTimer
+from ._wake._trigger import Trigger
 
 if TYPE_CHECKING:
     from ._isolation._thread import ThreadRun
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 class Scheduler(StartStop):
@@ -156,13 +161,11 @@ class Scheduler(StartStop):
                 "give at most one of `min_base_period` and `min_base_period_ns` (both were given)"
             )
         if min_base_period_ns is not None:
-            self._min_base_ns = exact_ns(
-                min_base_period_ns, "min_base_period_ns", allow_zero=False
-            )
+            min_base_ns = exact_ns(min_base_period_ns, "min_base_period_ns", allow_zero=False)
         elif min_base_period is not None:
-            self._min_base_ns = to_ns(min_base_period, "min_base_period")
+            min_base_ns = to_ns(min_base_period, "min_base_period")
         else:
-            self._min_base_ns = 100_000
+            min_base_ns = 100_000
         self._mode = mode
         self._now: Callable[[], int] = as_now_ns(clock_arg, "clock")  # type: ignore[assignment]
         self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
@@ -206,18 +209,13 @@ class Scheduler(StartStop):
             self._events.wake_fields = self._lead.fields
 
         self._state = SchedulerState.CREATED
-        self._by_name: dict[str, Task] = {}  # the registry, in registration order
-        self._kind_of: dict[int, tuple[str, int]] = {}
-        self._lock = threading.Lock()
-        self._gcd = GcdSet()
+        self._tasks = Registry(min_base_ns, self._lead)
         self._live_gcd = GcdSet()
-        self._registered = 0
         self._removing: set[Task] = set()
         self._removals = 0
         self._changes = []
         self._changes_lock = threading.Lock()
         self._changes_scheduled = False
-        self._groups: dict[str, Group] = {}
         self._grid_groups: list[Group] = []
         self._loop: Any = None  # the running loop, from run() on
         self._timer: MasterTimer | None = None
@@ -288,16 +286,16 @@ class Scheduler(StartStop):
     @property
     def base_period_ns(self) -> int:
         """The master timer's period: gcd of all periods and non-zero offsets of the set."""
-        return self._gcd.gcd
+        return self._tasks.gcd.gcd
 
     @property
     def min_base_period_ns(self) -> int:
         """The finest base period the task set may reach."""
-        return self._min_base_ns
+        return self._tasks.min_base_ns
 
     @property
     def task_names(self) -> list[str]:
-        return list(self._by_name)
+        return list(self._tasks.by_name)
 
     def stats(self) -> dict[str, TaskStats]:
         """A frozen snapshot of every task's statistics, by task name.
@@ -338,8 +336,255 @@ class Scheduler(StartStop):
 
         return run_in_thread(self, **options)
 
+    # ------------------------------------------------------------------ the task set
+
+    def add_cyclic(
+        self,
+        fn: Callable[..., Any],
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+        name: str | None = None,
+        group: str | None = None,
+        on_fault: str | Callable[..., Any] = "continue",
+        max_faults: int = 3,
+        budget: object = None,
+        budget_ns: int | None = None,
+        on_overrun: str = "continue",
+    ) -> Callable[..., Any]:
+        """Register ``fn`` to run every period on the grid; returns ``fn``.
+
+        ``period``/``offset`` are seconds (int, float), ``timedelta`` or text
+        with a unit (``"20ms"``, ``"250us"``, exact);
+        ``period_ns``/``offset_ns`` exact ints. Exactly one period form, at most
+        one offset form (default 0, ``0 <= offset < period``). ``fn`` is an
+        ``async def`` or a plain function (run inline in the dispatch pass),
+        taking no argument or one ``gridtick.Cycle``.
+
+        Faults (the body raised): ``on_fault="continue"`` records and logs them
+        and keeps the task on its grid; ``"disable"`` takes it out of service
+        after ``max_faults`` consecutive faults (its slots count as skipped until
+        ``clear_fault``); ``"stop"`` stops the scheduler, whose ``run()`` then
+        raises ``TaskFailedError``; a function runs as the fault handler in the
+        task's place, on its grid, from the first fault until ``clear_fault``.
+
+        Overruns: a run longer than ``budget`` (default: the period) is counted
+        and logged as an overrun. ``on_overrun="cancel"`` cancels a suspended
+        run once it has outlived its budget (or, without one, its next slot);
+        CPU-bound code cannot be preempted: see ``loop_stalled``.
+
+        On a running scheduler the task starts at the first slot of its lattice
+        strictly after now (the scheduler's epoch is kept), and runs in a copy of
+        the caller's context. From another thread it joins at the loop's next
+        iteration.
+        """
+        lattice = resolve_period(period, period_ns, offset, offset_ns)
+        faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
+        tasks = self._tasks
+        with tasks.lock:
+            running = self._check_open()
+            argument = "period_ns" if period is None else "period"
+            task = tasks.new_task(fn, name, group, "cyclic", lattice, faults, argument)
+            tasks.register(task, "cyclic", running)
+        if running:
+            self._on_loop(self._join_live, task)
+        return fn
+
+    def cyclic(self, **options: Any) -> Callable[[F], F]:
+        """Decorator form of ``add_cyclic``; takes the same keyword arguments."""
+
+        def register(fn: F) -> F:
+            self.add_cyclic(fn, **options)
+            return fn
+
+        return register
+
+    def add_event(
+        self,
+        fn: Callable[..., Any],
+        trigger: object,
+        *,
+        name: str | None = None,
+        group: str | None = None,
+        on_fault: str | Callable[..., Any] = "continue",
+        max_faults: int = 3,
+        budget: object = None,
+        budget_ns: int | None = None,
+        on_overrun: str = "continue",
+    ) -> Callable[..., Any]:
+        """Register ``fn`` to run when ``trigger`` fires; returns ``fn``.
+
+        ``trigger`` is a ``gridtick.Trigger``, an int file descriptor or an
+        object with ``fileno()`` (readable = fire; the fd is not watched again
+        until the task has run, so the task should read it). The fault and
+        overrun options are those of ``add_cyclic`` (an event task has no
+        period: without a ``budget`` it never overruns). On a running
+        scheduler it is watched from the loop's next iteration on.
+        """
+        faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
+        fd = resolve_trigger(trigger)
+        tasks = self._tasks
+        with tasks.lock:
+            running = self._check_open()
+            task = tasks.new_task(fn, name, group, "event", (0, 0), faults, "period")
+            if isinstance(trigger, Trigger):
+                task.triggers.append(trigger)
+                trigger._attach(self, task)
+            else:
+                task.fd = fd
+            tasks.register(task, "event", running)
+        if running:
+            self._on_loop(self._join_live, task)
+        return fn
+
+    def event(self, trigger: object, **options: Any) -> Callable[[F], F]:
+        """Decorator form of ``add_event``; takes the same keyword arguments."""
+
+        def register(fn: F) -> F:
+            self.add_event(fn, trigger, **options)
+            return fn
+
+        return register
+
+    def clear_fault(self, name: str) -> None:
+        """Return a faulted or disabled task to service (its own body, from its next slot)."""
+        task = self._tasks.lookup(name)
+        loop = self._loop
+        if loop is not None and not in_loop_thread(loop):
+            loop.call_soon_threadsafe(self.clear_fault, name)
+            return
+        if task.fault_state is None:
+            return
+        task.fault_state, task.consecutive_faults = None, 0
+        task.disabled = task.pending_skips > 0  # the next run still reports them
+        use_body(task, task.body)
+        self._events.defer("info", "fault_cleared", {"task": task.name})
+
+    # -- changes
+
+    def remove(self, name: str, *, cancel: bool = False) -> Future:
+        """Take the task out; returns a future of its final ``TaskStats``.
+
+        From the moment this returns the task is never submitted again. A run
+        in flight finishes (with ``cancel=True`` it is cancelled, which is not
+        counted as a fault); the future resolves once it is accounted. The name
+        is free at once: a task added under it is a new task, with fresh
+        statistics. In the loop's thread (or in any running loop before the
+        scheduler runs) the future is an ``asyncio.Future``; from any other
+        thread a ``concurrent.futures.Future``.
+        """
+        tasks = self._tasks
+        with tasks.lock:
+            running = self._check_open()
+            task = tasks.lookup(name)
+            tasks.unregister(task)
+            task.removed = task.held = task.disabled = True
+        future = self._new_future()
+        if not running:
+            self._drop_unstarted(task)
+            future.set_result(self._task_stats(task))
+        elif not self._on_loop(self._leave_live, task, bool(cancel), [future]):
+            future.set_result(self._task_stats(task))  # the loop is gone: the account is final
+        return future
+
+    def pause(self, name: str) -> None:
+        """Stop submitting the task; its missed slots count as ``paused_slots``.
+
+        A no-op for a paused task. Applied at the loop's next iteration when
+        called from another thread.
+        """
+        with self._tasks.lock:
+            running = self._check_open()
+            task = self._tasks.lookup(name)
+            if not running:
+                task.paused = task.held = task.disabled = True  # paused from the start
+                return
+        self._on_loop(self._pause_live, task)
+
+    def resume(self, name: str) -> None:
+        """Submit the task again from its next slot after now (phase kept, never a burst).
+
+        A no-op for a task that is not paused.
+        """
+        with self._tasks.lock:
+            running = self._check_open()
+            task = self._tasks.lookup(name)
+            if not running:
+                if task.paused:
+                    task.paused = task.held = False
+                    task.disabled = task.fault_state == "disabled"
+                return
+        self._on_loop(self._resume_live, task)
+
+    def reschedule(
+        self,
+        name: str,
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+    ) -> None:
+        """Move a cyclic task to a new lattice on the same epoch, after its current slot.
+
+        The task runs from the first slot of its new lattice strictly after now
+        (after its run in flight, if one is). An omitted period keeps the
+        current one; an omitted offset keeps the current one if it fits the
+        new period. A paused task stays paused. Telemetry starts a new segment:
+        lateness, jitter and drift of the old lattice are not mixed into the
+        new one; the counts go on. The lattice the task already has (the same
+        period and offset, or those of a change still on its way to the loop)
+        is no change: no new segment, no ``task_rescheduled`` event.
+        """
+        with self._tasks.lock:
+            running = self._check_open()
+            task = self._tasks.lookup(name)
+            lattice = self._tasks.retime(task, period, period_ns, offset, offset_ns)
+            if lattice is None:
+                return  # the lattice it has (or is about to get): nothing to re-time
+            p, o = lattice
+            if not running:
+                task.period_ns, task.offset_ns = p, o
+                task.telemetry.period_ns = p
+                task.telemetry.overrun_ns = task.budget_ns or p
+                return
+        self._on_loop(self._retime_live, task, p, o)
+
+    def _check_open(self) -> bool:
+        """Whether the scheduler runs (changes go to the loop); raises if it is over."""
+        state = self._state
+        if state is SchedulerState.RUNNING:
+            return True
+        if state is SchedulerState.CREATED:
+            return False
+        raise SchedulerStateError(
+            "tasks can only be changed while the scheduler is created or running "
+            f"(state is {state.value})"
+        )
+
+    def _new_future(self) -> Future:
+        """An asyncio future on the loop we are in; a concurrent one in any other thread."""
+        loop = self._loop
+        if loop is None:
+            try:
+                loop = asyncio.get_running_loop()
+            except RuntimeError:
+                return concurrent.futures.Future()
+        elif not in_loop_thread(loop):
+            return concurrent.futures.Future()
+        future: asyncio.Future[Any] = loop.create_future()
+        return future
+
+    def _drop_unstarted(self, task: Task) -> None:
+        """A task removed before the scheduler ran: out of its group and its triggers."""
+        task.group.cyclic.pop(task.grid_index, None)
+        for trigger in task.triggers:
+            trigger._detach(self, task)
+
     def _task_list(self) -> list[Task]:
-        return list(self._by_name.values())  # a copy: another thread may change the set
+        return self._tasks.tasks()
 
     def __repr__(self) -> str:
         tasks = self._task_list()
@@ -377,7 +622,7 @@ class Scheduler(StartStop):
         self._stopped = loop.create_future()
         cancelled = False
         try:
-            with self._lock:  # a task added from another thread now joins at start or live
+            with self._tasks.lock:  # a task added from another thread now joins at start or live
                 self._state = SchedulerState.RUNNING
                 self._start(loop, duration_value)
             if self._started is not None and not self._started.done():

@@ -292,7 +292,7 @@ class Dispatcher(Upkeep):
         if self._state is not SchedulerState.RUNNING:
             return
         now = self._now()
-        for group in self._groups.values():  # event tasks stay in their groups in LEGACY too
+        for group in self._tasks.groups.values():  # event tasks stay in their groups in LEGACY too
             if group.pending and not group.open:
                 self._start_phase(group, now)
 

@@ -22,13 +22,12 @@ from .._record._log import FOREVER
 from .._wake._congestion import SelectProbe
 from ._dispatch import Group, no_wake
 from ._live import _NEVER_NS
-from ._registration import TaskSet
 from ._timebase import ClockSteps
 
 __all__ = ["StartStop"]
 
 
-class StartStop(TaskSet, ClockSteps):
+class StartStop(ClockSteps):
     """The scheduler's start-up and shut-down (see the module docstring)."""
 
     _default_clock: bool  # no clock injected: the selector can be probed on ours
@@ -40,7 +39,7 @@ class StartStop(TaskSet, ClockSteps):
         self._realtime.apply()
         if self._gc_idle is not None:
             self._gc_idle.start()
-        self._base_ns = base = self._gcd.gcd  # base_period_ns
+        self._base_ns = base = self._tasks.gcd.gcd  # base_period_ns
         # a quarter of the base period per fold slice, within [50 µs, 1 ms]
         self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
         wakes = self._wakes
@@ -74,7 +73,7 @@ class StartStop(TaskSet, ClockSteps):
             if wakes.probe is not None and not legacy:
                 task.telemetry.journal = wakes.journal
         self._want_records = self._on_cycle is not None or self._log_cycles
-        for group in self._groups.values():
+        for group in self._tasks.groups.values():
             cyclic = list(group.cyclic.values())  # in registration order
             group.cyclic = dict(enumerate(cyclic))  # by grid index from now on
             for i, task in enumerate(cyclic):
@@ -97,7 +96,7 @@ class StartStop(TaskSet, ClockSteps):
                 self._grid_groups.append(group)
         self._relative = self._relative_factory(loop)  # LEGACY's wakes, overrun cancels
         if legacy:
-            for group in list(self._groups.values()):
+            for group in list(self._tasks.groups.values()):
                 for task in group.cyclic.values():
                     task.group = Group(f"legacy:{task.name}", legacy=True)
                     task.group.cyclic[0] = task
@@ -184,7 +183,7 @@ class StartStop(TaskSet, ClockSteps):
             self._account_pending_skips()
             self._flush_windows()
             self._flush_log()
-            with self._lock:
+            with self._tasks.lock:
                 if self._state is not SchedulerState.FAILED:
                     self._state = SchedulerState.CLOSED
             tasks = self._task_list()

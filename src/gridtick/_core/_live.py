@@ -90,8 +90,6 @@ class LiveSet(Dispatcher):
 
     _live_gcd: GcdSet  # periods and non-zero offsets of the tasks on the loop's grids
     _removals: int  # since the tables were last shrunk
-    _lock: threading.Lock  # the registry's: names, kinds, the base period of the set
-    _gcd: GcdSet  # periods and non-zero offsets of every registered cyclic task
     _removing: set[Task]  # removed, their futures not resolved yet
     # changes from a pass or another thread, applied in one batch (see _apply_changes)
     _changes: list[tuple[Callable[..., None], tuple[Any, ...]]]
@@ -170,7 +168,7 @@ class LiveSet(Dispatcher):
     def _join_live(self, task: Task) -> None:
         if self._state is not SchedulerState.RUNNING:
             return  # stopped meanwhile: registered, never runs
-        group = self._groups.setdefault(task.group.name, task.group)
+        group = self._tasks.groups.setdefault(task.group.name, task.group)
         task.group = group
         task.telemetry.on_full = self._fold_soon
         task.telemetry.on_anomaly = self._on_telemetry_anomaly
@@ -268,19 +266,16 @@ class LiveSet(Dispatcher):
             future.set_result(self._task_stats(task))
         self._events.forget(task.name)
         self._removals += 1
-        if self._removals >= 1024 and self._removals >= len(self._by_name):
+        if self._removals >= 1024 and self._removals >= len(self._tasks.by_name):
             self._shrink()
 
     def _shrink(self) -> None:
         """After many removals: copy the tables, so memory returns to what the set needs."""
         self._removals = 0
-        with self._lock:
-            self._by_name = dict(self._by_name)
-            self._kind_of = dict(self._kind_of)
-            self._gcd.shrink()
+        self._tasks.shrink()
         self._live_gcd.shrink()
         self._events.shrink()
-        for group in self._groups.values():
+        for group in self._tasks.groups.values():
             group.cyclic = dict(group.cyclic)
             if group.grid is not None:
                 group.grid.shrink()

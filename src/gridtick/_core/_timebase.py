@@ -183,7 +183,7 @@ class ClockSteps(LiveSet):
                 if grid is not None:
                     skipped += grid.skip_through(at)
         in_flight = 0
-        for task in [*self._by_name.values(), *self._removing]:
+        for task in [*self._tasks.by_name.values(), *self._removing]:
             if task.run_task is not None:  # its end moves back by the step (see _finish_stepped)
                 self._stepped_runs[task] = self._stepped_runs.get(task, 0) + step
                 in_flight += 1

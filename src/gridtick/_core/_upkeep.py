@@ -42,6 +42,7 @@ if TYPE_CHECKING:
     from .._modes import DispatchMode
     from .._wake._lead import LeadState
     from ._dispatch import Group
+    from ._registration import Registry
     from ._task import Task
     from ._wakes import WakeAccount
 
@@ -98,9 +99,7 @@ class Upkeep:
     _relative_factory: Callable[[asyncio.AbstractEventLoop], Any]
     _events: EventLog
     _state: SchedulerState
-    _by_name: dict[str, Task]
-    _kind_of: dict[int, tuple[str, int]]  # id(fn) -> (kind, tasks with that fn)
-    _groups: dict[str, Group]
+    _tasks: Registry  # the registered tasks (see _registration)
     _grid_groups: list[Group]
     _loop: Any
     _timer: MasterTimer | None
@@ -170,7 +169,7 @@ class Upkeep:
             try:
                 on_cycle(record)
             except Exception as exc:
-                task = self._by_name[record.task]
+                task = self._tasks.by_name[record.task]
                 self._events.anomaly(task.name, "on_cycle_failed", error=repr(exc), exc_info=exc)
 
     def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
@@ -310,7 +309,7 @@ class Upkeep:
     def _flush_windows(self) -> None:
         # At stop: every window summary that is left, at once.
         if self._epoch_ns is not None:
-            self._events.flush_windows(t.telemetry for t in list(self._by_name.values()))
+            self._events.flush_windows(t.telemetry for t in list(self._tasks.by_name.values()))
 
     @loop_callback
     def _flush_windows_soon(self, when: str = "soon") -> None:
@@ -339,7 +338,7 @@ class Upkeep:
             cost, last = now - last, now
             return idle() >= max(budget, cost, events.summary_ns)
 
-        telemetries = [t.telemetry for t in list(self._by_name.values())]
+        telemetries = [t.telemetry for t in list(self._tasks.by_name.values())]
         if events.flush_windows_while(telemetries, room, _folded):
             self._postponed.append((self._flush_windows_soon, ("wake",)))
 

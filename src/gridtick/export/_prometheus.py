@@ -232,7 +232,7 @@ class PrometheusCollector:
         runs, rather than in the first scrape (a burst of long-lived objects there would
         set off a garbage collection while the grid runs)."""
         with self._render_lock:
-            for task in list(self._sched._by_name.values()):
+            for task in list(self._sched._tasks.by_name.values()):
                 tel = task.telemetry
                 self._lines_of((task, task.name, task.group.name, tel.period_ns, tel.segment))
 

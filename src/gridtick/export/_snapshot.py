@@ -211,7 +211,7 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
 
 def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) -> Snapshot:
     t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-    everyone = list(sched._by_name.values())
+    everyone = list(sched._tasks.by_name.values())
     tasks = [_task_snapshot(sched, t) for t in everyone] if then is None else []
     extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
@@ -310,7 +310,7 @@ class _Taker:
         try:
             pending = self.pending
             if pending is None:
-                pending = self.pending = list(sched._by_name.values())
+                pending = self.pending = list(sched._tasks.by_name.values())
                 pending.reverse()  # popped from the end: registration order
             room = self.budget
             if self.idle_ns is not None:

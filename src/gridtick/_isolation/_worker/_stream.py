@@ -66,7 +66,7 @@ the pending lateness, jitter and exec-time values."""
 
 def take_row(sched: Scheduler, name: str) -> Row | None:
     """One task's row, on the scheduler's loop (``None``: no such task any more)."""
-    task = sched._by_name.get(name)
+    task = sched._tasks.by_name.get(name)
     if task is None:
         return None
     tel = task.telemetry
