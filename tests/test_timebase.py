@@ -17,7 +17,7 @@ from structlog.testing import capture_logs
 
 import gridtick
 from gridtick import CycleRecord
-from gridtick._core._timebase import WallClock
+from gridtick._wake._timebase import WallClock
 from gridtick._due._grid import GridTimer
 from gridtick.testing import DEFAULT_REALTIME_START_NS, VirtualTime
 

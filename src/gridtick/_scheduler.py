@@ -27,13 +27,13 @@ import threading
 from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from ._core._clock_steps import ClockSteps
 from ._core._dispatch import Group, no_wake, use_body
 from ._core._eager import StandIn
 from ._core._lifecycle import StartStop
 from ._core._live import Future, in_loop_thread
 from ._core._registration import Registry, resolve_trigger
 from ._core._task import Task, resolve_fault_options, resolve_period
-from ._core._timebase import resolve_timebase
 from ._core._wakes import WakeAccount
 from ._due._gcdset import GcdSet
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
@@ -46,6 +46,7 @@ from ._units import exact_ns, to_ns
 from ._wake._clock import as_now_ns
 from ._wake._lead import LeadState, parse_lead, spin_until
 from ._wake._realtime import GcIdle, RealtimeSettings
+from ._wake._timebase import resolve_timebase
 from ._wake._timer import MasterTimer, RealtimeTimerFdMaster, RelativeTimer
 from ._wake._trigger import Trigger
 
@@ -149,7 +150,7 @@ class Scheduler(StartStop):
             raise ConfigurationError(
                 f"`mode` must be a gridtick.DispatchMode (GRID or LEGACY) (got {mode!r})"
             )
-        self._wall, clock_arg, telemetry_clock = resolve_timebase(
+        wall, clock_arg, telemetry_clock = resolve_timebase(
             timebase, mode, clock, telemetry_clock, timer
         )
         if on_cycle is not None and not callable(on_cycle):
@@ -198,11 +199,9 @@ class Scheduler(StartStop):
         self._on_cycle = on_cycle
         self._log_cycles = bool(log_cycles)
         self._timer_factory = timer
-        if self._wall is not None and timer is None:
+        if wall is not None and timer is None:
             self._timer_factory = RealtimeTimerFdMaster
         self._timebase = timebase
-        self._clock_steps = 0
-        self._stepped_runs = {}
         self._relative_factory = relative_timer or RelativeTimer
         self._events = EventLog(logger, name, self._window_ns, self._tnow)
         if self._lead is not None:
@@ -250,6 +249,8 @@ class Scheduler(StartStop):
             else to_ns(congestion_threshold, "congestion_threshold"),
         )
         self._default_clock = clock is None
+        # the realtime timebase's clock steps (none on the monotonic one)
+        self._steps = None if wall is None else ClockSteps(wall, self)
 
     # ------------------------------------------------------------------ public state
 
@@ -281,7 +282,7 @@ class Scheduler(StartStop):
     @property
     def clock_steps(self) -> int:
         """Steps of the realtime clock handled so far (always 0 on the monotonic timebase)."""
-        return self._clock_steps
+        return 0 if self._steps is None else self._steps.count
 
     @property
     def base_period_ns(self) -> int:

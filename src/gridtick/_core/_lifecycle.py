@@ -20,14 +20,14 @@ from .._due._grid import GridTimer
 from .._modes import DispatchMode, SchedulerState
 from .._record._log import FOREVER
 from .._wake._congestion import SelectProbe
+from .._wake._timer import NEVER_NS
 from ._dispatch import Group, no_wake
-from ._live import _NEVER_NS
-from ._timebase import ClockSteps
+from ._live import LiveSet
 
 __all__ = ["StartStop"]
 
 
-class StartStop(ClockSteps):
+class StartStop(LiveSet):
     """The scheduler's start-up and shut-down (see the module docstring)."""
 
     _default_clock: bool  # no clock injected: the selector can be probed on ours
@@ -52,8 +52,9 @@ class StartStop(ClockSteps):
             # an injected clock's own probe, if its timer has one (gridtick.testing's)
             wakes.probe = getattr(timer, "probe", None)
         start = self._now()  # sampled once, before arming, so no tick lands just before a slot
-        realtime = self._wall is not None
-        if realtime:  # anchored on the CLOCK_REALTIME origin (see _timebase)
+        steps = self._steps
+        realtime = steps is not None
+        if realtime:  # anchored on the CLOCK_REALTIME origin (see _wake._timebase)
             epoch, origin = 0, start
         else:
             epoch = origin = -(-start // base) * base if self._align and base else start
@@ -103,8 +104,8 @@ class StartStop(ClockSteps):
                     if not task.paused:
                         self._arm_legacy(task)
 
-        if realtime:
-            self._arm_timebase(timer)
+        if steps is not None:
+            steps.arm(timer)
         self._drain = timer.drain
         # The master timer always runs, so tasks added later only re-arm it (see _live).
         first = (start // base + 1) * base if realtime and base else epoch + base
@@ -114,7 +115,7 @@ class StartStop(ClockSteps):
             timer.start(loop, on_wake, self._armed_first(first), base)
         else:
             self._base_ns = 0
-            timer.start(loop, on_wake, min(self._end_ns, _NEVER_NS), 0)
+            timer.start(loop, on_wake, min(self._end_ns, NEVER_NS), 0)
         for task in tasks:
             if task.fd is not None and not task.paused:
                 loop.add_reader(task.fd, self._on_fd_ready, task)
@@ -201,7 +202,7 @@ class StartStop(ClockSteps):
                     else {"host_stalls": host_stalls}
                 ),
                 congested_wakes=self._wakes.congested,
-                clock_steps=self._clock_steps,
+                clock_steps=0 if self._steps is None else self._steps.count,
                 **({} if self._lead is None else self._lead.fields()),
                 **(
                     {"early_starts": sum(t.telemetry.early_starts() for t in tasks)}

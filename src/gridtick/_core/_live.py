@@ -38,14 +38,12 @@ from .._due._grid import GridTimer
 from .._modes import DispatchMode, SchedulerState
 from .._record._log import FOREVER
 from .._record._stats import TaskStats
-from .._wake._timer import MasterTimer, default_master_timer
+from .._wake._timer import NEVER_NS, MasterTimer, default_master_timer
 from ._dispatch import Dispatcher, Group
 from ._task import Task
 from ._upkeep import loop_callback
 
 __all__ = ["LiveSet", "in_loop_thread"]
-
-_NEVER_NS = 1 << 62  # an absolute expiry no monotonic clock reaches (timerfd accepts it)
 
 Future = asyncio.Future[TaskStats] | concurrent.futures.Future[TaskStats]
 
@@ -443,7 +441,7 @@ class LiveSet(Dispatcher):
         if base:
             first, interval = epoch + (max(now - epoch, 0) // base + 1) * base, base
         else:
-            first, interval = (self._end_ns if self._end_ns < FOREVER else _NEVER_NS), 0
+            first, interval = (self._end_ns if self._end_ns < FOREVER else NEVER_NS), 0
         self._tick_origin_ns, self._ticks = first - base, 0
         timer = self._timer
         rearm = getattr(timer, "rearm", None)

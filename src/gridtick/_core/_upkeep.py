@@ -41,6 +41,7 @@ from ._eager import StandIn
 if TYPE_CHECKING:
     from .._modes import DispatchMode
     from .._wake._lead import LeadState
+    from ._clock_steps import ClockSteps
     from ._dispatch import Group
     from ._registration import Registry
     from ._task import Task
@@ -100,6 +101,7 @@ class Upkeep:
     _events: EventLog
     _state: SchedulerState
     _tasks: Registry  # the registered tasks (see _registration)
+    _steps: ClockSteps | None  # the realtime timebase's clock steps
     _grid_groups: list[Group]
     _loop: Any
     _timer: MasterTimer | None

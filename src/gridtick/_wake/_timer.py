@@ -53,6 +53,7 @@ from typing import Any, Protocol
 from .._exceptions import TimerError
 
 __all__ = [
+    "NEVER_NS",
     "CallAtMaster",
     "ClockedMaster",
     "MasterTimer",
@@ -64,6 +65,10 @@ __all__ = [
     "default_master_timer",
     "timerfd_available",
 ]
+
+NEVER_NS = 1 << 62
+"""An absolute expiry no monotonic clock reaches (timerfd accepts it): a timer armed
+for nothing."""
 
 _BYTEORDER = sys.byteorder
 _read = os.read

@@ -20,7 +20,7 @@ so a timerfd wake always finds its slot due.
 
 The master timer is a ``CLOCK_REALTIME`` timerfd armed with
 ``TFD_TIMER_ABSTIME | TFD_TIMER_CANCEL_ON_SET``; a step makes its read fail
-with ECANCELED, and ``ClockSteps._clock_stepped`` then:
+with ECANCELED, and the scheduler's clock steps (``_core._clock_steps``) then:
 
 1. measures the step: the new offset minus the old (the monotonic reference
    is what makes the size exact; a realtime reading alone cannot tell a step
@@ -51,16 +51,12 @@ time it really took, and its lateness was fixed at its start.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
 from .._exceptions import ConfigurationError
 from .._modes import DispatchMode
-from .._wake._timer import check_realtime_timerfd
-from ._dispatch import Dispatcher
-from ._live import _NEVER_NS, LiveSet
-from ._task import Task
+from ._timer import check_realtime_timerfd
 
-__all__ = ["TIMEBASES", "ClockSteps", "WallClock", "resolve_timebase"]
+__all__ = ["TIMEBASES", "WallClock", "resolve_timebase"]
 
 TIMEBASES = ("monotonic", "realtime")
 
@@ -149,83 +145,3 @@ def resolve_timebase(
     if timer is None:
         check_realtime_timerfd()
     return wall, wall, wall if telemetry_clock is None else telemetry_clock
-
-
-class ClockSteps(LiveSet):
-    """The realtime timebase's step handling (see the module docstring)."""
-
-    _wall: WallClock | None
-    _clock_steps: int
-    _stepped_runs: dict[Task, int]  # runs in flight across a step: the step, to take off the end
-
-    def _arm_timebase(self, timer: Any) -> None:
-        """At start, on the realtime timebase: hook the timer's step report."""
-        if not hasattr(timer, "on_clock_step"):
-            raise ConfigurationError(
-                "`timer` must make a master timer that reports clock steps (an "
-                f"`on_clock_step` attribute) with timebase 'realtime' (got {timer!r})"
-            )
-        timer.on_clock_step = self._clock_stepped
-        # Only here: the monotonic timebase keeps Dispatcher._finish, unwrapped.
-        self._finish = self._finish_stepped  # type: ignore[method-assign]
-
-    def _clock_stepped(self) -> None:
-        """The master timer's read failed with ECANCELED: the realtime clock was stepped."""
-        wall = self._wall
-        assert wall is not None
-        step = wall.remeasure()
-        at = wall.now_ns()
-        self._clock_steps += 1
-        skipped = 0
-        if step > 0:  # forward: the slots jumped over are skipped (counted, never run)
-            for group in self._grid_groups:
-                grid = group.grid
-                if grid is not None:
-                    skipped += grid.skip_through(at)
-        in_flight = 0
-        for task in [*self._tasks.by_name.values(), *self._removing]:
-            if task.run_task is not None:  # its end moves back by the step (see _finish_stepped)
-                self._stepped_runs[task] = self._stepped_runs.get(task, 0) + step
-                in_flight += 1
-        self._rearm_after(at)
-        deadlines = [g.grid.next_deadline_ns() for g in self._grid_groups if g.grid is not None]
-        nxt = min((d for d in deadlines if d is not None), default=None)
-        self._events.defer(
-            "warning",
-            "clock_stepped",
-            {
-                "step_ns": step,
-                "at_ns": at,
-                "monotonic_ns": wall.monotonic_ns(),
-                "slots_skipped": skipped,
-                "runs_in_flight": in_flight,
-                "next_slot_ns": nxt,
-                "clock_steps": self._clock_steps,
-            },
-        )
-
-    def _rearm_after(self, now: int) -> None:
-        """The master timer on the base lattice, from its first boundary after ``now``."""
-        base = self._base_ns
-        timer = self._timer
-        if timer is None:
-            return
-        if base:
-            first = (now // base + 1) * base  # the epoch is 0 on the realtime timebase
-            self._tick_origin_ns, self._ticks = first - base, 0
-            timer.rearm(self._armed_first(first), base)  # a lead follows (see _wake._lead)
-        else:
-            self._tick_origin_ns, self._ticks = now, 0
-            timer.rearm(min(self._end_ns, _NEVER_NS), 0)
-
-    def _finish_stepped(self, task: Task) -> None:
-        """``Dispatcher._finish`` for a run that may have been in flight across a step."""
-        step = self._stepped_runs.pop(task, None)
-        if step is None:
-            Dispatcher._finish(self, task)
-            return
-        task.run_end -= step  # on its start's clock: exec_ns is what it really took
-        group = task.group
-        group.open -= 1
-        if not group.open:
-            self._close_barrier(group, self._tnow())
