@@ -144,7 +144,7 @@ def memory() -> dict[str, float]:
         # What is still to be done after the changes: held changes and queued log events
         # (the 20 000 task_added/task_removed/slot_skipped events of a cycle are written
         # while the grid leaves time, a few seconds at 1 kHz, not at once).
-        return len(sched._changes) + len(sched._events._queue) + len(sched._postponed)
+        return len(sched._changes) + len(sched._events._queue) + len(sched._background.postponed)
 
     async def settle(sched: Any) -> tuple[int, float]:
         t0 = time.monotonic()

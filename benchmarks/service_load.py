@@ -127,7 +127,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
         _worker_child.take_row = timed(take_row)  # type: ignore[attr-defined]
     elif stats_of is not None:
         sched._stats_of = timed(stats_of)  # type: ignore[attr-defined]
-    fold = sched._fold
+    fold = sched._background.fold
 
     def timed_fold(*args: Any) -> None:
         t0 = now()
@@ -154,10 +154,10 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
 
         setattr(owner, attr, timed_upkeep)
 
-    sched._fold = timed_fold  # type: ignore[method-assign,assignment]
+    sched._background.fold = timed_fold  # type: ignore[method-assign,assignment]
     telemetry = type(sched._tasks.by_name["tick"].telemetry)
     # the background fold's pieces (fold_some outside a query in a tree before the pieces,
-    # else Upkeep._fold_piece) and their parts; each with the room it had at its start
+    # else Background.fold_piece) and their parts; each with the room it had at its start
     in_piece = [False]
     fold_some = getattr(telemetry, "fold_some", None)
 
@@ -175,7 +175,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
 
     if fold_some is not None:
         telemetry.fold_some = timed_fold_some  # type: ignore[attr-defined]
-    fold_piece = getattr(sched, "_fold_piece", None)
+    fold_piece = getattr(sched._background, "fold_piece", None)
     if fold_piece is not None:  # a tree with bounded pieces: those are the pieces
 
         def timed_fold_piece() -> bool:
@@ -190,7 +190,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
                     pieces.append((t0, now(), room))
                 in_piece[0] = False
 
-        sched._fold_piece = timed_fold_piece  # type: ignore[method-assign]
+        sched._background.fold_piece = timed_fold_piece  # type: ignore[method-assign]
     for part in PARTS:
         real = getattr(telemetry, part)
 
@@ -263,8 +263,8 @@ def _steal_ns() -> int:
 KINDS = ("gc", "snapshot", "send", "fold")
 PARTS = ("_replay", "_split", "_fill_lateness", "_fill_exec", "_fill_jitter")
 """The steps of a background fold piece (``TaskTelemetry.fold_piece``), timed in a trace."""
-UPKEEP_PARTS = ("_wakes.fold", "_trim_journal")
-"""The scheduler's own steps of a background fold (``Upkeep._fold``), timed in a trace."""
+UPKEEP_PARTS = ("_wakes.fold", "_background.trim_journal")
+"""The scheduler's own steps of a background fold (``Background.fold``), timed in a trace."""
 
 
 def _quantiles(ns: list[int]) -> dict[str, int]:

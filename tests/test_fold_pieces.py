@@ -22,7 +22,7 @@ def _slow_pieces(vt: VirtualTime, sched: Any, cost_ns: int) -> list[tuple[int, i
     """Make each fold piece of ``sched`` take ``cost_ns`` of virtual time; record each one
     as ``(room at its start, ticks so far, wakes it took from the buffer)``."""
     pieces: list[tuple[int, int, int]] = []
-    real = sched._fold_piece
+    real = sched._background.fold_piece
 
     def piece() -> bool:
         room, ticks, wakes = sched._idle_ns(), sched._ticks, len(sched._wakes.late)
@@ -32,7 +32,7 @@ def _slow_pieces(vt: VirtualTime, sched: Any, cost_ns: int) -> list[tuple[int, i
             vt.consume(cost_ns)
         return done
 
-    sched._fold_piece = piece
+    sched._background.fold_piece = piece
     return pieces
 
 
@@ -45,7 +45,7 @@ async def test_pieces_start_with_room_and_no_tick_waits() -> None:
     sched.add_cyclic(lambda: None, period_ns=P, name="tick")
     pieces = _slow_pieces(vt, sched, 200_000)
     await vt.run(sched, 3_000 * P, step_ns=100 * P)
-    budget = sched._fold_budget_ns
+    budget = sched._background.budget_ns
     assert budget == 250_000
     assert len(pieces) > 30  # wakes, the journal's trim, the task's replay, split and series
     assert min(room for room, _, _ in pieces) >= budget
@@ -69,7 +69,7 @@ async def test_a_fold_without_room_waits_for_the_next_wake() -> None:
     sched.add_cyclic(lambda: vt.consume(850_000), period_ns=P, name="busy")
     pieces = _slow_pieces(vt, sched, 100_000)
     await vt.run(sched, 2_000 * P, step_ns=100 * P)
-    assert pieces and max(room for room, _, _ in pieces) < sched._fold_budget_ns
+    assert pieces and max(room for room, _, _ in pieces) < sched._background.budget_ns
     ticks = [t for _, t, _ in pieces]
     assert len(set(ticks)) == len(ticks)  # one piece a wake, right after its run
     assert {room for room, _, _ in pieces} == {150_000}  # each right after a run
@@ -187,7 +187,7 @@ async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task
     for watcher in watchers:
         watcher.cancel()
     assert longest[0] <= 2 * 1_024 + 100 and longest[1] <= 256
-    assert min(room for room, _, _ in pieces) >= sched._fold_budget_ns
+    assert min(room for room, _, _ in pieces) >= sched._background.budget_ns
     assert sched.stats()["tick"].skipped_slots == 0 and sched.wake_stats().lateness.max_ns == 7_000
 
 

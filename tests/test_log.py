@@ -130,7 +130,7 @@ async def test_a_summary_folds_the_buffered_runs_in_pieces_first(
     from gridtick._record import _telemetry
 
     vt = VirtualTime(wake_latency_ns=20_000)
-    monkeypatch.setattr(_upkeep.Upkeep, "_fold_soon", lambda self, telemetry: None)
+    monkeypatch.setattr(_upkeep.Background, "fold_soon", lambda self, telemetry: None)
     piece = TaskTelemetry.fold_piece
     pieces: list[int] = []
 

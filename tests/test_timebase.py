@@ -17,8 +17,8 @@ from structlog.testing import capture_logs
 
 import gridtick
 from gridtick import CycleRecord
-from gridtick._wake._timebase import WallClock
 from gridtick._due._grid import GridTimer
+from gridtick._wake._timebase import WallClock
 from gridtick.testing import DEFAULT_REALTIME_START_NS, VirtualTime
 
 P = 10_000_000  # 10 ms

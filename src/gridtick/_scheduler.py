@@ -20,7 +20,6 @@ through them:
 from __future__ import annotations
 
 import asyncio
-import collections
 import concurrent.futures
 import functools
 import threading
@@ -28,19 +27,19 @@ from collections.abc import Callable, Iterable
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from ._core._clock_steps import ClockSteps
-from ._core._dispatch import Group, no_wake, use_body
+from ._core._dispatch import Group, in_loop_thread, no_wake, use_body
 from ._core._eager import StandIn
 from ._core._lifecycle import StartStop
-from ._core._live import Future, in_loop_thread
+from ._core._live import Future
 from ._core._registration import Registry, resolve_trigger
 from ._core._task import Task, resolve_fault_options, resolve_period
+from ._core._upkeep import Background
 from ._core._wakes import WakeAccount
 from ._due._gcdset import GcdSet
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
 from ._modes import DispatchMode, SchedulerState
 from ._record._log import FOREVER, EventLog
 from ._record._stats import TaskStats, WakeStats
-from ._record._telemetry import TaskTelemetry
 from ._records import CycleRecord
 from ._units import exact_ns, to_ns
 from ._wake._clock import as_now_ns
@@ -193,7 +192,7 @@ class Scheduler(StartStop):
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
-        self._gc_idle: GcIdle | None = GcIdle() if gc == "idle" else None
+        gc_idle = GcIdle() if gc == "idle" else None
         self.name = name
         self._align = bool(align)
         self._on_cycle = on_cycle
@@ -236,10 +235,7 @@ class Scheduler(StartStop):
         self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
         self._ticks = 0  # master timer expirations since it was armed
         self._tick_origin_ns = 0
-        self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
-        self._fold_scheduled = False
-        self._postponed = []
-        self._fold_budget_ns = 250_000
+        self._background = Background(self, gc_idle)
         self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
         self._wakes = WakeAccount(
             self._events,
@@ -647,16 +643,7 @@ class Scheduler(StartStop):
 
     def stop(self) -> None:
         """Stop dispatching; idempotent, wakes the loop at once. Safe from any thread."""
-        loop = self._loop
-        if loop is None or self._state is not SchedulerState.RUNNING:
-            return
-        if not in_loop_thread(loop):
-            loop.call_soon_threadsafe(self.stop)
-            return
-        self._state = SchedulerState.STOPPING
-        self._close_wakes()
-        if self._stopped is not None and not self._stopped.done():
-            self._stopped.set_result(None)
+        self._halt()
 
     async def __aenter__(self) -> Scheduler:
         loop = asyncio.get_running_loop()

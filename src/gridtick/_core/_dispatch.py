@@ -30,11 +30,12 @@ import asyncio
 import functools
 import inspect
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .._due._grid import GridTimer
 from .._exceptions import TaskFailedError
 from .._modes import SchedulerState
+from .._record._log import FOREVER
 from ._eager import (
     RUN_DONE,
     StandIn,
@@ -45,10 +46,25 @@ from ._eager import (
     one_run,
 )
 from ._task import Body, Task
-from ._upkeep import Upkeep, loop_callback
+from ._upkeep import loop_callback
 from ._wakes import FOLD_AT
 
-__all__ = ["Dispatcher", "Group", "no_wake", "use_body"]
+if TYPE_CHECKING:
+    import threading
+
+    from .._modes import DispatchMode
+    from .._record._log import EventLog
+    from .._record._telemetry import TaskTelemetry
+    from .._records import CycleRecord
+    from .._wake._lead import LeadState
+    from .._wake._realtime import RealtimeSettings
+    from .._wake._timer import MasterTimer
+    from ._clock_steps import ClockSteps
+    from ._registration import Registry
+    from ._upkeep import Background
+    from ._wakes import WakeAccount
+
+__all__ = ["Dispatcher", "Group", "in_loop_thread", "no_wake", "use_body"]
 
 
 class Group:
@@ -69,6 +85,15 @@ class Group:
         return f"<group {self.name!r} tasks={len(self.cyclic)} open={self.open}>"
 
 
+def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
+    if loop is None:
+        return False
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False
+
+
 def no_wake() -> int:
     return 0
 
@@ -78,8 +103,54 @@ def use_body(task: Task, body: Body) -> None:
     task.drive = None  # the next run drives the new body
 
 
-class Dispatcher(Upkeep):
+class Dispatcher:
     """The dispatch pass: wake → take_due → submit → barrier → close."""
+
+    # The state of the pass and of the layers built on it, set by Scheduler.__init__.
+    name: str
+    _mode: DispatchMode
+    _now: Callable[[], int]
+    _tnow: Callable[[], int]
+    _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
+    _spin_to: int  # the grid point the first phase of a precision wake spins to (0: none)
+    _spun: tuple[int, int]  # what that spin returned, (now, preempted gaps)
+    _one_clock: bool
+    _window_ns: int
+    _stop_timeout: float
+    _realtime: RealtimeSettings
+    _align: bool
+    _on_cycle: Callable[[CycleRecord], object] | None
+    _log_cycles: bool
+    _timer_factory: Callable[[], MasterTimer] | None
+    _relative_factory: Callable[[asyncio.AbstractEventLoop], Any]
+    _events: EventLog
+    _state: SchedulerState
+    _tasks: Registry  # the registered tasks (see _registration)
+    _steps: ClockSteps | None  # the realtime timebase's clock steps
+    _grid_groups: list[Group]
+    _loop: Any
+    _timer: MasterTimer | None
+    _drain: Callable[[], int]
+    _relative: Any
+    _legacy_handles: dict[Task, Any]
+    _stopped: asyncio.Future[None] | None
+    _started: asyncio.Future[None] | None
+    _run_task: asyncio.Task[None] | None
+    _stop_reason: str
+    _epoch_ns: int | None
+    _base_ns: int
+    _end_ns: int
+    _event_wake_scheduled: bool
+    _queued_threadsafe: set[str]
+    _threadsafe_lock: threading.Lock
+    _want_records: bool
+    _failure: TaskFailedError | None
+    _ticks: int  # master timer expirations since it was armed
+    _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
+    _stand_in: StandIn
+    _wakes: WakeAccount  # the master timer's wakes: their figures (see _wakes)
+    _background: Background  # the work off the hot path (see _upkeep)
+    _lead: LeadState | None
 
     # ------------------------------------------------------------------ the wake
 
@@ -112,15 +183,15 @@ class Dispatcher(Upkeep):
                     folds = wakes.split(
                         probe, late, tick, late, tick, expirations, now, self._base_ns
                     )
-                    if folds and not self._fold_scheduled:
-                        self._fold_scheduled = True
-                        self._call_soon(self._fold)
+                    if folds and not self._background.scheduled:
+                        self._background.scheduled = True
+                        self._call_soon(self._background.fold)
             if expirations > 1 or (
                 wakes.stall_ns and now - self._last_tick_ns() > wakes.stall_ns
             ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
                 self._stalled(expirations, now)
-            if self._postponed:  # background work that waited for this wake's runs
-                self._call_soon(self._run_postponed)
+            if self._background.postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._background.run_postponed)
         except Exception as exc:
             self._fail(exc)
 
@@ -179,16 +250,16 @@ class Dispatcher(Upkeep):
                     )
             elif woke >= armed:
                 wakes.late_only(late if late > 0 else 0)
-            if len(lead.spins) >= FOLD_AT and not self._fold_scheduled:
-                self._fold_scheduled = True
-                self._call_soon(self._fold)
+            if len(lead.spins) >= FOLD_AT and not self._background.scheduled:
+                self._background.scheduled = True
+                self._call_soon(self._background.fold)
             if expirations > 1 or (wakes.stall_ns and woke - target > wakes.stall_ns):
                 # before a re-arm resets the count
                 self._stalled(expirations, now, lead.armed_ns)
             if lead.auto and lead.learn(late_armed) and self._timer is not None:
                 self._rearm_lead(target + base)
-            if self._postponed:  # background work that waited for this wake's runs
-                self._call_soon(self._run_postponed)
+            if self._background.postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._background.run_postponed)
         except Exception as exc:
             self._fail(exc)
 
@@ -299,7 +370,40 @@ class Dispatcher(Upkeep):
     # ------------------------------------------------------------------ take_due, submit
 
     def _after_barrier(self, task: Task) -> None:
-        raise NotImplementedError  # the live task set's (see _live)
+        """A removal or re-timing waited for this task's barrier (``LiveSet`` applies it)."""
+
+    def _halt(self) -> None:
+        """Stop dispatching (``Scheduler.stop``): idempotent, from any thread."""
+        loop = self._loop
+        if loop is None or self._state is not SchedulerState.RUNNING:
+            return
+        if not in_loop_thread(loop):
+            loop.call_soon_threadsafe(self._halt)
+            return
+        self._state = SchedulerState.STOPPING
+        self._close_wakes()
+        if self._stopped is not None and not self._stopped.done():
+            self._stopped.set_result(None)
+
+    def _close_wakes(self) -> None:
+        """Remove every wake source from the loop (idempotent)."""
+        timer, self._timer = self._timer, None
+        self._drain = no_wake
+        probe, self._wakes.probe = self._wakes.probe, None
+        if probe is not None:
+            probe.remove()
+        try:
+            if timer is not None:
+                timer.close()
+        finally:
+            for handle in self._legacy_handles.values():
+                handle.cancel()
+            self._legacy_handles.clear()
+            loop = self._loop
+            if loop is not None and not loop.is_closed():
+                for task in self._tasks.tasks():
+                    if task.fd is not None:
+                        loop.remove_reader(task.fd)
 
     def _fail(self, exc: BaseException) -> None:
         """An error in the dispatcher itself (not in a task): stop and raise it from run()."""
@@ -574,12 +678,15 @@ class Dispatcher(Upkeep):
             for task in phase:
                 if task.removal is not None or task.waiting_change is not None:
                     self._after_barrier(task)  # a removal or re-timing that waited for it
-        gc_idle = self._gc_idle
-        if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
-            self._fold_scheduled = True
-            self._call_soon(self._fold)
+        background = self._background
+        gc_idle = background.gc_idle
+        if (
+            background.to_fold or (gc_idle is not None and gc_idle.due())
+        ) and not background.scheduled:
+            background.scheduled = True
+            self._call_soon(background.fold)
         if now_tns >= self._events.next_window_ns and self._events.window_due(now_tns):
-            self._call_soon(self._flush_windows_soon)
+            self._call_soon(background.flush_windows_soon)
         if self._state is not SchedulerState.RUNNING:
             return
         grid = group.grid
@@ -648,7 +755,7 @@ class Dispatcher(Upkeep):
                 )
                 self._failure.__cause__ = exc
                 self._stop_reason = "task_failed"
-                self.stop()
+                self._halt()
         elif policy == "disable":
             if task.consecutive_faults >= task.max_faults:
                 task.fault_state, task.disabled = "disabled", True
@@ -701,4 +808,52 @@ class Dispatcher(Upkeep):
                 self._start_phase(group, at)
         if now >= end:
             self._stop_reason = "duration"
-            self.stop()
+            self._halt()
+
+    # ------------------------------------------------------------------ helpers of the pass
+
+    def _idle_ns(self) -> int:
+        """Time until the master timer's next wake for a grid slot of any group (scheduling
+        clock): the slot itself, or the lead before it with a precision wake."""
+        nearest = FOREVER
+        for group in self._grid_groups:  # one or a few: a loop, no list (it runs per change)
+            grid = group.grid
+            if grid is not None:
+                deadline = grid.next_deadline_ns()
+                if deadline is not None and deadline < nearest:
+                    nearest = deadline
+        if nearest == FOREVER:
+            return FOREVER
+        lead = self._lead
+        return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
+
+    def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
+        assert self._loop is not None
+        self._loop.call_soon(callback, *args)
+
+    def _emit(self, record: CycleRecord) -> None:
+        if self._log_cycles:
+            self._events.defer("debug", "cycle", record._asdict())
+        on_cycle = self._on_cycle
+        if on_cycle is not None:
+            try:
+                on_cycle(record)
+            except Exception as exc:
+                task = self._tasks.by_name[record.task]
+                self._events.anomaly(task.name, "on_cycle_failed", error=repr(exc), exc_info=exc)
+
+    def _on_telemetry_anomaly(
+        self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
+    ) -> None:
+        name = telemetry.name
+        if skipped:
+            self._events.anomaly(name, "slot_skipped", index=index, skipped=skipped, slot=slot)
+        if overrun_ns:
+            self._events.anomaly(
+                name,
+                "task_overrun",
+                index=index,
+                exec_ns=overrun_ns,
+                period_ns=telemetry.period_ns,
+                limit_ns=telemetry.overrun_ns,  # the budget, or the period
+            )

@@ -21,7 +21,7 @@ from .._modes import DispatchMode, SchedulerState
 from .._record._log import FOREVER
 from .._wake._congestion import SelectProbe
 from .._wake._timer import NEVER_NS
-from ._dispatch import Group, no_wake
+from ._dispatch import Group
 from ._live import LiveSet
 
 __all__ = ["StartStop"]
@@ -35,13 +35,13 @@ class StartStop(LiveSet):
     _start_ns: int | None  # the lattice's origin, from the start on
 
     def _start(self, loop: asyncio.AbstractEventLoop, duration: int | None) -> None:
-        self._events.start(lambda: self._call_soon(self._flush_log))
+        self._events.start(lambda: self._call_soon(self._background.flush_log))
         self._realtime.apply()
-        if self._gc_idle is not None:
-            self._gc_idle.start()
+        if self._background.gc_idle is not None:
+            self._background.gc_idle.start()
         self._base_ns = base = self._tasks.gcd.gcd  # base_period_ns
         # a quarter of the base period per fold slice, within [50 µs, 1 ms]
-        self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000)
+        self._background.budget_ns = min(max(base // 4, 50_000), 1_000_000)
         wakes = self._wakes
         if not wakes.congestion_ns:
             wakes.congestion_ns = max(base // 4, 50_000)
@@ -60,11 +60,11 @@ class StartStop(LiveSet):
             epoch = origin = -(-start // base) * base if self._align and base else start
         self._epoch_ns, self._start_ns = epoch, origin
         self._end_ns = FOREVER if duration is None else origin + duration
-        tasks = self._task_list()
+        tasks = self._tasks.tasks()
 
         # One bound method for all: per-task objects made here are what every full
         # garbage collection traverses while the scheduler runs (10 000 tasks: many).
-        on_full, on_anomaly = self._fold_soon, self._on_telemetry_anomaly
+        on_full, on_anomaly = self._background.fold_soon, self._on_telemetry_anomaly
         legacy = self._mode is DispatchMode.LEGACY  # no master-timer ticks to split by
         for task in tasks:
             # Each task runs in its own context, copied from run()'s and kept across runs.
@@ -133,32 +133,12 @@ class StartStop(LiveSet):
             loop=type(loop).__module__.split(".")[0],
         )
 
-    def _close_wakes(self) -> None:
-        """Remove every wake source from the loop (idempotent)."""
-        timer, self._timer = self._timer, None
-        self._drain = no_wake
-        probe, self._wakes.probe = self._wakes.probe, None
-        if probe is not None:
-            probe.remove()
-        try:
-            if timer is not None:
-                timer.close()
-        finally:
-            for handle in self._legacy_handles.values():
-                handle.cancel()
-            self._legacy_handles.clear()
-            loop = self._loop
-            if loop is not None and not loop.is_closed():
-                for task in self._task_list():
-                    if task.fd is not None:
-                        loop.remove_reader(task.fd)
-
     async def _shutdown(self, cancelled: bool) -> None:
         if self._state is SchedulerState.RUNNING:
             self._state = SchedulerState.STOPPING
         self._close_wakes()
-        self._run_postponed()  # changes held back from the grid: applied before the account
-        tasks = [*self._task_list(), *self._removing]
+        self._background.run_postponed()  # changes held back from the grid: applied first
+        tasks = [*self._tasks.tasks(), *self._removing]
         try:
             runs = [t.run_task for t in tasks if t.run_task is not None]
             if runs:
@@ -179,15 +159,15 @@ class StartStop(LiveSet):
             for task in list(self._removing):  # removals whose last run never ended
                 self._removed(task)
             self._realtime.restore()
-            if self._gc_idle is not None:
-                self._gc_idle.stop()
+            if self._background.gc_idle is not None:
+                self._background.gc_idle.stop()
             self._account_pending_skips()
-            self._flush_windows()
-            self._flush_log()
+            self._background.flush_windows()
+            self._background.flush_log()
             with self._tasks.lock:
                 if self._state is not SchedulerState.FAILED:
                     self._state = SchedulerState.CLOSED
-            tasks = self._task_list()
+            tasks = self._tasks.tasks()
             self._events.log.info(  # bound: _start binds it before anything can fail
                 "scheduler_stopped",
                 reason=self._stop_reason if not cancelled else "cancelled",
@@ -224,5 +204,5 @@ class StartStop(LiveSet):
                 for i, task in group.cyclic.items():
                     if task.paused and i in grid:
                         self._account_left(task, *grid.remove(i, now))
-        for task in self._task_list():  # slots skipped while disabled, not yet reported
+        for task in self._tasks.tasks():  # slots skipped while disabled, not yet reported
             self._account_left(task)

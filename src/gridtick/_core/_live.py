@@ -39,22 +39,13 @@ from .._modes import DispatchMode, SchedulerState
 from .._record._log import FOREVER
 from .._record._stats import TaskStats
 from .._wake._timer import NEVER_NS, MasterTimer, default_master_timer
-from ._dispatch import Dispatcher, Group
+from ._dispatch import Dispatcher, Group, in_loop_thread
 from ._task import Task
 from ._upkeep import loop_callback
 
-__all__ = ["LiveSet", "in_loop_thread"]
+__all__ = ["Future", "LiveSet"]
 
 Future = asyncio.Future[TaskStats] | concurrent.futures.Future[TaskStats]
-
-
-def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
-    if loop is None:
-        return False
-    try:
-        return asyncio.get_running_loop() is loop
-    except RuntimeError:
-        return False
 
 
 def _refs(future: object) -> int:
@@ -131,7 +122,7 @@ class LiveSet(Dispatcher):
     def _apply_changes(self, when: str = "soon") -> None:
         """Apply the changes asked for from a pass or another thread: in order, one batch.
 
-        They are background work that yields to the grid (see ``_yield_to_grid``):
+        They are background work that yields to the grid (see ``Background.yield_to_grid``):
         ``"soon"`` (the loop's callback) holds the batch if the next slot is near;
         ``"wake"`` (held, run after the next wake started its runs) applies at least one.
         Then, while the scheduler runs, each further change waits for the next wake if
@@ -139,12 +130,12 @@ class LiveSet(Dispatcher):
         between slots. ``"all"`` (before a change made in the loop's thread) applies
         them all at once, as does the stop.
         """
-        if when == "soon" and self._yield_to_grid(self._apply_changes, ("wake",)):
+        if when == "soon" and self._background.yield_to_grid(self._apply_changes, ("wake",)):
             return  # the whole batch waits for the next wake (it keeps the flag)
         with self._changes_lock:
             changes, self._changes = self._changes, []
             self._changes_scheduled = False
-        budget = self._fold_budget_ns
+        budget = self._background.budget_ns
         last = len(changes) - 1
         for k, (change, args) in enumerate(changes):
             change(*args)
@@ -158,7 +149,7 @@ class LiveSet(Dispatcher):
                     self._changes[:0] = changes[k + 1 :]
                     if not self._changes_scheduled:
                         self._changes_scheduled = True
-                        self._postponed.append((self._apply_changes, ("wake",)))
+                        self._background.postponed.append((self._apply_changes, ("wake",)))
                 return
 
     # -- the changes
@@ -168,7 +159,7 @@ class LiveSet(Dispatcher):
             return  # stopped meanwhile: registered, never runs
         group = self._tasks.groups.setdefault(task.group.name, task.group)
         task.group = group
-        task.telemetry.on_full = self._fold_soon
+        task.telemetry.on_full = self._background.fold_soon
         task.telemetry.on_anomaly = self._on_telemetry_anomaly
         if self._wakes.probe is not None and self._mode is not DispatchMode.LEGACY:  # split
             task.telemetry.journal = self._wakes.journal
@@ -436,7 +427,7 @@ class LiveSet(Dispatcher):
         if base == self._base_ns or self._epoch_ns is None:
             return
         self._base_ns = base
-        self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000) if base else 250_000
+        self._background.budget_ns = min(max(base // 4, 50_000), 1_000_000) if base else 250_000
         epoch, now = self._epoch_ns, self._now()
         if base:
             first, interval = epoch + (max(now - epoch, 0) // base + 1) * base, base

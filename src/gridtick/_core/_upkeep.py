@@ -1,53 +1,41 @@
-"""Off the hot path: telemetry folding, window summaries, log flushing, stall reports.
+"""Off the hot path: telemetry folding, window summaries, log flushing.
 
-The lowest layer of the scheduler (``Upkeep`` → ``Dispatcher`` → ``TaskSet`` →
-``Scheduler``, one file each). It declares the state every layer shares and
-does the work that must never sit inside a phase: buffered wakes and full
-telemetry buffers are folded a bounded piece at a time, where a piece fits
-before the next slot; window summaries are taken in slices between ticks, and
-deferred log events are flushed in idle time.
+``Background`` owns the work that must never sit inside a phase, and its queue:
+buffered wakes and full telemetry buffers are folded a bounded piece at a time, where
+a piece fits before the next slot; window summaries are taken in slices between
+ticks; deferred log events are flushed in idle time; work started too close to a slot
+(live changes too) is held until the next wake has started its runs
+(``yield_to_grid``). It is given the dispatch pass, whose grids say how much room
+there is before the next slot (``Dispatcher._idle_ns``).
 
 Why pieces, as measured on the reference VM (a Worker under FIFO 50 beside a
 loaded aiohttp service, traced; ``docs/benchmarks.md``, "Under load"): one
-``_fold`` used to put the 256 buffered wakes into the three wake histograms at
-once (``_fold_wakes``, 0.36-0.60 ms at a run's median, 1.5 ms at worst) and ran
-past the next expiry 11 times in ten runs. A piece now handles 32 wakes, 256
-journal ticks, 32 spins or 256 runs or values of one task
-(``TaskTelemetry.fold_piece``); one goes per loop pass while ``_idle_ns`` leaves
-a fold budget (so never with a tick overdue), else it is held by
-``_yield_to_grid`` until the next wake has started its runs, and that wake's
-piece goes whatever the room, so folding keeps pace. Traced: pieces p50 89 us,
-p99 664 us. The account is the same however the values are batched.
+fold used to put the 256 buffered wakes into the three wake histograms at
+once (0.36-0.60 ms at a run's median, 1.5 ms at worst) and ran past the next
+expiry 11 times in ten runs. A piece now handles 32 wakes, 256 journal ticks,
+32 spins or 256 runs or values of one task (``TaskTelemetry.fold_piece``); one
+goes per loop pass while ``Dispatcher._idle_ns`` leaves a fold budget (so never
+with a tick overdue), else it is held by ``yield_to_grid`` until the next wake
+has started its runs, and that wake's piece goes whatever the room, so folding
+keeps pace. Traced: pieces p50 89 us, p99 664 us. The account is the same
+however the values are batched.
 """
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import functools
-import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from .._exceptions import TaskFailedError
 from .._modes import SchedulerState
-from .._record._log import FOREVER, EventLog
-from .._record._telemetry import TaskTelemetry
-from .._records import CycleRecord
-from .._wake._realtime import GcIdle, RealtimeSettings
-from .._wake._timer import MasterTimer
-from ._eager import StandIn
 
 if TYPE_CHECKING:
-    from .._modes import DispatchMode
-    from .._wake._lead import LeadState
-    from ._clock_steps import ClockSteps
-    from ._dispatch import Group
-    from ._registration import Registry
-    from ._task import Task
-    from ._wakes import WakeAccount
+    from .._record._telemetry import TaskTelemetry
+    from .._wake._realtime import GcIdle
+    from ._dispatch import Dispatcher
 
-__all__ = ["Upkeep", "loop_callback"]
+__all__ = ["Background", "loop_callback"]
 
 _Method = TypeVar("_Method", bound=Callable[..., None])
 
@@ -68,7 +56,7 @@ def loop_callback(method: _Method) -> _Method:
     """
 
     @functools.wraps(method)
-    def guarded(self: Upkeep, *args: Any) -> None:
+    def guarded(self: Any, *args: Any) -> None:
         try:
             method(self, *args)
         except Exception as exc:
@@ -77,118 +65,32 @@ def loop_callback(method: _Method) -> _Method:
     return guarded  # type: ignore[return-value]
 
 
-class Upkeep:
-    """The scheduler's shared state, and its background work (see the module docstring)."""
+class Background:
+    """The scheduler's background work and its queue (see the module docstring)."""
 
-    # The state, set by Scheduler.__init__ (one object, one place that builds it).
-    name: str
-    _mode: DispatchMode
-    _now: Callable[[], int]
-    _tnow: Callable[[], int]
-    _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
-    _spin_to: int  # the grid point the first phase of a precision wake spins to (0: none)
-    _spun: tuple[int, int]  # what that spin returned, (now, preempted gaps)
-    _one_clock: bool
-    _window_ns: int
-    _stop_timeout: float
-    _realtime: RealtimeSettings
-    _gc_idle: GcIdle | None
-    _align: bool
-    _on_cycle: Callable[[CycleRecord], object] | None
-    _log_cycles: bool
-    _timer_factory: Callable[[], MasterTimer] | None
-    _relative_factory: Callable[[asyncio.AbstractEventLoop], Any]
-    _events: EventLog
-    _state: SchedulerState
-    _tasks: Registry  # the registered tasks (see _registration)
-    _steps: ClockSteps | None  # the realtime timebase's clock steps
-    _grid_groups: list[Group]
-    _loop: Any
-    _timer: MasterTimer | None
-    _drain: Callable[[], int]
-    _relative: Any
-    _legacy_handles: dict[Task, Any]
-    _stopped: asyncio.Future[None] | None
-    _started: asyncio.Future[None] | None
-    _run_task: asyncio.Task[None] | None
-    _stop_reason: str
-    _epoch_ns: int | None
-    _base_ns: int
-    _end_ns: int
-    _event_wake_scheduled: bool
-    _queued_threadsafe: set[str]
-    _threadsafe_lock: threading.Lock
-    _want_records: bool
-    _failure: TaskFailedError | None
-    _ticks: int  # master timer expirations since it was armed
-    _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
-    _to_fold: collections.deque[TaskTelemetry]
-    _fold_scheduled: bool
-    _fold_budget_ns: int
-    _postponed: list[tuple[Callable[..., None], tuple[Any, ...]]]  # see _yield_to_grid
-    _stand_in: StandIn
-    _wakes: WakeAccount  # the master timer's wakes: their figures (see _wakes)
-    _lead: LeadState | None
+    def __init__(self, dispatch: Dispatcher, gc_idle: GcIdle | None) -> None:
+        self._dispatch = dispatch
+        self.gc_idle = gc_idle  # gc="idle": young collections when the loop is idle
+        self.to_fold: collections.deque[TaskTelemetry] = collections.deque()
+        self.scheduled = False  # a call of fold is on its way
+        self.budget_ns = 250_000  # a fold piece's room: a quarter of the base period
+        self.postponed: list[tuple[Callable[..., None], tuple[Any, ...]]] = []
 
-    # Provided by the layers above.
-    def stop(self) -> None:
-        raise NotImplementedError
+    def _fail(self, exc: BaseException) -> None:  # the guard of loop_callback
+        self._dispatch._fail(exc)
 
-    def _fail(self, exc: BaseException) -> None:
-        raise NotImplementedError
-
-    def _close_wakes(self) -> None:
-        raise NotImplementedError
-
-    def _trim_journal(self) -> bool:
-        """Keep the journal short: ticks every task has taken its runs' parts of go.
-
-        A task that lags (a slow one: its runs wait in its buffer for long) is folded
-        soon, in bounded pieces; its ticks stay until then. At most ``_TRIM_PIECE``
-        ticks go at a time (freeing them is what costs); whether any went.
-        """
-        journal = self._wakes.journal
-        horizon = journal.order[-_JOURNAL_KEEP]
-        keep_from = horizon
-        for task in self._task_list():
-            oldest = task.telemetry.split_oldest()
-            if oldest is not None and oldest < horizon:
-                keep_from = min(keep_from, oldest)
-                if task.telemetry not in self._to_fold:
-                    self._fold_soon(task.telemetry)
-        before = len(journal)
-        journal.trim(min(keep_from, journal.order[min(_TRIM_PIECE, before - 1)]))
-        return len(journal) < before
-
-    def _task_list(self) -> list[Task]:
-        raise NotImplementedError
-
-    def _emit(self, record: CycleRecord) -> None:
-        if self._log_cycles:
-            self._events.defer("debug", "cycle", record._asdict())
-        on_cycle = self._on_cycle
-        if on_cycle is not None:
-            try:
-                on_cycle(record)
-            except Exception as exc:
-                task = self._tasks.by_name[record.task]
-                self._events.anomaly(task.name, "on_cycle_failed", error=repr(exc), exc_info=exc)
-
-    def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
-        assert self._loop is not None
-        self._loop.call_soon(callback, *args)
-
-    def _fold_soon(self, telemetry: TaskTelemetry) -> None:
+    def fold_soon(self, telemetry: TaskTelemetry) -> None:
+        d = self._dispatch
         # Full buffers are folded after a phase, a bounded piece at a time, so folding
         # never sits inside a phase and never piles up into one long stall.
-        if telemetry not in self._to_fold:
-            self._to_fold.append(telemetry)
-        if not self._fold_scheduled:
-            self._fold_scheduled = True
-            self._call_soon(self._fold)
+        if telemetry not in self.to_fold:
+            self.to_fold.append(telemetry)
+        if not self.scheduled:
+            self.scheduled = True
+            d._call_soon(self.fold)
 
     @loop_callback
-    def _fold(self, when: str = "soon") -> None:
+    def fold(self, when: str = "soon") -> None:
         """Background folding: one bounded piece per loop pass, started only with room.
 
         A piece (``_fold_piece``) handles a bounded number of values, so it costs a
@@ -200,17 +102,18 @@ class Upkeep:
         wake has started its runs; that wake's piece goes whatever the room, so folding
         keeps pace with a task set that leaves little of it.
         """
-        if when == "soon" and self._yield_to_grid(self._fold, ("wake",)):
+        d = self._dispatch
+        if when == "soon" and self.yield_to_grid(self.fold, ("wake",)):
             return  # still scheduled: the wake hands it back
-        if self._fold_piece():
-            self._call_soon(self._fold)  # still scheduled: the next piece, if any
+        if self.fold_piece():
+            d._call_soon(self.fold)  # still scheduled: the next piece, if any
             return
-        self._fold_scheduled = False
-        gc_idle = self._gc_idle
-        if gc_idle is not None and gc_idle.due() and self._idle_ns() >= self._fold_budget_ns:
+        self.scheduled = False
+        gc_idle = self.gc_idle
+        if gc_idle is not None and gc_idle.due() and d._idle_ns() >= self.budget_ns:
             gc_idle.collect()
 
-    def _fold_piece(self) -> bool:
+    def fold_piece(self) -> bool:
         """One bounded piece of the background fold; False if none was due.
 
         The buffered wakes first (a piece's worth or more), then the journal's trim (if
@@ -218,21 +121,43 @@ class Upkeep:
         (``TaskTelemetry.fold_piece``), each task in turn until it has no piece's worth
         left. Less than a piece waits for more (a query folds it all).
         """
-        if len(self._wakes.late) >= _WAKE_PIECE:
-            self._wakes.fold(_WAKE_PIECE)
-        elif len(self._wakes.journal) > 2 * _JOURNAL_KEEP and self._trim_journal():
+        d = self._dispatch
+        if len(d._wakes.late) >= _WAKE_PIECE:
+            d._wakes.fold(_WAKE_PIECE)
+        elif len(d._wakes.journal) > 2 * _JOURNAL_KEEP and self.trim_journal():
             pass  # (a trim that dropped nothing queued the tasks that hold it back)
-        elif self._lead is not None and len(self._lead.spins) >= _WAKE_PIECE:
-            self._lead.fold(_WAKE_PIECE)
-        elif self._to_fold:
-            telemetry = self._to_fold.popleft()
+        elif d._lead is not None and len(d._lead.spins) >= _WAKE_PIECE:
+            d._lead.fold(_WAKE_PIECE)
+        elif self.to_fold:
+            telemetry = self.to_fold.popleft()
             if telemetry.fold_piece():  # more of it: in turn, after the others
-                self._to_fold.append(telemetry)
+                self.to_fold.append(telemetry)
         else:
             return False
         return True
 
-    def _yield_to_grid(self, job: Callable[..., None], args: tuple[Any, ...]) -> bool:
+    def trim_journal(self) -> bool:
+        """Keep the journal short: ticks every task has taken its runs' parts of go.
+
+        A task that lags (a slow one: its runs wait in its buffer for long) is folded
+        soon, in bounded pieces; its ticks stay until then. At most ``_TRIM_PIECE``
+        ticks go at a time (freeing them is what costs); whether any went.
+        """
+        d = self._dispatch
+        journal = d._wakes.journal
+        horizon = journal.order[-_JOURNAL_KEEP]
+        keep_from = horizon
+        for task in d._tasks.tasks():
+            oldest = task.telemetry.split_oldest()
+            if oldest is not None and oldest < horizon:
+                keep_from = min(keep_from, oldest)
+                if task.telemetry not in self.to_fold:
+                    self.fold_soon(task.telemetry)
+        before = len(journal)
+        journal.trim(min(keep_from, journal.order[min(_TRIM_PIECE, before - 1)]))
+        return len(journal) < before
+
+    def yield_to_grid(self, job: Callable[..., None], args: tuple[Any, ...]) -> bool:
         """Hold background work that would run into the next grid slot: True if held.
 
         Deferred live changes, log flushes and the background fold are loop work the
@@ -242,79 +167,47 @@ class Upkeep:
         hands them back; they then run whatever the time). Held jobs keep their order:
         while any is held, the next one queues behind it.
         """
-        postponed = self._postponed
-        if postponed or (
-            self._state is SchedulerState.RUNNING and self._idle_ns() < self._fold_budget_ns
-        ):
+        d = self._dispatch
+        postponed = self.postponed
+        if postponed or (d._state is SchedulerState.RUNNING and d._idle_ns() < self.budget_ns):
             postponed.append((job, args))
             return True
         return False
 
     @loop_callback
-    def _run_postponed(self) -> None:
+    def run_postponed(self) -> None:
         """Run the background work held by ``_yield_to_grid``, in order."""
-        jobs, self._postponed = self._postponed, []
+        jobs, self.postponed = self.postponed, []
         for job, args in jobs:
             job(*args)
 
-    def _idle_ns(self) -> int:
-        """Time until the master timer's next wake for a grid slot of any group (scheduling
-        clock): the slot itself, or the lead before it with a precision wake."""
-        nearest = FOREVER
-        for group in self._grid_groups:  # one or a few: a loop, no list (it runs per change)
-            grid = group.grid
-            if grid is not None:
-                deadline = grid.next_deadline_ns()
-                if deadline is not None and deadline < nearest:
-                    nearest = deadline
-        if nearest == FOREVER:
-            return FOREVER
-        lead = self._lead
-        return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
-
-    def _on_telemetry_anomaly(
-        self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
-    ) -> None:
-        name = telemetry.name
-        if skipped:
-            self._events.anomaly(name, "slot_skipped", index=index, skipped=skipped, slot=slot)
-        if overrun_ns:
-            self._events.anomaly(
-                name,
-                "task_overrun",
-                index=index,
-                exec_ns=overrun_ns,
-                period_ns=telemetry.period_ns,
-                limit_ns=telemetry.overrun_ns,  # the budget, or the period
-            )
-
-    # ------------------------------------------------------------------ logging, off the hot path
-
     @loop_callback
-    def _flush_log(self, when: str = "soon") -> None:
+    def flush_log(self, when: str = "soon") -> None:
         """Write the queued log events: background work that yields to the grid.
 
         As changes do (see ``LiveSet._apply_changes``): held while the next slot is
         near, then one event after the other while it is not (at least one after a
         wake); at stop, all of them.
         """
-        if self._state is not SchedulerState.RUNNING:
-            self._events.flush()
+        d = self._dispatch
+        if d._state is not SchedulerState.RUNNING:
+            d._events.flush()
             return
-        if when == "soon" and self._yield_to_grid(self._flush_log, ("wake",)):
+        if when == "soon" and self.yield_to_grid(self.flush_log, ("wake",)):
             return
-        budget = self._fold_budget_ns
-        if self._events.flush_while(lambda: self._idle_ns() >= budget):
-            self._postponed.append((self._flush_log, ("wake",)))  # the rest, after the wake
+        budget = self.budget_ns
+        if d._events.flush_while(lambda: d._idle_ns() >= budget):
+            self.postponed.append((self.flush_log, ("wake",)))  # the rest, after the wake
 
     @loop_callback
-    def _flush_windows(self) -> None:
+    def flush_windows(self) -> None:
+        d = self._dispatch
         # At stop: every window summary that is left, at once.
-        if self._epoch_ns is not None:
-            self._events.flush_windows(t.telemetry for t in list(self._tasks.by_name.values()))
+        if d._epoch_ns is not None:
+            d._events.flush_windows(t.telemetry for t in list(d._tasks.by_name.values()))
 
     @loop_callback
-    def _flush_windows_soon(self, when: str = "soon") -> None:
+    def flush_windows_soon(self, when: str = "soon") -> None:
         """Log the window summaries that are due: background work that yields to the grid.
 
         A summary folds what the task has buffered and computes the window's figures:
@@ -327,11 +220,12 @@ class Upkeep:
         step's and the last summary's cost (at least a fold budget); the rest after the
         next wake. No step runs through a tick that had room for it.
         """
-        if self._state is not SchedulerState.RUNNING:
+        d = self._dispatch
+        if d._state is not SchedulerState.RUNNING:
             return  # the final account at stop does what is left
-        if when == "soon" and self._yield_to_grid(self._flush_windows_soon, ("wake",)):
+        if when == "soon" and self.yield_to_grid(self.flush_windows_soon, ("wake",)):
             return
-        budget, tnow, idle, events = self._fold_budget_ns, self._tnow, self._idle_ns, self._events
+        budget, tnow, idle, events = self.budget_ns, d._tnow, d._idle_ns, d._events
         last = tnow()
 
         def room() -> bool:  # asked after each step: the next one's estimated cost
@@ -340,9 +234,9 @@ class Upkeep:
             cost, last = now - last, now
             return idle() >= max(budget, cost, events.summary_ns)
 
-        telemetries = [t.telemetry for t in list(self._tasks.by_name.values())]
+        telemetries = [t.telemetry for t in list(d._tasks.by_name.values())]
         if events.flush_windows_while(telemetries, room, _folded):
-            self._postponed.append((self._flush_windows_soon, ("wake",)))
+            self.postponed.append((self.flush_windows_soon, ("wake",)))
 
 
 def _folded(telemetry: TaskTelemetry) -> bool:

@@ -431,7 +431,7 @@ class TaskTelemetry(TelemetryReports):
     def window_piece(self) -> bool:
         """One bounded piece of what a window summary would fold itself (the buffered runs
         replayed and split, their lateness into its histogram), done now; False when none
-        is left, so that the summary is only its figures (see ``Upkeep._flush_windows_soon``)."""
+        is left, so that the summary is only its figures (``Background.flush_windows_soon``)."""
         if self.fold_piece():
             return True
         if self._lat:  # less than a piece, after the rest was replayed and split

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
-from .._core._live import in_loop_thread
+from .._core._dispatch import in_loop_thread
 from .._record._histogram import Histogram, _bucket_value, _key_and_upper
 from .._record._stats import LinearFit
 
@@ -293,8 +293,8 @@ class _Taker:
         self.extra: list[Any] = []
         self.longest = self.longest_cpu = self.slices = 0
         self.started = time.perf_counter_ns()
-        self.yield_to_grid = getattr(sched, "_yield_to_grid", None)
-        self.idle_ns = getattr(sched, "_idle_ns", None)
+        self.yield_to_grid = sched._background.yield_to_grid
+        self.idle_ns = sched._idle_ns
 
     def step(self, resumed: bool = False) -> None:
         answer = self.answer

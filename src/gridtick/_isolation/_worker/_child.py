@@ -332,8 +332,8 @@ async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
     late in a period). The room is the scheduler's own (``_idle_ns``: to its next
     wake for a slot); when it is too small, or gone because a tick is already
     overdue (the previous piece ran past it and the loop has not served it yet),
-    the piece is held as the scheduler's background work is (``_postponed``, see
-    ``Upkeep._yield_to_grid``) until that wake has started its runs, and the room
+    the piece is held as the scheduler's background work is (``Background.postponed``, see
+    ``Background.yield_to_grid``) until that wake has started its runs, and the room
     is looked at again: after a late wake it can still be too small (a piece of
     1.2 ms let go 0.5 ms after a late wake took the next tick past the one after
     it, a skipped slot). A loop pass alone would not do: the piece would run
@@ -354,7 +354,7 @@ async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
         if sched._idle_ns() >= need:
             return
         held: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        sched._postponed.append((_release, (held,)))
+        sched._background.postponed.append((_release, (held,)))
         await held
 
 
