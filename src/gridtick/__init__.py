@@ -82,8 +82,17 @@ def __getattr__(name: str) -> _typing.Any:
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     value = getattr(_import_module(module, __name__), name)
+    _publish(value)
     globals()[name] = value
     return value
+
+
+def _publish(value: object) -> None:
+    """Say a public name's home is ``gridtick`` (its reprs, tracebacks, pickles), not the
+    private module it is defined in; ``gridtick._exceptions`` does it for its own at once,
+    as an error may be raised before its name is ever looked up here."""
+    if getattr(value, "__module__", "").startswith(__name__ + "."):  # classes, functions
+        value.__module__ = __name__
 
 
 def __dir__() -> list[str]:

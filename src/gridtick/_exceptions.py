@@ -78,3 +78,8 @@ class WorkerFailedError(GridtickError, RuntimeError):
         self.exitcode = exitcode
         if traceback:
             self.add_note(f"Traceback in the worker process:\n{traceback.rstrip()}")
+
+
+for _name in __all__:  # public names: ``gridtick.X`` in reprs and tracebacks (as __init__ does)
+    globals()[_name].__module__ = "gridtick"
+del _name
