@@ -22,6 +22,7 @@ nav:
   - Command line: cli.md
   - API reference: api.md
   - Benchmarks: benchmarks.md
+  - Architecture (contributors): architecture.md
   - Changelog: changelog.md
 
 theme:

@@ -1,20 +1,20 @@
-"""The scheduler: the public façade and its lifecycle.
+"""The scheduler: the public façade, its options, its task-set calls and its lifecycle.
 
-The scheduler is built in layers, one file each, in the order a tick flows
-through them:
+``Scheduler`` parses the options, owns the public state and the lifecycle (run, stop,
+``async with``), checks each task-set call against the registry and hands the rest to
+what it holds (``docs/architecture.md`` has the picture):
 
-* ``_upkeep.Upkeep``: the shared state, and the work that never sits inside
-  a phase (folding telemetry, window summaries, log flushing, stall reports);
-* ``_wake_sources.WakeSources``: the wakes besides the master timer's, LEGACY's
-  relative timer and the event tasks' triggers;
-* ``_dispatch.Dispatcher``: the dispatch pass, wake → take_due → submit →
-  barrier → account, with its barrier and fault semantics;
-* ``_taskset.TaskSet``: registration, and the changes of the task set while
-  the scheduler runs (add, remove, pause, resume, reschedule);
-* ``_startstop.StartStop``: what ``run`` arms before the first tick (grids,
-  timers, readers) and undoes after it, with the final account;
-* ``Scheduler`` (here): options, public state, statistics and the lifecycle
-  (run, stop, ``async with``).
+* ``_core._registration.Registry``: the tasks by name, their kinds and groups, the
+  base period of the set, every check of a registration or a change;
+* ``_core._wakes.WakeAccount``: the master timer's wakes, accounted;
+* ``_core._upkeep.Background``: the work that never sits inside a phase;
+* ``_core._clock_steps.ClockSteps``: the realtime timebase's clock steps (or None);
+* ``_wake._lead.LeadState``: the precision wake's lead (or None).
+
+Three layers of the class itself remain, one file each: ``_core._lifecycle.StartStop``
+(what ``run`` arms before the first tick and undoes after it), ``_core._live.LiveSet``
+(changes applied on the loop between passes) and ``_core._dispatch.Dispatcher`` (the
+dispatch pass, with the state it owns).
 """
 
 from __future__ import annotations

@@ -1,10 +1,16 @@
 """The dispatch pass: one master timer, wake phases, barriers and their accounting.
 
-One place drives: ``_on_wake`` drains the master timer and starts a phase in
-every barrier group whose barrier is closed; ``_start_phase`` asks the group's
-grid which tasks are due, snapshots that set and submits each task once;
-``_close_barrier`` runs when the last of them has finished, records their
-telemetry, and hands anything that came due meanwhile to a fresh phase.
+The file reads in the order a tick flows. The wake: ``_on_wake`` drains the master
+timer and starts a phase in every barrier group whose barrier is closed;
+``_on_wake_lead`` is the same with a lead (the timer fires early, the first run spins
+to the grid point, see ``_wake._lead``); LEGACY's relative timers
+(``_on_legacy_wake``) and the event tasks' fires (``_fire`` ... ``_on_event_wake``) are
+the other wakes. Each accounts its wake after its runs started, in ``WakeAccount``
+(``_wakes``). Then ``_start_phase`` asks the group's grid which tasks are due,
+snapshots that set and submits each task once (``_submit``: the one place a run
+starts, and where a task may be refused its slot); ``_close_barrier`` runs when the
+last of them has finished, records their telemetry, and hands anything that came due
+meanwhile to a fresh phase.
 
 The wake-to-start path is kept short, because code that runs once per
 millisecond runs with cold caches (about 50 ns per bytecode on the reference
@@ -465,7 +471,7 @@ class Dispatcher:
                     task = cyclic[i]
                     drive = task.drive
                     telemetry = task.telemetry
-                    if (
+                    if (  # anything but a steady coroutine run, admission too: _submit
                         drive is None
                         or task.disabled
                         or task.consecutive_faults
@@ -516,6 +522,10 @@ class Dispatcher:
         overrun, nothing to report) goes straight into its telemetry buffer;
         every other run waits in ``group.phase`` to be accounted at the barrier.
         """
+        # Admission: whether this task may start this slot is decided here and only
+        # here. A task that may be refused has ``disabled`` set (the common tick's
+        # inlined loop in _start_phase sends every such task to _submit); a refused
+        # slot returns ``start`` and is counted (pending_skips), never run late.
         if task.disabled:
             if task.held:  # removed (from another thread, not applied yet) or paused
                 if task.removed and task.period_ns:

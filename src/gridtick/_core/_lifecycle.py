@@ -4,8 +4,8 @@
 timebase: the clock's origin), gives every group its grid in registration
 order, arms LEGACY's per-task wakes or the master timer at its first tick,
 watches the event tasks' file descriptors and serves the fires that came
-before the start. ``_close_wakes`` removes every wake source from the loop
-(``stop()`` calls it, idempotent); ``_shutdown`` lets the runs in flight finish
+before the start. ``_shutdown`` (after ``Dispatcher._close_wakes``, which removes
+every wake source from the loop) lets the runs in flight finish
 (cancelling them after ``stop_timeout``), closes open barriers, undoes the
 real-time settings and gives the final account: slots skipped or paused but
 not reported yet, the last windows, ``scheduler_stopped``.

@@ -1,7 +1,7 @@
 """The live task set, on the loop: changes applied between dispatch passes.
 
-``TaskSet`` (the public calls) validates a change in the caller's thread and
-hands it here; ``LiveSet`` applies it on the scheduler's loop, never inside a
+The scheduler's task-set calls validate a change in the caller's thread (against the
+``Registry``) and hand it here; ``LiveSet`` applies it on the scheduler's loop, never inside a
 dispatch pass (a change asked for by a body runs right after its pass), so a
 pass always sees the set it started with. The rules:
 
