@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gridtick import _telemetry as telemetry_module
-from gridtick import _upkeep
-from gridtick._congestion import WakeJournal
-from gridtick._telemetry import TaskTelemetry
+from gridtick._core import _upkeep
+from gridtick._record import _telemetry as telemetry_module
+from gridtick._record._telemetry import TaskTelemetry
+from gridtick._wake._congestion import WakeJournal
 from gridtick.testing import VirtualTime
 
 P = 1_000_000
@@ -22,17 +22,17 @@ def _slow_pieces(vt: VirtualTime, sched: Any, cost_ns: int) -> list[tuple[int, i
     """Make each fold piece of ``sched`` take ``cost_ns`` of virtual time; record each one
     as ``(room at its start, ticks so far, wakes it took from the buffer)``."""
     pieces: list[tuple[int, int, int]] = []
-    real = sched._fold_piece
+    real = sched._background.fold_piece
 
     def piece() -> bool:
-        room, ticks, wakes = sched._idle_ns(), sched._ticks, len(sched._wake_late)
+        room, ticks, wakes = sched._idle_ns(), sched._ticks, len(sched._wakes.late)
         done: bool = real()
         if done:
-            pieces.append((room, ticks, wakes - len(sched._wake_late)))
+            pieces.append((room, ticks, wakes - len(sched._wakes.late)))
             vt.consume(cost_ns)
         return done
 
-    sched._fold_piece = piece
+    sched._background.fold_piece = piece
     return pieces
 
 
@@ -45,7 +45,7 @@ async def test_pieces_start_with_room_and_no_tick_waits() -> None:
     sched.add_cyclic(lambda: None, period_ns=P, name="tick")
     pieces = _slow_pieces(vt, sched, 200_000)
     await vt.run(sched, 3_000 * P, step_ns=100 * P)
-    budget = sched._fold_budget_ns
+    budget = sched._background.budget_ns
     assert budget == 250_000
     assert len(pieces) > 30  # wakes, the journal's trim, the task's replay, split and series
     assert min(room for room, _, _ in pieces) >= budget
@@ -69,7 +69,7 @@ async def test_a_fold_without_room_waits_for_the_next_wake() -> None:
     sched.add_cyclic(lambda: vt.consume(850_000), period_ns=P, name="busy")
     pieces = _slow_pieces(vt, sched, 100_000)
     await vt.run(sched, 2_000 * P, step_ns=100 * P)
-    assert pieces and max(room for room, _, _ in pieces) < sched._fold_budget_ns
+    assert pieces and max(room for room, _, _ in pieces) < sched._background.budget_ns
     ticks = [t for _, t, _ in pieces]
     assert len(set(ticks)) == len(ticks)  # one piece a wake, right after its run
     assert {room for room, _, _ in pieces} == {150_000}  # each right after a run
@@ -173,13 +173,13 @@ async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task
     async def stream() -> None:
         while True:
             await vt.sleep(100 * P)
-            sched._by_name["tick"].telemetry.fold()
-            longest[0] = max(longest[0], len(sched._journal))
+            sched._tasks.by_name["tick"].telemetry.fold()
+            longest[0] = max(longest[0], len(sched._wakes.journal))
 
     async def watch() -> None:
         while True:
             await vt.sleep(P)
-            longest[1] = max(longest[1], len(sched._wake_late))
+            longest[1] = max(longest[1], len(sched._wakes.late))
 
     loop = asyncio.get_running_loop()
     watchers = [loop.create_task(stream()), loop.create_task(watch())]
@@ -187,7 +187,7 @@ async def test_the_journal_and_the_wakes_stay_short_when_a_stream_folds_the_task
     for watcher in watchers:
         watcher.cancel()
     assert longest[0] <= 2 * 1_024 + 100 and longest[1] <= 256
-    assert min(room for room, _, _ in pieces) >= sched._fold_budget_ns
+    assert min(room for room, _, _ in pieces) >= sched._background.budget_ns
     assert sched.stats()["tick"].skipped_slots == 0 and sched.wake_stats().lateness.max_ns == 7_000
 
 

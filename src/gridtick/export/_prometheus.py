@@ -32,8 +32,8 @@ from itertools import repeat
 from typing import Any, ClassVar
 
 from .._exceptions import ConfigurationError, SignatureError
+from .._isolation._thread import _SWITCH
 from .._scheduler import Scheduler
-from .._thread import _SWITCH
 from ._delta import FIT as _FIT
 from ._delta import SERIES as _SERIES
 from ._delta import Capture, OutOfStep, SeriesState, capture
@@ -315,7 +315,7 @@ class PrometheusCollector:
         runs, rather than in the first scrape (a burst of long-lived objects there would
         set off a garbage collection while the grid runs)."""
         with self._render_lock:
-            for task in list(self._sched._by_name.values()):
+            for task in list(self._sched._tasks.by_name.values()):
                 tel = task.telemetry
                 self._lines_of((task, task.name, task.group.name, tel.period_ns, tel.segment))
 

@@ -45,14 +45,14 @@ from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
-from .._histogram import Histogram, _bucket_value, _key_and_upper
-from .._live import in_loop_thread
+from .._core._dispatch import in_loop_thread
 from .._modes import SchedulerState
-from .._stats import LinearFit
+from .._record._histogram import Histogram, _bucket_value, _key_and_upper
+from .._record._stats import LinearFit
 
 if TYPE_CHECKING:
+    from .._core._task import Task
     from .._scheduler import Scheduler
-    from .._task import Task
 
 __all__ = [
     "SLICE_BUDGET_NS",
@@ -228,12 +228,20 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
 
 def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) -> Snapshot:
     t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-    everyone = list(sched._by_name.values())
+    everyone = list(sched._tasks.by_name.values())
     tasks = [_task_snapshot(sched, t) for t in everyone] if then is None else []
     extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
     return Snapshot(
-        sched.name, tasks, sched._stalls, 0, took, cpu, took, extra, sched._measured_host_stalls()
+        sched.name,
+        tasks,
+        sched._wakes.stalls,
+        0,
+        took,
+        cpu,
+        took,
+        extra,
+        sched._wakes.measured_host_stalls(),
     )
 
 
@@ -314,8 +322,8 @@ class _Taker:
         self.extra: list[Any] = []
         self.longest = self.longest_cpu = self.slices = 0
         self.started = time.perf_counter_ns()
-        self.yield_to_grid = getattr(sched, "_yield_to_grid", None)
-        self.idle_ns = getattr(sched, "_idle_ns", None)
+        self.yield_to_grid = sched._background.yield_to_grid
+        self.idle_ns = sched._idle_ns
 
     def step(self, resumed: bool = False) -> None:
         with self.lock:
@@ -341,7 +349,7 @@ class _Taker:
         try:
             pending = self.pending
             if pending is None:
-                pending = self.pending = list(sched._by_name.values())
+                pending = self.pending = list(sched._tasks.by_name.values())
                 pending.reverse()  # popped from the end: registration order
             room = self.budget
             if self.idle_ns is not None:
@@ -367,13 +375,13 @@ class _Taker:
             result = Snapshot(
                 sched.name,
                 self.done,
-                sched._stalls,
+                sched._wakes.stalls,
                 self.slices,
                 self.longest,
                 self.longest_cpu,
                 took,
                 self.extra,
-                sched._measured_host_stalls(),
+                sched._wakes.measured_host_stalls(),
             )
             _settle(answer.set_result, result)
 

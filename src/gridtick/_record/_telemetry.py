@@ -19,14 +19,14 @@ from bisect import bisect_right
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+from .._records import Cycle, CycleRecord
 from ._drift import MedianBlocks
 from ._histogram import Histogram
-from ._records import Cycle, CycleRecord
+from ._reports import TelemetryReports
 from ._stats import LinearFit
-from ._telemetry_report import TelemetryReports
 
 if TYPE_CHECKING:
-    from ._congestion import WakeJournal
+    from .._wake._congestion import WakeJournal
 
 __all__ = ["TAP_EXEC", "TAP_JITTER", "TAP_LATENESS", "TAP_SEGMENT", "TaskTelemetry"]
 
@@ -431,7 +431,7 @@ class TaskTelemetry(TelemetryReports):
     def window_piece(self) -> bool:
         """One bounded piece of what a window summary would fold itself (the buffered runs
         replayed and split, their lateness into its histogram), done now; False when none
-        is left, so that the summary is only its figures (see ``Upkeep._flush_windows_soon``)."""
+        is left, so that the summary is only its figures (``Background.flush_windows_soon``)."""
         if self.fold_piece():
             return True
         if self._lat:  # less than a piece, after the rest was replayed and split

@@ -69,12 +69,12 @@ from typing import Any
 
 import structlog
 
-from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
-from ._histogram import Summary
-from ._modes import SchedulerState
-from ._realtime import RealtimeError, RealtimeSettings
-from ._stats import TaskStats
-from ._worker_stream import Row, take_row
+from ..._exceptions import ConfigurationError, SchedulerStateError, SignatureError
+from ..._modes import SchedulerState
+from ..._record._histogram import Summary
+from ..._record._stats import TaskStats
+from ..._wake._realtime import RealtimeError, RealtimeSettings
+from ._stream import Row, take_row
 
 __all__ = ["ChildConfig", "child_main", "decode_stats", "encode_stats"]
 
@@ -222,7 +222,7 @@ class _Failure(Exception):
 
 def _build(config: ChildConfig) -> tuple[Any, object]:
     """The image (attached) and the scheduler the target builds with it."""
-    from ._scheduler import Scheduler
+    from ..._scheduler import Scheduler
 
     try:
         image = pickle.loads(config.image)
@@ -281,8 +281,8 @@ async def _serve(
     control: Connection,
     cpu: list[int],
 ) -> None:
-    from ._thread import start_dispatch
-    from ._worker_live import answer_call
+    from .._thread import start_dispatch
+    from ._live import answer_call
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)
@@ -332,8 +332,8 @@ async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
     late in a period). The room is the scheduler's own (``_idle_ns``: to its next
     wake for a slot); when it is too small, or gone because a tick is already
     overdue (the previous piece ran past it and the loop has not served it yet),
-    the piece is held as the scheduler's background work is (``_postponed``, see
-    ``Upkeep._yield_to_grid``) until that wake has started its runs, and the room
+    the piece is held as the scheduler's background work is (``Background.postponed``, see
+    ``Background.yield_to_grid``) until that wake has started its runs, and the room
     is looked at again: after a late wake it can still be too small (a piece of
     1.2 ms let go 0.5 ms after a late wake took the next tick past the one after
     it, a skipped slot). A loop pass alone would not do: the piece would run
@@ -354,7 +354,7 @@ async def _clear_of_ticks(sched: Any, need_ns: float) -> None:
         if sched._idle_ns() >= need:
             return
         held: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        sched._postponed.append((_release, (held,)))
+        sched._background.postponed.append((_release, (held,)))
         await held
 
 
@@ -439,7 +439,7 @@ def child_main(payload: bytes, status: Connection, control: Connection) -> None:
             raise _Failure("realtime", str(exc)) from exc
         except ConfigurationError as exc:
             raise _Failure(_kind(exc), str(exc)) from exc
-        from ._runner import loop_factory
+        from ..._runner import loop_factory
 
         # The start-up heap (the interpreter, the target's imports, the scheduler just
         # built: ~29 000 objects for a bare target) is collected here, before any tick,

@@ -1,7 +1,7 @@
 """The live task set, on the loop: changes applied between dispatch passes.
 
-``TaskSet`` (the public calls) validates a change in the caller's thread and
-hands it here; ``LiveSet`` applies it on the scheduler's loop, never inside a
+The scheduler's task-set calls validate a change in the caller's thread (against the
+``Registry``) and hand it here; ``LiveSet`` applies it on the scheduler's loop, never inside a
 dispatch pass (a change asked for by a body runs right after its pass), so a
 pass always sees the set it started with. The rules:
 
@@ -33,31 +33,19 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from ._dispatch import Group
-from ._gcdset import GcdSet
-from ._grid import GridTimer
-from ._log import FOREVER
-from ._modes import DispatchMode, SchedulerState
-from ._precision import PrecisionWake
-from ._stats import TaskStats
+from .._due._gcdset import GcdSet
+from .._due._grid import GridTimer
+from .._modes import DispatchMode, SchedulerState
+from .._record._log import FOREVER
+from .._record._stats import TaskStats
+from .._wake._timer import NEVER_NS, MasterTimer, default_master_timer
+from ._dispatch import Dispatcher, Group, in_loop_thread
 from ._task import Task
-from ._timer import MasterTimer, default_master_timer
 from ._upkeep import loop_callback
 
-__all__ = ["LiveSet", "in_loop_thread"]
-
-_NEVER_NS = 1 << 62  # an absolute expiry no monotonic clock reaches (timerfd accepts it)
+__all__ = ["Future", "LiveSet"]
 
 Future = asyncio.Future[TaskStats] | concurrent.futures.Future[TaskStats]
-
-
-def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
-    if loop is None:
-        return False
-    try:
-        return asyncio.get_running_loop() is loop
-    except RuntimeError:
-        return False
 
 
 def _refs(future: object) -> int:
@@ -86,13 +74,11 @@ def _unobserved(future: Future) -> bool:
     return _refs(future) <= _LONE_REFS + 1  # + 1: our own parameter
 
 
-class LiveSet(PrecisionWake):
+class LiveSet(Dispatcher):
     """Applies changes of the task set on the loop (see the module docstring)."""
 
     _live_gcd: GcdSet  # periods and non-zero offsets of the tasks on the loop's grids
     _removals: int  # since the tables were last shrunk
-    _lock: threading.Lock  # the registry's: names, kinds, the base period of the set
-    _gcd: GcdSet  # periods and non-zero offsets of every registered cyclic task
     _removing: set[Task]  # removed, their futures not resolved yet
     # changes from a pass or another thread, applied in one batch (see _apply_changes)
     _changes: list[tuple[Callable[..., None], tuple[Any, ...]]]
@@ -136,7 +122,7 @@ class LiveSet(PrecisionWake):
     def _apply_changes(self, when: str = "soon") -> None:
         """Apply the changes asked for from a pass or another thread: in order, one batch.
 
-        They are background work that yields to the grid (see ``_yield_to_grid``):
+        They are background work that yields to the grid (see ``Background.yield_to_grid``):
         ``"soon"`` (the loop's callback) holds the batch if the next slot is near;
         ``"wake"`` (held, run after the next wake started its runs) applies at least one.
         Then, while the scheduler runs, each further change waits for the next wake if
@@ -144,12 +130,12 @@ class LiveSet(PrecisionWake):
         between slots. ``"all"`` (before a change made in the loop's thread) applies
         them all at once, as does the stop.
         """
-        if when == "soon" and self._yield_to_grid(self._apply_changes, ("wake",)):
+        if when == "soon" and self._background.yield_to_grid(self._apply_changes, ("wake",)):
             return  # the whole batch waits for the next wake (it keeps the flag)
         with self._changes_lock:
             changes, self._changes = self._changes, []
             self._changes_scheduled = False
-        budget = self._fold_budget_ns
+        budget = self._background.budget_ns
         last = len(changes) - 1
         for k, (change, args) in enumerate(changes):
             change(*args)
@@ -163,7 +149,7 @@ class LiveSet(PrecisionWake):
                     self._changes[:0] = changes[k + 1 :]
                     if not self._changes_scheduled:
                         self._changes_scheduled = True
-                        self._postponed.append((self._apply_changes, ("wake",)))
+                        self._background.postponed.append((self._apply_changes, ("wake",)))
                 return
 
     # -- the changes
@@ -171,12 +157,12 @@ class LiveSet(PrecisionWake):
     def _join_live(self, task: Task) -> None:
         if self._state is not SchedulerState.RUNNING:
             return  # stopped meanwhile: registered, never runs
-        group = self._groups.setdefault(task.group.name, task.group)
+        group = self._tasks.groups.setdefault(task.group.name, task.group)
         task.group = group
-        task.telemetry.on_full = self._fold_soon
+        task.telemetry.on_full = self._background.fold_soon
         task.telemetry.on_anomaly = self._on_telemetry_anomaly
-        if self._probe is not None and self._mode is not DispatchMode.LEGACY:  # split too
-            task.telemetry.journal = self._journal
+        if self._wakes.probe is not None and self._mode is not DispatchMode.LEGACY:  # split
+            task.telemetry.journal = self._wakes.journal
         name, period, offset = task.name, task.period_ns, task.offset_ns
         fields: dict[str, Any]
         if period and self._mode is not DispatchMode.LEGACY:  # the common case first
@@ -269,19 +255,16 @@ class LiveSet(PrecisionWake):
             future.set_result(self._task_stats(task))
         self._events.forget(task.name)
         self._removals += 1
-        if self._removals >= 1024 and self._removals >= len(self._by_name):
+        if self._removals >= 1024 and self._removals >= len(self._tasks.by_name):
             self._shrink()
 
     def _shrink(self) -> None:
         """After many removals: copy the tables, so memory returns to what the set needs."""
         self._removals = 0
-        with self._lock:
-            self._by_name = dict(self._by_name)
-            self._kind_of = dict(self._kind_of)
-            self._gcd.shrink()
+        self._tasks.shrink()
         self._live_gcd.shrink()
         self._events.shrink()
-        for group in self._groups.values():
+        for group in self._tasks.groups.values():
             group.cyclic = dict(group.cyclic)
             if group.grid is not None:
                 group.grid.shrink()
@@ -444,16 +427,16 @@ class LiveSet(PrecisionWake):
         if base == self._base_ns or self._epoch_ns is None:
             return
         self._base_ns = base
-        self._fold_budget_ns = min(max(base // 4, 50_000), 1_000_000) if base else 250_000
+        self._background.budget_ns = min(max(base // 4, 50_000), 1_000_000) if base else 250_000
         epoch, now = self._epoch_ns, self._now()
         if base:
             first, interval = epoch + (max(now - epoch, 0) // base + 1) * base, base
         else:
-            first, interval = (self._end_ns if self._end_ns < FOREVER else _NEVER_NS), 0
+            first, interval = (self._end_ns if self._end_ns < FOREVER else NEVER_NS), 0
         self._tick_origin_ns, self._ticks = first - base, 0
         timer = self._timer
         rearm = getattr(timer, "rearm", None)
-        armed = self._armed_first(first)  # a lead follows the new base (see _precision)
+        armed = self._armed_first(first)  # a lead follows the new base (see _wake._lead)
         if rearm is not None:
             rearm(armed, interval)
         else:  # a timer that cannot re-arm: a fresh one from the factory

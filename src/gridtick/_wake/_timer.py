@@ -50,19 +50,25 @@ import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
-from ._exceptions import TimerError
+from .._exceptions import TimerError
 
 __all__ = [
+    "NEVER_NS",
     "CallAtMaster",
     "ClockedMaster",
     "MasterTimer",
     "RealtimeTimerFdMaster",
+    "RelativeTimer",
     "TimerFd",
     "TimerFdMaster",
     "check_realtime_timerfd",
     "default_master_timer",
     "timerfd_available",
 ]
+
+NEVER_NS = 1 << 62
+"""An absolute expiry no monotonic clock reaches (timerfd accepts it): a timer armed
+for nothing."""
 
 _BYTEORDER = sys.byteorder
 _read = os.read
@@ -483,3 +489,16 @@ def default_master_timer(now_ns: Callable[[], int] = time.monotonic_ns) -> Maste
     if timerfd_available():
         return TimerFdMaster()
     return CallAtMaster(now_ns)
+
+
+class RelativeTimer:
+    """LEGACY's wake: ``loop.call_at(loop.time() + delay)``, exactly that naive."""
+
+    __slots__ = ("_loop",)
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def call_later(self, delay_ns: int, callback: Callable[[], None]) -> asyncio.TimerHandle:
+        loop = self._loop
+        return loop.call_at(loop.time() + delay_ns / 1e9, callback)

@@ -1,10 +1,16 @@
 """The dispatch pass: one master timer, wake phases, barriers and their accounting.
 
-One place drives: ``_on_wake`` drains the master timer and starts a phase in
-every barrier group whose barrier is closed; ``_start_phase`` asks the group's
-grid which tasks are due, snapshots that set and submits each task once;
-``_close_barrier`` runs when the last of them has finished, records their
-telemetry, and hands anything that came due meanwhile to a fresh phase.
+The file reads in the order a tick flows. The wake: ``_on_wake`` drains the master
+timer and starts a phase in every barrier group whose barrier is closed;
+``_on_wake_lead`` is the same with a lead (the timer fires early, the first run spins
+to the grid point, see ``_wake._lead``); LEGACY's relative timers
+(``_on_legacy_wake``) and the event tasks' fires (``_fire`` ... ``_on_event_wake``) are
+the other wakes. Each accounts its wake after its runs started, in ``WakeAccount``
+(``_wakes``). Then ``_start_phase`` asks the group's grid which tasks are due,
+snapshots that set and submits each task once (``_submit``: the one place a run
+starts, and where a task may be refused its slot); ``_close_barrier`` runs when the
+last of them has finished, records their telemetry, and hands anything that came due
+meanwhile to a fresh phase.
 
 The wake-to-start path is kept short, because code that runs once per
 millisecond runs with cold caches (about 50 ns per bytecode on the reference
@@ -29,10 +35,13 @@ from __future__ import annotations
 import asyncio
 import functools
 import inspect
-from collections.abc import Iterable
-from typing import Any
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any
 
-from ._congestion import split_wake
+from .._due._grid import GridTimer
+from .._exceptions import TaskFailedError
+from .._modes import SchedulerState
+from .._record._log import FOREVER
 from ._eager import (
     RUN_DONE,
     StandIn,
@@ -42,14 +51,26 @@ from ._eager import (
     new_driver,
     one_run,
 )
-from ._exceptions import TaskFailedError
-from ._grid import GridTimer
-from ._modes import SchedulerState
 from ._task import Body, Task
 from ._upkeep import loop_callback
-from ._wake_sources import WakeSources
+from ._wakes import FOLD_AT
 
-__all__ = ["Dispatcher", "Group", "no_wake", "use_body"]
+if TYPE_CHECKING:
+    import threading
+
+    from .._modes import DispatchMode
+    from .._record._log import EventLog
+    from .._record._telemetry import TaskTelemetry
+    from .._records import CycleRecord
+    from .._wake._lead import LeadState
+    from .._wake._realtime import RealtimeSettings
+    from .._wake._timer import MasterTimer
+    from ._clock_steps import ClockSteps
+    from ._registration import Registry
+    from ._upkeep import Background
+    from ._wakes import WakeAccount
+
+__all__ = ["Dispatcher", "Group", "in_loop_thread", "no_wake", "use_body"]
 
 
 class Group:
@@ -70,6 +91,15 @@ class Group:
         return f"<group {self.name!r} tasks={len(self.cyclic)} open={self.open}>"
 
 
+def in_loop_thread(loop: asyncio.AbstractEventLoop | None) -> bool:
+    if loop is None:
+        return False
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False
+
+
 def no_wake() -> int:
     return 0
 
@@ -79,54 +109,307 @@ def use_body(task: Task, body: Body) -> None:
     task.drive = None  # the next run drives the new body
 
 
-class Dispatcher(WakeSources):
-    """The dispatch pass: wake → take_due → submit → barrier → account."""
+class Dispatcher:
+    """The dispatch pass: wake → take_due → submit → barrier → close."""
+
+    # The state of the pass and of the layers built on it, set by Scheduler.__init__.
+    name: str
+    _mode: DispatchMode
+    _now: Callable[[], int]
+    _tnow: Callable[[], int]
+    _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
+    _spin_to: int  # the grid point the first phase of a precision wake spins to (0: none)
+    _spun: tuple[int, int]  # what that spin returned, (now, preempted gaps)
+    _one_clock: bool
+    _window_ns: int
+    _stop_timeout: float
+    _realtime: RealtimeSettings
+    _align: bool
+    _on_cycle: Callable[[CycleRecord], object] | None
+    _log_cycles: bool
+    _timer_factory: Callable[[], MasterTimer] | None
+    _relative_factory: Callable[[asyncio.AbstractEventLoop], Any]
+    _events: EventLog
+    _state: SchedulerState
+    _tasks: Registry  # the registered tasks (see _registration)
+    _steps: ClockSteps | None  # the realtime timebase's clock steps
+    _grid_groups: list[Group]
+    _loop: Any
+    _timer: MasterTimer | None
+    _drain: Callable[[], int]
+    _relative: Any
+    _legacy_handles: dict[Task, Any]
+    _stopped: asyncio.Future[None] | None
+    _started: asyncio.Future[None] | None
+    _run_task: asyncio.Task[None] | None
+    _stop_reason: str
+    _epoch_ns: int | None
+    _base_ns: int
+    _end_ns: int
+    _event_wake_scheduled: bool
+    _queued_threadsafe: set[str]
+    _threadsafe_lock: threading.Lock
+    _want_records: bool
+    _failure: TaskFailedError | None
+    _ticks: int  # master timer expirations since it was armed
+    _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
+    _stand_in: StandIn
+    _wakes: WakeAccount  # the master timer's wakes: their figures (see _wakes)
+    _background: Background  # the work off the hot path (see _upkeep)
+    _lead: LeadState | None
+
+    # ------------------------------------------------------------------ the wake
+
+    def _wake_callback(self) -> Callable[[], None]:
+        """The master timer's callback: the plain wake, or the precision wake with a lead."""
+        return self._on_wake if self._lead is None else self._on_wake_lead
 
     def _on_wake(self) -> None:
-        # The guard of _loop_callback, inlined: this runs once per tick.
+        # The guard of loop_callback, inlined: this runs once per tick.
         try:
             expirations = self._drain()
             if not expirations:
                 return  # spurious, or already drained
             now = self._now()
+            wakes = self._wakes
+            probe = wakes.probe  # read first: the last wake is measured too (the stop drops it)
             if now < self._end_ns:  # _serve, inlined for the common tick
                 for group in self._grid_groups:
                     if not group.open:
                         self._start_phase(group, now)
-                probe = self._probe
             else:
-                probe = self._probe  # the last wake is measured too (the stop drops it)
                 self._serve(self._grid_groups, now)
             # The wake is accounted after its runs started, off the wake-to-start path.
             self._ticks += expirations
-            if probe is not None and self._base_ns:  # why it was late (see _congestion)
+            if probe is not None and self._base_ns:  # why it was late (see _wakes)
                 # late since the first tick this wake drained: merged ticks count in full
-                expiry = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
-                late = now - expiry
+                tick = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
+                late = now - tick
                 if late >= 0:
-                    host = split_wake(late, expiry, probe.call_ns, probe.return_ns)
-                    self._wake_late.append(late)
-                    self._wake_host.append(host)
-                    if expirations == 1:  # the tick, for its tasks' runs (see _congestion)
-                        self._journal.add(expiry, host, late - host)
-                    else:
-                        self._journal_merged(expiry, expirations, now, probe)
-                    if late - host > host and late - host >= self._congestion_ns:
-                        self._loop_congested(late, host)
-                    if len(self._wake_late) >= 256 and not self._fold_scheduled:
-                        self._fold_scheduled = True
-                        self._call_soon(self._fold)
+                    folds = wakes.split(
+                        probe, late, tick, late, tick, expirations, now, self._base_ns
+                    )
+                    if folds and not self._background.scheduled:
+                        self._background.scheduled = True
+                        self._call_soon(self._background.fold)
             if expirations > 1 or (
-                self._stall_ns and now - self._last_tick_ns() > self._stall_ns
+                wakes.stall_ns and now - self._last_tick_ns() > wakes.stall_ns
             ):  # ticks merged (blocked past a whole tick), or a wake later than the threshold
-                self._loop_stalled(expirations, now)
-            if self._postponed:  # background work that waited for this wake's runs
-                self._call_soon(self._run_postponed)
+                self._stalled(expirations, now)
+            if self._background.postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._background.run_postponed)
         except Exception as exc:
             self._fail(exc)
 
+    def _on_wake_lead(self) -> None:
+        """The precision wake: the timer came ``lead`` early; the first run spins to the tick.
+
+        The one spin of this wake runs in the first phase that starts, after its set-up
+        and just before its first run (``_start_phase``); the phases are chosen for the
+        grid point, which no run starts before (see ``_wake._lead``).
+        """
+        lead = self._lead
+        base = self._base_ns
+        if lead is None or not base or not lead.armed_ns:
+            self._on_wake()  # no grid (one shot at the end): as without a lead
+            return
+        try:
+            expirations = self._drain()
+            if not expirations:
+                return
+            woke = now = self._now()
+            ticks = self._ticks
+            target = self._tick_origin_ns + (ticks + expirations) * base
+            preempted = 0
+            at = now
+            if now < target:
+                self._spun, self._spin_to, at = (now, 0), target, target
+            if at < self._end_ns:
+                for group in self._grid_groups:
+                    if not group.open:
+                        self._start_phase(group, at)
+            else:
+                self._serve(self._grid_groups, at)
+            if at != now:
+                self._spin_to = 0  # if no phase started: nothing was due, nothing to spin for
+                now, preempted = self._spun
+            self._ticks = ticks + expirations
+            # Accounting, after the runs started.
+            tick = self._tick_origin_ns + (ticks + 1) * base
+            armed = tick - lead.armed_ns
+            late_armed = woke - armed  # the timer's own lateness
+            lead.spun(now - woke, preempted, woke > target)
+            wakes = self._wakes
+            probe = wakes.probe
+            late = now - tick  # what the tasks see; below 0 only in a wake with nothing due
+            if probe is not None:
+                if late_armed >= 0:  # the tick's parts: its runs take at most their lateness
+                    wakes.split(
+                        probe,
+                        late if late > 0 else 0,
+                        armed,
+                        late_armed,
+                        tick,
+                        expirations,
+                        now,
+                        base,
+                    )
+            elif woke >= armed:
+                wakes.late_only(late if late > 0 else 0)
+            if len(lead.spins) >= FOLD_AT and not self._background.scheduled:
+                self._background.scheduled = True
+                self._call_soon(self._background.fold)
+            if expirations > 1 or (wakes.stall_ns and woke - target > wakes.stall_ns):
+                # before a re-arm resets the count
+                self._stalled(expirations, now, lead.armed_ns)
+            if lead.auto and lead.learn(late_armed) and self._timer is not None:
+                self._rearm_lead(target + base)
+            if self._background.postponed:  # background work that waited for this wake's runs
+                self._call_soon(self._background.run_postponed)
+        except Exception as exc:
+            self._fail(exc)
+
+    def _stalled(self, expirations: int, now: int, armed_early_ns: int = 0) -> None:
+        """A wake that found merged ticks, or came past the stall threshold: counted, logged."""
+        first = self._tick_origin_ns + (self._ticks - expirations + 1) * self._base_ns
+        self._wakes.stalled(first, expirations, now, armed_early_ns)
+
+    def _last_tick_ns(self) -> int:
+        """When the latest master-timer expiry was due."""
+        return self._tick_origin_ns + self._ticks * self._base_ns
+
+    def _armed_first(self, first_ns: int) -> int:
+        """The armed time of grid point ``first_ns`` (base period set), recording the lead."""
+        lead = self._lead
+        if lead is None:
+            return first_ns
+        lead.armed_ns = lead.for_base(self._base_ns)
+        return first_ns - lead.armed_ns
+
+    def _rearm_lead(self, next_point: int) -> None:
+        """Arm the timer with the lead learnt, from grid point ``next_point`` on."""
+        lead = self._lead
+        timer = self._timer
+        assert lead is not None and timer is not None
+        lead.armed_ns = lead.lead_ns
+        base = self._base_ns
+        self._tick_origin_ns, self._ticks = next_point - base, 0
+        timer.rearm(next_point - lead.armed_ns, base)
+
+    def _arm_legacy(self, task: Task) -> None:
+        """LEGACY's wake: a relative timer per task, re-armed after each run (it drifts)."""
+        self._legacy_handles[task] = self._relative.call_later(
+            task.period_ns, functools.partial(self._on_legacy_wake, task)
+        )
+
+    @loop_callback
+    def _on_legacy_wake(self, task: Task) -> None:
+        if self._state is not SchedulerState.RUNNING:
+            return
+        group = task.group
+        group.open = 1
+        loop = self._loop
+        enter_task(loop, self._stand_in)  # a pass of one run (see _start_phase)
+        try:
+            end = self._submit(task, 0, None, 0, self._tnow())
+        finally:
+            leave_task(loop, self._stand_in)
+        group.open -= 1
+        if not group.open:
+            self._close_barrier(group, end)
+
+    # An event task is woken by Trigger.fire (the loop's thread), Trigger.fire_threadsafe
+    # (any thread: one wake in flight per task) or its file descriptor becoming readable;
+    # fires merge until the task runs, and the pending tasks of a group start a phase of
+    # their own once its barrier is closed.
+
+    def _fire(self, task: Task) -> None:
+        if task.pending or task.held:
+            return  # merged with a fire not yet served, or paused, or removed
+        task.pending = True
+        task.fire_ns = self._tnow()
+        if self._state is not SchedulerState.RUNNING:
+            return  # kept; served at start
+        task.group.pending.append(task)
+        if not self._event_wake_scheduled:
+            self._event_wake_scheduled = True
+            assert self._loop is not None
+            self._loop.call_soon(self._on_event_wake)
+
+    def _fire_threadsafe(self, task: Task) -> None:
+        loop = self._loop
+        if loop is None:
+            task.pending = True  # not started yet: served at start
+            return
+        with self._threadsafe_lock:
+            if task.name in self._queued_threadsafe:
+                return  # a wake for this task is already on its way
+            self._queued_threadsafe.add(task.name)
+        try:
+            loop.call_soon_threadsafe(self._fire_from_thread, task)
+        except RuntimeError:  # loop closed: the scheduler is gone
+            with self._threadsafe_lock:
+                self._queued_threadsafe.discard(task.name)
+
+    @loop_callback
+    def _fire_from_thread(self, task: Task) -> None:
+        with self._threadsafe_lock:
+            self._queued_threadsafe.discard(task.name)
+        self._fire(task)
+
+    @loop_callback
+    def _on_fd_ready(self, task: Task) -> None:
+        assert self._loop is not None and task.fd is not None
+        self._loop.remove_reader(task.fd)  # level-triggered: watch again after the run
+        self._fire(task)
+
+    @loop_callback
+    def _on_event_wake(self) -> None:
+        self._event_wake_scheduled = False
+        if self._state is not SchedulerState.RUNNING:
+            return
+        now = self._now()
+        for group in self._tasks.groups.values():  # event tasks stay in their groups in LEGACY too
+            if group.pending and not group.open:
+                self._start_phase(group, now)
+
+    # ------------------------------------------------------------------ take_due, submit
+
     def _after_barrier(self, task: Task) -> None:
-        raise NotImplementedError  # the live task set's (see _live)
+        """A removal or re-timing waited for this task's barrier (``LiveSet`` applies it)."""
+
+    def _halt(self) -> None:
+        """Stop dispatching (``Scheduler.stop``): idempotent, from any thread."""
+        loop = self._loop
+        if loop is None or self._state is not SchedulerState.RUNNING:
+            return
+        if not in_loop_thread(loop):
+            loop.call_soon_threadsafe(self._halt)
+            return
+        self._state = SchedulerState.STOPPING
+        self._close_wakes()
+        if self._stopped is not None and not self._stopped.done():
+            self._stopped.set_result(None)
+
+    def _close_wakes(self) -> None:
+        """Remove every wake source from the loop (idempotent)."""
+        timer, self._timer = self._timer, None
+        self._drain = no_wake
+        probe, self._wakes.probe = self._wakes.probe, None
+        if probe is not None:
+            probe.remove()
+        try:
+            if timer is not None:
+                timer.close()
+        finally:
+            for handle in self._legacy_handles.values():
+                handle.cancel()
+            self._legacy_handles.clear()
+            loop = self._loop
+            if loop is not None and not loop.is_closed():
+                for task in self._tasks.tasks():
+                    if task.fd is not None:
+                        loop.remove_reader(task.fd)
 
     def _fail(self, exc: BaseException) -> None:
         """An error in the dispatcher itself (not in a task): stop and raise it from run()."""
@@ -188,7 +471,7 @@ class Dispatcher(WakeSources):
                     task = cyclic[i]
                     drive = task.drive
                     telemetry = task.telemetry
-                    if (
+                    if (  # anything but a steady coroutine run, admission too: _submit
                         drive is None
                         or task.disabled
                         or task.consecutive_faults
@@ -239,6 +522,10 @@ class Dispatcher(WakeSources):
         overrun, nothing to report) goes straight into its telemetry buffer;
         every other run waits in ``group.phase`` to be accounted at the barrier.
         """
+        # Admission: whether this task may start this slot is decided here and only
+        # here. A task that may be refused has ``disabled`` set (the common tick's
+        # inlined loop in _start_phase sends every such task to _submit); a refused
+        # slot returns ``start`` and is counted (pending_skips), never run late.
         if task.disabled:
             if task.held:  # removed (from another thread, not applied yet) or paused
                 if task.removed and task.period_ns:
@@ -401,12 +688,15 @@ class Dispatcher(WakeSources):
             for task in phase:
                 if task.removal is not None or task.waiting_change is not None:
                     self._after_barrier(task)  # a removal or re-timing that waited for it
-        gc_idle = self._gc_idle
-        if (self._to_fold or (gc_idle is not None and gc_idle.due())) and not self._fold_scheduled:
-            self._fold_scheduled = True
-            self._call_soon(self._fold)
+        background = self._background
+        gc_idle = background.gc_idle
+        if (
+            background.to_fold or (gc_idle is not None and gc_idle.due())
+        ) and not background.scheduled:
+            background.scheduled = True
+            self._call_soon(background.fold)
         if now_tns >= self._events.next_window_ns and self._events.window_due(now_tns):
-            self._call_soon(self._flush_windows_soon)
+            self._call_soon(background.flush_windows_soon)
         if self._state is not SchedulerState.RUNNING:
             return
         grid = group.grid
@@ -475,7 +765,7 @@ class Dispatcher(WakeSources):
                 )
                 self._failure.__cause__ = exc
                 self._stop_reason = "task_failed"
-                self.stop()
+                self._halt()
         elif policy == "disable":
             if task.consecutive_faults >= task.max_faults:
                 task.fault_state, task.disabled = "disabled", True
@@ -528,4 +818,52 @@ class Dispatcher(WakeSources):
                 self._start_phase(group, at)
         if now >= end:
             self._stop_reason = "duration"
-            self.stop()
+            self._halt()
+
+    # ------------------------------------------------------------------ helpers of the pass
+
+    def _idle_ns(self) -> int:
+        """Time until the master timer's next wake for a grid slot of any group (scheduling
+        clock): the slot itself, or the lead before it with a precision wake."""
+        nearest = FOREVER
+        for group in self._grid_groups:  # one or a few: a loop, no list (it runs per change)
+            grid = group.grid
+            if grid is not None:
+                deadline = grid.next_deadline_ns()
+                if deadline is not None and deadline < nearest:
+                    nearest = deadline
+        if nearest == FOREVER:
+            return FOREVER
+        lead = self._lead
+        return nearest - (lead.armed_ns if lead is not None else 0) - self._now()
+
+    def _call_soon(self, callback: Callable[..., object], *args: Any) -> None:
+        assert self._loop is not None
+        self._loop.call_soon(callback, *args)
+
+    def _emit(self, record: CycleRecord) -> None:
+        if self._log_cycles:
+            self._events.defer("debug", "cycle", record._asdict())
+        on_cycle = self._on_cycle
+        if on_cycle is not None:
+            try:
+                on_cycle(record)
+            except Exception as exc:
+                task = self._tasks.by_name[record.task]
+                self._events.anomaly(task.name, "on_cycle_failed", error=repr(exc), exc_info=exc)
+
+    def _on_telemetry_anomaly(
+        self, telemetry: TaskTelemetry, index: int, slot: int, skipped: int, overrun_ns: int
+    ) -> None:
+        name = telemetry.name
+        if skipped:
+            self._events.anomaly(name, "slot_skipped", index=index, skipped=skipped, slot=slot)
+        if overrun_ns:
+            self._events.anomaly(
+                name,
+                "task_overrun",
+                index=index,
+                exec_ns=overrun_ns,
+                period_ns=telemetry.period_ns,
+                limit_ns=telemetry.overrun_ns,  # the budget, or the period
+            )
