@@ -58,7 +58,7 @@ class _Task:
 
 def _hist(values: list[int]) -> list[int]:
     """A window's ``lateness_hist``, as the scheduler writes it."""
-    from gridtick._histogram import Histogram, encode_buckets
+    from gridtick._record._histogram import Histogram, encode_buckets
 
     h = Histogram()
     h.record_many(values)

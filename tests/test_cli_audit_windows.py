@@ -17,7 +17,7 @@ from auditlogs import cycles, one_error, report, run_audit, started, stopped, wi
 from auditlogs import write_captured as write_log
 from gridtick._cli import _auditreport, _logscan
 from gridtick._cli._logacc import NeedSequential
-from gridtick._histogram import (
+from gridtick._record._histogram import (
     MAX_BUCKET,
     MIN_BUCKET,
     Histogram,

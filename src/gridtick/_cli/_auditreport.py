@@ -35,7 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from .._histogram import Histogram
+from .._record._histogram import Histogram
 from ._logacc import AnomalyAcc, CycleAcc, CycleSeg, LiveAcc
 from ._logscan import Partial
 from ._logwin import WindowAcc

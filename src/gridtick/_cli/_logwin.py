@@ -19,7 +19,7 @@ import json
 from collections import defaultdict
 from typing import Any
 
-from .._histogram import MAX_BUCKET, MIN_BUCKET, add_buckets, bucket_of
+from .._record._histogram import MAX_BUCKET, MIN_BUCKET, add_buckets, bucket_of
 from ._logacc import Decimator
 from ._logschema import LIMIT, LogInputError, Where
 
