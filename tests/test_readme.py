@@ -27,3 +27,16 @@ def test_service_example_runs(tmp_path: Path) -> None:
     lines = proc.stdout.strip().splitlines()[-2:]
     assert [line.split()[0] for line in lines] == ["control", "planner"]
     assert int(lines[0].split()[1]) > 200
+
+
+def test_the_default_benchs_length_is_the_same_everywhere() -> None:
+    """The README, Getting started and the CLI reference give one figure for how long the
+    default ``gridtick bench`` (24 runs) takes."""
+    root = README.parent
+    figures = {}
+    for page in (README, root / "docs/getting-started.md", root / "docs/cli.md"):
+        text = " ".join(page.read_text().split())
+        found = re.findall(r"24 runs[^.]*?(\d+) s in all", text)
+        assert found, f"{page.name} does not say how long the default bench takes"
+        figures[page.name] = set(found)
+    assert len(set().union(*figures.values())) == 1, figures
