@@ -67,7 +67,10 @@ def test_a_log_without_the_stall_fields_says_so(
     log = write(tmp_path / "uv.jsonl", [*grid[:-1], {**stopped(), "loop_stalls": 4}])
     assert run_audit(log) == 0
     out = capsys.readouterr().out
-    assert "stalls: scheduler 'main' (pid 100): 4 wake(s), whose not measured" in out
+    assert (
+        "stalls: scheduler 'main' (pid 100): 4 wake(s), not split into the host's and the "
+        "loop's (uvloop, or a log before 0.2)" in out
+    )
 
 
 @pytest.mark.parametrize(

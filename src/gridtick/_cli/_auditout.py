@@ -161,7 +161,7 @@ def stall_lines(scanned: Partial, reports: Sequence[TaskReport]) -> list[str]:
             continue
         where = f"pid {pid}" + (f", host {host}" if host else "")
         whose = (
-            "whose not measured (no wake split: uvloop, or a log before 0.2)"
+            "not split into the host's and the loop's (uvloop, or a log before 0.2)"
             if host_stalls is None
             else f"{host_stalls} the host's, {stalls - host_stalls} the loop's"
         )
