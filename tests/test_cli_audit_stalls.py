@@ -69,7 +69,7 @@ def test_a_log_without_the_stall_fields_says_so(
     out = capsys.readouterr().out
     assert (
         "stalls: scheduler 'main' (pid 100): 4 wake(s), not split into the host's and the "
-        "loop's (uvloop, or a log before 0.2)" in out
+        "loop's (uvloop, or a log before 0.2)" in " ".join(out.split())  # wrapped at 100
     )
 
 
