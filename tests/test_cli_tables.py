@@ -326,3 +326,48 @@ def test_width_comes_from_columns_then_the_terminal_then_100(
     finally:
         os.close(leader)
         os.close(follower)
+
+
+def _closed_reader(args: list[str]) -> subprocess.CompletedProcess[str]:
+    """``gridtick ARGS`` writing into a pipe whose reader has already gone (``| head``)."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        return subprocess.run(
+            [sys.executable, "-m", "gridtick", *args],
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        os.close(write_end)
+
+
+@pytest.mark.parametrize("json_to", ["file", "stdout"])
+def test_audit_into_a_closed_pipe_keeps_its_verdict(tmp_path: Path, json_to: str) -> None:
+    """``gridtick audit LOG | head``: no traceback, the report file written, and the exit
+    status the audit's own (0 here), not 1, which would read as a violated threshold."""
+    log = str(audit_log(tmp_path / "a.log"))
+    doc = tmp_path / "audit.json"
+    target = str(doc) if json_to == "file" else "-"
+    proc = _closed_reader(["audit", log, "--json", target])
+    assert proc.returncode == 0, proc.stderr
+    if json_to == "file":
+        assert proc.stderr == ""
+        assert json.loads(doc.read_text())["violations"] == []
+    else:  # the table goes to stderr, the report into the closed pipe
+        assert "Traceback" not in proc.stderr and "task(s) within thresholds" in proc.stderr
+    failing = _closed_reader(["audit", log, "--max-p99", "1ns"])
+    assert (failing.returncode, failing.stderr) == (1, "")
+
+
+def test_bench_into_a_closed_pipe_still_writes_its_json(tmp_path: Path) -> None:
+    """``gridtick bench --json F | head``: the runs are not lost with the table."""
+    runs = tmp_path / "runs.json"
+    args = ["bench", "--mode", "raw", "--loop", "asyncio", "--duration", "20ms"]
+    proc = _closed_reader([*args, "--rounds", "1", "--json", str(runs)])
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert [r["mode"] for r in json.loads(runs.read_text())["runs"]] == ["raw"]

@@ -338,8 +338,11 @@ def _to_us(values: Sequence[int]) -> list[float]:
 def write_json(target: str, doc: dict[str, Any]) -> None:
     text = json.dumps(doc, indent=2) + "\n"
     if target == "-":
-        sys.stdout.write(text)
-        sys.stdout.flush()
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except BrokenPipeError:  # the reader left: the verdict stands, like the table's
+            _fit.drop_output(sys.stdout)
         return
     try:
         Path(target).write_text(text, encoding="utf-8")

@@ -25,7 +25,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any
 
-__all__ = ["PIPE_WIDTH", "Column", "console", "layout", "print_table", "terminal_width"]
+__all__ = [
+    "PIPE_WIDTH",
+    "Column",
+    "console",
+    "drop_output",
+    "layout",
+    "print_table",
+    "terminal_width",
+]
 
 PIPE_WIDTH = 100
 """Columns of output that is not a terminal (a CI log, a pipe), unless ``COLUMNS`` is set."""
@@ -83,11 +91,34 @@ def terminal_width(stream: IO[str]) -> int:
     return PIPE_WIDTH
 
 
+def drop_output(stream: IO[str]) -> None:
+    """Point ``stream``'s descriptor at ``/dev/null``: its reader has gone (``gridtick audit
+    LOG | head``), and what is still buffered must not fail again at the exit's flush."""
+    try:
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):
+        return  # no descriptor (a test's capture): nothing is flushed at exit
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+    finally:
+        os.close(devnull)
+
+
 def console(stream: IO[str], width: int | None = None) -> Any:
-    """A rich console on ``stream``, ``width`` columns wide (default: :func:`terminal_width`)."""
+    """A rich console on ``stream``, ``width`` columns wide (default: :func:`terminal_width`).
+
+    When the stream's reader goes away, the rest of the output is dropped and the command
+    goes on: its ``--json`` file and plot are still written and its exit status is its own
+    (rich's default exits 1, which for the audit means a violated threshold)."""
     from rich.console import Console
 
-    return Console(
+    class _Console(Console):
+        def on_broken_pipe(self) -> None:
+            self.quiet = True
+            drop_output(self.file)
+
+    return _Console(
         file=stream,
         width=terminal_width(stream) if width is None else width,
         highlight=False,
