@@ -38,6 +38,7 @@ import asyncio
 import gc
 import itertools
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -953,6 +954,43 @@ def rounds(args: argparse.Namespace) -> None:
         )
 
 
+def _refusal(args: argparse.Namespace) -> str | None:
+    """Why the options cannot run (checked before the first run, so a long run is not
+    lost to a typo at its end), or None."""
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        return f"--duration must be a positive number of seconds (got {args.duration:g})"
+    if args.rounds < 1:
+        return f"--rounds must be >= 1 (got {args.rounds})"
+    if args.burn_us < 0:
+        return f"--burn-us must be >= 0 (got {args.burn_us})"
+    if args.priority is not None and not 0 <= args.priority <= 99:
+        return f"--priority must be in [0, 99] (got {args.priority})"
+    words = [c.strip() for c in args.clients.split(",") if c.strip()]
+    if not words or not all(w.isdigit() for w in words):
+        return f"--clients must be comma-separated counts >= 0 (got {args.clients!r})"
+    if args.json and not Path(args.json).resolve().parent.is_dir():
+        return f"--json must be in an existing directory (got {args.json!r})"
+    return None
+
+
+def _saved(path: str) -> dict[str, Any]:
+    """The runs a ``--json`` file holds; a one-line exit 2 if it is not one."""
+    problem = None
+    try:
+        saved = json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        problem = exc.strerror
+    except (UnicodeDecodeError, ValueError) as exc:
+        problem = f"not JSON ({exc})"
+    else:
+        if not isinstance(saved, dict) or not {"summary", "runs"} <= saved.keys():
+            problem = "not a --json file of this benchmark (no 'summary' and 'runs')"
+    if problem is not None:
+        print(f"service_load.py: error: --table {path}: {problem}", file=sys.stderr)
+        raise SystemExit(2)
+    return dict(saved)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=4.0, help="seconds per run")
@@ -975,10 +1013,14 @@ def main() -> None:
     parser.add_argument("--one", choices=SETUPS, help=argparse.SUPPRESS)
     parser.add_argument("--load", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    refusal = _refusal(args)
+    if refusal is not None:
+        print(f"service_load.py: error: {refusal}", file=sys.stderr)
+        raise SystemExit(2)
     if args.load is not None:
         asyncio.run(generate_load(args.load, int(args.clients)))
     elif args.table is not None:
-        saved = json.loads(Path(args.table).read_text())
+        saved = _saved(args.table)
         print(table(saved["summary"], saved["runs"]))
     elif args.one is not None:
         factory = gridtick.loop_factory(args.loop)
