@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import tempfile
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,9 @@ from gridtick._cli._logacc import NeedSequential
 from gridtick._histogram import (
     MAX_BUCKET,
     MIN_BUCKET,
+    BucketSum,
     Histogram,
+    add_buckets,
     bucket_of,
     decode_buckets,
     encode_buckets,
@@ -306,6 +309,50 @@ def test_encoding_round_trips_sparse_counts() -> None:
     assert encode_buckets([(5, 2), (6, 1), (9, 4)]) == [5, 2, 1, -2, 4]
     assert encode_buckets([]) == []
     assert bucket_of(-(1 << 63)) == MIN_BUCKET == -MAX_BUCKET - 1
+
+
+_window_buckets = st.dictionaries(
+    st.integers(MIN_BUCKET, MAX_BUCKET), st.integers(1, 1 << 40), min_size=1, max_size=40
+).map(lambda d: encode_buckets(sorted(d.items())))
+_encoded_lists = st.lists(st.integers(-(1 << 63), (1 << 63) - 1), max_size=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(windows=st.lists(_window_buckets, min_size=1, max_size=8), cut=st.integers(0, 8))
+def test_dense_bucket_sum_equals_adding_bucket_by_bucket(
+    windows: list[list[int]], cut: int
+) -> None:
+    """``BucketSum``, window by window and merged in two parts, gives ``add_buckets``'s counts."""
+    reference: defaultdict[int, int] = defaultdict(int)
+    parts = (BucketSum(), BucketSum())
+    for k, encoded in enumerate(windows):
+        expected = add_buckets(reference, encoded)
+        assert parts[k >= cut].add(encoded) == expected
+    whole = BucketSum()
+    whole.merge(parts[0])
+    whole.merge(parts[1])
+    assert whole.as_dict() == dict(sorted(reference.items()))
+    assert list(whole.as_dict()) == sorted(reference)
+    assert MIN_BUCKET <= whole.base == min(reference)
+    assert max(reference) < whole.base + len(whole.counts) <= MAX_BUCKET + 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(encoded=_encoded_lists)
+def test_dense_bucket_sum_refuses_what_add_buckets_refuses(encoded: list[int]) -> None:
+    """A list ``add_buckets`` refuses, or one reaching past int64's buckets, adds nothing."""
+    try:
+        expected = add_buckets(defaultdict(int), encoded)
+    except ValueError:
+        expected = None
+    into = BucketSum()
+    into.add([0, 5])
+    if expected is None or expected[1] < MIN_BUCKET or expected[2] > MAX_BUCKET:
+        with pytest.raises(ValueError):
+            into.add(encoded)
+        assert into.as_dict() == {0: 5}
+    else:
+        assert into.add(encoded) == expected
 
 
 def test_counts_since_is_the_interval_alone() -> None:

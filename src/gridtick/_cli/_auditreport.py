@@ -430,7 +430,7 @@ def _from_windows(w: WindowAcc, v: LiveAcc | None, instance: int) -> _Figures:
     if w.lmin is not None and w.lmax is not None and w.p99max is not None and w.cycles:
         mean = (2 * w.mean_sum + w.cycles) // (2 * w.cycles)
         if w.hist:  # every window's histogram: the run's, exactly
-            h = Histogram.from_state((dict(w.hist), mean * w.cycles, w.lmin, w.lmax))
+            h = Histogram.from_state((w.hist.as_dict(), mean * w.cycles, w.lmin, w.lmax))
             lateness = Lateness(
                 min_ns=w.lmin,
                 mean_ns=mean,

@@ -16,10 +16,9 @@ leaves only the bound, the largest window p99.
 from __future__ import annotations
 
 import json
-from collections import defaultdict
 from typing import Any
 
-from .._histogram import MAX_BUCKET, MIN_BUCKET, add_buckets, bucket_of
+from .._histogram import BucketRangeError, BucketSum, bucket_of
 from ._logacc import Decimator
 from ._logschema import LIMIT, LogInputError, Where
 
@@ -46,9 +45,7 @@ def window_hist(obj: dict[str, Any], at: Where) -> list[int] | None:
     return encoded
 
 
-def _add_hist(
-    into: defaultdict[int, int], encoded: list[int], at: Where, values: tuple[Any, ...]
-) -> None:
+def _add_hist(into: BucketSum, encoded: list[int], at: Where, values: tuple[Any, ...]) -> None:
     """Add a window's histogram to ``into``: its counts must add up to the window's
     cycles, and its first and last buckets must be those of ``lateness_min_ns`` and
     ``lateness_max_ns``. A histogram that does not describe its own window is corruption
@@ -62,15 +59,13 @@ def _add_hist(
             )
         return
     try:
-        n, first, last = add_buckets(into, encoded)
+        n, first, last = into.add(encoded)
+    except BucketRangeError as exc:
+        raise LogInputError(
+            *at, f'cycle_window event: "lateness_hist" {exc} (the buckets of int64 values)'
+        ) from None
     except ValueError as exc:
         raise LogInputError(*at, f"{_HIST_RULE} ({exc})") from None
-    if first < MIN_BUCKET or last > MAX_BUCKET:
-        raise LogInputError(
-            *at,
-            f'cycle_window event: "lateness_hist" buckets {first}..{last} lie outside '
-            f"{MIN_BUCKET}..{MAX_BUCKET} (the buckets of int64 values)",
-        )
     if n != cycles:
         raise LogInputError(
             *at,
@@ -170,7 +165,7 @@ class WindowAcc:
         self.lmin: int | None = None
         self.lmax: int | None = None
         self.p99max: int | None = None
-        self.hist: defaultdict[int, int] | None = defaultdict(int)
+        self.hist: BucketSum | None = BucketSum()
         """The windows' lateness histograms added up (bucket counts); ``None`` once a
         window with cycles has none (a log written before the field): p99 is then only
         bounded, by ``p99max``."""
@@ -291,7 +286,7 @@ class WindowAcc:
             if hist is None:
                 self.hist = None
         if hist is not None:
-            _add_hist(defaultdict(int) if self.hist is None else self.hist, hist, at, values)
+            _add_hist(BucketSum() if self.hist is None else self.hist, hist, at, values)
         self.n += 1
         seg.last_index, seg.last_slot = last_index, last_slot
         seg.cycles += cycles
@@ -346,9 +341,7 @@ class WindowAcc:
             if later.hist is None:
                 self.hist = None
             else:
-                hist = self.hist
-                for key, n in later.hist.items():
-                    hist[key] += n
+                self.hist.merge(later.hist)
         self.period_ns = later.period_ns
         if self.plot_max is not None and later.plot_max is not None:
             self.plot_max.extend(later.plot_max)
