@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from .._histogram import BucketRangeError, BucketSum, bucket_of
+from .._record._histogram import BucketRangeError, BucketSum, bucket_of
 from ._logacc import Decimator
 from ._logschema import LIMIT, LogInputError, Where
 
