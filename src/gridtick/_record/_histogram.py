@@ -35,8 +35,8 @@ The bucket counts of an interval travel in the log (``cycle_window``'s
 index, then the counts in bucket order, ``-k`` for ``k`` empty buckets between two
 counted ones. The body of a distribution is a run of adjacent buckets (a count
 each) and its tail a few skips, so a window of a 1 kHz task costs about 160-190
-items, 600-950 bytes; added up (``add_buckets``) they give the same percentiles as
-the histogram they were taken from, bucket for bucket.
+items, 600-950 bytes; added up (``add_buckets``, or ``BucketSum`` for many lists) they
+give the same percentiles as the histogram they were taken from, bucket for bucket.
 """
 
 from __future__ import annotations
