@@ -5,7 +5,8 @@ Per instance the figures come from its ``cycle`` events when the log has them
 the throttled anomaly events (lower bounds), else from its live-set events alone.
 
 Slots are accounted per lattice segment (``_logacc``): inside each, run + skipped
-+ paused = elapsed; a task that joins late, pauses, is re-timed or leaves early is
++ paused = elapsed (for a replica's ``"one"`` task, elapsed leaves out the slots
+owned elsewhere, its ``standby``); a task that joins late, pauses, is re-timed or leaves early is
 no violation, a gap inside a segment is. Lateness is pooled over the segments
 (each value is measured against the lattice of its own segment). Drift is not:
 a slope across a re-time would compare lateness on two lattices, so each segment
@@ -351,6 +352,7 @@ def _from_cycles(c: CycleAcc, w: WindowAcc | None, v: LiveAcc | None, instance: 
     trailing = 0
     if (
         w is not None
+        and c.starts is None  # a "one" task's: slots owned elsewhere, too
         and not pending
         and w.last_index == c.last_index
         and numbers[-1] in (None, w.segs[-1].number)
@@ -385,6 +387,7 @@ def _from_cycles(c: CycleAcc, w: WindowAcc | None, v: LiveAcc | None, instance: 
                 and not pending
                 and not (w.paused or c.paused or c.pend_paused or c.paused_out)
                 and (v is None or not v.pauses)
+                and c.starts is None
             )
             checks = (
                 ("cycles", run, w.cycles, True),
@@ -402,7 +405,8 @@ def _from_cycles(c: CycleAcc, w: WindowAcc | None, v: LiveAcc | None, instance: 
     # so does a segment's; paused slots announced before a segment's first record too.
     span_skipped = skipped - sum(s.first_skipped for s in segs)
     span_paused = c.paused + c.pend_paused + trailing_paused
-    elapsed = sum(s.last_slot - s.first_slot + 1 for s in segs) + trailing
+    # A "one" task's slots owned elsewhere (standby) are not this replica's to account.
+    elapsed = sum(s.last_slot - s.first_slot + 1 for s in segs) + trailing - c.standby
     drifts = []
     for seg, number in zip(segs, numbers, strict=True):
         ci = seg.drift_ci()
@@ -443,7 +447,7 @@ def _from_windows(w: WindowAcc, v: LiveAcc | None, instance: int) -> _Figures:
         before_paused = min(before, seg.first_paused)
         skipped += seg.skipped - (before - before_paused)
         paused += seg.paused - before_paused
-        elapsed += seg.last_slot - seg.first_slot + 1
+        elapsed += seg.last_slot - seg.first_slot + 1 - seg.standby
     drifts = []
     for seg in w.segs:
         judged = seg.drift_ci

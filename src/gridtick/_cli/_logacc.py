@@ -36,6 +36,7 @@ from typing import Any, Final
 from .._drift import MedianBlocks, drift_ci
 from .._histogram import Histogram
 from ._logphase import PhaseAcc
+from ._logreplicas import Starts
 from ._logschema import COUNT, INT, LogInputError, Where, _bad, _fits
 
 __all__ = [
@@ -237,6 +238,8 @@ class CycleAcc:
         "seg_skipped",
         "seg_slot",
         "skipped",
+        "standby",
+        "starts",
         "sx",
         "sxx",
         "sxy",
@@ -252,6 +255,7 @@ class CycleAcc:
         plot: bool,
         number: int | None = None,
         opens: bool = False,
+        one: bool = False,
     ) -> None:
         self.first_index, self.first_slot, self.first_skipped, self.first_at = (
             index,
@@ -288,6 +292,11 @@ class CycleAcc:
         self.plot = Decimator() if plot else None
         self.phase: PhaseAcc | None = None
         """``(nominal_ns, start_ns)`` of every run, for ``--phase`` (``None``: not asked)."""
+        self.starts = Starts(slot) if one else None
+        """A ``"one"`` task's (records with ``fence``): the slots this replica started."""
+        self.standby = 0
+        """A ``"one"`` task's slots owned elsewhere: forward slot jumps between two
+        consecutive runs (count; a gap for any other task)."""
 
     def flush(self) -> None:
         """Record the buffered lateness values into ``hist`` and the open segment's blocks.
@@ -331,8 +340,11 @@ class CycleAcc:
 
     def step_break(self, at: Where, index: int, slot: int, skipped: int) -> None:
         """A record that does not continue the last one: it opens the segment a
-        ``task_rescheduled`` announced, steps over paused slots, or is a gap."""
+        ``task_rescheduled`` announced, steps over paused slots or (a ``"one"`` task)
+        slots owned elsewhere, or is a gap."""
         self.flush()  # the buffer's runs belong before the break
+        if self.starts is not None:
+            self.starts.jump(self.last_slot, slot)
         if self.pend_segment is not None:
             if index != self.last_index + 1:
                 self.gap(at, index, slot, skipped)
@@ -346,7 +358,10 @@ class CycleAcc:
         paused = self.pend_paused
         if index != self.last_index + 1:
             self.blocks = None  # runs missing from the series: no interval for it
-        if index != self.last_index + 1 or slot != self.last_slot + 1 + skipped + paused:
+        expected = self.last_slot + 1 + skipped + paused
+        if self.starts is not None and index == self.last_index + 1 and slot > expected:
+            self.standby += slot - expected
+        elif index != self.last_index + 1 or slot != expected:
             self.gap(at, index, slot, skipped, paused)
         self.paused += paused
         self.last_slot += paused
@@ -409,11 +424,17 @@ class CycleAcc:
         self.flush()
         later.flush()
         index, slot, skipped = later.first_index, later.first_slot, later.first_skipped
-        if index == self.last_index + 1 and slot == self.last_slot + 1 + skipped:
+        continues = index == self.last_index + 1 and slot == self.last_slot + 1 + skipped
+        if continues:
             if self.pend_segment is not None or self.pend_paused:
                 raise NeedSequential
         else:
             self.step_break(later.first_at, index, slot, skipped)
+        if self.starts is not None and later.starts is not None:
+            self.starts.extend(later.starts, skipped if continues else None)
+        elif later.starts is not None:
+            self.starts = later.starts
+        self.standby += later.standby
         if self.problem is None and later.problem is not None:
             self.problem, self.problem_at = later.problem, later.problem_at
         self.gaps += later.gaps

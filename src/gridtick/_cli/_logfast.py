@@ -47,10 +47,11 @@ class Cycle(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
     faulted: bool
     overrun: bool
     host: str = ""
+    fence: _I64 | None = None
 
 
 _EXTRA: Final[dict[str, tuple[str, ...]]] = {
-    "scheduler_started": ("timebase",),
+    "scheduler_started": ("timebase", "replica", "replica_set"),
     "scheduler_stopped": ("loop_stalls", "host_stalls"),
     "cycle_window": (
         "drift_ci_ns_per_cycle",
@@ -58,6 +59,9 @@ _EXTRA: Final[dict[str, tuple[str, ...]]] = {
         "lateness_host_mean_ns",
         "lateness_loop_mean_ns",
         "lateness_dispatch_mean_ns",
+        "slots",
+        "fence",
+        "standby",
     ),
     "task_failed": ("exception", "error"),
 }
@@ -96,6 +100,8 @@ def cycle_dict(c: Cycle) -> dict[str, Any]:
     """A ``Cycle`` as the stdlib decoder gives it (for the full checks)."""
     out = {name: getattr(c, name) for name in _CYCLE_NAMES}
     out["event"] = "cycle"
+    if c.fence is not None:
+        out["fence"] = c.fence
     return out
 
 
@@ -197,6 +203,8 @@ def _rows(
             t.last_slot = slot
             if skipped:
                 t.skipped += skipped
+                if t.starts is not None:
+                    t.starts.skip(slot, skipped)
             if c.faulted:
                 t.faults += 1
             if c.overrun:

@@ -15,6 +15,7 @@ from typing import Any, Final
 
 from ._logacc import PAUSED, SEGMENT, AnomalyAcc, CycleAcc, LiveAcc, window_split
 from ._logphase import PhaseAcc
+from ._logreplicas import Acquired, Released, ReplicaEvents, WinStarts, replica_of, window_fields
 from ._logschema import (
     LogInputError,
     TaskKey,
@@ -71,6 +72,12 @@ class Partial:
     """While scanning: the accumulator each name's ``cycle`` events go to."""
     phase: bool = False
     """Keep every run's instants (``--phase``)."""
+    replicas: dict[Proc, tuple[str, str]] = field(default_factory=dict)
+    """``(host, pid, scheduler)`` -> ``(replica, replica_set)`` of its ``scheduler_started``
+    (schedulers with ``replicas=``)."""
+    replica_events: ReplicaEvents = field(default_factory=ReplicaEvents)
+    win_starts: dict[TaskKey, WinStarts] = field(default_factory=dict)
+    """A ``"one"`` task's windows' ``slots``, per instance (``_logreplicas``)."""
 
     def key(self, host: str, pid: int, scheduler: str, task: str) -> TaskKey:
         """The instance a name's event belongs to at this point of the stream."""
@@ -137,6 +144,15 @@ class Partial:
                 mw.extend(w)
         for key, a in later.anomalies.items():
             self.anomalies.setdefault(mine(key), AnomalyAcc()).extend(a)
+        for key, ws in later.win_starts.items():
+            k = mine(key)
+            ours_ws = self.win_starts.get(k)
+            if ours_ws is None:
+                self.win_starts[k] = ws
+            else:
+                ours_ws.extend(ws)
+        self.replicas.update(later.replicas)
+        self.replica_events.extend(later.replica_events)
         self.modes.update(later.modes)
         self.timebases.update(later.timebases)
         self.stops.update(later.stops)
@@ -166,7 +182,15 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     w = part.windows.get(key)
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
-    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at))
+    one = window_fields(obj, at)
+    standby = 0
+    if one is not None:
+        slots, fence, standby = one
+        ws = part.win_starts.get(key)
+        if ws is None:
+            ws = part.win_starts[key] = WinStarts()
+        ws.add(slots, fence, standby)
+    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at), standby)
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
@@ -198,6 +222,9 @@ def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
     part.started[proc] = at
     part.modes[proc] = mode
     part.timebases[proc] = timebase
+    replica = replica_of(obj, at)
+    if replica is not None:
+        part.replicas[proc] = replica
 
 
 def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
@@ -291,17 +318,46 @@ def _on_removed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
     part.current.pop(name, None)
 
 
+def _on_acquired(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, replica, fence, first_slot, handover = checked("task_acquired", obj, *at)
+    host = host_of("task_acquired", obj, *at)
+    e = Acquired(host, pid, scheduler, task, replica, fence, first_slot, handover)
+    part.replica_events.acquired.append(e)
+
+
+def _on_released(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, task, replica, fence, last_slot, reason = checked("task_released", obj, *at)
+    host = host_of("task_released", obj, *at)
+    e = Released(host, pid, scheduler, task, replica, fence, last_slot, reason)
+    part.replica_events.released.append(e)
+
+
+def _on_lease_lost(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
+    scheduler, pid, _replica = checked("replica_lease_lost", obj, *at)
+    proc = (host_of("replica_lease_lost", obj, *at), pid, scheduler)
+    lost = part.replica_events.lease_lost
+    lost[proc] = lost.get(proc, 0) + 1
+
+
 def new_cycles(
-    part: Partial, name: Name, index: int, slot: int, skipped: int, at: Where, plot: bool
+    part: Partial,
+    name: Name,
+    index: int,
+    slot: int,
+    skipped: int,
+    at: Where,
+    plot: bool,
+    one: bool = False,
 ) -> CycleAcc:
-    """The accumulator of a name's first ``cycle`` event in this chunk (for its instance)."""
+    """The accumulator of a name's first ``cycle`` event in this chunk (for its instance);
+    ``one``: the event carries ``fence`` (a ``"one"`` task's, whose starts are kept)."""
     key = part.key(*name)
     v = part.live.get(key)
     segment = None if v is None else v.lead_segment()
     if segment is None:
-        c = CycleAcc(index, slot, skipped, at, plot, 0 if index == 0 else None)
+        c = CycleAcc(index, slot, skipped, at, plot, 0 if index == 0 else None, one=one)
     else:
-        c = CycleAcc(index, slot, skipped, at, plot, segment, opens=True)
+        c = CycleAcc(index, slot, skipped, at, plot, segment, opens=True, one=one)
     if part.phase:
         c.phase = PhaseAcc()
     part.cycles[key] = part.current[name] = c
@@ -321,6 +377,9 @@ HANDLERS: Final[dict[str, Handler]] = {
     "task_paused": _on_paused,
     "task_resumed": _on_resumed,
     "task_rescheduled": _on_rescheduled,
+    "task_acquired": _on_acquired,
+    "task_released": _on_released,
+    "replica_lease_lost": _on_lease_lost,
 }
 
 

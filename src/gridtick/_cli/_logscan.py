@@ -64,6 +64,7 @@ from ._logschema import (
     TaskKey,
     Where,
     checked,
+    fence_of,
     field_error,
     host_of,
     not_json,
@@ -213,7 +214,8 @@ def _first(part: Partial, name: Name, c: Cycle, at: Where, plot: bool) -> CycleA
     checked("cycle", obj, *at)
     t = part.current.get(name)
     if t is None:
-        return new_cycles(part, name, c.index, c.slot, c.skipped, at, plot)
+        one = c.fence is not None
+        return new_cycles(part, name, c.index, c.slot, c.skipped, at, plot, one)
     t.step_break(at, c.index, c.slot, c.skipped)
     return t
 
@@ -300,7 +302,8 @@ def _lines(part: Partial, lines: list[bytes], path: str, lineno: int, plot: bool
                     # full check (every int within int64). In between, index and slot
                     # only step by 1 + skipped, so they cannot run away unchecked.
                     checked("cycle", obj, path, lineno)
-                    t = new_cycles(part, key, index, slot, skipped, (path, lineno), plot)
+                    one = fence_of(obj, path, lineno) is not None
+                    t = new_cycles(part, key, index, slot, skipped, (path, lineno), plot, one)
                 elif index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
                     checked("cycle", obj, path, lineno)
                     t.step_break((path, lineno), index, slot, skipped)
@@ -310,6 +313,8 @@ def _lines(part: Partial, lines: list[bytes], path: str, lineno: int, plot: bool
                 t.last_slot = slot
                 if skipped:
                     t.skipped += skipped
+                    if t.starts is not None:
+                        t.starts.skip(slot, skipped)
                 if faulted:
                     t.faults += 1
                 if overrun:

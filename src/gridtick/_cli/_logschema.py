@@ -15,6 +15,10 @@ null) is read by the scan itself: absent is not 0 but "not logged", which the
 report tells apart from null ("too few cycles"). Every event's ``host`` (0.2: the
 machine, bound with ``pid``) is optional too: absent is ``""``, present it must be a
 string. ``scheduler_started``'s ``timebase`` (0.2) is ``"monotonic"`` when absent.
+The replica fields (0.3: ``scheduler_started``'s ``replica``/``replica_set``, a
+``cycle``'s ``fence``, a ``cycle_window``'s ``slots``/``fence``/``standby``) are
+absent in logs of schedulers without replicas, and checked where present
+(``_logreplicas``).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ __all__ = [
     "TaskKey",
     "Where",
     "checked",
+    "fence_of",
     "field_error",
     "host_of",
     "not_json",
@@ -189,6 +194,24 @@ SPECS: Final[dict[str, _Spec]] = {
         ("first_slot_ns", INT),
         ("segment", COUNT),
     ),
+    # Replicas (0.3, SPEC §14): ownership of a "one" task moving (``_logreplicas``).
+    "task_acquired": (
+        *_WHO,
+        ("task", STR),
+        ("replica", STR),
+        ("fence", INT),
+        ("first_slot", INT),
+        ("handover_slots", COUNT),
+    ),
+    "task_released": (
+        *_WHO,
+        ("task", STR),
+        ("replica", STR),
+        ("fence", INT),
+        ("last_slot", INT),
+        ("reason", STR),
+    ),
+    "replica_lease_lost": (*_WHO, ("replica", STR)),
 }
 _GET: Final = {name: itemgetter(*(k for k, _ in spec)) for name, spec in SPECS.items()}
 CYCLE_FIELDS: Final = _GET["cycle"]
@@ -270,6 +293,15 @@ def count_of(event: str, name: str, obj: dict[str, Any], path: str, line: int) -
     if value is not None and not _fits(value, COUNT):
         raise _bad(event, name, COUNT, value, path, line)
     return value
+
+
+def fence_of(obj: dict[str, Any], path: str, line: int) -> int | None:
+    """A ``cycle`` event's ``fence`` (0.3: a ``"one"`` task's run; ``None`` when absent or
+    null, any other task's), validated."""
+    fence = obj.get("fence")
+    if fence is not None and not _fits(fence, INT):
+        raise _bad("cycle", "fence", INT, fence, path, line)
+    return fence
 
 
 def host_of(event: str, obj: dict[str, Any], path: str, line: int) -> str:

@@ -38,6 +38,7 @@ class WinSeg:
         "opens",
         "paused",
         "skipped",
+        "standby",
     )
 
     def __init__(
@@ -60,7 +61,8 @@ class WinSeg:
         self.first_prev_slot = prev_slot
         self.first_paused = paused
         self.last_index, self.last_slot = first_index - 1, prev_slot
-        self.cycles = self.skipped = self.paused = 0
+        self.cycles = self.skipped = self.paused = self.standby = 0
+        """``standby``: a ``"one"`` task's slots owned elsewhere (0 for any other)."""
         self.drift = 0.0
         """The last window's ``drift_ns_per_cycle``: cumulative over the segment."""
         self.drift_ci: float | None = None
@@ -159,10 +161,12 @@ class WindowAcc:
         segment: int,
         drift_ci: tuple[bool, float | None] = (False, None),
         split: list[int] | None = None,
+        standby: int = 0,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
-        its lateness split sums (``_logacc.window_split``), if it has one."""
+        its lateness split sums (``_logacc.window_split``), if it has one; ``standby``: a
+        ``"one"`` task's slots owned elsewhere, accounted like the others."""
         if split is not None:
             self._add_split(split)
         (
@@ -186,7 +190,7 @@ class WindowAcc:
             _ws,
             _we,
         ) = values
-        prev_slot = last_slot - cycles - skipped - paused
+        prev_slot = last_slot - cycles - skipped - paused - standby
         if not self.segs or not self._seam(at, segment, first_index, prev_slot):
             opens = first_index == 0 or (bool(self.segs) and segment > self.segs[-1].number)
             self.segs.append(
@@ -219,6 +223,7 @@ class WindowAcc:
         seg.cycles += cycles
         seg.skipped += skipped
         seg.paused += paused
+        seg.standby += standby
         seg.drift = float(drift)
         seg.ci_logged, seg.drift_ci = drift_ci
         self.cycles += cycles
@@ -245,6 +250,7 @@ class WindowAcc:
             seg.cycles += first.cycles
             seg.skipped += first.skipped
             seg.paused += first.paused
+            seg.standby += first.standby
             seg.drift = first.drift
             seg.ci_logged, seg.drift_ci = first.ci_logged, first.drift_ci
         else:

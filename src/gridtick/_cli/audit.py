@@ -68,6 +68,27 @@ is drifting when ``|drift| - drift_ci > max``),
 
 ``host`` only when the logs carry it; ``phase`` only with ``--phase`` (``_logphase``).
 
+Replicas (SPEC §14): when the logs hold ``"one"`` tasks (``cycle`` events with
+``fence``, ``cycle_window`` summaries with ``slots``), a table per replica set
+shows which replica started which slots of each, a line per handover, and each
+slot started by two replicas is a violation (check ``double_start``, value the
+slots, limit 0; ``fence`` for a ``task_acquired`` fence that does not increase
+across owners). Give every replica's log (one file each, or one interleaved
+file). ``--json`` then has ``"replicas"`` (``_logreplicas.to_json``)::
+
+    [{"replica_set": str, "task": str,
+      "owners": [{"replica": str, "host": str|null, "pid": int, "scheduler": str,
+                  "instance": int, "slots": [[first, last], ...], "runs": int,
+                  "fences": [int], "standby_slots": int|null, "lease_lost": int}],
+      "handovers": [{"from": str, "from_pid": int, "to": str, "to_pid": int,
+                     "last_slot": int, "first_slot": int, "slots": int,
+                     "reason": str|null, "fence": int|null, "handover_slots": int|null}],
+      "double_starts": [{"first_slot": int, "last_slot": int, "slots": int,
+                         "replicas": [str], "pids": [int]}],
+      "fence_problem": str|null, "ok": bool}]
+
+For a ``"one"`` task the slot accounting leaves out the slots owned elsewhere.
+
 ``schedulers``: each reported task's scheduler that logged ``scheduler_stopped``, with
 its stalled wakes (``loop_stalls``, ``null`` if not in the log) and of those the host's
 (``host_stalls``, ``null`` where the scheduler did not split its wakes: uvloop, or a log
@@ -95,7 +116,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from . import _auditout, _logphase
+from . import _auditout, _auditreplicas, _logphase
 from ._auditout import format_drift
 from ._auditreport import (
     Accounting,
@@ -352,12 +373,14 @@ def _run(args: argparse.Namespace) -> int:
                 f"(tasks: {known})"
             )
         reports = [r for r in reports if r.task in o.tasks]
-    violations = _violations(reports, o)
+    replicas = _auditreplicas.replica_tasks(scanned, o.tasks)
+    violations = _violations(reports, o) + _auditreplicas.violations(replicas, reports)
 
     human = sys.stderr if o.json_path == "-" else sys.stdout
     console = _auditout.console(human)
     failed = {i for i, r in enumerate(reports) if any(v.report is r for v in violations)}
     console.print(_auditout.table(reports, failed))
+    _auditreplicas.render(console, replicas)
     from rich.text import Text
 
     # soft_wrap: one line per finding, whatever the width, so CI logs stay greppable.
@@ -393,6 +416,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if o.json_path is not None:
         doc = _auditout.document(o, scanned, reports, violations, phase)
+        if replicas:
+            doc["replicas"] = _auditreplicas.to_json(replicas)
         _auditout.write_json(o.json_path, doc)
     if o.plot_path is not None:
         _auditout.plot(o.plot_path, scanned, reports)

@@ -1,0 +1,140 @@
+"""The replica part of ``gridtick audit``: per ``"one"`` task, who started which slots.
+
+Reads what the scan kept (``_logreplicas``): a replica's starts from its ``cycle``
+events where the log has them (exact), else from its windows' ``slots``. Prints
+one table per replica set (task, replica, slots started, runs, fences, standby
+slots) and a line per handover; double starts and fences that do not increase are
+violations (``FAIL`` lines, exit 1), attached to the task report of the replica
+that started the later of the overlapping ranges.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from ._auditreport import TaskReport, Violation
+from ._logpart import Partial
+from ._logreplicas import (
+    ReplicaInput,
+    ReplicaTask,
+    analyse,
+    overlap_message,
+    ranges_text,
+    to_json,
+)
+
+__all__ = ["render", "replica_tasks", "to_json", "violations"]
+
+
+def replica_tasks(scanned: Partial, tasks: frozenset[str] | None = None) -> list[ReplicaTask]:
+    """The replica picture of every ``"one"`` task the logs show (``tasks``: only those)."""
+    inputs: list[ReplicaInput] = []
+    keys = {k for k, c in scanned.cycles.items() if c.starts is not None}
+    keys |= set(scanned.win_starts)
+    for key in sorted(keys):
+        if tasks is not None and key[3] not in tasks:
+            continue
+        c = scanned.cycles.get(key)
+        ws = scanned.win_starts.get(key)
+        fences = [] if ws is None else ws.fences
+        standby = None if ws is None else ws.standby
+        if c is not None and c.starts is not None:
+            ranges = c.starts.ranges(c.last_slot)
+            runs = c.total + len(c.buf)
+            if ws is None:
+                standby = c.standby
+        elif ws is not None:
+            ranges = ws.ranges
+            runs = sum(b - a + 1 for a, b in ranges)
+        else:  # pragma: no cover - keys come from one or the other
+            continue
+        inputs.append(ReplicaInput(key, ranges, runs, fences, standby))
+    return analyse(inputs, scanned.replicas, scanned.replica_events)
+
+
+def violations(rtasks: Sequence[ReplicaTask], reports: Sequence[TaskReport]) -> list[Violation]:
+    """A violation per double start and per fence that does not increase."""
+    by_key = {(r.host, r.pid, r.scheduler, r.task, r.instance): r for r in reports}
+    out = []
+    for t in rtasks:
+        for o in t.double_starts:
+            # the owner whose overlapping range starts last: the one that should not have
+            later = max(
+                o.owners,
+                key=lambda x: max((a for a, b in x.slots if a <= o.last and b >= o.first)),
+            )
+            r = by_key.get((later.host, later.pid, later.scheduler, t.task, later.instance))
+            if r is not None:
+                out.append(Violation(r, "double_start", o.slots, 0, overlap_message(t, o)))
+        if t.fence_problem is not None and t.owners:
+            first = t.owners[-1]
+            r = by_key.get((first.host, first.pid, first.scheduler, t.task, first.instance))
+            if r is not None:
+                text = f"fence not increasing across owners of task {t.task!r}: {t.fence_problem}"
+                out.append(Violation(r, "fence", 0, 0, text))
+    return out
+
+
+def render(console: Any, rtasks: Sequence[ReplicaTask]) -> None:
+    """The replica tables and handover lines (nothing without a ``"one"`` task)."""
+    from rich.table import Table
+    from rich.text import Text
+
+    sets = sorted({t.replica_set for t in rtasks})
+    for group in sets:
+        tasks = [t for t in rtasks if t.replica_set == group]
+        table = Table(
+            title=f"replicas: set {group!r} (slots each replica started)", title_justify="left"
+        )
+        for name, justify in (
+            ("task", "left"),
+            ("replica", "left"),
+            ("slots started", "left"),
+            ("runs", "right"),
+            ("fences", "left"),
+            ("standby", "right"),
+            ("handovers", "right"),
+            ("double starts", "right"),
+        ):
+            table.add_column(name, justify=justify)  # type: ignore[arg-type,unused-ignore]
+        for t in tasks:
+            bad = bool(t.double_starts)
+            for i, o in enumerate(t.owners):
+                table.add_row(
+                    Text(t.task if i == 0 else "", style="bold red" if bad else ""),
+                    Text(o.label),
+                    Text(ranges_text(o.slots)),
+                    f"{o.runs:,}",
+                    Text(", ".join(map(str, o.fences)) or "—"),
+                    "—" if o.standby is None else f"{o.standby:,}",
+                    str(len(t.handovers)) if i == 0 else "",
+                    Text(
+                        (str(sum(x.slots for x in t.double_starts)) if i == 0 else ""),
+                        style="bold red" if bad else "",
+                    ),
+                )
+        console.print(table)
+        for t in tasks:
+            for h in t.handovers:
+                how = f"released: {h.reason}" if h.reason else "no release logged"
+                extra = ""
+                if h.fence is not None:
+                    extra = f", fence {h.fence}"
+                if h.counted is not None:
+                    extra += f", counted handover_slots {h.counted}"
+                console.print(
+                    Text(
+                        f"handover: {t.task} {h.source.label} -> {h.target.label} after slot "
+                        f"{h.last_slot}, first start slot {h.first_slot}: {h.slots} slot(s) "
+                        f"not started ({how}{extra})"
+                    ),
+                    soft_wrap=True,
+                )
+        total = sum(sum(x.slots for x in t.double_starts) for t in tasks)
+        summary = (
+            f'replica set {group!r}: {len(tasks)} "one" task(s), '
+            f"{sum(len(t.handovers) for t in tasks)} handover(s), "
+            f"{total} double-started slot(s)"
+        )
+        console.print(Text(summary, style="bold red" if total else ""), soft_wrap=True)
