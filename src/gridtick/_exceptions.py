@@ -11,6 +11,7 @@ __all__ = [
     "GridtickError",
     "ImageError",
     "ImageFieldError",
+    "ReplicaError",
     "SchedulerStateError",
     "SignatureError",
     "TaskFailedError",
@@ -46,6 +47,14 @@ class ImageError(GridtickError, RuntimeError):
 
     It is closed, its segment is gone or holds another layout, or another writer
     holds the side.
+    """
+
+
+class ReplicaError(GridtickError, RuntimeError):
+    """A replica set's coordinator cannot be reached or refused (``Scheduler(replicas=...)``).
+
+    At start, nothing is left running and no lock is left held; the message names the
+    coordinator's endpoint. While running, the scheduler retries in the background.
     """
 
 

@@ -32,6 +32,11 @@ loop's, exactly.
   realtime master timer reports the step like a cancel-on-set timerfd (its
   next read fails, at once). The machine's clocks are never touched.
 
+Replicas (``Scheduler(replicas=...)``) on virtual time: ``MemoryStore(vt)`` is an
+in-memory coordinator's store and ``MemoryCoordinator(store, ttl=...)`` one member's
+handle on it; the test expires leases (``store.expire``), kills members
+(``store.kill``) and cuts one off (``handle.reachable = False``).
+
 Works on the standard asyncio loop (it reads the loop's ready queue to know
 when the loop is idle). The pytest plugin provides a ``virtual_time`` fixture.
 """
@@ -44,11 +49,14 @@ import itertools
 from collections.abc import Callable
 from typing import Any
 
+from ._replica.memory import MemoryCoordinator, MemoryStore
 from ._scheduler import Scheduler
 from ._timer import ClockedMaster
 
 __all__ = [
     "DEFAULT_REALTIME_START_NS",
+    "MemoryCoordinator",
+    "MemoryStore",
     "VirtualClock",
     "VirtualMasterTimer",
     "VirtualProbe",
