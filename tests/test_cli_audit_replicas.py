@@ -282,20 +282,20 @@ def test_a_skipped_slot_is_not_a_start(tmp_path: Path, capsys: pytest.CaptureFix
 def test_windows_alone_show_the_owners_and_a_double_start(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Without cycle events the windows' slots ranges are used; their standby slots keep
-    the window accounting whole."""
+    """Without cycle events the windows' slots ranges (the shared grid's) are used; a
+    window of standby slots only spans none of the task's own slots and is no gap."""
     r1 = [
         rstarted("r1", 11),
-        window("dev", 11, first_index=0, cycles=50, first_slot=1, last_slot=50,
+        window("dev", 11, first_index=0, cycles=50, first_slot=0, last_slot=49,
                slots=[[1, 50]], fence=1, standby=0),
-        window("dev", 11, first_index=50, cycles=0, first_slot=51, last_slot=100,
+        window("dev", 11, first_index=50, cycles=0, first_slot=50, last_slot=49,
                slots=[], fence=None, standby=50),
     ]  # fmt: skip
     r2 = [
         rstarted("r2", 12),
-        window("dev", 12, first_index=0, cycles=0, first_slot=1, last_slot=50,
+        window("dev", 12, first_index=0, cycles=0, first_slot=0, last_slot=-1,
                slots=[], fence=None, standby=50),
-        window("dev", 12, first_index=0, cycles=49, first_slot=51, last_slot=100,
+        window("dev", 12, first_index=0, cycles=49, first_slot=0, last_slot=48,
                slots=[[52, 100]], fence=2, standby=1),
     ]  # fmt: skip
     code, doc = report(capsys, *files(tmp_path, {"r1": r1, "r2": r2}))
@@ -310,12 +310,37 @@ def test_windows_alone_show_the_owners_and_a_double_start(
     ]
     for pid in (11, 12):
         assert task_of(doc, "dev", pid)["slot_accounting"]["status"] == "ok"
-    r2[2]["slots"] = [[50, 100]]
-    r2[2]["cycles"], r2[2]["last_index"], r2[2]["standby"] = 51, 50, 0
-    r2[1]["last_slot"], r2[1]["standby"] = 49, 49
+    r2[2] = window("dev", 12, first_index=0, cycles=51, first_slot=0, last_slot=50,
+                   slots=[[50, 100]], fence=2, standby=0)  # fmt: skip
     code, doc = report(capsys, *files(tmp_path, {"r1": r1, "r2": r2}))
     assert code == 1
     assert [v["message"].split(" of ")[0] for v in doc["violations"]] == ["double start: slot 50"]
+
+
+def test_a_one_tasks_own_grid_moves_on_over_standby(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A replica owning slots 1-10 and 31-40: its cycle events' slots jump over the 20 slots
+    owned elsewhere (standby, no gap); with its windows, the slots are the shared grid's."""
+    cyc = runs("dev", 11, [*range(0, 10), *range(30, 40)], [1] * 10 + [3] * 10)
+    for e in cyc:  # the task's own slot 0 is the shared grid's slot 1 (realtime: k * PERIOD)
+        e["nominal_ns"] = (e["slot"] + 1) * PERIOD
+    wins = [
+        window("dev", 11, first_index=0, cycles=10, first_slot=0, last_slot=9,
+               slots=[[1, 10]], fence=1, standby=0),
+        window("dev", 11, first_index=10, cycles=0, first_slot=10, last_slot=9,
+               slots=[], fence=None, standby=20),
+        window("dev", 11, first_index=10, cycles=10, first_slot=30, last_slot=39,
+               slots=[[31, 40]], fence=3, standby=0),
+    ]  # fmt: skip
+    code, doc = report(capsys, write(tmp_path / "r1.jsonl", [rstarted("r1", 11), *cyc, *wins]))
+    assert code == 0, doc["violations"]
+    t = task_of(doc, "dev", 11)
+    assert t["slot_accounting"] == {**t["slot_accounting"], "status": "ok", "elapsed": 20}
+    (dev,) = doc["replicas"]
+    (owner,) = dev["owners"]
+    assert owner["slots"] == [[1, 10], [31, 40]]
+    assert (owner["fences"], owner["standby_slots"]) == ([1, 3], 20)
 
 
 def test_fence_that_does_not_increase_is_a_violation(

@@ -37,10 +37,12 @@ def replica_tasks(scanned: Partial, tasks: frozenset[str] | None = None) -> list
             continue
         c = scanned.cycles.get(key)
         ws = scanned.win_starts.get(key)
+        w = scanned.windows.get(key)
         fences = [] if ws is None else ws.fences
         standby = None if ws is None else ws.standby
         if c is not None and c.starts is not None:
-            ranges = c.starts.ranges(c.last_slot)
+            shift = c.starts.shift(None if w is None else w.period_ns)
+            ranges = [(a + shift, b + shift) for a, b in c.starts.ranges(c.last_slot)]
             runs = c.total + len(c.buf)
             if ws is None:
                 standby = c.standby

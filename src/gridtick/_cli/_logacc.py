@@ -255,7 +255,7 @@ class CycleAcc:
         plot: bool,
         number: int | None = None,
         opens: bool = False,
-        one: bool = False,
+        anchor_ns: int | None = None,
     ) -> None:
         self.first_index, self.first_slot, self.first_skipped, self.first_at = (
             index,
@@ -292,8 +292,9 @@ class CycleAcc:
         self.plot = Decimator() if plot else None
         self.phase: PhaseAcc | None = None
         """``(nominal_ns, start_ns)`` of every run, for ``--phase`` (``None``: not asked)."""
-        self.starts = Starts(slot) if one else None
-        """A ``"one"`` task's (records with ``fence``): the slots this replica started."""
+        self.starts = None if anchor_ns is None else Starts(slot, anchor_ns)
+        """A ``"one"`` task's (records with ``fence``; ``anchor_ns``: the first one's
+        ``nominal_ns``): the slots this replica started."""
         self.standby = 0
         """A ``"one"`` task's slots owned elsewhere: forward slot jumps between two
         consecutive runs (count; a gap for any other task)."""

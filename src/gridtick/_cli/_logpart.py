@@ -183,14 +183,13 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
     if w is None:
         w = part.windows[key] = WindowAcc(plot)
     one = window_fields(obj, at)
-    standby = 0
     if one is not None:
-        slots, fence, standby = one
         ws = part.win_starts.get(key)
         if ws is None:
             ws = part.win_starts[key] = WinStarts()
-        ws.add(slots, fence, standby)
-    w.add(at, values, paused, segment, _drift_ci(obj, at), window_split(obj, at), standby)
+        ws.add(*one)
+    split = window_split(obj, at)
+    w.add(at, values, paused, segment, _drift_ci(obj, at), split, one is not None)
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
@@ -347,17 +346,20 @@ def new_cycles(
     skipped: int,
     at: Where,
     plot: bool,
-    one: bool = False,
+    anchor_ns: int | None = None,
 ) -> CycleAcc:
     """The accumulator of a name's first ``cycle`` event in this chunk (for its instance);
-    ``one``: the event carries ``fence`` (a ``"one"`` task's, whose starts are kept)."""
+    ``anchor_ns``: the event's ``nominal_ns`` when it carries ``fence`` (a ``"one"`` task's,
+    whose starts are kept)."""
     key = part.key(*name)
     v = part.live.get(key)
     segment = None if v is None else v.lead_segment()
     if segment is None:
-        c = CycleAcc(index, slot, skipped, at, plot, 0 if index == 0 else None, one=one)
+        c = CycleAcc(
+            index, slot, skipped, at, plot, 0 if index == 0 else None, anchor_ns=anchor_ns
+        )
     else:
-        c = CycleAcc(index, slot, skipped, at, plot, segment, opens=True, one=one)
+        c = CycleAcc(index, slot, skipped, at, plot, segment, opens=True, anchor_ns=anchor_ns)
     if part.phase:
         c.phase = PhaseAcc()
     part.cycles[key] = part.current[name] = c

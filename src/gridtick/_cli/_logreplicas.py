@@ -61,15 +61,28 @@ Range = tuple[int, int]
 class Starts:
     """The slots one replica started of one task instance, from its ``cycle`` events.
 
+    The slots are the task's own (``cycle.slot``: counted from its first run on this
+    replica); ``anchor`` ties them to the grid the replicas share (``absolute``).
     Closed ranges are in ``done``; the open one runs from ``first`` to the
     accumulator's last slot (``CycleAcc.last_slot``), which is not repeated here.
     """
 
-    __slots__ = ("done", "first")
+    __slots__ = ("anchor", "done", "first")
 
-    def __init__(self, slot: int) -> None:
+    def __init__(self, slot: int, nominal_ns: int) -> None:
         self.done: list[Range] = []
         self.first = slot
+        self.anchor = (slot, nominal_ns)
+        """``(slot, nominal_ns)`` of the first record."""
+
+    def shift(self, period_ns: int | None) -> int:
+        """What turns its slots into the shared grid's (``nominal_ns // period_ns``, the
+        slot the coordinator names for a lattice point on a shared grid); 0 when the
+        period is not known (no ``cycle_window`` of the task in the log)."""
+        if not period_ns:
+            return 0
+        slot, nominal = self.anchor
+        return nominal // period_ns - slot
 
     def skip(self, slot: int, skipped: int) -> None:
         """A record at ``slot`` after ``skipped`` slots that were not started."""

@@ -214,8 +214,8 @@ def _first(part: Partial, name: Name, c: Cycle, at: Where, plot: bool) -> CycleA
     checked("cycle", obj, *at)
     t = part.current.get(name)
     if t is None:
-        one = c.fence is not None
-        return new_cycles(part, name, c.index, c.slot, c.skipped, at, plot, one)
+        anchor = None if c.fence is None else c.nominal_ns
+        return new_cycles(part, name, c.index, c.slot, c.skipped, at, plot, anchor)
     t.step_break(at, c.index, c.slot, c.skipped)
     return t
 
@@ -302,8 +302,8 @@ def _lines(part: Partial, lines: list[bytes], path: str, lineno: int, plot: bool
                     # full check (every int within int64). In between, index and slot
                     # only step by 1 + skipped, so they cannot run away unchecked.
                     checked("cycle", obj, path, lineno)
-                    one = fence_of(obj, path, lineno) is not None
-                    t = new_cycles(part, key, index, slot, skipped, (path, lineno), plot, one)
+                    anchor = None if fence_of(obj, path, lineno) is None else nominal
+                    t = new_cycles(part, key, index, slot, skipped, (path, lineno), plot, anchor)
                 elif index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
                     checked("cycle", obj, path, lineno)
                     t.step_break((path, lineno), index, slot, skipped)

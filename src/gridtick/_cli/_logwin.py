@@ -62,7 +62,8 @@ class WinSeg:
         self.first_paused = paused
         self.last_index, self.last_slot = first_index - 1, prev_slot
         self.cycles = self.skipped = self.paused = self.standby = 0
-        """``standby``: a ``"one"`` task's slots owned elsewhere (0 for any other)."""
+        """``standby``: a ``"one"`` task's slots its grid moved on by without a run, skip
+        or pause here: owned elsewhere (0 for any other task)."""
         self.drift = 0.0
         """The last window's ``drift_ns_per_cycle``: cumulative over the segment."""
         self.drift_ci: float | None = None
@@ -82,6 +83,7 @@ class WindowAcc:
         "lmin",
         "mean_sum",
         "n",
+        "one",
         "overruns",
         "p99max",
         "paused",
@@ -111,6 +113,8 @@ class WindowAcc:
         self.problem_at: Where | None = None
         self.plot_max = Decimator() if plot else None
         self.plot_p99 = Decimator() if plot else None
+        self.one = False
+        """A ``"one"`` task's windows (with ``slots``, SPEC §14)."""
 
     @property
     def first_index(self) -> int:
@@ -161,12 +165,14 @@ class WindowAcc:
         segment: int,
         drift_ci: tuple[bool, float | None] = (False, None),
         split: list[int] | None = None,
-        standby: int = 0,
+        one: bool = False,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
-        its lateness split sums (``_logacc.window_split``), if it has one; ``standby``: a
-        ``"one"`` task's slots owned elsewhere, accounted like the others."""
+        its lateness split sums (``_logacc.window_split``), if it has one; ``one``: a
+        ``"one"`` task's (it has ``slots``): slots its task's grid moved on by past the
+        previous window without a run, skip or pause here were owned elsewhere
+        (``standby``), not a gap."""
         if split is not None:
             self._add_split(split)
         (
@@ -190,7 +196,14 @@ class WindowAcc:
             _ws,
             _we,
         ) = values
-        prev_slot = last_slot - cycles - skipped - paused - standby
+        prev_slot = last_slot - cycles - skipped - paused
+        if one:
+            self.one = True
+        if self.one and self.segs and segment == self.segs[-1].number:
+            jump = prev_slot - self.segs[-1].last_slot
+            if jump > 0:
+                self.segs[-1].standby += jump
+                prev_slot -= jump
         if not self.segs or not self._seam(at, segment, first_index, prev_slot):
             opens = first_index == 0 or (bool(self.segs) and segment > self.segs[-1].number)
             self.segs.append(
@@ -223,7 +236,6 @@ class WindowAcc:
         seg.cycles += cycles
         seg.skipped += skipped
         seg.paused += paused
-        seg.standby += standby
         seg.drift = float(drift)
         seg.ci_logged, seg.drift_ci = drift_ci
         self.cycles += cycles
@@ -244,6 +256,12 @@ class WindowAcc:
         if later.split is not None:
             self._add_split(later.split)
         first, rest = later.segs[0], later.segs[1:]
+        self.one = self.one or later.one
+        if self.one and first.number == self.segs[-1].number:
+            jump = first.first_prev_slot - self.segs[-1].last_slot
+            if jump > 0:
+                first.standby += jump
+                first.first_prev_slot -= jump
         if self._seam(first.first_at, first.number, first.first_index, first.first_prev_slot):
             seg = self.segs[-1]
             seg.last_index, seg.last_slot = first.last_index, first.last_slot
