@@ -365,6 +365,9 @@ def test_task_stats_fields_in_order() -> None:
         "paused",
         "drift_ci_ns_per_cycle",
         "lateness_split",
+        "owner",
+        "standby_slots",
+        "handover_slots",
     ]
 
 

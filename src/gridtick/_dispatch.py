@@ -160,6 +160,13 @@ class Dispatcher(WakeSources):
             if len(due) == 1:
                 members, skipped, late_by, nominal = due[0]
                 due = None
+        # Replicas: a lease that ends before this phase's slots stops every "one" task
+        # first (one comparison; FOREVER while none runs, see _replica.placement).
+        if due is None:
+            if nominal >= self._lease_until:
+                self._replica.lapse(nominal)  # type: ignore[union-attr]
+        elif due and self._lease_until <= (latest := max(lattice[3] for lattice in due)):
+            self._replica.lapse(latest)  # type: ignore[union-attr]
         group.open = 1  # held until every submit is done, so no run closes the phase early
         cyclic = group.cyclic
         loop, tnow, submit = self._loop, self._tnow, self._submit
@@ -250,11 +257,17 @@ class Dispatcher(WakeSources):
                 if task.period_ns:
                     task.pending_skips += 1 + skipped
                 return start
+            if task.parked:  # a "one" task: this replica's slot, or another's
+                if not self._replica.admit(task, skipped, nominal):  # type: ignore[union-attr]
+                    return start
+                skipped = 0  # the slots before it were not this replica's
             skipped += task.pending_skips  # back in service: hand the skips over
             task.pending_skips, task.disabled = 0, False
             if task.pending_paused:  # resumed: its grid moves on by the paused slots first
                 task.telemetry.add_paused(task.pending_paused)
                 task.pending_paused = 0
+        elif skipped and task.replica is not None:  # a "one" task's started range breaks
+            task.replica.split((nominal - task.offset_ns) // task.period_ns, skipped)
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.

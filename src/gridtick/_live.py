@@ -207,6 +207,8 @@ class LiveSet(PrecisionWake):
                 task.pending = False
                 self._fire(task)
         self._events.defer("info", "task_added", fields)
+        if task.replica is not None and self._replica is not None:
+            self._replica.wake()  # placed in the background's next round
 
     def _leave_live(self, task: Task, cancel: bool, box: list[Future]) -> None:
         self._removing.add(task)
@@ -247,6 +249,8 @@ class LiveSet(PrecisionWake):
         either way.
         """
         self._removing.discard(task)
+        if task.replica is not None and self._replica is not None:
+            self._replica.drop(task)  # its grant goes back (with its last slot)
         future: Future | None = task.removal
         task.removal = None
         if future is not None and (future.done() or _unobserved(future)):
@@ -325,7 +329,10 @@ class LiveSet(PrecisionWake):
             self._loop.add_reader(task.fd, self._on_fd_ready, task)
         # the next run hands the skipped and paused slots over (see Dispatcher._submit)
         task.disabled = (
-            task.fault_state == "disabled" or bool(task.pending_skips) or bool(task.pending_paused)
+            task.fault_state == "disabled"
+            or bool(task.pending_skips)
+            or bool(task.pending_paused)
+            or task.parked
         )
         self._events.defer(
             "info",
@@ -412,6 +419,14 @@ class LiveSet(PrecisionWake):
         if task.pending_skips:  # skipped while disabled, reported with its next run
             stats = dataclasses.replace(
                 stats, skipped_slots=stats.skipped_slots + task.pending_skips
+            )
+        replica = task.replica
+        if replica is not None:  # a "one" task (see _replica.placement)
+            stats = dataclasses.replace(
+                stats,
+                owner=replica.state in ("granted", "running"),
+                standby_slots=replica.standby,
+                handover_slots=replica.handover,
             )
         return stats
 

@@ -27,6 +27,9 @@ class Cycle(NamedTuple):
     """Whole slots abandoned before this run (skip-realign)."""
     period_ns: int
     """The task's declared period (0 for event tasks)."""
+    fence: int | None = None
+    """A ``placement="one"`` task's fencing token: strictly increasing each time its
+    ownership moves between replicas (``None`` for other tasks)."""
 
 
 class CycleRecord(NamedTuple):

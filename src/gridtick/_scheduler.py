@@ -38,6 +38,7 @@ from ._modes import DispatchMode, SchedulerState
 from ._precision import LeadState, parse_lead, spin_until
 from ._realtime import GcIdle, RealtimeSettings
 from ._records import CycleRecord
+from ._replica.placement import Placement, new_placement
 from ._startstop import StartStop
 from ._stats import TaskStats, WakeStats
 from ._task import Task, exact_ns, to_ns
@@ -48,6 +49,7 @@ from ._timer import MasterTimer, RealtimeTimerFdMaster
 from ._wake_sources import RelativeTimer
 
 if TYPE_CHECKING:
+    from ._replica.coordinator import ReplicaStats
     from ._thread import ThreadRun
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
@@ -108,6 +110,14 @@ class Scheduler(StartStop):
     * ``timer``: factory of the master timer (default: timerfd, or absolute
       ``call_at`` where timerfd is missing); ``relative_timer``: factory of
       LEGACY's relative timer, given the loop.
+    * ``replicas``: a coordinator (``gridtick.replicas.Local()``, ``Etcd``, ``Redis``,
+      or any ``gridtick.replicas.Coordinator``): the scheduler is a member of the
+      replica set named ``name``, and each slot of a ``placement="one"`` task starts
+      on one member only (see ``gridtick.replicas``). Needs a shared grid
+      (``align=True`` or ``timebase="realtime"``; the realtime timebase for a
+      coordinator across hosts). ``replica_timeout``: seconds for joining the set at
+      start (a ``ReplicaError`` naming the coordinator's endpoint after it) and for
+      each release and leave at stop (default 5).
 
     A scheduler runs once: after ``stop()`` it is closed (``run()`` again raises
     ``SchedulerStateError``); create a new one to run again.
@@ -140,6 +150,8 @@ class Scheduler(StartStop):
         lead: object = None,
         lead_ns: int | None = None,
         cpu_latency_us: int | None = None,
+        replicas: object = None,
+        replica_timeout: float = 5.0,
     ) -> None:
         if not isinstance(mode, DispatchMode):
             raise ConfigurationError(
@@ -262,6 +274,12 @@ class Scheduler(StartStop):
             else to_ns(congestion_threshold, "congestion_threshold")
         )
         self._default_clock = clock is None
+        self._lease_until = FOREVER  # the replica lease's end while "one" tasks run
+        self._replica: Placement | None = None
+        if replicas is not None:
+            self._replica = new_placement(
+                self, replicas, replica_timeout, timebase=timebase, align=self._align
+            )
 
     # ------------------------------------------------------------------ public state
 
@@ -341,6 +359,11 @@ class Scheduler(StartStop):
             host_stalls=self._measured_host_stalls(),
         )
 
+    def replica_stats(self) -> ReplicaStats | None:
+        """This replica's view of its replica set (``None`` without ``replicas=``): its
+        member id, the live members, the "one" tasks it owns and its lease."""
+        return None if self._replica is None else self._replica.stats()
+
     def run_in_thread(self, **options: Any) -> ThreadRun:
         """Run on a new event loop in a dedicated thread (see ``gridtick.ThreadRun``)."""
         from ._thread import run_in_thread
@@ -382,6 +405,8 @@ class Scheduler(StartStop):
         else:
             duration_value = None
         loop = asyncio.get_running_loop()
+        if self._replica is not None:  # bounded; on failure nothing is held or running
+            await self._replica.join()
         self._loop = loop
         self._stopped = loop.create_future()
         cancelled = False

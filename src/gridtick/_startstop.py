@@ -130,7 +130,14 @@ class StartStop(TaskSet, ClockSteps):
             base_period_ns=self._base_ns,
             tasks=len(tasks),
             loop=type(loop).__module__.split(".")[0],
+            **(
+                {}
+                if self._replica is None
+                else {"replica": self._replica.member, "replica_set": self._replica.group}
+            ),
         )
+        if self._replica is not None:  # renewals, membership, grants: in the background
+            self._replica.start(loop)
 
     def _close_wakes(self) -> None:
         """Remove every wake source from the loop (idempotent)."""
@@ -167,6 +174,8 @@ class StartStop(TaskSet, ClockSteps):
                 if late:
                     await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
+            if self._replica is not None:  # after the last runs: release with their slots
+                await self._replica.stop()
         finally:
             for task in tasks:  # overrun watches still armed (runs are done now)
                 if task.cancel_handle is not None:

@@ -195,6 +195,13 @@ class TaskStats:
     lateness_split: LatenessSplit | None = None
     """Its lateness split into host, loop and dispatch parts; ``None`` where the wakes are
     not measured (uvloop, LEGACY, an injected clock without a probe) and for event tasks."""
+    owner: bool | None = None
+    """A ``placement="one"`` task: whether this replica holds it now; ``None`` for others."""
+    standby_slots: int = 0
+    """A "one" task's slots another replica owned (count; not in ``skipped_slots``)."""
+    handover_slots: int = 0
+    """A "one" task's slots no replica ran while its ownership moved to this replica, as
+    this replica counted them (count; exact after a clean release)."""
 
     def to_dict(self) -> dict[str, object]:
         """Nested plain dicts of ints, floats, str and None (JSON-serialisable)."""
@@ -219,6 +226,9 @@ class TaskStats:
             "lateness_split": (
                 None if self.lateness_split is None else self.lateness_split.to_dict()
             ),
+            "owner": self.owner,
+            "standby_slots": self.standby_slots,
+            "handover_slots": self.handover_slots,
         }
 
 

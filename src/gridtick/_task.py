@@ -263,6 +263,7 @@ class Task:
         "nominal",
         "offset_ns",
         "overran",
+        "parked",
         "paused",
         "pending",
         "pending_paused",
@@ -270,6 +271,7 @@ class Task:
         "period_ns",
         "removal",
         "removed",
+        "replica",
         "run_end",
         "run_exc",
         "run_start",
@@ -327,6 +329,10 @@ class Task:
         self.removal: Any = None  # the future remove() returned, until it resolves
         self.waiting_change: tuple[int, int] | None = None  # a reschedule after the run
         self.fd: int | None = None
+        # placement="one" (see _replica.placement): its replica state, and whether this
+        # replica may not start it now (parked: out of service, like disabled)
+        self.replica: Any = None
+        self.parked = False
         # The run in flight: at most one per task (the barrier's rule), so it lives here.
         self.context = contextvars.Context()  # replaced by a copy of run()'s context at start
         # A coroutine task's driver's bound send (see _eager), made at its first run:

@@ -19,6 +19,7 @@ from ._dispatch import Group, use_body
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError
 from ._live import Future, LiveSet, in_loop_thread
 from ._modes import SchedulerState
+from ._replica.placement import check_one_task
 from ._task import Body, Task, inspect_callable, resolve_fault_options, resolve_period
 from ._trigger import Trigger
 
@@ -54,6 +55,7 @@ class TaskSet(LiveSet):
         budget: object = None,
         budget_ns: int | None = None,
         on_overrun: str = "continue",
+        placement: str = "each",
     ) -> Callable[..., Any]:
         """Register ``fn`` to run every period on the grid; returns ``fn``.
 
@@ -76,6 +78,11 @@ class TaskSet(LiveSet):
         run once it has outlived its budget (or, without one, its next slot);
         CPU-bound code cannot be preempted: see ``loop_stalled``.
 
+        Replicas (``Scheduler(replicas=...)``): ``placement="each"`` (default) runs
+        the task on every replica; ``placement="one"`` runs each of its slots on one
+        replica of the set only (see ``gridtick.replicas``); its runs carry
+        ``Cycle.fence``.
+
         On a running scheduler the task starts at the first slot of its lattice
         strictly after now (the scheduler's epoch is kept), and runs in a copy of
         the caller's context. From another thread it joins at the loop's next
@@ -83,6 +90,7 @@ class TaskSet(LiveSet):
         """
         p, o = resolve_period(period, period_ns, offset, offset_ns)
         faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
+        one = check_one_task(placement, self._replica, p)
         with self._lock:
             running = self._check_open()
             is_coro, takes_cycle, task_name, group_obj = self._check_task(
@@ -93,6 +101,9 @@ class TaskSet(LiveSet):
             _apply_fault_options(task, faults)
             self._register(task, "cyclic", running)
             self._register_lattice(p, o)
+            if one:
+                assert self._replica is not None
+                self._replica.add(task)
         if running:
             self._on_loop(self._join_live, task)
         return fn
@@ -184,7 +195,7 @@ class TaskSet(LiveSet):
         if task.fault_state is None:
             return
         task.fault_state, task.consecutive_faults = None, 0
-        task.disabled = task.pending_skips > 0  # the next run still reports them
+        task.disabled = task.pending_skips > 0 or task.parked  # the next run reports them
         use_body(task, task.body)
         self._events.defer("info", "fault_cleared", {"task": task.name})
 
@@ -334,7 +345,7 @@ class TaskSet(LiveSet):
             if not running:
                 if task.paused:
                     task.paused = task.held = False
-                    task.disabled = task.fault_state == "disabled"
+                    task.disabled = task.fault_state == "disabled" or task.parked
                 return
         self._on_loop(self._resume_live, task)
 

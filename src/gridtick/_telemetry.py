@@ -95,6 +95,7 @@ class TaskTelemetry(TelemetryReports):
         "cycles",
         "exec_time",
         "faults",
+        "fence",
         "fit",
         "jitter",
         "journal",
@@ -111,6 +112,7 @@ class TaskTelemetry(TelemetryReports):
         "skipped",
         "split",
         "tap",
+        "window_hook",
     )
 
     def __init__(
@@ -163,6 +165,10 @@ class TaskTelemetry(TelemetryReports):
         self._sp_lat: list[int] = []
         self.split = [0, 0, 0, 0, 0, 0]  # runs, lateness, host, loop (sums), host, loop max
         self.w_split = [0, 0, 0, 0]  # the window's runs and sums
+        self.fence: int | None = None
+        """A "one" task's fence while this replica holds it (``Cycle.fence``)."""
+        self.window_hook: Callable[..., dict[str, Any] | None] | None = None
+        """A "one" task's: adds its replica fields to each ``cycle_window``."""
         self.tap: list[tuple[Any, ...]] | None = None
         """Every change to the histograms, the fit and the drift blocks since it was set,
         in order (a Worker's statistics stream, ``_worker_stream``); ``None``: not kept."""
@@ -348,6 +354,17 @@ class TaskTelemetry(TelemetryReports):
         assert self._prev_start is not None
         # jitter is the change in lateness: the previous run, moved to this grid slot
         self._prev_start += paused * self.period_ns
+
+    def skip_over(self, slots: int) -> None:
+        """The task's grid moves on by ``slots`` it did not run and that are not its own
+        skips (owned by another replica): nothing is counted here, so the slot index,
+        lateness and jitter of its next run stay on its own grid."""
+        if not slots or not self.anchored:
+            return
+        self.fold()
+        self._slot += slots
+        assert self._prev_start is not None
+        self._prev_start += slots * self.period_ns
 
     def new_segment(self, period_ns: int, overrun_ns: int) -> None:
         """A new lattice (re-timing): lateness, jitter and drift start afresh; counts go on.
@@ -546,7 +563,7 @@ class TaskTelemetry(TelemetryReports):
         period = self.period_ns
         if not period:  # event task: lateness is trigger-to-start latency
             return Cycle(
-                self.cycles, self.cycles, nominal_ns, start_ns, start_ns - nominal_ns, 0, 0
+                self.cycles, self.cycles, nominal_ns, start_ns, start_ns - nominal_ns, 0, 0, None
             )
         buffered = len(self._starts)  # ordinary runs, one slot each, not yet accounted
         if self._epoch is None:
@@ -555,7 +572,9 @@ class TaskTelemetry(TelemetryReports):
             epoch, slot = self._epoch, self._slot + buffered + 1 + skipped
         nominal = epoch + slot * period
         index = self.cycles + buffered
-        return Cycle(index, slot, nominal, start_ns, start_ns - nominal, skipped, period)
+        return Cycle(
+            index, slot, nominal, start_ns, start_ns - nominal, skipped, period, self.fence
+        )
 
 
 def _fill(

@@ -8,7 +8,8 @@ last run.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, Protocol
 
 from ._drift import MedianBlocks, drift_ci
 from ._histogram import Histogram
@@ -77,6 +78,7 @@ class TelemetryReports(Account):
 
     if TYPE_CHECKING:  # the rest of the account, kept by TaskTelemetry
         journal: WakeJournal | None
+        window_hook: Callable[..., dict[str, Any] | None] | None
         split: list[int]
         _starts: list[int]
         _sp_nom: list[int]
@@ -88,8 +90,14 @@ class TelemetryReports(Account):
         def _split(self) -> None: ...
         def _fill_lateness(self) -> None: ...
 
-    def take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float | None] | None:
-        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty."""
+    def take_window(self, start_ns: int, end_ns: int) -> dict[str, Any] | None:
+        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty
+        (a "one" task's replica fields added by its ``window_hook``)."""
+        window = self._take_window(start_ns, end_ns)
+        hook = self.window_hook
+        return window if hook is None else hook(window, start_ns, end_ns)
+
+    def _take_window(self, start_ns: int, end_ns: int) -> dict[str, int | float | None] | None:
         # A window needs its lateness only: the other series wait for the background.
         if self._starts:
             self._replay()

@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from ._dispatch import Group
     from ._modes import DispatchMode
     from ._precision import LeadState
+    from ._replica.placement import Placement
     from ._task import Task
 
 __all__ = ["Upkeep", "loop_callback"]
@@ -128,6 +129,9 @@ class Upkeep:
     _wake_hists: tuple[Histogram, Histogram, Histogram]  # lateness, host, loop
     _congested: int
     _congestion_ns: int
+    # replicas (see _replica.placement): the lease's end while "one" tasks run, else FOREVER
+    _lease_until: int
+    _replica: Placement | None
 
     # Provided by the layers above.
     def stop(self) -> None:
@@ -230,7 +234,12 @@ class Upkeep:
 
     def _emit(self, record: CycleRecord) -> None:
         if self._log_cycles:
-            self._events.defer("debug", "cycle", record._asdict())
+            fields = record._asdict()
+            if self._replica is not None:  # a "one" task's run carries its fence
+                task = self._by_name.get(record.task)
+                if task is not None and task.replica is not None:
+                    fields["fence"] = task.telemetry.fence
+            self._events.defer("debug", "cycle", fields)
         on_cycle = self._on_cycle
         if on_cycle is not None:
             try:

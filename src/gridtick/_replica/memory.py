@@ -18,6 +18,7 @@ time without one), so the background work of a scheduler moves with
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -144,10 +145,8 @@ class MemoryStore:
             self.vt._at(self.vt.clock.now_ns() + timeout_ns, wake)
             await waiter
         else:
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(waiter, timeout_ns / 1e9)
-            except TimeoutError:
-                pass
 
 
 class MemoryCoordinator:

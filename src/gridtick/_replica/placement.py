@@ -1,0 +1,721 @@
+"""The replica set as one scheduler sees it: membership, placement, grants, leases.
+
+``Placement`` owns everything a ``Scheduler(replicas=...)`` knows about its
+replica set: its member id, the live members as last seen, which "one" task
+each member should own (rendezvous hashing with bounded loads), the grants it
+holds, its lease's validity, and each "one" task's counters (``ReplicaTask``).
+A background asyncio task does all the talking to the coordinator: renewals,
+membership, acquiring and releasing. Nothing of it runs inside a dispatch pass.
+
+The dispatch pass sees two things, both integers:
+
+* ``Scheduler._lease_until``: the lease's end while this member runs any "one"
+  task, else ``FOREVER``. A phase whose nominal time has reached it calls
+  ``lapse`` first (all "one" tasks stop before anything starts:
+  ``replica_lease_lost``), one comparison per phase.
+* ``Task.parked``: a "one" task this member may not start now (another member
+  owns it, or its grant's first slot has not come) is parked: out of service
+  (``Task.disabled``), so the pass hands it to ``Dispatcher._submit``, which asks
+  ``admit``. A task it runs is not parked and costs the pass nothing more than
+  an "each" task.
+
+A task's states: ``STANDBY`` (another member should own it, or nobody yet),
+``WANTED`` (this member should, and has no grant yet), ``GRANTED`` (it holds
+the grant, before its first slot), ``RUNNING`` (admitted: not parked),
+``RELEASING`` (parked, its grant given back once its run in flight is done).
+
+Slots here are absolute: ``(nominal_ns - offset_ns) // period_ns`` on the
+scheduling clock, the same on every member of a shared grid.
+
+Placement: members whose task-set digest (in their member id, after ``#``)
+differs from this member's are not given this member's tasks (and a
+``replica_set_mismatch`` event names them); among the others each task goes
+to its highest-scoring member that has room, in a fixed task order, with room
+for ``max(ceil(N/M), floor(1.25 N / (1 + 1.25 (M - 1))))`` tasks per member, so
+owned counts stay within a ratio of 1.25 and a join or leave moves little more
+than the 1/M of plain rendezvous hashing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import math
+import os
+import socket
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
+
+from .._exceptions import ConfigurationError, ReplicaError
+from .._log import FOREVER
+from .coordinator import Coordinator, Grant, ReplicaStats
+
+if TYPE_CHECKING:
+    from .._scheduler import Scheduler
+    from .._task import Task
+
+__all__ = ["FOREVER", "Placement", "ReplicaTask", "check_one_task", "new_placement", "place"]
+
+STANDBY, WANTED, GRANTED, RUNNING, RELEASING = (
+    "standby",
+    "wanted",
+    "granted",
+    "running",
+    "releasing",
+)
+
+
+def _score(member: str, task: str) -> int:
+    digest = hashlib.blake2b(f"{member}\0{task}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "big")
+
+
+def _task_key(task: str) -> bytes:
+    return hashlib.blake2b(task.encode(), digest_size=8).digest()
+
+
+def place(members: Iterable[str], tasks: Iterable[str]) -> dict[str, str]:
+    """Each task's owner among ``members``: rendezvous hashing with bounded loads.
+
+    The same on every member for the same members and tasks (see the module docstring).
+    """
+    ranked = sorted(members)
+    names = sorted(set(tasks), key=_task_key)
+    if not ranked:
+        return {}
+    n, m = len(names), len(ranked)
+    room = max(math.ceil(n / m), math.floor(1.25 * n / (1 + 1.25 * (m - 1))))
+    load = dict.fromkeys(ranked, 0)
+    owners: dict[str, str] = {}
+    for task in names:
+        for member in sorted(ranked, key=lambda member: -_score(member, task)):
+            if load[member] < room:
+                owners[task] = member
+                load[member] += 1
+                break
+    return owners
+
+
+def digest_of(names: Iterable[str]) -> str:
+    """A short digest of a set of task names (the same set: the same digest)."""
+    text = "\0".join(sorted(names)).encode()
+    return hashlib.blake2b(text, digest_size=4).hexdigest()
+
+
+class ReplicaTask:
+    """A "one" task's replica state and counters (``Task.replica``)."""
+
+    __slots__ = (
+        "abs_base",
+        "after_slot",
+        "fence",
+        "grant",
+        "handover",
+        "last_slot",
+        "lo_ns",
+        "pending_handover",
+        "ran",
+        "range_start",
+        "ranges",
+        "standby",
+        "state",
+        "task",
+        "tel_base",
+        "w_standby",
+    )
+
+    def __init__(self, task: Task) -> None:
+        self.task = task
+        self.state = STANDBY
+        self.grant: Grant | None = None
+        self.fence: int | None = None  # the grant's, while held
+        self.lo_ns = 0  # the grant's not_before_ns
+        self.after_slot: int | None = None  # the grant's after_slot
+        self.standby = 0  # slots owned elsewhere (or by nobody, before this member wanted it)
+        self.handover = 0
+        self.pending_handover = 0  # slots while this member wanted it and could not start
+        self.w_standby = 0  # standby slots in the current window
+        self.ran = False  # started a slot under the current grant
+        self.last_slot: int | None = None  # the last slot this member started (any grant)
+        self.abs_base = 0  # absolute slot of the run that opened the current stretch
+        self.tel_base = 0  # ... and its slot on the task's telemetry grid
+        self.range_start = 0  # first slot of the open range (RUNNING)
+        self.ranges: list[list[int]] = []  # closed ranges started in the current window
+
+    def slot_of(self, nominal_ns: int) -> int:
+        task = self.task
+        return (nominal_ns - task.offset_ns) // task.period_ns
+
+    def started_slot(self) -> int | None:
+        """The last slot started by this member (its run accounted or buffered)."""
+        if self.state is not RUNNING and self.state is not RELEASING:
+            return self.last_slot
+        if not self.ran:
+            return self.last_slot
+        telemetry = self.task.telemetry
+        return self.abs_base + telemetry.slot + len(telemetry._starts) - self.tel_base
+
+    def split(self, slot: int, skipped: int) -> None:
+        """A run of ``slot`` after ``skipped`` abandoned slots: the range breaks there."""
+        if self.state is RUNNING and self.ran and skipped:
+            last = slot - skipped - 1
+            if last >= self.range_start:
+                self.ranges.append([self.range_start, last])
+            self.range_start = slot
+
+    def close_range(self) -> None:
+        last = self.started_slot()
+        if self.ran and last is not None and last >= self.range_start:
+            self.ranges.append([self.range_start, last])
+        self.last_slot = last
+        self.range_start = (last or 0) + 1
+
+    def window(
+        self, window: dict[str, Any] | None, start_ns: int, end_ns: int
+    ) -> dict[str, Any] | None:
+        """A ``cycle_window``'s replica fields (``slots``, ``fence``, ``standby``)."""
+        ranges = self.ranges
+        self.ranges = []
+        if self.state is RUNNING and self.ran:
+            last = self.started_slot()
+            if last is not None and last >= self.range_start:
+                ranges.append([self.range_start, last])
+                self.range_start = last + 1
+        standby, self.w_standby = self.w_standby, 0
+        if window is None:
+            if not standby and not ranges:
+                return None
+            telemetry = self.task.telemetry
+            window = {
+                "period_ns": telemetry.period_ns,
+                "cycles": 0,
+                "first_index": telemetry.cycles,
+                "last_index": telemetry.cycles - 1,
+                "first_slot": telemetry.slot + 1,
+                "last_slot": telemetry.slot,
+                "skipped": 0,
+                "paused": 0,
+                "segment": telemetry.segment,
+                "overruns": 0,
+                "faults": 0,
+                "lateness_min_ns": 0,
+                "lateness_mean_ns": 0,
+                "lateness_max_ns": 0,
+                "lateness_p99_ns": 0,
+                **telemetry._drift(),
+                "window_start_ns": start_ns,
+                "window_end_ns": end_ns,
+            }
+        window["slots"] = ranges
+        window["fence"] = self.fence
+        window["standby"] = standby
+        return window
+
+
+def member_id(digest: str) -> str:
+    """``host:pid:nonce#digest``: unique per scheduler run, with its task set's digest."""
+    return f"{socket.gethostname()}:{os.getpid()}:{os.urandom(3).hex()}#{digest}"
+
+
+def new_placement(
+    scheduler: Scheduler, coordinator: object, timeout: object, *, timebase: str, align: bool
+) -> Placement:
+    """``Scheduler(replicas=...)``, checked: a coordinator, on a grid the replicas share."""
+    if not isinstance(coordinator, Coordinator):
+        raise ConfigurationError(
+            "`replicas` must be a coordinator: gridtick.replicas.Local(), Etcd(...), "
+            f"Redis(...) or an object implementing gridtick.replicas.Coordinator (got "
+            f"{coordinator!r})"
+        )
+    if scheduler.mode.value != "grid":
+        raise ConfigurationError(
+            "`replicas` needs mode=DispatchMode.GRID: replicas coordinate by grid slot "
+            f"(got mode={scheduler.mode!r})"
+        )
+    if coordinator.requires_realtime and timebase != "realtime":
+        raise ConfigurationError(
+            f"`replicas={coordinator!r}` coordinates replicas across hosts and needs "
+            f'timebase="realtime" (got timebase={timebase!r}): slots must mean the same '
+            "instants on every host"
+        )
+    if timebase != "realtime" and not align:
+        raise ConfigurationError(
+            f"`replicas={coordinator!r}` needs a grid the replicas share: align=True or "
+            f'timebase="realtime" (got align=False on the {timebase} timebase, where each '
+            "process has its own epoch)"
+        )
+    if (
+        isinstance(timeout, bool)
+        or not isinstance(timeout, (int, float))
+        or not 0 < timeout < float("inf")
+    ):
+        raise ConfigurationError(
+            f"`replica_timeout` must be a positive number of seconds (got {timeout!r})"
+        )
+    return Placement(scheduler, coordinator, float(timeout))
+
+
+def check_one_task(placement: str, replica: Placement | None, period_ns: int) -> bool:
+    """``placement=`` of a cyclic task, checked; whether it is a "one" task."""
+    if placement == "each":
+        return False
+    if placement != "one":
+        raise ConfigurationError(f'`placement` must be "each" or "one" (got {placement!r})')
+    if replica is None:
+        raise ConfigurationError(
+            '`placement="one"` needs a scheduler with replicas= (a coordinator such as '
+            "gridtick.replicas.Local()): without one, every process runs every task"
+        )
+    coordinator = replica.coordinator
+    ttl, guard = coordinator.ttl_ns, coordinator.guard_ns
+    if ttl and ttl <= period_ns + guard:
+        raise ConfigurationError(
+            f"`placement=\"one\"` needs the coordinator's ttl above the task's period plus its "
+            f"guard (got ttl_ns={ttl} for period_ns={period_ns} + guard_ns={guard}): a "
+            "lease must outlive a slot"
+        )
+    return True
+
+
+class Placement:
+    """One scheduler's replica set: the state, and the background task that keeps it."""
+
+    def __init__(self, scheduler: Scheduler, coordinator: Coordinator, timeout: float) -> None:
+        self.sched = scheduler
+        self.coordinator = coordinator
+        self.timeout = timeout
+        self.group = scheduler.name
+        self.member = ""
+        self.digest = ""
+        self.tasks: dict[str, Task] = {}  # the "one" tasks, in registration order
+        self.members: frozenset[str] = frozenset()
+        self.owners: dict[str, str] = {}
+        self.valid_until: int | None = None
+        self.next_renew = 0
+        self.renewals = self.errors = self.lost = 0
+        self.joined = False
+        self.rejoin = False
+        self.mismatch: frozenset[str] = frozenset()
+        self._background: asyncio.Task[None] | None = None
+        self._jobs: set[asyncio.Task[None]] = set()
+        self._wake: asyncio.Event | None = None
+        self._now = scheduler._now
+
+    # ------------------------------------------------------------------ the task set
+
+    def add(self, task: Task) -> None:
+        """A "one" task registered (any thread; live, ``wake`` follows on the loop)."""
+        task.replica = replica = ReplicaTask(task)
+        task.telemetry.window_hook = replica.window
+        task.parked = task.disabled = True
+        self.tasks[task.name] = task
+
+    def wake(self) -> None:
+        """Placement must be looked at again (on the loop): a task came or went."""
+        if self._wake is not None:
+            self._wake.set()
+
+    def drop(self, task: Task) -> None:
+        """A "one" task removed: its grant is given back in the background."""
+        if self.tasks.get(task.name) is task:
+            del self.tasks[task.name]
+        replica = task.replica
+        if replica is not None and replica.state in (GRANTED, RUNNING):
+            self._park(replica, RELEASING)
+            self._spawn(self._release(replica, "removed"))
+        if self._wake is not None:
+            self._wake.set()
+
+    # ------------------------------------------------------------------ the pass's side
+
+    def admit(self, task: Task, skipped: int, nominal: int) -> bool:
+        """A parked task's slot: start it (True: the caller runs it) or count it."""
+        replica: ReplicaTask = task.replica
+        sched = self.sched
+        slot = replica.slot_of(nominal)
+        if (
+            replica.state is GRANTED
+            and nominal >= replica.lo_ns
+            and (replica.after_slot is None or slot > replica.after_slot)
+            and self.valid_until is not None
+            and nominal < self.valid_until
+        ):
+            pending = replica.pending_handover + skipped
+            if replica.after_slot is not None:  # exact: from the predecessor's last slot
+                handover = max(slot - replica.after_slot - 1, 0)
+                counted = handover - pending  # ... some of them counted as standby
+                if counted > 0:
+                    replica.standby = max(replica.standby - counted, 0)
+                    replica.w_standby = max(replica.w_standby - counted, 0)
+            else:
+                handover = pending
+            replica.handover += handover
+            replica.pending_handover = 0
+            telemetry = task.telemetry
+            if telemetry.anchored and replica.last_slot is not None:
+                # the telemetry's grid moves on by the slots not run here (the caller
+                # starts this run with no skip of its own: they were not this member's)
+                gap = slot - replica.last_slot - 1
+                if gap > 0:
+                    telemetry.skip_over(gap)
+                replica.tel_base = telemetry.slot + len(telemetry._starts) + 1
+            else:
+                replica.tel_base = 0
+            replica.abs_base = replica.range_start = slot
+            replica.state, replica.ran = RUNNING, True
+            task.parked = False
+            sched._lease_until = self.valid_until
+            sched._events.defer(
+                "info",
+                "task_acquired",
+                {
+                    "task": task.name,
+                    "replica": self.member,
+                    "fence": replica.fence,
+                    "first_slot": slot,
+                    "handover_slots": handover,
+                },
+            )
+            return True
+        if replica.state is WANTED or replica.state is GRANTED:
+            replica.pending_handover += 1 + skipped
+        else:
+            replica.standby += 1 + skipped
+            replica.w_standby += 1 + skipped
+        return False
+
+    def lapse(self, nominal: int) -> None:
+        """The lease ran out before this phase's slots: stop every "one" task (in the pass)."""
+        sched = self.sched
+        sched._lease_until = FOREVER
+        lost = []
+        for task in self.tasks.values():
+            replica: ReplicaTask = task.replica
+            if replica.state in (GRANTED, RUNNING, RELEASING):
+                lost.append(task.name)
+                self._park(replica, STANDBY)
+                self._released(replica, "lease_lost")
+        self.lost += 1
+        valid_until, self.valid_until = self.valid_until, None
+        self.rejoin = True
+        sched._events.defer(
+            "warning",
+            "replica_lease_lost",
+            {"replica": self.member, "tasks": lost, "valid_until_ns": valid_until},
+        )
+        sched._events.defer(
+            "warning",
+            "replica_left",
+            {"replica": self.member, "replica_set": self.group, "reason": "lease_lost"},
+        )
+        if self._wake is not None:
+            self._wake.set()
+
+    # ------------------------------------------------------------------ state changes
+
+    def _park(self, replica: ReplicaTask, state: str) -> None:
+        task = replica.task
+        if replica.state is RUNNING:
+            replica.close_range()
+        replica.state = state
+        task.parked = task.disabled = True
+        if not any(t.replica.state is RUNNING for t in self.tasks.values()):
+            self.sched._lease_until = FOREVER
+
+    def _released(self, replica: ReplicaTask, reason: str) -> None:
+        last = replica.last_slot if replica.ran else replica.after_slot
+        self.sched._events.defer(
+            "info",
+            "task_released",
+            {
+                "task": replica.task.name,
+                "replica": self.member,
+                "fence": replica.fence,
+                "last_slot": last,
+                "reason": reason,
+            },
+        )
+        replica.grant = replica.fence = None
+        replica.ran = False
+
+    def _granted(self, replica: ReplicaTask, grant: Grant) -> None:
+        replica.grant = grant
+        replica.fence = grant.fence
+        replica.task.telemetry.fence = grant.fence
+        replica.lo_ns = grant.not_before_ns
+        replica.after_slot = grant.after_slot
+        replica.ran = False
+        replica.state = GRANTED
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def new_member(self) -> None:
+        self.digest = digest_of(self.tasks)
+        self.member = member_id(self.digest)
+
+    async def join(self) -> None:
+        """Join the set (bounded), see the members, take this member's grants: before start.
+
+        On failure nothing is held: a ``ReplicaError`` naming the endpoint.
+        """
+        coordinator = self.coordinator
+        self.new_member()
+        try:
+            await asyncio.wait_for(self._join_once(), self.timeout)
+        except (ReplicaError, TimeoutError, OSError) as exc:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(coordinator.leave(), self.timeout)
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(coordinator.close(), self.timeout)
+            reason = (
+                f"no answer within {self.timeout:g} s"
+                if isinstance(exc, TimeoutError)
+                else str(exc)
+            )
+            raise ReplicaError(
+                f"the {coordinator.kind} coordinator at {coordinator.endpoint} cannot be "
+                f"reached: {reason}"
+            ) from exc
+
+    async def _join_once(self) -> None:
+        coordinator = self.coordinator
+        await coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        self.joined = True
+        await self._renew()
+        await self._round()
+
+    def log_joined(self) -> None:
+        self.sched._events.defer(
+            "info",
+            "replica_joined",
+            {"replica": self.member, "replica_set": self.group, "members": sorted(self.members)},
+        )
+
+    def start(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._wake = asyncio.Event()
+        self.log_joined()
+        self._background = loop.create_task(self._run(), name=f"gridtick:{self.group}:replicas")
+
+    async def stop(self) -> None:
+        """Clean stop (after the last runs): release with the last slots, leave, close."""
+        background, self._background = self._background, None
+        for job in [background, *self._jobs]:
+            if job is not None:
+                job.cancel()
+                with contextlib.suppress(BaseException):
+                    await job
+        coordinator = self.coordinator
+        for task in list(self.tasks.values()):
+            replica: ReplicaTask = task.replica
+            if replica.state in (GRANTED, RUNNING, RELEASING):
+                self._park(replica, RELEASING)
+                await self._release(replica, "stop", wait=False)
+        try:
+            if self.joined:
+                await asyncio.wait_for(coordinator.leave(), self.timeout)
+        except Exception as exc:
+            self.errors += 1
+            self._error("leave", exc)
+        finally:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(coordinator.close(), self.timeout)
+        if self.joined:
+            self.sched._events.defer(
+                "info",
+                "replica_left",
+                {"replica": self.member, "replica_set": self.group, "reason": "stop"},
+            )
+        self.joined = False
+
+    def _spawn(self, job: Any) -> None:
+        loop = self.sched._loop
+        if loop is None or self._background is None:
+            job.close()
+            return
+        spawned = loop.create_task(job)
+        self._jobs.add(spawned)
+        spawned.add_done_callback(self._jobs.discard)
+
+    def _error(self, call: str, exc: BaseException) -> None:
+        """A coordinator call failed (retried): ``replica_error``, the first per interval."""
+        coordinator, events = self.coordinator, self.sched._events
+        if events._throttled(("", "replica_error")):
+            return
+        events.defer(
+            "warning",
+            "replica_error",
+            {
+                "replica": self.member,
+                "call": call,
+                "coordinator": coordinator.kind,
+                "endpoint": coordinator.endpoint,
+                "error": str(exc) or repr(exc),
+            },
+        )
+
+    # ------------------------------------------------------------------ the background
+
+    async def _run(self) -> None:
+        assert self._wake is not None
+        coordinator = self.coordinator
+        while True:
+            try:
+                if self.rejoin:
+                    await self._rejoin()
+                if self.joined and not self.rejoin:
+                    await self._renew_if_due()
+                    await self._round()
+            except ReplicaError as exc:
+                self.errors += 1
+                self._error("background", exc)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # a coordinator's bug: logged, retried
+                self.errors += 1
+                self._error("background", exc)
+            if (
+                self.valid_until is not None
+                and self._now() >= self.valid_until
+                and self.sched._lease_until != FOREVER
+            ):
+                self.lapse(self._now())  # no tick came to notice it (all tasks long)
+            self._wake.clear()
+            wait = self._wait_ns()
+            changed = asyncio.ensure_future(coordinator.changed(wait / 1e9))
+            woken = asyncio.ensure_future(self._wake.wait())
+            try:
+                await asyncio.wait((changed, woken), return_when=asyncio.FIRST_COMPLETED)
+            finally:
+                for future in (changed, woken):
+                    if not future.done():
+                        future.cancel()
+                with contextlib.suppress(BaseException):
+                    await changed
+                with contextlib.suppress(BaseException):
+                    await woken
+
+    def _wait_ns(self) -> int:
+        ttl = self.coordinator.ttl_ns
+        if not ttl:
+            return 1_000_000_000
+        return max(self.next_renew - self._now(), 1_000_000)
+
+    async def _renew(self) -> None:
+        coordinator = self.coordinator
+        sent = await coordinator.renew()
+        ttl = coordinator.ttl_ns
+        self.renewals += 1
+        self.valid_until = FOREVER if not ttl else sent + ttl - coordinator.guard_ns
+        self.next_renew = self._now() + ttl // 3
+        if self.sched._lease_until != FOREVER:
+            self.sched._lease_until = self.valid_until
+
+    async def _renew_if_due(self) -> None:
+        if self.coordinator.ttl_ns and self._now() >= self.next_renew:
+            try:
+                await self._renew()
+            except ReplicaError:
+                # retried soon, not only at the next third of the ttl
+                self.next_renew = self._now() + max(self.coordinator.ttl_ns // 20, 1_000_000)
+                raise
+
+    async def _rejoin(self) -> None:
+        coordinator = self.coordinator
+        with contextlib.suppress(Exception):
+            await coordinator.leave()
+        self.joined = False
+        await coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        self.joined, self.rejoin = True, False
+        await self._renew()
+        self.log_joined()
+
+    async def _round(self) -> None:
+        """See the members, then release what moved away and take what moved here."""
+        members = await self.coordinator.members()
+        if self.member not in members:  # our lease is gone in the store's view: stop now
+            if self.sched._lease_until != FOREVER or any(
+                t.replica.state is GRANTED for t in self.tasks.values()
+            ):
+                self.lapse(self._now())
+            self.rejoin = True
+            raise ReplicaError(
+                f"the {self.coordinator.kind} coordinator at {self.coordinator.endpoint} "
+                f"no longer lists {self.member!r}"
+            )
+        if members != self.members:
+            self.members = members
+            others = frozenset(m for m in members if m.rpartition("#")[2] != self.digest)
+            if others != self.mismatch:
+                self.mismatch = others
+                if others:
+                    self.sched._events.defer(
+                        "warning",
+                        "replica_set_mismatch",
+                        {
+                            "replica": self.member,
+                            "replica_set": self.group,
+                            "members": sorted(members),
+                            "other_task_sets": sorted(others),
+                        },
+                    )
+            self.owners = place(members - others, self.tasks)
+        elif set(self.owners) != set(self.tasks):
+            self.owners = place(members - self.mismatch, self.tasks)
+        for name, task in list(self.tasks.items()):
+            replica: ReplicaTask = task.replica
+            mine = self.owners.get(name) == self.member
+            state = replica.state
+            if mine and state is STANDBY:
+                replica.state = state = WANTED
+            if not mine and state in (GRANTED, RUNNING):
+                self._park(replica, RELEASING)
+                await self._release(replica, "rebalance")
+            elif not mine and state is WANTED:
+                replica.state = STANDBY
+            elif mine and state is WANTED:
+                grant = await self.coordinator.acquire(name)
+                if grant is not None and self.tasks.get(name) is task:
+                    self._granted(replica, grant)
+                elif grant is not None:  # removed meanwhile
+                    await self.coordinator.release(name, grant.after_slot)
+
+    async def _release(self, replica: ReplicaTask, reason: str, *, wait: bool = True) -> None:
+        """Give a parked task's grant back once its run in flight (if any) is done."""
+        task = replica.task
+        while wait and (task.run_task is not None or task in task.group.phase):
+            await self.coordinator.changed(max(task.period_ns, 1_000_000) / 4e9)
+        if replica.state is not RELEASING:
+            return  # lost meanwhile
+        if replica.ran:
+            replica.close_range()  # the run that was in flight is accounted now
+        last = replica.last_slot if replica.ran else replica.after_slot
+        try:
+            await asyncio.wait_for(self.coordinator.release(task.name, last), self.timeout)
+        except Exception as exc:
+            self.errors += 1
+            self._error("release", exc)
+        self._released(replica, reason)
+        replica.state = STANDBY
+
+    # ------------------------------------------------------------------ statistics
+
+    def stats(self) -> ReplicaStats:
+        owned: list[str] = []
+        standby: list[str] = []
+        for name, task in self.tasks.items():
+            state = task.replica.state
+            (owned if state in (GRANTED, RUNNING) else standby).append(name)
+        return ReplicaStats(
+            replica=self.member,
+            replica_set=self.group,
+            coordinator=self.coordinator.kind,
+            endpoint=self.coordinator.endpoint,
+            members=tuple(sorted(self.members)),
+            owned=tuple(owned),
+            standby=tuple(standby),
+            lease_valid_until_ns=(2**63 - 1 if self.valid_until == FOREVER else self.valid_until),
+            lease_lost=self.lost,
+            renewals=self.renewals,
+            errors=self.errors,
+        )
