@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -438,3 +441,131 @@ def test_task_filter_limits_the_replica_part(
     """--task for another task leaves the replica part out."""
     code, doc = report(capsys, *files(tmp_path, three_replicas()), "--task", "heartbeat")
     assert code == 0 and "replicas" not in doc
+
+
+# --- logs of real schedulers on virtual time --------------------------------------------------
+
+
+class FileLog:
+    """A structlog-like logger writing JSON lines, as one replica's process would: bound
+    fields go on every event (``pid`` made the replica's own, as in its own process)."""
+
+    def __init__(
+        self, path: Path, pid: int, fields: dict[str, Any] | None = None, alive: Any = None
+    ) -> None:
+        self.path, self.pid, self.fields = path, pid, fields or {}
+        self.alive: list[bool] = [True] if alive is None else alive
+        """``[False]``: the process is dead, nothing more is written."""
+
+    def bind(self, **fields: Any) -> FileLog:
+        bound = {**self.fields, **fields, "pid": self.pid}
+        return FileLog(self.path, self.pid, bound, self.alive)
+
+    def _log(self, event: str, **fields: Any) -> None:
+        if not self.alive[0]:
+            return
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps({"event": event, **self.fields, **fields}) + "\n")
+
+    debug = info = warning = error = critical = exception = _log
+
+
+P_ONE = 100_000_000
+
+
+async def _replicas_run(tmp_path: Path, *, apart: bool = False) -> list[Path]:
+    """Three replicas of one set on virtual time, 4 "one" tasks and an "each" task, logging
+    cycles and windows each to its own file; the owner of dev0 is killed after 1 s.
+    ``apart``: the third replica's coordinator is a store of its own (as two ``Local``
+    directories would be), so it runs every "one" task beside the other two."""
+    from gridtick.testing import MemoryCoordinator, MemoryStore, VirtualTime
+
+    vt = VirtualTime(start_ns=10 * 1_000_000_000)
+    store, other = MemoryStore(vt), MemoryStore(vt)
+    scheds, paths, logs = [], [], []
+    for i in range(3):
+        path = tmp_path / f"r{i}.jsonl"
+        paths.append(path)
+        logs.append(FileLog(path, 100 + i))
+        sched = vt.scheduler(
+            replicas=MemoryCoordinator(other if apart and i == 2 else store, ttl=0),
+            name="svc",
+            logger=logs[-1],
+            align=True,
+            log_cycles=True,
+            log_window=0.5,
+        )
+        for t in range(4):
+            sched.add_cyclic(lambda: None, period_ns=P_ONE, name=f"dev{t}", placement="one")
+        sched.add_cyclic(lambda: None, period_ns=P_ONE, name="heartbeat")
+        scheds.append(sched)
+    loop = asyncio.get_running_loop()
+    tasks = [loop.create_task(s.run()) for s in scheds]
+    await vt.settle()
+    await vt.advance(1_000_000_000)
+    owner = next(i for i, s in enumerate(scheds) if _owns(s, "dev0"))
+    stats = scheds[owner].replica_stats()
+    assert stats is not None
+    logs[owner].alive[0] = False  # killed: its process writes nothing more
+    store.kill(stats.replica)
+    tasks[owner].cancel()
+    await vt.advance(1_000_000_000)
+    for i, s in enumerate(scheds):
+        if i != owner:
+            s.stop()
+    while not all(t.done() for i, t in enumerate(tasks) if i != owner):
+        await vt.advance(1_000_000)
+    for t in tasks:
+        with contextlib.suppress(asyncio.CancelledError):
+            await t
+    return paths
+
+
+def _owns(sched: Any, task: str) -> bool:
+    return bool(sched.stats()[task].owner)
+
+
+@pytest.mark.asyncio
+async def test_audit_of_real_schedulers_after_a_kill(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Three schedulers on virtual time, the owner of dev0 killed: the audit over the three
+    logs shows every "one" task's owners, dev0's handover to another replica, no double
+    start (exit 0), and the "each" task on all three."""
+    paths = await _replicas_run(tmp_path)
+    code, doc = report(capsys, *paths)
+    assert code == 0, doc["violations"]
+    by_task = {t["task"]: t for t in doc["replicas"]}
+    assert sorted(by_task) == ["dev0", "dev1", "dev2", "dev3"]
+    assert all(t["replica_set"] == "svc" and not t["double_starts"] for t in by_task.values())
+    dev0 = by_task["dev0"]
+    (move,) = dev0["handovers"]
+    assert move["from"] != move["to"] and move["reason"] is None
+    assert move["slots"] <= 2  # the next slot after the death, or one later
+    # the new owner's fence is above the dead one's
+    owners = {o["replica"]: o for o in dev0["owners"]}
+    assert max(owners[move["to"]]["fences"]) > max(owners[move["from"]]["fences"])
+    # slots of dev0 from its first start to its last: each started once, or in the handover
+    started = sorted(s for o in dev0["owners"] for a, b in o["slots"] for s in range(a, b + 1))
+    assert len(started) == len(set(started))
+    assert started[-1] - started[0] + 1 == len(started) + move["slots"]
+    each = [t for t in doc["tasks"] if t["task"] == "heartbeat"]
+    assert len(each) == 3 and all(t["slot_accounting"]["status"] == "ok" for t in each)
+
+
+@pytest.mark.asyncio
+async def test_audit_of_real_schedulers_finds_a_double_start(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A replica coordinated through another store runs every "one" task beside the set:
+    the audit names each task's double-started slots and both replicas (exit 1)."""
+    paths = await _replicas_run(tmp_path, apart=True)
+    code, doc = report(capsys, *paths)
+    assert code == 1
+    alone = json.loads(paths[2].read_text().splitlines()[0])["replica"]
+    for t in doc["replicas"]:
+        assert t["double_starts"], t["task"]
+        assert all(alone in d["replicas"] and len(d["replicas"]) == 2 for d in t["double_starts"])
+    doubles = [v for v in doc["violations"] if v["check"] == "double_start"]
+    assert {v["task"] for v in doubles} == {"dev0", "dev1", "dev2", "dev3"}
+    assert all("started by " in v["message"] and alone in v["message"] for v in doubles)

@@ -181,7 +181,8 @@ class Released:
     task: str
     replica: str
     fence: int
-    last_slot: int
+    last_slot: int | None
+    """``None``: it started nothing under that grant."""
     reason: str
 
 
@@ -420,7 +421,11 @@ def _handover(
     reason = None
     best = None
     for r in events.released:
-        if (r.host, r.pid, r.scheduler) == _proc(source) and r.task == task:
+        if (
+            r.last_slot is not None
+            and (r.host, r.pid, r.scheduler) == _proc(source)
+            and r.task == task
+        ):
             d = abs(r.last_slot - last)
             if r.last_slot >= last and (best is None or d < best):
                 best, reason = d, r.reason

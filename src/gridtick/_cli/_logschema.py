@@ -208,7 +208,7 @@ SPECS: Final[dict[str, _Spec]] = {
         ("task", STR),
         ("replica", STR),
         ("fence", INT),
-        ("last_slot", INT),
+        ("last_slot", INT_OR_NULL),  # null: nothing started under the grant
         ("reason", STR),
     ),
     "replica_lease_lost": (*_WHO, ("replica", STR)),
