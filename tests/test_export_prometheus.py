@@ -170,6 +170,8 @@ async def test_registry_path_gives_the_same_samples_as_render() -> None:
         "gridtick_task_period_seconds",
         "gridtick_loop_stalls",
         "gridtick_host_stalls",
+        "gridtick_task_owner",
+        "gridtick_task_handover_slots",
     }
     assert all(not family.samples for family in collector.describe())
     await sched.__aexit__(None, None, None)

@@ -37,6 +37,7 @@ from .._histogram import _bucket_value
 from .._scheduler import Scheduler
 from .._thread import _SWITCH
 from ._prometheus import DEFAULT_BUCKETS_NS, SCRAPE_SWITCH_INTERVAL
+from ._replicas import replica_samples
 from ._snapshot import (
     HistSnapshot,
     Snapshot,
@@ -82,6 +83,35 @@ def _import_otel() -> Any:
             f"gridtick.export.instrument_otel needs OpenTelemetry: {_IMPORT_HINT}"
         ) from exc
     return metrics
+
+
+def _replica_instruments(meter: Any, metrics: Any, sched: Scheduler) -> None:
+    """``gridtick.task.owner`` and ``gridtick.task.handover_slots`` (``placement="one"``
+    tasks only: ``_replicas``)."""
+
+    def observe(field: str) -> Any:
+        def callback(options: Any) -> Iterable[Any]:
+            return [
+                metrics.Observation(
+                    getattr(s, field), {"scheduler": sched.name, "task": s.task, "group": s.group}
+                )
+                for s in replica_samples(sched)
+            ]
+
+        return callback
+
+    meter.create_observable_gauge(
+        "gridtick.task.owner",
+        callbacks=[observe("owner")],
+        unit="1",
+        description='1 while this replica owns the placement="one" task, else 0.',
+    )
+    meter.create_observable_counter(
+        "gridtick.task.handover_slots",
+        callbacks=[observe("handover_slots")],
+        unit="{slot}",
+        description="Slots no replica ran while ownership of the task moved to this replica.",
+    )
 
 
 def _attributes(snap: Snapshot, t: TaskSnapshot) -> dict[str, str]:
@@ -232,7 +262,9 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
     ``gridtick.task.faults``, ``gridtick.loop.stalls`` and ``gridtick.host.stalls``
     (``scheduler`` only; the latter where wakes are split, not on uvloop);
     observable gauges ``gridtick.task.drift`` (``s/{cycle}``) and
-    ``gridtick.task.period`` (``s``); histograms ``gridtick.task.lateness``,
+    ``gridtick.task.period`` (``s``); for ``placement="one"`` tasks only (with
+    ``Scheduler(replicas=...)``) the gauge ``gridtick.task.owner`` (1 or 0) and the
+    counter ``gridtick.task.handover_slots`` (``{slot}``); histograms ``gridtick.task.lateness``,
     ``gridtick.task.jitter`` and ``gridtick.task.execution.duration`` (``s``,
     explicit bounds 1-2-5 from 1 µs to 1 s). With the SDK's ``MeterProvider``
     (1.46 on) the histograms come from a ``MetricProducer`` added to its readers,
@@ -349,4 +381,5 @@ def instrument_otel(sched: Scheduler, *, meter_provider: Any = None) -> None:
             unit="s",
             description="Declared period (0 for an event task).",
         )
+        _replica_instruments(meter, metrics, sched)
         providers.append(provider)

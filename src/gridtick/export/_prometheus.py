@@ -28,6 +28,9 @@ from .._thread import _SWITCH
 from ._delta import FIT as _FIT
 from ._delta import SERIES as _SERIES
 from ._delta import Capture, OutOfStep, SeriesState, capture
+from ._replicas import HANDOVER as _HANDOVER
+from ._replicas import OWNER as _OWNER
+from ._replicas import replica_samples, text_lines
 from ._snapshot import (
     DEFAULT_TIMEOUT_S,
     GridGate,
@@ -193,6 +196,9 @@ class PrometheusCollector:
     ``gridtick_host_stalls_total`` (the stalls the host owed; no sample where wakes
     are not split, as on uvloop); gauges
     ``gridtick_task_drift_seconds_per_cycle``, ``gridtick_task_period_seconds``.
+    With ``Scheduler(replicas=...)``, for each ``placement="one"`` task only: the gauge
+    ``gridtick_task_owner`` (1 while this replica owns it, else 0) and the counter
+    ``gridtick_task_handover_slots_total`` (``TaskStats.owner``, ``handover_slots``).
 
     Bucket bounds are resolved to the scheduler's histogram resolution: a
     value is counted under a bound when its bucket's midpoint is at or below it
@@ -288,7 +294,9 @@ class PrometheusCollector:
         gauges = [core.GaugeMetricFamily(n, d, labels=_LABELS) for n, d in (_DRIFT, _PERIOD)]
         stalls = core.CounterMetricFamily(*_STALLS, labels=("scheduler",))
         host_stalls = core.CounterMetricFamily(*_HOST_STALLS, labels=("scheduler",))
-        return [*hists, *counters, *gauges, stalls, host_stalls]
+        owner = core.GaugeMetricFamily(*_OWNER, labels=_LABELS)
+        handover = core.CounterMetricFamily(*_HANDOVER, labels=_LABELS)
+        return [*hists, *counters, *gauges, stalls, host_stalls, owner, handover]
 
     def describe(self) -> list[Any]:
         """The metric families without samples (for the registry's name check; cheap)."""
@@ -432,6 +440,7 @@ class PrometheusCollector:
         if snap.host_stalls is not None:  # no sample where wakes are not split
             name, _ = _HOST_STALLS
             out.append(f'{name}_total{{scheduler="{label}"}} {snap.host_stalls}'.encode())
+        out += text_lines(snap.scheduler, replica_samples(self._sched))
         out.append(b"")
         return b"\n".join(out)
 
@@ -469,4 +478,8 @@ class PrometheusCollector:
         stalls.add_metric([snap.scheduler], snap.loop_stalls)
         if snap.host_stalls is not None:
             host_stalls.add_metric([snap.scheduler], snap.host_stalls)
+        owner, handover = families[12:14]
+        for s in replica_samples(self._sched):
+            owner.add_metric([snap.scheduler, s.task, s.group], s.owner)
+            handover.add_metric([snap.scheduler, s.task, s.group], s.handover_slots)
         return families
