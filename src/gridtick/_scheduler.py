@@ -117,7 +117,9 @@ class Scheduler(StartStop):
       (``align=True`` or ``timebase="realtime"``; the realtime timebase for a
       coordinator across hosts). ``replica_timeout``: seconds for joining the set at
       start (a ``ReplicaError`` naming the coordinator's endpoint after it) and for
-      each release and leave at stop (default 5).
+      each release and leave at stop (default 5). ``replica_id``: this member's name in
+      the set (unique among its members; default ``host:pid:random``); the member id
+      in logs is it plus ``#`` and a digest of the "one" task names.
 
     A scheduler runs once: after ``stop()`` it is closed (``run()`` again raises
     ``SchedulerStateError``); create a new one to run again.
@@ -152,6 +154,7 @@ class Scheduler(StartStop):
         cpu_latency_us: int | None = None,
         replicas: object = None,
         replica_timeout: float = 5.0,
+        replica_id: str | None = None,
     ) -> None:
         if not isinstance(mode, DispatchMode):
             raise ConfigurationError(
@@ -278,7 +281,7 @@ class Scheduler(StartStop):
         self._replica: Placement | None = None
         if replicas is not None:
             self._replica = new_placement(
-                self, replicas, replica_timeout, timebase=timebase, align=self._align
+                self, replicas, replica_timeout, replica_id, timebase=timebase, align=self._align
             )
 
     # ------------------------------------------------------------------ public state

@@ -59,6 +59,9 @@ class MemoryStore:
         self._tasks: dict[tuple[str, str], _TaskRecord] = {}
         self._now: Callable[[], int] | None = None
         self._waiters: list[asyncio.Future[None]] = []
+        self._dead: set[str] = set()
+        self.version = 0
+        """Changes of membership or grants so far (``changed`` returns at once after one)."""
         self.calls: list[tuple[str, str]] = []
         """Every call that reached the store, as ``(member, method)``, in order."""
 
@@ -96,7 +99,8 @@ class MemoryStore:
     def kill(self, member: str) -> None:
         """``member``'s process dies: its handle fails every call from now on; its lease
         ends at once if it lives with the process (ttl 0), else when it expires."""
-        for group, members in self._groups.items():
+        self._dead.add(member)
+        for group, members in list(self._groups.items()):
             state = members.get(member)
             if state is not None:
                 state.dead = True
@@ -118,6 +122,14 @@ class MemoryStore:
         if expired:
             self._notify()
 
+    def _watch(self, group: str, lease_end_ns: int) -> None:
+        """Purge (and wake the waiters) when this lease would end, as a store's watch
+        reports an expired key (on virtual time; without it, at the next call)."""
+        if self.vt is None or lease_end_ns == FOREVER:
+            return
+        at = lease_end_ns - (self.now_ns() - self.vt.clock.now_ns())  # on the vt's queue
+        self.vt._at(at, lambda: self._purge(group))
+
     def _end(self, group: str, member: str, not_before_ns: int) -> None:
         state = self._groups[group].pop(member)
         for task in state.grants:
@@ -127,6 +139,7 @@ class MemoryStore:
             record.not_before_ns = max(record.not_before_ns, not_before_ns)
 
     def _notify(self) -> None:
+        self.version += 1
         waiters, self._waiters = self._waiters, []
         for waiter in waiters:
             if not waiter.done():
@@ -188,6 +201,7 @@ class MemoryCoordinator:
         self.group: str | None = None
         self.member: str | None = None
         self._now: Callable[[], int] | None = None
+        self._seen = -1
 
     def __repr__(self) -> str:
         return f"<MemoryCoordinator member={self.member!r} ttl_ns={self.ttl_ns}>"
@@ -197,8 +211,7 @@ class MemoryCoordinator:
         if group is None or member is None:
             raise ReplicaError(f"memory coordinator {self.endpoint}: {method}() before join()")
         store = self.store
-        state = store._groups.get(group, {}).get(member)
-        if not self.reachable or (state is not None and state.dead):
+        if not self.reachable or member in store._dead:
             raise ReplicaError(f"memory coordinator {self.endpoint} cannot be reached")
         store.calls.append((member, method))
         store._purge(group)
@@ -218,18 +231,20 @@ class MemoryCoordinator:
         self.group, self.member, self._now = group, member, now_ns
         if self.store._now is None:
             self.store._now = now_ns
-        _, _, members = self._check("join")
+        group, _, members = self._check("join")
         members[member] = _Member(self._lease_end(now_ns()))
+        self.store._watch(group, members[member].lease_end_ns)
         self.store._notify()
 
     async def renew(self) -> int:
         assert self._now is not None
         sent = self._now()
-        _, member, members = self._check("renew")
+        group, member, members = self._check("renew")
         state = members.get(member)
         if state is None:
             raise ReplicaError(f"memory coordinator {self.endpoint}: lease of {member} expired")
         state.lease_end_ns = self._lease_end(sent)
+        self.store._watch(group, state.lease_end_ns)
         return sent
 
     async def members(self) -> frozenset[str]:
@@ -269,7 +284,10 @@ class MemoryCoordinator:
             self.store._notify()
 
     async def changed(self, timeout: float) -> None:
-        await self.store._wait(max(int(timeout * 1e9), 1))
+        store = self.store
+        if store.version == self._seen:  # nothing changed since the last look: wait
+            await store._wait(max(int(timeout * 1e9), 1))
+        self._seen = store.version
 
     async def close(self) -> None:
         return None

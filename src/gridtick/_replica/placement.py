@@ -147,6 +147,11 @@ class ReplicaTask:
         task = self.task
         return (nominal_ns - task.offset_ns) // task.period_ns
 
+    def slot_at_or_after(self, instant_ns: int) -> int:
+        """The first slot whose nominal time is at or after ``instant_ns``."""
+        task = self.task
+        return -((task.offset_ns - instant_ns) // task.period_ns)
+
     def started_slot(self) -> int | None:
         """The last slot started by this member (its run accounted or buffered)."""
         if self.state is not RUNNING and self.state is not RELEASING:
@@ -219,7 +224,13 @@ def member_id(digest: str) -> str:
 
 
 def new_placement(
-    scheduler: Scheduler, coordinator: object, timeout: object, *, timebase: str, align: bool
+    scheduler: Scheduler,
+    coordinator: object,
+    timeout: object,
+    replica_id: object,
+    *,
+    timebase: str,
+    align: bool,
 ) -> Placement:
     """``Scheduler(replicas=...)``, checked: a coordinator, on a grid the replicas share."""
     if not isinstance(coordinator, Coordinator):
@@ -253,7 +264,13 @@ def new_placement(
         raise ConfigurationError(
             f"`replica_timeout` must be a positive number of seconds (got {timeout!r})"
         )
-    return Placement(scheduler, coordinator, float(timeout))
+    if replica_id is not None and (
+        not isinstance(replica_id, str) or not replica_id or "#" in replica_id
+    ):
+        raise ConfigurationError(
+            f"`replica_id` must be a non-empty str without '#' (got {replica_id!r})"
+        )
+    return Placement(scheduler, coordinator, float(timeout), replica_id)
 
 
 def check_one_task(placement: str, replica: Placement | None, period_ns: int) -> bool:
@@ -281,8 +298,15 @@ def check_one_task(placement: str, replica: Placement | None, period_ns: int) ->
 class Placement:
     """One scheduler's replica set: the state, and the background task that keeps it."""
 
-    def __init__(self, scheduler: Scheduler, coordinator: Coordinator, timeout: float) -> None:
+    def __init__(
+        self,
+        scheduler: Scheduler,
+        coordinator: Coordinator,
+        timeout: float,
+        replica_id: str | None = None,
+    ) -> None:
         self.sched = scheduler
+        self.replica_id = replica_id
         self.coordinator = coordinator
         self.timeout = timeout
         self.group = scheduler.name
@@ -341,15 +365,20 @@ class Placement:
             and self.valid_until is not None
             and nominal < self.valid_until
         ):
+            # The slots nobody ran while the task moved here: after a clean release,
+            # exactly those after the predecessor's last; after an expired lease, at
+            # least those from its end on; else those this replica waited for it.
             pending = replica.pending_handover + skipped
-            if replica.after_slot is not None:  # exact: from the predecessor's last slot
+            if replica.after_slot is not None:
                 handover = max(slot - replica.after_slot - 1, 0)
-                counted = handover - pending  # ... some of them counted as standby
-                if counted > 0:
-                    replica.standby = max(replica.standby - counted, 0)
-                    replica.w_standby = max(replica.w_standby - counted, 0)
+            elif replica.lo_ns > 0:
+                handover = max(slot - replica.slot_at_or_after(replica.lo_ns), pending, 0)
             else:
                 handover = pending
+            counted = handover - pending  # ... counted as standby before it was wanted here
+            if counted > 0:
+                replica.standby = max(replica.standby - counted, 0)
+                replica.w_standby = max(replica.w_standby - counted, 0)
             replica.handover += handover
             replica.pending_handover = 0
             telemetry = task.telemetry
@@ -452,7 +481,10 @@ class Placement:
 
     def new_member(self) -> None:
         self.digest = digest_of(self.tasks)
-        self.member = member_id(self.digest)
+        if self.replica_id is not None:
+            self.member = f"{self.replica_id}#{self.digest}"
+        else:
+            self.member = member_id(self.digest)
 
     async def join(self) -> None:
         """Join the set (bounded), see the members, take this member's grants: before start.
