@@ -323,6 +323,7 @@ class Placement:
         self.mismatch: frozenset[str] = frozenset()
         self._background: asyncio.Task[None] | None = None
         self._jobs: set[asyncio.Task[None]] = set()
+        self._stopping = False
         self._wake: asyncio.Event | None = None
         self._now = scheduler._now
 
@@ -531,12 +532,13 @@ class Placement:
 
     async def stop(self) -> None:
         """Clean stop (after the last runs): release with the last slots, leave, close."""
+        self._stopping = True
         background, self._background = self._background, None
-        for job in [background, *self._jobs]:
-            if job is not None:
-                job.cancel()
-                with contextlib.suppress(BaseException):
-                    await job
+        jobs = [job for job in (background, *self._jobs) if job is not None]
+        for job in jobs:
+            job.cancel()
+        if jobs:
+            await asyncio.wait(jobs, timeout=self.timeout)
         coordinator = self.coordinator
         for task in list(self.tasks.values()):
             replica: ReplicaTask = task.replica
@@ -591,7 +593,7 @@ class Placement:
     async def _run(self) -> None:
         assert self._wake is not None
         coordinator = self.coordinator
-        while True:
+        while not self._stopping:  # (a cancellation alone can be lost in a wait_for)
             try:
                 if self.rejoin:
                     await self._rejoin()
@@ -618,14 +620,9 @@ class Placement:
             woken = asyncio.ensure_future(self._wake.wait())
             try:
                 await asyncio.wait((changed, woken), return_when=asyncio.FIRST_COMPLETED)
-            finally:
-                for future in (changed, woken):
-                    if not future.done():
-                        future.cancel()
-                with contextlib.suppress(BaseException):
-                    await changed
-                with contextlib.suppress(BaseException):
-                    await woken
+            finally:  # not awaited: an await here could swallow the stop's cancellation
+                changed.cancel()
+                woken.cancel()
 
     def _wait_ns(self) -> int:
         ttl = self.coordinator.ttl_ns
@@ -723,7 +720,8 @@ class Placement:
             replica.close_range()  # the run that was in flight is accounted now
         last = replica.last_slot if replica.ran else replica.after_slot
         try:
-            await asyncio.wait_for(self.coordinator.release(task.name, last), self.timeout)
+            async with asyncio.timeout(self.timeout):
+                await self.coordinator.release(task.name, last)
         except Exception as exc:
             self.errors += 1
             self._error("release", exc)
