@@ -167,6 +167,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="worker processes for big plain files (default: the CPUs available)",
     )
+    parser.add_argument(
+        "--wide",
+        action="store_true",
+        help=(
+            "print every column, in as many tables as the width needs (default: the columns "
+            "that fit the terminal, or 100 columns when piped, most needed first)"
+        ),
+    )
 
 
 # --- the report -----------------------------------------------------------------------------
@@ -185,6 +193,7 @@ class _Options:
     plot_path: Path | None
     jobs: int
     phase: bool
+    wide: bool = False
 
 
 def _violations(reports: Sequence[TaskReport], o: _Options) -> list[Violation]:
@@ -307,6 +316,7 @@ def _options(args: argparse.Namespace) -> _Options:
         plot_path=plot,
         jobs=jobs,
         phase=bool(args.phase),
+        wide=bool(getattr(args, "wide", False)),
     )
 
 
@@ -357,10 +367,10 @@ def _run(args: argparse.Namespace) -> int:
     human = sys.stderr if o.json_path == "-" else sys.stdout
     console = _auditout.console(human)
     failed = {i for i, r in enumerate(reports) if any(v.report is r for v in violations)}
-    console.print(_auditout.table(reports, failed))
+    _auditout.print_table(console, reports, failed, wide=o.wide)
     from rich.text import Text
 
-    # soft_wrap: one line per finding, whatever the width, so CI logs stay greppable.
+    # soft_wrap: one line per finding, whatever the width, so `grep FAIL` finds it whole.
     for v in violations:
         console.print(Text(f"FAIL {v.report.label}: {v.message}", style="red"), soft_wrap=True)
     if violations:
@@ -371,7 +381,7 @@ def _run(args: argparse.Namespace) -> int:
         summary = f"{len(reports)} task(s) within thresholds"
     console.print(Text(summary), soft_wrap=True)
     for line in _auditout.stall_lines(scanned, reports):
-        console.print(Text(line), soft_wrap=True)
+        console.print(Text(line))  # wrapped at the width, like the tables
     phase = None
     if o.phase:
         runs = {
@@ -381,14 +391,13 @@ def _run(args: argparse.Namespace) -> int:
         }
         phase = _logphase.pairs(runs, scanned.timebases)
         if phase:
-            console.print(_logphase.table(phase))
+            _logphase.print_table(console, phase, wide=o.wide)
         else:
             console.print(
                 Text(
                     "--phase: no two processes to compare (the same task name and period, "
                     "with cycle events, on a realtime timebase or on one host)"
                 ),
-                soft_wrap=True,
             )
 
     if o.json_path is not None:
