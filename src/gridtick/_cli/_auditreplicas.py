@@ -16,6 +16,7 @@ from typing import Any
 from ._auditreport import TaskReport, Violation
 from ._logpart import Partial
 from ._logreplicas import (
+    Owner,
     ReplicaInput,
     ReplicaTask,
     analyse,
@@ -78,8 +79,26 @@ def violations(rtasks: Sequence[ReplicaTask], reports: Sequence[TaskReport]) -> 
     return out
 
 
+def _base(t: ReplicaTask) -> int:
+    """The task's first started slot (0 without one): the table counts slots from it."""
+    firsts = [o.slots[0][0] for o in t.owners if o.slots]
+    return min(firsts) if firsts else 0
+
+
+def _who(o: Owner) -> str:
+    """The replica id, with its pid unless the id names it (``Local``'s ``host:pid:...``)."""
+    return o.replica if f":{o.pid}:" in o.replica else f"{o.replica} (pid {o.pid})"
+
+
+def _relative(ranges: Sequence[tuple[int, int]], base: int) -> list[tuple[int, int]]:
+    return [(a - base, b - base) for a, b in ranges]
+
+
 def render(console: Any, rtasks: Sequence[ReplicaTask]) -> None:
-    """The replica tables and handover lines (nothing without a ``"one"`` task)."""
+    """The replica tables and handover lines (nothing without a ``"one"`` task).
+
+    Slots in the table count from the task's first start (shown under its name):
+    on the realtime timebase a slot number counts periods since 1970."""
     from rich.table import Table
     from rich.text import Text
 
@@ -90,23 +109,26 @@ def render(console: Any, rtasks: Sequence[ReplicaTask]) -> None:
             title=f"replicas: set {group!r} (slots each replica started)", title_justify="left"
         )
         for name, justify in (
-            ("task", "left"),
+            ("task (first slot)", "left"),
             ("replica", "left"),
-            ("slots started", "left"),
+            ("slots started, from the first", "left"),
             ("runs", "right"),
             ("fences", "left"),
             ("standby", "right"),
             ("handovers", "right"),
             ("double starts", "right"),
         ):
-            table.add_column(name, justify=justify)  # type: ignore[arg-type,unused-ignore]
+            fold = {"overflow": "fold"}
+            table.add_column(name, justify=justify, **fold)  # type: ignore[arg-type]
         for t in tasks:
             bad = bool(t.double_starts)
+            base = _base(t)
             for i, o in enumerate(t.owners):
+                name = t.task if i == 0 else f"({base})" if i == 1 else ""
                 table.add_row(
-                    Text(t.task if i == 0 else "", style="bold red" if bad else ""),
-                    Text(o.label),
-                    Text(ranges_text(o.slots)),
+                    Text(name, style="bold red" if bad and i == 0 else ""),
+                    Text(o.replica),
+                    Text(ranges_text(_relative(o.slots, base))),
                     f"{o.runs:,}",
                     Text(", ".join(map(str, o.fences)) or "—"),
                     "—" if o.standby is None else f"{o.standby:,}",
@@ -127,7 +149,7 @@ def render(console: Any, rtasks: Sequence[ReplicaTask]) -> None:
                     extra += f", counted handover_slots {h.counted}"
                 console.print(
                     Text(
-                        f"handover: {t.task} {h.source.label} -> {h.target.label} after slot "
+                        f"handover: {t.task} {_who(h.source)} -> {_who(h.target)} after slot "
                         f"{h.last_slot}, first start slot {h.first_slot}: {h.slots} slot(s) "
                         f"not started ({how}{extra})"
                     ),
