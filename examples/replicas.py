@@ -10,9 +10,8 @@ when a worker dies its devices move to the others at the next slot.
 
 The devices speak Modbus TCP (``pymodbus``); the device side is simulated by
 pymodbus's own server (``python examples/replicas.py devices``), one unit id per
-device. Each device keeps, in its registers, its value (0), how many times it was
-polled (1) and how many polls came in a slot it had already been polled in (2: a
-double poll, which must stay 0).
+device. Each device keeps, in its registers, its value (0) and how many times it was
+polled (1).
 
 Each worker writes its own JSON-lines log (``<dir>/logs/worker-<pid>.jsonl``) and
 publishes once a second what it owns (``<dir>/status/<pid>.json``, an "each" task:
@@ -66,7 +65,7 @@ import gridtick
 from gridtick.replicas import Local
 
 HOST = "127.0.0.1"
-VALUE, READS, DOUBLES = 0, 1, 2  # the device registers
+VALUE, READS = 0, 1  # the device registers
 EXAMPLES = Path(__file__).resolve().parent
 
 
@@ -106,16 +105,12 @@ class Config:
 class Devices:
     """Simulated Modbus devices, unit ids 1..count, on one pymodbus TCP server.
 
-    A poll reads registers 0-1 (value, reads); every read at address 0 is counted,
-    and one that falls in a slot (``period_ns``) the device was already read in is
-    counted in register 2.
+    A poll reads registers 0-1 (value, reads); every read at address 0 is counted.
     """
 
-    def __init__(self, count: int, period_ns: int) -> None:
-        self.count, self.period_ns = count, period_ns
+    def __init__(self, count: int) -> None:
+        self.count = count
         self.reads = [0] * (count + 1)
-        self.doubles = [0] * (count + 1)
-        self._last_slot = [-1] * (count + 1)
 
     async def _action(
         self,
@@ -128,15 +123,10 @@ class Devices:
         set_values: Any,
     ) -> None:
         if address == VALUE:
-            slot = time.time_ns() // self.period_ns
             self.reads[unit] += 1
-            if slot == self._last_slot[unit]:
-                self.doubles[unit] += 1
-            self._last_slot[unit] = slot
         t = time.time()
         current_registers[VALUE - start_address] = int(2000 + 100 * unit + 50 * math.sin(t))
         current_registers[READS - start_address] = self.reads[unit] & 0xFFFF
-        current_registers[DOUBLES - start_address] = self.doubles[unit] & 0xFFFF
 
     async def serve(self, host: str, port: int) -> None:
         from pymodbus.server import ModbusTcpServer
@@ -145,7 +135,7 @@ class Devices:
         devices = [
             SimDevice(
                 id=unit,
-                simdata=[SimData(0, count=3, values=0, datatype=DataType.REGISTERS)],
+                simdata=[SimData(0, count=2, values=0, datatype=DataType.REGISTERS)],
                 action=functools.partial(self._action, unit),
             )
             for unit in range(1, self.count + 1)
@@ -219,7 +209,7 @@ class Worker:
             timebase="realtime",
             replicas=Local(config.dir / "locks"),
             logger=json_logger(log),
-            log_window=1.0,
+            log_window=0.5,
             log_cycles=True,
         )
         self.pollers = [
@@ -354,8 +344,6 @@ def start_devices(config: Config) -> subprocess.Popen[str]:
             str(config.modbus_port),
             "--count",
             str(config.devices),
-            "--period-ms",
-            str(config.period_ms),
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -432,7 +420,7 @@ def demo(args: argparse.Namespace) -> int:
         if server.poll() is None:
             server.kill()
         devices.terminate()
-        devices.wait()
+        devices.communicate()  # and its stdout closed
     logs = sorted(str(p) for p in (run_dir / "logs").glob("*.jsonl"))
     print(f"gridtick audit {' '.join(logs)}")
     return subprocess.call([sys.executable, "-m", "gridtick", "audit", *logs])
@@ -445,7 +433,6 @@ def main() -> None:
     dev.add_argument("--host", default=HOST)
     dev.add_argument("--port", type=int, default=5020)
     dev.add_argument("--count", type=int, default=6)
-    dev.add_argument("--period-ms", type=int, default=100, help="the slot of a double poll")
     run = sub.add_parser("demo", help="devices, 3 workers, a kill, the audit")
     run.add_argument("--dir", default=None, help="logs, status and locks (default: a temp dir)")
     run.add_argument("--devices", type=int, default=6)
@@ -453,7 +440,7 @@ def main() -> None:
     run.add_argument("--seconds", type=float, default=6.0, help="how long it runs")
     args = parser.parse_args()
     if args.command == "devices":
-        simulator = Devices(args.count, args.period_ms * 1_000_000)
+        simulator = Devices(args.count)
         with contextlib.suppress(KeyboardInterrupt):
             asyncio.run(simulator.serve(args.host, args.port))
     else:

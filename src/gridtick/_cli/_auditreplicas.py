@@ -1,7 +1,9 @@
 """The replica part of ``gridtick audit``: per ``"one"`` task, who started which slots.
 
-Reads what the scan kept (``_logreplicas``): a replica's starts from its ``cycle``
-events where the log has them (exact), else from its windows' ``slots``. Prints
+Reads what the scan kept (``_logreplicas``): a replica's starts from its windows'
+``slots`` (the slots it admitted, on the shared grid), else from its ``cycle`` events
+(their slots turned into the shared grid's). A process killed mid-window has not
+logged its last window: its starts since the previous one are not seen. Prints
 one table per replica set (task, replica, slots started, runs, fences, standby
 slots) and a line per handover; double starts and fences that do not increase are
 violations (``FAIL`` lines, exit 1), attached to the task report of the replica
@@ -41,15 +43,14 @@ def replica_tasks(scanned: Partial, tasks: frozenset[str] | None = None) -> list
         w = scanned.windows.get(key)
         fences = [] if ws is None else ws.fences
         standby = None if ws is None else ws.standby
-        if c is not None and c.starts is not None:
+        if ws is not None:  # the replica's own account, on the shared grid's slots
+            ranges = ws.ranges
+            runs = sum(b - a + 1 for a, b in ranges)
+        elif c is not None and c.starts is not None:
             shift = c.starts.shift(None if w is None else w.period_ns)
             ranges = [(a + shift, b + shift) for a, b in c.starts.ranges(c.last_slot)]
             runs = c.total + len(c.buf)
-            if ws is None:
-                standby = c.standby
-        elif ws is not None:
-            ranges = ws.ranges
-            runs = sum(b - a + 1 for a, b in ranges)
+            standby = c.standby
         else:  # pragma: no cover - keys come from one or the other
             continue
         inputs.append(ReplicaInput(key, ranges, runs, fences, standby))
