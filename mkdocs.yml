@@ -18,6 +18,7 @@ nav:
       - Metrics with Prometheus and OpenTelemetry: howto/metrics.md
       - Real-time tuning: howto/realtime.md
       - "Many processes, many hosts": howto/fleet.md
+      - "Replicas: one run per slot across processes": howto/replicas.md
       - Testing with virtual time: howto/testing.md
   - Command line: cli.md
   - API reference: api.md
