@@ -128,4 +128,6 @@ def test_kill_a_worker_then_audit_the_three_logs(tmp_path: Path) -> None:
             for h in by_task[name]["handovers"]
             if h["from_pid"] == victim and h["reason"] is None
         ]
-        assert h["slots"] <= 5, h  # Local: the next slot after the death, under load a few
+        # Local: the next slot after the death (a few on a loaded host); the dead worker's
+        # last window (up to 5 slots at 0.5 s) is not in its log: the audit sees them too
+        assert h["slots"] <= 12, h
