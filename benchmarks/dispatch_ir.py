@@ -4,7 +4,10 @@
     valgrind --tool=callgrind python benchmarks/dispatch_ir.py one 6000
 
 (instructions per tick = the difference of the two totals / 5 000; ``fanout`` for 100
-tasks due per tick; ``realtime`` for one task on ``timebase="realtime"``; a third
+tasks due per tick; ``fanout-one`` for 100 ``placement="one"`` tasks due per tick, all
+owned by this replica (``replicas=`` an in-memory coordinator whose lease lives with the
+process and whose background never wakes, so the count repeats; ``align=True``), to
+compare with ``fanout``; ``realtime`` for one task on ``timebase="realtime"``; a third
 argument ``probe`` gives the timer a select probe, so the wakes' host/loop split and the
 tasks' lateness split are measured too, as on asyncio). N ticks are driven synchronously
 from loop callbacks, as timerfd wakes are, with an injected clock: no timer, no sleeps, so
@@ -73,7 +76,7 @@ def bare() -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("case", choices=["one", "fanout", "realtime", "bare"])
+    parser.add_argument("case", choices=["one", "fanout", "fanout-one", "realtime", "bare"])
     parser.add_argument("n", type=int, help="ticks to drive")
     parser.add_argument("probe", nargs="?", choices=["probe"], help="measure the split")
     parser.add_argument("--time", action="store_true", help="print CPU ns per tick")
@@ -106,15 +109,27 @@ def main() -> None:
                 return clock[0]
 
         options = {"timebase": "realtime", "clock": Wall()}
+    placement = "each"
+    if case == "fanout-one":
+        from gridtick.testing import MemoryCoordinator, MemoryStore
+
+        class Quiet(MemoryCoordinator):
+            async def changed(self, timeout: float) -> None:
+                await asyncio.get_running_loop().create_future()  # until the stop
+
+        options.update(replicas=Quiet(MemoryStore(), ttl_ns=0), align=True)
+        placement = "one"
     sched = gridtick.Scheduler(**options, timer=lambda: timer, log_window=None, logger=log)
-    for k in range(100 if case == "fanout" else 1):
-        sched.add_cyclic(noop, period_ns=P, name=f"t{k}")
+    for k in range(100 if case.startswith("fanout") else 1):
+        sched.add_cyclic(noop, period_ns=P, name=f"t{k}", placement=placement)
     cpu = [0, 0]
 
     async def run() -> None:
         loop = asyncio.get_running_loop()
         task = loop.create_task(sched.run()) if case != "bare" else None
         await asyncio.sleep(0)
+        while task is not None and not hasattr(timer, "on_wake"):  # replicas join first
+            await asyncio.sleep(0)
         done = loop.create_future()
         left = [n]
         on_wake = timer.on_wake if task is not None else bare

@@ -363,6 +363,8 @@ class LiveSet(PrecisionWake):
             self._lattice_in(period, offset)
         self._account_left(task, skipped, paused)  # the old segment's last slots, then
         self._events.flush_window_of(task.telemetry)  # its last window, with them
+        if task.replica is not None and self._replica is not None:
+            self._replica.retimed(task, at)  # the old lattice's slots end here
         task.period_ns, task.offset_ns = period, offset
         task.telemetry.new_segment(period, task.budget_ns or period)
         if task.group.legacy and not task.paused:

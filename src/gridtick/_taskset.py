@@ -389,6 +389,8 @@ class TaskSet(LiveSet):
             p, o = resolve_period(period, period_ns, offset, offset_ns)
             if (p, o) == (old_period, old_offset):
                 return  # the lattice it has (or is about to get): nothing to re-time
+            if task.replica is not None:  # a "one" task's lease must outlive its new slot
+                check_one_task("one", self._replica, p)
             self._unregister_lattice(old_period, old_offset)
             try:
                 self._check_base([p, o] if o else [p], "period_ns" if period is None else "period")

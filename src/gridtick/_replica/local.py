@@ -19,12 +19,23 @@ the next grant may start at once (``not_before_ns == 0``).
 File names are the group's and task's names, percent-encoded. A process that
 forks after joining shares its locks with the child (an open file is shared);
 start workers with ``spawn`` or before the scheduler runs, as servers do.
+
+Waking (``changed``): on Linux an inotify watch on both directories wakes a
+member when a member file is closed after writing (its process died or left),
+created or removed, or a task's record is written (``<group>/tasks/.released``
+is touched after each release, once the lock is free). Probes and lock attempts
+open files read-only, so they wake nobody. A close is reported just before the
+kernel drops the closing file's locks, so a wake is followed by a second look a
+couple of milliseconds later; ``poll`` is the safety net between wakes (default
+100 ms, and the only means where inotify is missing). Idle, a member costs a
+look per ``poll``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import ctypes
 import errno
 import fcntl
 import os
@@ -52,6 +63,29 @@ def _file_name(name: str) -> str:
     return quote(name, safe="") or "%00"
 
 
+_IN_CLOSE_WRITE, _IN_MOVED_TO, _IN_CREATE, _IN_DELETE = 0x8, 0x80, 0x100, 0x200
+_IN_NONBLOCK, _IN_CLOEXEC = os.O_NONBLOCK, os.O_CLOEXEC
+_RECHECK_S = 0.002  # the second look after a wake (see the module docstring)
+
+
+def _inotify(paths: list[Path]) -> int | None:
+    """An inotify fd watching ``paths`` for the events above (None where unavailable)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        init, add = libc.inotify_init1, libc.inotify_add_watch
+    except (OSError, AttributeError):
+        return None
+    fd = init(_IN_NONBLOCK | _IN_CLOEXEC)
+    if fd < 0:
+        return None
+    mask = _IN_CLOSE_WRITE | _IN_MOVED_TO | _IN_CREATE | _IN_DELETE
+    for path in paths:
+        if add(fd, os.fsencode(path), mask) < 0:
+            os.close(fd)
+            return None
+    return int(fd)
+
+
 def _try_lock(fd: int) -> bool:
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -66,9 +100,10 @@ class Local:
     """Coordinates the processes of one host through kernel file locks (no server).
 
     ``path``: the directory shared by the set's processes (created if missing);
-    ``poll``: how often the membership and free grants are looked at (seconds,
-    ``timedelta`` or text; default 5 ms): a dead member's tasks move within a
-    poll and the next slot.
+    ``poll``: the longest wait between looks at the membership and free grants
+    (seconds, ``timedelta`` or text; default 100 ms); on Linux a member is woken at
+    once by a death, a join, a leave or a release (inotify), so a dead member's
+    tasks move at the next slot.
     """
 
     kind = "local"
@@ -77,7 +112,7 @@ class Local:
     requires_realtime = False
 
     def __init__(
-        self, path: str | os.PathLike[str] | None = None, *, poll: object = "5ms"
+        self, path: str | os.PathLike[str] | None = None, *, poll: object = "100ms"
     ) -> None:
         if path is not None and not isinstance(path, (str, os.PathLike)):
             raise ConfigurationError(f"`path` must be a path or None (got {path!r})")
@@ -90,6 +125,9 @@ class Local:
         self._member_fd: int | None = None
         self._member_file: Path | None = None
         self._held: dict[str, tuple[int, int]] = {}  # task -> (fd, fence)
+        self._notify_fd: int | None = None
+        self._notified: asyncio.Event | None = None
+        self._recheck = False
 
     def __repr__(self) -> str:
         return f"Local({str(self.path)!r})"
@@ -161,7 +199,7 @@ class Local:
                 continue
             file = directory / name
             try:
-                fd = os.open(file, os.O_RDWR)
+                fd = os.open(file, os.O_RDONLY)  # read-only: its close wakes nobody
             except FileNotFoundError:
                 continue
             except OSError as exc:
@@ -180,8 +218,8 @@ class Local:
         if task in self._held:
             raise ReplicaError(f"local coordinator at {self.endpoint}: {task!r} already held")
         file = self._task_file(task)
-        try:
-            fd = os.open(file, os.O_RDWR | os.O_CREAT, 0o644)
+        try:  # the lock's fd read-only (a failed attempt wakes nobody), created if new
+            fd = os.open(file, os.O_RDONLY | os.O_CREAT, 0o644)
         except OSError as exc:
             raise self._error(f"cannot open the lock of task {task!r}", exc) from None
         try:
@@ -190,7 +228,7 @@ class Local:
                 return None
             fence, after_slot = _read_record(fd)
             fence += 1
-            _write_record(fd, fence, None)
+            _write_record(file, fence, None)
         except OSError as exc:
             os.close(fd)  # the lock goes with it
             raise self._error(f"cannot take task {task!r}", exc) from None
@@ -203,16 +241,26 @@ class Local:
             return
         fd, fence = held
         try:
-            _write_record(fd, fence, last_slot)
+            _write_record(self._task_file(task), fence, last_slot)
         except OSError as exc:
             raise self._error(f"cannot record the release of task {task!r}", exc) from None
         finally:
             os.close(fd)  # unlocks
+        self._touch_released()
+
+    def _touch_released(self) -> None:
+        """Wake the other members once the lock is free (see the module docstring)."""
+        assert self._dir is not None
+        with contextlib.suppress(OSError):
+            os.close(os.open(self._dir / "tasks" / ".released", os.O_WRONLY | os.O_CREAT, 0o644))
 
     async def leave(self) -> None:
+        held = bool(self._held)
         for fd, _ in self._held.values():
             os.close(fd)
         self._held.clear()
+        if held:
+            self._touch_released()
         if self._member_fd is not None:
             assert self._member_file is not None
             with contextlib.suppress(FileNotFoundError):
@@ -221,10 +269,49 @@ class Local:
             self._member_fd = self._member_file = None
 
     async def changed(self, timeout: float) -> None:
-        await asyncio.sleep(min(timeout, self.poll_ns / 1e9))
+        wait = min(timeout, self.poll_ns / 1e9)
+        if self._recheck:  # the second look after a wake
+            self._recheck = False
+            await asyncio.sleep(min(wait, _RECHECK_S))
+            return
+        notified = self._watch()
+        if notified is None:
+            await asyncio.sleep(wait)
+            return
+        if not notified.is_set():
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(wait):
+                    await notified.wait()
+        if notified.is_set():
+            notified.clear()
+            self._recheck = True
+
+    def _watch(self) -> asyncio.Event | None:
+        """The inotify watch's event, set by the loop's reader (made at the first call)."""
+        if self._notified is not None or self._dir is None:
+            return self._notified
+        fd = _inotify([self._dir / "members", self._dir / "tasks"])
+        if fd is None:
+            return None
+        notified = asyncio.Event()
+
+        def drain() -> None:
+            with contextlib.suppress(OSError):
+                while os.read(fd, 65536):
+                    pass
+            notified.set()
+
+        asyncio.get_running_loop().add_reader(fd, drain)
+        self._notify_fd, self._notified = fd, notified
+        return notified
 
     async def close(self) -> None:
         await self.leave()
+        fd, self._notify_fd, self._notified = self._notify_fd, None, None
+        if fd is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(fd)
+            os.close(fd)
 
 
 def _read_record(fd: int) -> tuple[int, int | None]:
@@ -239,8 +326,13 @@ def _read_record(fd: int) -> tuple[int, int | None]:
     return fence, after
 
 
-def _write_record(fd: int, fence: int, after_slot: int | None) -> None:
+def _write_record(file: Path, fence: int, after_slot: int | None) -> None:
     # One fixed-width write in place (never a truncate first): a process killed around
     # it leaves the old record or the new one, so the fence never goes back.
+    # Written through an fd of its own, closed at once (that close wakes the others).
     after = "-" if after_slot is None else str(after_slot)
-    os.pwrite(fd, f"{fence:>20} {after:>21}\n".encode(), 0)
+    fd = os.open(file, os.O_WRONLY)
+    try:
+        os.pwrite(fd, f"{fence:>20} {after:>21}\n".encode(), 0)
+    finally:
+        os.close(fd)

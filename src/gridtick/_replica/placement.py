@@ -324,7 +324,10 @@ class Placement:
         self._background: asyncio.Task[None] | None = None
         self._jobs: set[asyncio.Task[None]] = set()
         self._stopping = False
-        self._wake: asyncio.Event | None = None
+        self.dirty = True  # place every task at the next round
+        self._wanted: dict[str, Task] = {}  # WANTED tasks, acquired at each round
+        self._waiting: asyncio.Task[None] | None = None  # the background's wait
+        self._woken = False
         self._now = scheduler._now
 
     # ------------------------------------------------------------------ the task set
@@ -335,11 +338,15 @@ class Placement:
         task.telemetry.window_hook = replica.window
         task.parked = task.disabled = True
         self.tasks[task.name] = task
+        self.dirty = True
 
     def wake(self) -> None:
         """Placement must be looked at again (on the loop): a task came or went."""
-        if self._wake is not None:
-            self._wake.set()
+        self.dirty = True
+        waiting = self._waiting
+        if waiting is not None and not self._woken:
+            self._woken = True
+            waiting.cancel()
 
     def drop(self, task: Task) -> None:
         """A "one" task removed: its grant is given back in the background."""
@@ -349,8 +356,19 @@ class Placement:
         if replica is not None and replica.state in (GRANTED, RUNNING):
             self._park(replica, RELEASING)
             self._spawn(self._release(replica, "removed"))
-        if self._wake is not None:
-            self._wake.set()
+        self.wake()
+
+    def retimed(self, task: Task, at_ns: int) -> None:
+        """A "one" task is re-timed (before its new segment): its slots change meaning, so
+        a running grant starts afresh at the new lattice's first slot after ``at_ns``
+        (``task_acquired`` again, the same fence)."""
+        replica: ReplicaTask = task.replica
+        if replica.state is RUNNING:
+            self._park(replica, GRANTED)
+            replica.ran = False
+            replica.lo_ns, replica.after_slot = at_ns + 1, None
+        replica.last_slot = None  # slot numbers of the old lattice mean nothing now
+        replica.range_start = 0
 
     # ------------------------------------------------------------------ the pass's side
 
@@ -439,8 +457,7 @@ class Placement:
             "replica_left",
             {"replica": self.member, "replica_set": self.group, "reason": "lease_lost"},
         )
-        if self._wake is not None:
-            self._wake.set()
+        self.wake()
 
     # ------------------------------------------------------------------ state changes
 
@@ -526,7 +543,6 @@ class Placement:
         )
 
     def start(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._wake = asyncio.Event()
         self.log_joined()
         self._background = loop.create_task(self._run(), name=f"gridtick:{self.group}:replicas")
 
@@ -591,8 +607,8 @@ class Placement:
     # ------------------------------------------------------------------ the background
 
     async def _run(self) -> None:
-        assert self._wake is not None
         coordinator = self.coordinator
+        loop = asyncio.get_running_loop()
         while not self._stopping:  # (a cancellation alone can be lost in a wait_for)
             try:
                 if self.rejoin:
@@ -614,15 +630,19 @@ class Placement:
                 and self.sched._lease_until != FOREVER
             ):
                 self.lapse(self._now())  # no tick came to notice it (all tasks long)
-            self._wake.clear()
-            wait = self._wait_ns()
-            changed = asyncio.ensure_future(coordinator.changed(wait / 1e9))
-            woken = asyncio.ensure_future(self._wake.wait())
+            if self._woken:  # woken during the round: go again at once
+                self._woken = False
+                continue
+            # The wait: cancelled by wake() (a task came or went, the lease was lost).
+            self._waiting = loop.create_task(coordinator.changed(self._wait_ns() / 1e9))
             try:
-                await asyncio.wait((changed, woken), return_when=asyncio.FIRST_COMPLETED)
-            finally:  # not awaited: an await here could swallow the stop's cancellation
-                changed.cancel()
-                woken.cancel()
+                await self._waiting
+            except asyncio.CancelledError:
+                if self._stopping or not self._woken:
+                    raise
+            finally:
+                self._waiting = None
+                self._woken = False
 
     def _wait_ns(self) -> int:
         ttl = self.coordinator.ttl_ns
@@ -688,26 +708,39 @@ class Placement:
                             "other_task_sets": sorted(others),
                         },
                     )
-            self.owners = place(members - others, self.tasks)
-        elif set(self.owners) != set(self.tasks):
+            self.dirty = True
+        if self.dirty:  # the members or the tasks changed: place them all again
+            self.dirty = False
             self.owners = place(members - self.mismatch, self.tasks)
-        for name, task in list(self.tasks.items()):
-            replica: ReplicaTask = task.replica
-            mine = self.owners.get(name) == self.member
-            state = replica.state
-            if mine and state is STANDBY:
-                replica.state = state = WANTED
-            if not mine and state in (GRANTED, RUNNING):
-                self._park(replica, RELEASING)
+            moved = []
+            for name, task in list(self.tasks.items()):
+                replica: ReplicaTask = task.replica
+                mine = self.owners.get(name) == self.member
+                state = replica.state
+                if mine and state is STANDBY:
+                    replica.state = WANTED
+                    self._wanted[name] = task
+                elif not mine and state in (GRANTED, RUNNING):
+                    self._park(replica, RELEASING)
+                    moved.append(replica)
+                elif not mine and state is WANTED:
+                    replica.state = STANDBY
+                    self._wanted.pop(name, None)
+            for replica in moved:
                 await self._release(replica, "rebalance")
-            elif not mine and state is WANTED:
-                replica.state = STANDBY
-            elif mine and state is WANTED:
-                grant = await self.coordinator.acquire(name)
-                if grant is not None and self.tasks.get(name) is task:
-                    self._granted(replica, grant)
-                elif grant is not None:  # removed meanwhile
-                    await self.coordinator.release(name, grant.after_slot)
+        for name, task in list(self._wanted.items()):  # usually none: a cheap round
+            replica = task.replica
+            if replica.state is not WANTED or self.tasks.get(name) is not task:
+                self._wanted.pop(name, None)
+                continue
+            grant = await self.coordinator.acquire(name)
+            if grant is None:
+                continue  # another member still holds it: again at the next round
+            self._wanted.pop(name, None)
+            if self.tasks.get(name) is task and replica.state is WANTED:
+                self._granted(replica, grant)
+            else:  # removed or lost meanwhile
+                await self.coordinator.release(name, grant.after_slot)
 
     async def _release(self, replica: ReplicaTask, reason: str, *, wait: bool = True) -> None:
         """Give a parked task's grant back once its run in flight (if any) is done."""
