@@ -530,3 +530,27 @@ def test_without_replicas_there_are_no_replica_stats(vt: VirtualTime) -> None:
     """replica_stats() is None without replicas= and TaskStats.owner None."""
     sched: Scheduler = vt.scheduler()
     assert sched.replica_stats() is None
+
+
+@pytest.mark.asyncio
+async def test_rescheduled_one_task_runs_once_per_slot_of_its_new_lattice(
+    vt: VirtualTime,
+) -> None:
+    """A re-timed "one" task keeps its grant and runs each slot of its new lattice once."""
+    store, starts = MemoryStore(vt), []
+    a = Replica(vt, store, starts, "a")
+    b = Replica(vt, store, starts, "b")
+    await a.start(vt)
+    await b.start(vt)
+    await vt.advance(S + P // 2)
+    for replica in (a, b):
+        replica.sched.reschedule("poll4", period_ns=2 * P)
+    await vt.advance(S)
+    nominals = sorted(slot * P for name, slot, who, _ in starts if name == "poll4")
+    before = [n for n in nominals if n <= 11 * S]
+    after = [n for n in nominals if n > 11 * S + P // 2]
+    assert before == [n * P for n in range(101, 111)]
+    assert after == list(range(112 * P, 120 * P + 1, 2 * P))  # every 200 ms, once
+    assert {f for n, s, w, f in starts} == {1} and {w for *_, w, _ in starts} == {"a"}
+    await a.stop(vt)
+    await b.stop(vt)
