@@ -197,3 +197,35 @@ def test_local_default_path_is_per_user() -> None:
     """Local() keeps its files in the user's runtime directory or a per-user temp one."""
     path = Local().path
     assert path.name in ("gridtick", f"gridtick-{os.getuid()}")
+
+
+@pytest.mark.asyncio
+async def test_a_worker_process_is_a_replica_through_its_build_function(tmp_path: Path) -> None:
+    """A Worker's scheduler (built with replicas=) and the parent's share one slot each."""
+    import gridtick
+    from helpers import NullLogger
+
+    out = tmp_path / "starts.txt"
+    kwargs = {"path": str(tmp_path / "set"), "out": str(out)}
+    sched = gridtick.Scheduler(
+        name="svc", replicas=Local(tmp_path / "set"), align=True, log_window=None
+    )
+    sink = out.open("a", buffering=1)
+    period = 20_000_000
+
+    def poll(cycle: gridtick.Cycle) -> None:
+        sink.write(f"{cycle.nominal_ns // period} {cycle.fence} {os.getpid()}\n")
+
+    sched.add_cyclic(poll, period_ns=period, name="poll", placement="one")
+    worker = gridtick.Worker("worker_targets:replica", kwargs=kwargs, logger=NullLogger())
+    async with sched:
+        async with worker:
+            await asyncio.sleep(1.0)
+            stats = sched.replica_stats()
+            assert stats is not None and len(stats.members) == 2  # the worker joined
+        await asyncio.sleep(0.5)  # the worker stopped cleanly: the parent has the task
+    sink.close()
+    rows = [tuple(map(int, line.split())) for line in out.read_text().splitlines()]
+    counts = Counter(slot for slot, _, _ in rows)
+    assert max(counts.values()) == 1
+    assert rows[-1][2] == os.getpid() and len(rows) > 40

@@ -216,3 +216,19 @@ def held(image: Any) -> gridtick.Scheduler:
     sched.add_cyclic(body, period_ns=10 * MS, name="t")
     sched.add_cyclic(lambda: None, period_ns=10 * MS, name="u")
     return sched
+
+
+def replica(image: object, *, path: str, out: str, period_ns: int = 20 * MS) -> Any:
+    """A replica of the set "svc" on ``Local(path)``: a "one" task that appends its
+    ``slot fence pid`` to ``out`` at each start."""
+    from gridtick.replicas import Local
+
+    sched = gridtick.Scheduler(name="svc", replicas=Local(path), align=True, log_window=None)
+    sink = open(out, "a", buffering=1)  # noqa: SIM115 - open for the process's life
+    pid = os.getpid()
+
+    def poll(cycle: gridtick.Cycle) -> None:
+        sink.write(f"{cycle.nominal_ns // period_ns} {cycle.fence} {pid}\n")
+
+    sched.add_cyclic(poll, period_ns=period_ns, name="poll", placement="one")
+    return sched
