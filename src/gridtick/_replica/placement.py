@@ -355,7 +355,7 @@ class Placement:
         replica = task.replica
         if replica is not None and replica.state in (GRANTED, RUNNING):
             self._park(replica, RELEASING)
-            self._spawn(self._release(replica, "removed"))
+            self._spawn(self._release(replica, "stop"))  # this task's stop
         self.wake()
 
     def retimed(self, task: Task, at_ns: int) -> None:
