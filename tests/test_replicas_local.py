@@ -229,3 +229,25 @@ async def test_a_worker_process_is_a_replica_through_its_build_function(tmp_path
     counts = Counter(slot for slot, _, _ in rows)
     assert max(counts.values()) == 1
     assert rows[-1][2] == os.getpid() and len(rows) > 40
+
+
+def test_a_stopped_owner_keeps_its_tasks_and_nothing_starts_twice(
+    tmp_path: Path, procs: list[subprocess.Popen[bytes]]
+) -> None:
+    """SIGSTOP the owner: its locks stay held, nobody else starts its slots; SIGCONT resumes."""
+    out = tmp_path / "starts.txt"
+    procs.append(spawn(tmp_path / "set", out))
+    procs.append(spawn(tmp_path / "set", out))
+    wait_for(lambda: len(starts(out)) > 20)
+    owner = owner_pid(out)
+    victim = next(p for p in procs if p.pid == owner)
+    victim.send_signal(signal.SIGSTOP)
+    before = len(starts(out))
+    time.sleep(0.5)
+    frozen = len(starts(out))
+    victim.send_signal(signal.SIGCONT)
+    wait_for(lambda: len(starts(out)) > frozen + 10)
+    assert frozen - before <= 1  # at most a run that was being written
+    assert {pid for _, _, _, pid in starts(out)[before - 1 :]} == {owner}
+    counts = Counter((task, slot) for task, slot, _, _ in starts(out))
+    assert max(counts.values()) == 1
