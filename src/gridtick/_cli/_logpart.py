@@ -26,7 +26,7 @@ from ._logschema import (
     optional,
     timebase_of,
 )
-from ._logwin import WindowAcc
+from ._logwin import WindowAcc, window_hist
 
 __all__ = ["HANDLERS", "Name", "Partial", "Proc", "Stop", "clash_message", "new_cycles"]
 
@@ -72,6 +72,9 @@ class Partial:
     """While scanning: the accumulator each name's ``cycle`` events go to."""
     phase: bool = False
     """Keep every run's instants (``--phase``)."""
+    cut: list[tuple[str, int, str]] = field(default_factory=list)
+    """``(path, line, reason)`` of each file's last line left out, cut short (a writer
+    killed mid-line)."""
     replicas: dict[Proc, tuple[str, str]] = field(default_factory=dict)
     """``(host, pid, scheduler)`` -> ``(replica, replica_set)`` of its ``scheduler_started``
     (schedulers with ``replicas=``)."""
@@ -95,6 +98,7 @@ class Partial:
             v.relocate(self.path, offset)
         for proc, (path, line) in self.started.items():
             self.started[proc] = (path, line + offset)
+        self.cut = [(path, line + offset, reason) for path, line, reason in self.cut]
         self.clashes = [  # both in this chunk
             (proc, (path, first + offset), (path, second + offset))
             for proc, (path, first), (_, second) in self.clashes
@@ -163,6 +167,7 @@ class Partial:
             else:
                 self.clashes.append((proc, first, at))
         self.clashes += later.clashes
+        self.cut += later.cut
         for name, count in later.removed.items():
             self.removed[name] = self.removed.get(name, 0) + count
 
@@ -188,8 +193,9 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
         if ws is None:
             ws = part.win_starts[key] = WinStarts()
         ws.add(*one)
+    hist = window_hist(obj, at)
     split = window_split(obj, at)
-    w.add(at, values, paused, segment, _drift_ci(obj, at), split, one is not None)
+    w.add(at, values, paused, segment, _drift_ci(obj, at), split, hist, one is not None)
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
