@@ -12,9 +12,9 @@ Per replica and task instance the started slots are kept as inclusive ranges
 (the windows' ``slots`` as logged; ``Starts`` for ``cycle`` events, from the scan's
 break and skip paths only, used where the task has no windows): a range ends where
 the replica stopped starting (a skipped slot, a slot owned elsewhere, a pause).
-Across the replicas of a set the ranges of one task name are then compared: a slot in the ranges of two
-replicas is a **double start** (a violation, exit 1, naming the task, the slots
-and the replicas); the slots between the last start of one owner and the first
+Across the replicas of a set the ranges of one task name are then compared: a slot
+in the ranges of two replicas is a **double start** (a violation, exit 1, naming
+the task, the slots and the replicas); the slots between the last start of one owner and the first
 of the next are the handover, with its length, the release's reason
 (``task_released``; none when the owner died or lost its lease silently) and the
 new owner's ``task_acquired`` (fence, counted ``handover_slots``). Fences of a
