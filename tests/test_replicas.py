@@ -55,6 +55,7 @@ class Replica:
         ttl: object = "1s",
         each: bool = False,
         extra: str | None = None,
+        busy_ns: int = 0,
         **options: Any,
     ) -> None:
         self.tag = tag
@@ -69,12 +70,20 @@ class Replica:
         # one task: "poll4", which "a" owns among a, b, c and d (see test_placement_is_known)
         names = ["poll4"] if tasks == 1 else [f"dev{i}" for i in range(tasks)]
         names += [extra] if extra else []
+        self.in_flight: set[str] = set()
         for name in names:
 
             def body(cycle: Cycle, name: str = name) -> None:
                 starts.append((name, (cycle.nominal_ns) // P, tag, cycle.fence))
 
-            self.sched.add_cyclic(body, period_ns=P, name=name, placement="one")
+            async def busy(cycle: Cycle, name: str = name) -> None:  # runs for busy_ns
+                starts.append((name, (cycle.nominal_ns) // P, tag, cycle.fence))
+                self.in_flight.add(name)
+                await vt.sleep(busy_ns)
+                self.in_flight.discard(name)
+
+            fn = busy if busy_ns else body
+            self.sched.add_cyclic(fn, period_ns=P, name=name, placement="one")
         self.each_runs = 0
         if each:
 
@@ -552,5 +561,32 @@ async def test_rescheduled_one_task_runs_once_per_slot_of_its_new_lattice(
     assert before == [n * P for n in range(101, 111)]
     assert after == list(range(112 * P, 120 * P + 1, 2 * P))  # every 200 ms, once
     assert {f for n, s, w, f in starts} == {1} and {w for *_, w, _ in starts} == {"a"}
+    await a.stop(vt)
+    await b.stop(vt)
+
+
+@pytest.mark.asyncio
+async def test_a_moved_task_is_released_after_its_run_in_flight(vt: VirtualTime) -> None:
+    """A rebalance releases a task whose run is in flight only once that run is done."""
+    store, starts = MemoryStore(vt), []
+    a = Replica(vt, store, starts, "a", tasks=30, busy_ns=P // 2)
+    await a.start(vt)
+    await vt.advance(S + P // 4)  # a's runs of slot 110 are in flight
+    assert len(a.in_flight) == 30
+    b = Replica(vt, store, starts, "b", tasks=30, busy_ns=P // 2)
+    released_at: dict[str, tuple[int, bool]] = {}
+    release = a.coordinator.release
+
+    async def watched(task: str, last_slot: int | None) -> None:
+        released_at[task] = (vt.clock.now_ns(), task in a.in_flight)
+        await release(task, last_slot)
+
+    a.coordinator.release = watched  # type: ignore[method-assign]
+    await b.start(vt)
+    await vt.advance(S)
+    assert len(released_at) >= 8
+    assert not any(in_flight for _, in_flight in released_at.values())
+    assert all(at >= 11 * S + P // 2 for at, _ in released_at.values())  # after the runs
+    assert_once_per_slot(starts)
     await a.stop(vt)
     await b.stop(vt)

@@ -322,7 +322,8 @@ class Placement:
         self.rejoin = False
         self.mismatch: frozenset[str] = frozenset()
         self._background: asyncio.Task[None] | None = None
-        self._jobs: set[asyncio.Task[None]] = set()
+        # parked tasks whose grant goes back once their run in flight is done, by name
+        self._releasing: dict[str, tuple[ReplicaTask, str]] = {}
         self._stopping = False
         self.dirty = True  # place every task at the next round
         self._wanted: dict[str, Task] = {}  # WANTED tasks, acquired at each round
@@ -355,7 +356,7 @@ class Placement:
         replica = task.replica
         if replica is not None and replica.state in (GRANTED, RUNNING):
             self._park(replica, RELEASING)
-            self._spawn(self._release(replica, "stop"))  # this task's stop
+            self._releasing[task.name] = (replica, "stop")  # this task's stop
         self.wake()
 
     def retimed(self, task: Task, at_ns: int) -> None:
@@ -550,17 +551,18 @@ class Placement:
         """Clean stop (after the last runs): release with the last slots, leave, close."""
         self._stopping = True
         background, self._background = self._background, None
-        jobs = [job for job in (background, *self._jobs) if job is not None]
-        for job in jobs:
-            job.cancel()
-        if jobs:
-            await asyncio.wait(jobs, timeout=self.timeout)
+        if background is not None:
+            background.cancel()
+            await asyncio.wait([background], timeout=self.timeout)
         coordinator = self.coordinator
         for task in list(self.tasks.values()):
             replica: ReplicaTask = task.replica
             if replica.state in (GRANTED, RUNNING, RELEASING):
                 self._park(replica, RELEASING)
-                await self._release(replica, "stop", wait=False)
+                self._releasing[task.name] = (replica, "stop")
+        for replica, reason in list(self._releasing.values()):
+            await self._release(replica, reason)  # the runs are done: the shutdown waited
+        self._releasing.clear()
         try:
             if self.joined:
                 await asyncio.wait_for(coordinator.leave(), self.timeout)
@@ -577,15 +579,6 @@ class Placement:
                 {"replica": self.member, "replica_set": self.group, "reason": "stop"},
             )
         self.joined = False
-
-    def _spawn(self, job: Any) -> None:
-        loop = self.sched._loop
-        if loop is None or self._background is None:
-            job.close()
-            return
-        spawned = loop.create_task(job)
-        self._jobs.add(spawned)
-        spawned.add_done_callback(self._jobs.discard)
 
     def _error(self, call: str, exc: BaseException) -> None:
         """A coordinator call failed (retried): ``replica_error``, the first per interval."""
@@ -611,12 +604,13 @@ class Placement:
         loop = asyncio.get_running_loop()
         while not self._stopping:  # (a cancellation alone can be lost in a wait_for)
             try:
-                if self.rejoin:
-                    await self._rejoin()
-                if self.joined and not self.rejoin:
-                    await self._renew_if_due()
-                    await self._round()
-            except ReplicaError as exc:
+                async with asyncio.timeout(self.timeout):  # a store that hangs: retried
+                    if self.rejoin:
+                        await self._rejoin()
+                    if self.joined and not self.rejoin:
+                        await self._renew_if_due()
+                        await self._round()
+            except (ReplicaError, TimeoutError) as exc:
                 self.errors += 1
                 self._error("background", exc)
             except asyncio.CancelledError:
@@ -645,6 +639,8 @@ class Placement:
                 self._woken = False
 
     def _wait_ns(self) -> int:
+        if self._releasing:  # a release waits for a run in flight: look again soon
+            return 2_000_000
         ttl = self.coordinator.ttl_ns
         if not ttl:
             return 1_000_000_000
@@ -727,7 +723,13 @@ class Placement:
                     replica.state = STANDBY
                     self._wanted.pop(name, None)
             for replica in moved:
-                await self._release(replica, "rebalance")
+                self._releasing[replica.task.name] = (replica, "rebalance")
+        for name, (replica, reason) in list(self._releasing.items()):
+            task = replica.task
+            if task.run_task is not None or task in task.group.phase:
+                continue  # its run in flight first: at a round soon (see _wait_ns)
+            del self._releasing[name]
+            await self._release(replica, reason)
         for name, task in list(self._wanted.items()):  # usually none: a cheap round
             replica = task.replica
             if replica.state is not WANTED or self.tasks.get(name) is not task:
@@ -742,11 +744,9 @@ class Placement:
             else:  # removed or lost meanwhile
                 await self.coordinator.release(name, grant.after_slot)
 
-    async def _release(self, replica: ReplicaTask, reason: str, *, wait: bool = True) -> None:
-        """Give a parked task's grant back once its run in flight (if any) is done."""
+    async def _release(self, replica: ReplicaTask, reason: str) -> None:
+        """Give a parked task's grant back (its run in flight, if any, is done)."""
         task = replica.task
-        while wait and (task.run_task is not None or task in task.group.phase):
-            await self.coordinator.changed(max(task.period_ns, 1_000_000) / 4e9)
         if replica.state is not RELEASING:
             return  # lost meanwhile
         if replica.ran:
