@@ -92,7 +92,11 @@ class TelemetryReports(Account):
 
     def take_window(self, start_ns: int, end_ns: int) -> dict[str, Any] | None:
         """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty
-        (a "one" task's replica fields added by its ``window_hook``)."""
+        (a "one" task's replica fields added by its ``window_hook``).
+
+        ``lateness_hist`` is the window's lateness histogram (``encode_buckets``), for
+        windows with runs: the audit adds them up to the run's exact percentiles.
+        """
         window = self._take_window(start_ns, end_ns)
         hook = self.window_hook
         return window if hook is None else hook(window, start_ns, end_ns)
@@ -100,11 +104,6 @@ class TelemetryReports(Account):
     def _take_window(
         self, start_ns: int, end_ns: int
     ) -> dict[str, int | float | list[int] | None] | None:
-        """The ``cycle_window`` fields since the last call, and reset; ``None`` if empty.
-
-        ``lateness_hist`` is the window's lateness histogram (``encode_buckets``), for
-        windows with runs: the audit adds them up to the run's exact percentiles.
-        """
         # A window needs its lateness only: the other series wait for the background.
         if self._starts:
             self._replay()
