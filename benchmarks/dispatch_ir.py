@@ -7,7 +7,8 @@
 tasks due per tick; ``fanout-one`` for 100 ``placement="one"`` tasks due per tick, all
 owned by this replica (``replicas=`` an in-memory coordinator whose lease lives with the
 process and whose background never wakes, so the count repeats; ``align=True``), to
-compare with ``fanout``; ``realtime`` for one task on ``timebase="realtime"``; a third
+compare with ``fanout`` (with ``--step-clock``, 200 and 700 ticks: 956 044 Ir per tick
+against 940 872, +1.6 %); ``realtime`` for one task on ``timebase="realtime"``; a third
 argument ``probe`` gives the timer a select probe, so the wakes' host/loop split and the
 tasks' lateness split are measured too, as on asyncio). N ticks are driven synchronously
 from loop callbacks, as timerfd wakes are, with an injected clock: no timer, no sleeps, so
