@@ -40,6 +40,7 @@ import errno
 import fcntl
 import os
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import quote, unquote
@@ -193,6 +194,8 @@ class Local:
         own = None if self._member_file is None else self._member_file.name
         for name in names:
             if name.startswith("."):
+                if name.endswith(".joining"):  # a member killed while joining leaves one
+                    self._remove_stale(directory / name)
                 continue
             if name == own:
                 live.add(name)
@@ -213,6 +216,23 @@ class Local:
             finally:
                 os.close(fd)
         return frozenset(unquote(name) for name in live)
+
+    @staticmethod
+    def _remove_stale(file: Path) -> None:
+        """Remove a member's joining file left for a minute (not locked: its joiner died;
+        a fresh one is not locked yet while its member joins)."""
+        try:
+            if time.time() - file.stat().st_mtime < 60:
+                return
+            fd = os.open(file, os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            if _try_lock(fd):
+                with contextlib.suppress(FileNotFoundError):
+                    file.unlink()
+        finally:
+            os.close(fd)
 
     async def acquire(self, task: str) -> Grant | None:
         if task in self._held:
