@@ -122,12 +122,17 @@ def test_kill_a_worker_then_audit_the_three_logs(tmp_path: Path) -> None:
         name = f"device-{unit}"
         # every logged start polled it; the killed worker's last window (0.5 s) is unlogged
         assert runs[name] <= reads <= runs[name] + 10, (name, reads, runs[name])
-    for name in moved:
-        (h,) = [
-            h
-            for h in by_task[name]["handovers"]
-            if h["from_pid"] == victim and h["reason"] is None
-        ]
+    # the victim's devices at the kill (the status files may lag a rebalance by 0.5 s)
+    died = [
+        h
+        for t in by_task.values()
+        for h in t["handovers"]
+        if h["from_pid"] == victim and h["reason"] is None
+    ]
+    assert died and {
+        t["task"] for t in by_task.values() if any(h in died for h in t["handovers"])
+    } <= set(moved), (died, moved)
+    for h in died:
         # Local: the next slot after the death (a few on a loaded host); the dead worker's
         # last window (up to 5 slots at 0.5 s) is not in its log: the audit sees them too
         assert h["slots"] <= 12, h
