@@ -93,7 +93,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
     """
     import atexit
 
-    from gridtick import _worker_child
+    from gridtick._isolation._worker import _child as _worker_child
 
     starts: list[tuple[int, int, int, int]] = []  # start, select call, its return, origin
     spans: dict[str, list[tuple[int, int]]] = {"gc": [], "snapshot": [], "send": [], "fold": []}
@@ -104,7 +104,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
     sched = gridtick.Scheduler(name="load", log_window=None)
 
     def tick() -> None:
-        probe = sched._probe
+        probe = sched._wakes.probe
         if probe is not None:
             starts.append((now(), probe.call_ns, probe.return_ns, sched._tick_origin_ns))
 
@@ -127,7 +127,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
         _worker_child.take_row = timed(take_row)  # type: ignore[attr-defined]
     elif stats_of is not None:
         sched._stats_of = timed(stats_of)  # type: ignore[attr-defined]
-    fold = sched._fold
+    fold = sched._background.fold
 
     def timed_fold(*args: Any) -> None:
         t0 = now()
@@ -139,7 +139,11 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             folds.append((t0, now(), room))
 
     for part in UPKEEP_PARTS:  # the scheduler's own steps of a fold
-        real_part = getattr(sched, part)
+        owner: Any = sched
+        *path, attr = part.split(".")
+        for step in path:  # a collaborator's method: patched on the collaborator
+            owner = getattr(owner, step)
+        real_part = getattr(owner, attr)
 
         def timed_upkeep(*a: Any, _real: Any = real_part, _part: str = part) -> Any:
             t0 = now()
@@ -148,12 +152,12 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
             finally:
                 parts[_part].append(now() - t0)
 
-        setattr(sched, part, timed_upkeep)
+        setattr(owner, attr, timed_upkeep)
 
-    sched._fold = timed_fold  # type: ignore[method-assign,assignment]
-    telemetry = type(sched._by_name["tick"].telemetry)
+    sched._background.fold = timed_fold  # type: ignore[method-assign,assignment]
+    telemetry = type(sched._tasks.by_name["tick"].telemetry)
     # the background fold's pieces (fold_some outside a query in a tree before the pieces,
-    # else Upkeep._fold_piece) and their parts; each with the room it had at its start
+    # else Background.fold_piece) and their parts; each with the room it had at its start
     in_piece = [False]
     fold_some = getattr(telemetry, "fold_some", None)
 
@@ -171,7 +175,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
 
     if fold_some is not None:
         telemetry.fold_some = timed_fold_some  # type: ignore[attr-defined]
-    fold_piece = getattr(sched, "_fold_piece", None)
+    fold_piece = getattr(sched._background, "fold_piece", None)
     if fold_piece is not None:  # a tree with bounded pieces: those are the pieces
 
         def timed_fold_piece() -> bool:
@@ -186,7 +190,7 @@ def build_traced(image: object = None) -> gridtick.Scheduler:
                     pieces.append((t0, now(), room))
                 in_piece[0] = False
 
-        sched._fold_piece = timed_fold_piece  # type: ignore[method-assign]
+        sched._background.fold_piece = timed_fold_piece  # type: ignore[method-assign]
     for part in PARTS:
         real = getattr(telemetry, part)
 
@@ -259,8 +263,8 @@ def _steal_ns() -> int:
 KINDS = ("gc", "snapshot", "send", "fold")
 PARTS = ("_replay", "_split", "_fill_lateness", "_fill_exec", "_fill_jitter")
 """The steps of a background fold piece (``TaskTelemetry.fold_piece``), timed in a trace."""
-UPKEEP_PARTS = ("_fold_wakes", "_trim_journal")
-"""The scheduler's own steps of a background fold (``Upkeep._fold``), timed in a trace."""
+UPKEEP_PARTS = ("_wakes.fold", "_background.trim_journal")
+"""The scheduler's own steps of a background fold (``Background.fold``), timed in a trace."""
 
 
 def _quantiles(ns: list[int]) -> dict[str, int]:
@@ -614,7 +618,7 @@ class BareProbe:
             raise self.error
 
     def _main(self) -> None:
-        from gridtick._timer import TimerFd
+        from gridtick._wake._timer import TimerFd
 
         try:
             self.native_id = threading.get_native_id()
@@ -703,7 +707,7 @@ def _trace_drain(sched: Any, timeline: Timeline) -> None:
         r0 = now()
         n: int = real()
         if n:
-            probe = sched._probe
+            probe = sched._wakes.probe
             rows.append((expiry, n, probe.return_ns if probe is not None else r0, r0, now()))
             if probe is not None and probe.call_ns > expiry:
                 timeline.busy += 1
