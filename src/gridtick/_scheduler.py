@@ -1,58 +1,62 @@
-"""The scheduler: the public façade and its lifecycle.
+"""The scheduler: the public façade, its options, its task-set calls and its lifecycle.
 
-The scheduler is built in layers, one file each, in the order a tick flows
-through them:
+``Scheduler`` parses the options, owns the public state and the lifecycle (run, stop,
+``async with``), checks each task-set call against the registry and hands the rest to
+what it holds (``docs/architecture.md`` has the picture):
 
-* ``_upkeep.Upkeep``: the shared state, and the work that never sits inside
-  a phase (folding telemetry, window summaries, log flushing, stall reports);
-* ``_wake_sources.WakeSources``: the wakes besides the master timer's, LEGACY's
-  relative timer and the event tasks' triggers;
-* ``_dispatch.Dispatcher``: the dispatch pass, wake → take_due → submit →
-  barrier → account, with its barrier and fault semantics;
-* ``_taskset.TaskSet``: registration, and the changes of the task set while
-  the scheduler runs (add, remove, pause, resume, reschedule);
-* ``_startstop.StartStop``: what ``run`` arms before the first tick (grids,
-  timers, readers) and undoes after it, with the final account;
-* ``Scheduler`` (here): options, public state, statistics and the lifecycle
-  (run, stop, ``async with``).
+* ``_core._registration.Registry``: the tasks by name, their kinds and groups, the
+  base period of the set, every check of a registration or a change;
+* ``_core._wakes.WakeAccount``: the master timer's wakes, accounted;
+* ``_core._upkeep.Background``: the work that never sits inside a phase;
+* ``_core._clock_steps.ClockSteps``: the realtime timebase's clock steps (or None);
+* ``_wake._lead.LeadState``: the precision wake's lead (or None).
+
+Three layers of the class itself remain, one file each: ``_core._lifecycle.StartStop``
+(what ``run`` arms before the first tick and undoes after it), ``_core._live.LiveSet``
+(changes applied on the loop between passes) and ``_core._dispatch.Dispatcher`` (the
+dispatch pass, with the state it owns).
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
+import concurrent.futures
 import functools
 import threading
 from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from ._clock import as_now_ns
-from ._congestion import SelectProbe, WakeJournal
-from ._dispatch import Group, no_wake
-from ._eager import StandIn
+from ._core._clock_steps import ClockSteps
+from ._core._dispatch import Group, in_loop_thread, no_wake, use_body
+from ._core._eager import StandIn
+from ._core._lifecycle import StartStop
+from ._core._live import Future
+from ._core._registration import Registry, resolve_trigger
+from ._core._task import Task, resolve_fault_options, resolve_period
+from ._core._upkeep import Background
+from ._core._wakes import WakeAccount
+from ._due._gcdset import GcdSet
 from ._exceptions import ConfigurationError, SchedulerStateError, SignatureError, TaskFailedError
-from ._gcdset import GcdSet
-from ._histogram import Histogram
-from ._log import FOREVER, EventLog
 from ._modes import DispatchMode, SchedulerState
-from ._precision import LeadState, parse_lead, spin_until
-from ._realtime import GcIdle, RealtimeSettings
+from ._record._log import FOREVER, EventLog
+from ._record._stats import TaskStats, WakeStats
 from ._records import CycleRecord
-from ._replica.placement import Placement, new_placement
-from ._startstop import StartStop
-from ._stats import TaskStats, WakeStats
-from ._task import Task, exact_ns, to_ns
-from ._taskset import in_loop_thread
-from ._telemetry import TaskTelemetry
-from ._timebase import resolve_timebase
-from ._timer import MasterTimer, RealtimeTimerFdMaster
-from ._wake_sources import RelativeTimer
+from ._replica.placement import Placement, check_one_task, new_placement
+from ._units import exact_ns, to_ns
+from ._wake._clock import as_now_ns
+from ._wake._lead import LeadState, parse_lead, spin_until
+from ._wake._realtime import GcIdle, RealtimeSettings
+from ._wake._timebase import resolve_timebase
+from ._wake._timer import MasterTimer, RealtimeTimerFdMaster, RelativeTimer
+from ._wake._trigger import Trigger
 
 if TYPE_CHECKING:
+    from ._isolation._thread import ThreadRun
     from ._replica.coordinator import ReplicaStats
-    from ._thread import ThreadRun
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
+
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 class Scheduler(StartStop):
@@ -100,7 +104,7 @@ class Scheduler(StartStop):
       loop was busy with other callbacks logs ``loop_congested`` (default: a
       quarter of the base period, at least 50 µs). See ``wake_stats()``.
     * ``lead`` (``None``, ``"auto"``, or a duration: seconds, a ``timedelta`` or text
-      such as ``"150us"``) / ``lead_ns``: precision wake (see ``_precision``): arm the
+      such as ``"150us"``) / ``lead_ns``: precision wake (see ``_wake._lead``): arm the
       master timer this much before each grid point and spin on the clock to the
       point itself; ``"auto"`` learns it from the timer's own wake lateness. GRID
       only, and below the base period. Its cost is in ``wake_stats()``.
@@ -160,7 +164,7 @@ class Scheduler(StartStop):
             raise ConfigurationError(
                 f"`mode` must be a gridtick.DispatchMode (GRID or LEGACY) (got {mode!r})"
             )
-        self._wall, clock_arg, telemetry_clock = resolve_timebase(
+        wall, clock_arg, telemetry_clock = resolve_timebase(
             timebase, mode, clock, telemetry_clock, timer
         )
         if on_cycle is not None and not callable(on_cycle):
@@ -172,13 +176,11 @@ class Scheduler(StartStop):
                 "give at most one of `min_base_period` and `min_base_period_ns` (both were given)"
             )
         if min_base_period_ns is not None:
-            self._min_base_ns = exact_ns(
-                min_base_period_ns, "min_base_period_ns", allow_zero=False
-            )
+            min_base_ns = exact_ns(min_base_period_ns, "min_base_period_ns", allow_zero=False)
         elif min_base_period is not None:
-            self._min_base_ns = to_ns(min_base_period, "min_base_period")
+            min_base_ns = to_ns(min_base_period, "min_base_period")
         else:
-            self._min_base_ns = 100_000
+            min_base_ns = 100_000
         self._mode = mode
         self._now: Callable[[], int] = as_now_ns(clock_arg, "clock")  # type: ignore[assignment]
         self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
@@ -186,9 +188,7 @@ class Scheduler(StartStop):
         self._one_clock = self._now == self._tnow
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
-        self._stall_ns = (
-            0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
-        )
+        stall_ns = 0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
         lead_setting = parse_lead(lead, lead_ns)
         if lead_setting is not None and mode is DispatchMode.LEGACY:
             argument = "lead" if lead is not None else "lead_ns"
@@ -202,40 +202,33 @@ class Scheduler(StartStop):
         # (a virtual clock moves to the target instead of being read in a loop)
         spin = getattr(clock, "spin_until", None)  # the given clock (virtual time: its own)
         self._spin = spin if callable(spin) else functools.partial(spin_until, self._now)
-        self._spin_to = 0  # set by a precision wake for its first phase (see _precision)
+        self._spin_to = 0  # set by a precision wake for its first phase (see _wake._lead)
         self._spun = (0, 0)
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
-        self._gc_idle: GcIdle | None = GcIdle() if gc == "idle" else None
+        gc_idle = GcIdle() if gc == "idle" else None
         self.name = name
         self._align = bool(align)
         self._on_cycle = on_cycle
         self._log_cycles = bool(log_cycles)
         self._timer_factory = timer
-        if self._wall is not None and timer is None:
+        if wall is not None and timer is None:
             self._timer_factory = RealtimeTimerFdMaster
         self._timebase = timebase
-        self._clock_steps = 0
-        self._stepped_runs = {}
         self._relative_factory = relative_timer or RelativeTimer
         self._events = EventLog(logger, name, self._window_ns, self._tnow)
         if self._lead is not None:
-            self._events.wake_fields = self._lead_fields
+            self._events.wake_fields = self._lead.fields
 
         self._state = SchedulerState.CREATED
-        self._by_name: dict[str, Task] = {}  # the registry, in registration order
-        self._kind_of: dict[int, tuple[str, int]] = {}
-        self._lock = threading.Lock()
-        self._gcd = GcdSet()
+        self._tasks = Registry(min_base_ns, self._lead)
         self._live_gcd = GcdSet()
-        self._registered = 0
         self._removing: set[Task] = set()
         self._removals = 0
         self._changes = []
         self._changes_lock = threading.Lock()
         self._changes_scheduled = False
-        self._groups: dict[str, Group] = {}
         self._grid_groups: list[Group] = []
         self._loop: Any = None  # the running loop, from run() on
         self._timer: MasterTimer | None = None
@@ -257,26 +250,18 @@ class Scheduler(StartStop):
         self._failure: TaskFailedError | None = None  # set by an on_fault="stop" task
         self._ticks = 0  # master timer expirations since it was armed
         self._tick_origin_ns = 0
-        self._stalls = 0  # wakes that found merged ticks
-        self._host_stalls = 0
-        self._to_fold: collections.deque[TaskTelemetry] = collections.deque()
-        self._fold_scheduled = False
-        self._postponed = []
-        self._fold_budget_ns = 250_000
+        self._background = Background(self, gc_idle)
         self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
-        self._probe: SelectProbe | None = None
-        self._journal = WakeJournal()
-        self._wake_late: list[int] = []
-        self._wake_host: list[int] = []
-        self._wake_loop: list[int] = []  # with a lead: the loop part of each wake
-        self._wake_hists = (Histogram(), Histogram(), Histogram())
-        self._congested = 0
-        self._congestion_ns = (
+        self._wakes = WakeAccount(
+            self._events,
+            stall_ns,
             0
             if congestion_threshold is None
-            else to_ns(congestion_threshold, "congestion_threshold")
+            else to_ns(congestion_threshold, "congestion_threshold"),
         )
         self._default_clock = clock is None
+        # the realtime timebase's clock steps (none on the monotonic one)
+        self._steps = None if wall is None else ClockSteps(wall, self)
         self._lease_until = FOREVER  # the replica lease's end while "one" tasks run
         self._replica: Placement | None = None
         if replicas is not None:
@@ -314,21 +299,21 @@ class Scheduler(StartStop):
     @property
     def clock_steps(self) -> int:
         """Steps of the realtime clock handled so far (always 0 on the monotonic timebase)."""
-        return self._clock_steps
+        return 0 if self._steps is None else self._steps.count
 
     @property
     def base_period_ns(self) -> int:
         """The master timer's period: gcd of all periods and non-zero offsets of the set."""
-        return self._gcd.gcd
+        return self._tasks.gcd.gcd
 
     @property
     def min_base_period_ns(self) -> int:
         """The finest base period the task set may reach."""
-        return self._min_base_ns
+        return self._tasks.min_base_ns
 
     @property
     def task_names(self) -> list[str]:
-        return list(self._by_name)
+        return list(self._tasks.by_name)
 
     def stats(self) -> dict[str, TaskStats]:
         """A frozen snapshot of every task's statistics, by task name.
@@ -340,9 +325,10 @@ class Scheduler(StartStop):
 
     def wake_stats(self) -> WakeStats:
         """The master timer's wakes: lateness and, on asyncio, its host and loop parts."""
-        self._fold_wakes()
-        lateness, host, loop = (h.summary() for h in self._wake_hists)
-        split = self._wake_split_measured()
+        wakes = self._wakes
+        wakes.fold()
+        lateness, host, loop = (h.summary() for h in wakes.hists)
+        split = wakes.measured()
         lead = self._lead
         if lead is not None:
             lead.fold()
@@ -351,15 +337,15 @@ class Scheduler(StartStop):
             lateness=lateness,
             host=host if split else None,
             loop=loop if split else None,
-            congested_wakes=self._congested,
+            congested_wakes=wakes.congested,
             split=split,
             lead_ns=None if lead is None else lead.lead_ns,
             spin=None if lead is None else lead.spin.summary(),
             preempted_spins=0 if lead is None else lead.preempted,
             late_wakes=0 if lead is None else lead.late_wakes,
             early_starts=sum(t.telemetry.early_starts() for t in self._task_list()),
-            stalls=self._stalls,
-            host_stalls=self._measured_host_stalls(),
+            stalls=wakes.stalls,
+            host_stalls=wakes.measured_host_stalls(),
         )
 
     def replica_stats(self) -> ReplicaStats | None:
@@ -369,12 +355,272 @@ class Scheduler(StartStop):
 
     def run_in_thread(self, **options: Any) -> ThreadRun:
         """Run on a new event loop in a dedicated thread (see ``gridtick.ThreadRun``)."""
-        from ._thread import run_in_thread
+        from ._isolation._thread import run_in_thread
 
         return run_in_thread(self, **options)
 
+    # ------------------------------------------------------------------ the task set
+
+    def add_cyclic(
+        self,
+        fn: Callable[..., Any],
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+        name: str | None = None,
+        group: str | None = None,
+        on_fault: str | Callable[..., Any] = "continue",
+        max_faults: int = 3,
+        budget: object = None,
+        budget_ns: int | None = None,
+        on_overrun: str = "continue",
+        placement: str = "each",
+    ) -> Callable[..., Any]:
+        """Register ``fn`` to run every period on the grid; returns ``fn``.
+
+        ``period``/``offset`` are seconds (int, float), ``timedelta`` or text
+        with a unit (``"20ms"``, ``"250us"``, exact);
+        ``period_ns``/``offset_ns`` exact ints. Exactly one period form, at most
+        one offset form (default 0, ``0 <= offset < period``). ``fn`` is an
+        ``async def`` or a plain function (run inline in the dispatch pass),
+        taking no argument or one ``gridtick.Cycle``.
+
+        Faults (the body raised): ``on_fault="continue"`` records and logs them
+        and keeps the task on its grid; ``"disable"`` takes it out of service
+        after ``max_faults`` consecutive faults (its slots count as skipped until
+        ``clear_fault``); ``"stop"`` stops the scheduler, whose ``run()`` then
+        raises ``TaskFailedError``; a function runs as the fault handler in the
+        task's place, on its grid, from the first fault until ``clear_fault``.
+
+        Overruns: a run longer than ``budget`` (default: the period) is counted
+        and logged as an overrun. ``on_overrun="cancel"`` cancels a suspended
+        run once it has outlived its budget (or, without one, its next slot);
+        CPU-bound code cannot be preempted: see ``loop_stalled``.
+
+        Replicas (``Scheduler(replicas=...)``): ``placement="each"`` (default) runs
+        the task on every replica; ``placement="one"`` runs each of its slots on one
+        replica of the set only (see ``gridtick.replicas``); its runs carry
+        ``Cycle.fence``.
+
+        On a running scheduler the task starts at the first slot of its lattice
+        strictly after now (the scheduler's epoch is kept), and runs in a copy of
+        the caller's context. From another thread it joins at the loop's next
+        iteration.
+        """
+        lattice = resolve_period(period, period_ns, offset, offset_ns)
+        faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
+        one = check_one_task(placement, self._replica, lattice[0])
+        tasks = self._tasks
+        with tasks.lock:
+            running = self._check_open()
+            argument = "period_ns" if period is None else "period"
+            task = tasks.new_task(fn, name, group, "cyclic", lattice, faults, argument)
+            tasks.register(task, "cyclic", running)
+            if one:
+                assert self._replica is not None
+                self._replica.add(task)
+        if running:
+            self._on_loop(self._join_live, task)
+        return fn
+
+    def cyclic(self, **options: Any) -> Callable[[F], F]:
+        """Decorator form of ``add_cyclic``; takes the same keyword arguments."""
+
+        def register(fn: F) -> F:
+            self.add_cyclic(fn, **options)
+            return fn
+
+        return register
+
+    def add_event(
+        self,
+        fn: Callable[..., Any],
+        trigger: object,
+        *,
+        name: str | None = None,
+        group: str | None = None,
+        on_fault: str | Callable[..., Any] = "continue",
+        max_faults: int = 3,
+        budget: object = None,
+        budget_ns: int | None = None,
+        on_overrun: str = "continue",
+    ) -> Callable[..., Any]:
+        """Register ``fn`` to run when ``trigger`` fires; returns ``fn``.
+
+        ``trigger`` is a ``gridtick.Trigger``, an int file descriptor or an
+        object with ``fileno()`` (readable = fire; the fd is not watched again
+        until the task has run, so the task should read it). The fault and
+        overrun options are those of ``add_cyclic`` (an event task has no
+        period: without a ``budget`` it never overruns). On a running
+        scheduler it is watched from the loop's next iteration on.
+        """
+        faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
+        fd = resolve_trigger(trigger)
+        tasks = self._tasks
+        with tasks.lock:
+            running = self._check_open()
+            task = tasks.new_task(fn, name, group, "event", (0, 0), faults, "period")
+            if isinstance(trigger, Trigger):
+                task.triggers.append(trigger)
+                trigger._attach(self, task)
+            else:
+                task.fd = fd
+            tasks.register(task, "event", running)
+        if running:
+            self._on_loop(self._join_live, task)
+        return fn
+
+    def event(self, trigger: object, **options: Any) -> Callable[[F], F]:
+        """Decorator form of ``add_event``; takes the same keyword arguments."""
+
+        def register(fn: F) -> F:
+            self.add_event(fn, trigger, **options)
+            return fn
+
+        return register
+
+    def clear_fault(self, name: str) -> None:
+        """Return a faulted or disabled task to service (its own body, from its next slot)."""
+        task = self._tasks.lookup(name)
+        loop = self._loop
+        if loop is not None and not in_loop_thread(loop):
+            loop.call_soon_threadsafe(self.clear_fault, name)
+            return
+        if task.fault_state is None:
+            return
+        task.fault_state, task.consecutive_faults = None, 0
+        task.disabled = task.pending_skips > 0 or task.parked  # the next run reports them
+        use_body(task, task.body)
+        self._events.defer("info", "fault_cleared", {"task": task.name})
+
+    # -- changes
+
+    def remove(self, name: str, *, cancel: bool = False) -> Future:
+        """Take the task out; returns a future of its final ``TaskStats``.
+
+        From the moment this returns the task is never submitted again. A run
+        in flight finishes (with ``cancel=True`` it is cancelled, which is not
+        counted as a fault); the future resolves once it is accounted. The name
+        is free at once: a task added under it is a new task, with fresh
+        statistics. In the loop's thread (or in any running loop before the
+        scheduler runs) the future is an ``asyncio.Future``; from any other
+        thread a ``concurrent.futures.Future``.
+        """
+        tasks = self._tasks
+        with tasks.lock:
+            running = self._check_open()
+            task = tasks.lookup(name)
+            tasks.unregister(task)
+            task.removed = task.held = task.disabled = True
+        future = self._new_future()
+        if not running:
+            self._drop_unstarted(task)
+            future.set_result(self._task_stats(task))
+        elif not self._on_loop(self._leave_live, task, bool(cancel), [future]):
+            future.set_result(self._task_stats(task))  # the loop is gone: the account is final
+        return future
+
+    def pause(self, name: str) -> None:
+        """Stop submitting the task; its missed slots count as ``paused_slots``.
+
+        A no-op for a paused task. Applied at the loop's next iteration when
+        called from another thread.
+        """
+        with self._tasks.lock:
+            running = self._check_open()
+            task = self._tasks.lookup(name)
+            if not running:
+                task.paused = task.held = task.disabled = True  # paused from the start
+                return
+        self._on_loop(self._pause_live, task)
+
+    def resume(self, name: str) -> None:
+        """Submit the task again from its next slot after now (phase kept, never a burst).
+
+        A no-op for a task that is not paused.
+        """
+        with self._tasks.lock:
+            running = self._check_open()
+            task = self._tasks.lookup(name)
+            if not running:
+                if task.paused:
+                    task.paused = task.held = False
+                    task.disabled = task.fault_state == "disabled" or task.parked
+                return
+        self._on_loop(self._resume_live, task)
+
+    def reschedule(
+        self,
+        name: str,
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+    ) -> None:
+        """Move a cyclic task to a new lattice on the same epoch, after its current slot.
+
+        The task runs from the first slot of its new lattice strictly after now
+        (after its run in flight, if one is). An omitted period keeps the
+        current one; an omitted offset keeps the current one if it fits the
+        new period. A paused task stays paused. Telemetry starts a new segment:
+        lateness, jitter and drift of the old lattice are not mixed into the
+        new one; the counts go on. The lattice the task already has (the same
+        period and offset, or those of a change still on its way to the loop)
+        is no change: no new segment, no ``task_rescheduled`` event.
+        """
+        with self._tasks.lock:
+            running = self._check_open()
+            task = self._tasks.lookup(name)
+            if task.replica is not None and (period is not None or period_ns is not None):
+                # a "one" task's lease must outlive its new slot (checked before any change)
+                check_one_task("one", self._replica, resolve_period(period, period_ns, None, 0)[0])
+            lattice = self._tasks.retime(task, period, period_ns, offset, offset_ns)
+            if lattice is None:
+                return  # the lattice it has (or is about to get): nothing to re-time
+            p, o = lattice
+            if not running:
+                task.period_ns, task.offset_ns = p, o
+                task.telemetry.period_ns = p
+                task.telemetry.overrun_ns = task.budget_ns or p
+                return
+        self._on_loop(self._retime_live, task, p, o)
+
+    def _check_open(self) -> bool:
+        """Whether the scheduler runs (changes go to the loop); raises if it is over."""
+        state = self._state
+        if state is SchedulerState.RUNNING:
+            return True
+        if state is SchedulerState.CREATED:
+            return False
+        raise SchedulerStateError(
+            "tasks can only be changed while the scheduler is created or running "
+            f"(state is {state.value})"
+        )
+
+    def _new_future(self) -> Future:
+        """An asyncio future on the loop we are in; a concurrent one in any other thread."""
+        loop = self._loop
+        if loop is None:
+            try:
+                loop = asyncio.get_running_loop()
+            except RuntimeError:
+                return concurrent.futures.Future()
+        elif not in_loop_thread(loop):
+            return concurrent.futures.Future()
+        future: asyncio.Future[Any] = loop.create_future()
+        return future
+
+    def _drop_unstarted(self, task: Task) -> None:
+        """A task removed before the scheduler ran: out of its group and its triggers."""
+        task.group.cyclic.pop(task.grid_index, None)
+        for trigger in task.triggers:
+            trigger._detach(self, task)
+
     def _task_list(self) -> list[Task]:
-        return list(self._by_name.values())  # a copy: another thread may change the set
+        return self._tasks.tasks()
 
     def __repr__(self) -> str:
         tasks = self._task_list()
@@ -414,7 +660,7 @@ class Scheduler(StartStop):
         self._stopped = loop.create_future()
         cancelled = False
         try:
-            with self._lock:  # a task added from another thread now joins at start or live
+            with self._tasks.lock:  # a task added from another thread now joins at start or live
                 self._state = SchedulerState.RUNNING
                 self._start(loop, duration_value)
             if self._started is not None and not self._started.done():
@@ -438,16 +684,7 @@ class Scheduler(StartStop):
 
     def stop(self) -> None:
         """Stop dispatching; idempotent, wakes the loop at once. Safe from any thread."""
-        loop = self._loop
-        if loop is None or self._state is not SchedulerState.RUNNING:
-            return
-        if not in_loop_thread(loop):
-            loop.call_soon_threadsafe(self.stop)
-            return
-        self._state = SchedulerState.STOPPING
-        self._close_wakes()
-        if self._stopped is not None and not self._stopped.done():
-            self._stopped.set_result(None)
+        self._halt()
 
     async def __aenter__(self) -> Scheduler:
         loop = asyncio.get_running_loop()

@@ -51,7 +51,7 @@ from typing import Any
 
 from ._replica.memory import MemoryCoordinator, MemoryStore
 from ._scheduler import Scheduler
-from ._timer import ClockedMaster
+from ._wake._timer import ClockedMaster
 
 __all__ = [
     "DEFAULT_REALTIME_START_NS",

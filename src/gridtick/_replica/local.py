@@ -46,7 +46,7 @@ from pathlib import Path
 from urllib.parse import quote, unquote
 
 from .._exceptions import ConfigurationError, ReplicaError
-from .._task import to_ns
+from .._units import to_ns
 from .coordinator import Grant
 
 __all__ = ["Local", "default_path"]

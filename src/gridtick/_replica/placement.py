@@ -48,12 +48,12 @@ from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
 from .._exceptions import ConfigurationError, ReplicaError
-from .._log import FOREVER
+from .._record._log import FOREVER
 from .coordinator import Coordinator, Grant, ReplicaStats
 
 if TYPE_CHECKING:
+    from .._core._task import Task
     from .._scheduler import Scheduler
-    from .._task import Task
 
 __all__ = ["FOREVER", "Placement", "ReplicaTask", "check_one_task", "new_placement", "place"]
 

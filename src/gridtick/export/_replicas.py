@@ -45,7 +45,7 @@ class ReplicaSample(NamedTuple):
 def replica_samples(sched: Scheduler) -> list[ReplicaSample]:
     """Each ``"one"`` task's owner flag and handover slots, now (empty without replicas)."""
     out = []
-    for task in list(sched._by_name.values()):
+    for task in list(sched._tasks.by_name.values()):
         replica = task.replica
         if replica is None:
             continue

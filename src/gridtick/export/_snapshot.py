@@ -22,8 +22,13 @@ starts only with a fold budget of idle time before the grid's next slot (else
 it waits for the next master-timer wake's runs, once), so it does not sit in
 front of a tick.
 
-When the scheduler's loop is not running (not started, stopped) or the caller
-is on the loop thread, the snapshot is taken at once in the caller's thread.
+When the scheduler's loop is not running (not started, stopped), the scheduler
+has stopped (closed or failed: its final account is made, and its loop may be
+busy with, or blocked by, whatever its owner does next), or the caller is on
+the loop thread, the snapshot is taken at once in the caller's thread. A scrape
+waiting for its snapshot when the scheduler stops takes the rest at once too
+(within ``_POLL_S``), rather than waiting ``DEFAULT_TIMEOUT_S`` for a loop that
+may not come back to it.
 """
 
 from __future__ import annotations
@@ -40,13 +45,14 @@ from dataclasses import dataclass, field
 from itertools import accumulate, repeat
 from typing import TYPE_CHECKING, Any
 
-from .._histogram import Histogram, _bucket_value, _key_and_upper
-from .._live import in_loop_thread
-from .._stats import LinearFit
+from .._core._dispatch import in_loop_thread
+from .._modes import SchedulerState
+from .._record._histogram import Histogram, _bucket_value, _key_and_upper
+from .._record._stats import LinearFit
 
 if TYPE_CHECKING:
+    from .._core._task import Task
     from .._scheduler import Scheduler
-    from .._task import Task
 
 __all__ = [
     "SLICE_BUDGET_NS",
@@ -72,9 +78,20 @@ GATE_NEED_NS = 150_000
 """``GridGate``: the room an exporter thread wants before the grid's next wake (ns)."""
 GATE_AFTER_NS = 60_000
 """``GridGate``: how long after the wake it sleeps on (ns), while the loop starts its phase."""
+GATE_POLL_NS = 20_000
+"""``GridGate``: then, how often it looks whether the loop has started the wake's runs (ns)."""
+GATE_LONGEST_NS = 2_000_000
+"""``GridGate``: the longest it waits for that after the wake (a loop that is late, or a
+virtual clock that does not move: ns)."""
 
 DEFAULT_TIMEOUT_S = 5.0
 """How long an exporter waits for the loop to take its snapshot (a blocked loop)."""
+
+_POLL_S = 0.02
+"""How often a waiting exporter looks whether the loop or the scheduler has ended (s)."""
+
+_FINAL = (SchedulerState.CLOSED, SchedulerState.FAILED)
+"""States whose account is final: nothing on the loop changes it any more."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,12 +228,20 @@ def _task_snapshot(sched: Scheduler, task: Task) -> TaskSnapshot:
 
 def _at_once(sched: Scheduler, then: Callable[[Scheduler, Task], Any] | None) -> Snapshot:
     t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-    everyone = list(sched._by_name.values())
+    everyone = list(sched._tasks.by_name.values())
     tasks = [_task_snapshot(sched, t) for t in everyone] if then is None else []
     extra = [] if then is None else [then(sched, t) for t in everyone]
     took, cpu = time.perf_counter_ns() - t0, time.thread_time_ns() - c0
     return Snapshot(
-        sched.name, tasks, sched._stalls, 0, took, cpu, took, extra, sched._measured_host_stalls()
+        sched.name,
+        tasks,
+        sched._wakes.stalls,
+        0,
+        took,
+        cpu,
+        took,
+        extra,
+        sched._wakes.measured_host_stalls(),
     )
 
 
@@ -235,7 +260,13 @@ def take_snapshot(
     """
     budget = SLICE_BUDGET_NS if budget_ns is None else budget_ns
     loop: asyncio.AbstractEventLoop | None = sched._loop
-    if loop is None or loop.is_closed() or not loop.is_running() or in_loop_thread(loop):
+    if (
+        loop is None
+        or loop.is_closed()
+        or not loop.is_running()
+        or in_loop_thread(loop)
+        or sched._state in _FINAL
+    ):
         return _at_once(sched, capture)
     taker = _Taker(sched, loop, budget, capture)
     answer = taker.answer
@@ -246,11 +277,15 @@ def take_snapshot(
     deadline = time.monotonic() + timeout
     while True:
         try:
-            return answer.result(0.05)
+            return answer.result(_POLL_S)
         except concurrent.futures.TimeoutError:
-            if loop.is_closed() or not loop.is_running():
-                if answer.cancel():
-                    return _at_once(sched, capture)  # the loop ended before it got to it
+            # The loop ended, or the scheduler did (its final account is made; the loop
+            # may be blocked by what its owner does next): the rest here, at once.
+            if loop.is_closed() or not loop.is_running() or sched._state in _FINAL:
+                with taker.lock:  # not while a slice runs on the loop
+                    given_up = answer.cancel()
+                if given_up:
+                    return _at_once(sched, capture)
                 continue
             if time.monotonic() >= deadline:
                 answer.cancel()
@@ -280,29 +315,41 @@ class _Taker:
         self.budget = budget
         self.capture = capture
         self.answer: concurrent.futures.Future[Snapshot] = concurrent.futures.Future()
+        self.lock = threading.Lock()
+        """Held by a slice on the loop, and by the caller while it gives up."""
         self.pending: list[Task] | None = None
         self.done: list[TaskSnapshot] = []
         self.extra: list[Any] = []
         self.longest = self.longest_cpu = self.slices = 0
         self.started = time.perf_counter_ns()
-        self.yield_to_grid = getattr(sched, "_yield_to_grid", None)
-        self.idle_ns = getattr(sched, "_idle_ns", None)
+        self.yield_to_grid = sched._background.yield_to_grid
+        self.idle_ns = sched._idle_ns
 
     def step(self, resumed: bool = False) -> None:
+        with self.lock:
+            self._step(resumed)
+
+    def _step(self, resumed: bool) -> None:
         answer = self.answer
         if answer.done():
             return  # the caller gave up
         # Too close to a grid slot: after the next master-timer wake's runs (once; then
         # whatever the time, so a loop that is always late still gets its snapshot).
+        # Only while the scheduler runs: a stopping one has no more wakes to wait for.
         held = self.yield_to_grid
-        if not resumed and held is not None and held(self.step, (True,)):
+        if (
+            not resumed
+            and held is not None
+            and self.sched._state is SchedulerState.RUNNING
+            and held(self.step, (True,))
+        ):
             return
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         sched, capture = self.sched, self.capture
         try:
             pending = self.pending
             if pending is None:
-                pending = self.pending = list(sched._by_name.values())
+                pending = self.pending = list(sched._tasks.by_name.values())
                 pending.reverse()  # popped from the end: registration order
             room = self.budget
             if self.idle_ns is not None:
@@ -328,13 +375,13 @@ class _Taker:
             result = Snapshot(
                 sched.name,
                 self.done,
-                sched._stalls,
+                sched._wakes.stalls,
                 self.slices,
                 self.longest,
                 self.longest_cpu,
                 took,
                 self.extra,
-                sched._measured_host_stalls(),
+                sched._wakes.measured_host_stalls(),
             )
             _settle(answer.set_result, result)
 
@@ -342,16 +389,19 @@ class _Taker:
 class GridGate:
     """Keeps an exporter thread's Python work away from the grid's wakes.
 
-    Call it between pieces of work (each well under ``need_ns``): when the
-    master timer's next wake is nearer than that, it sleeps until just after
-    the wake (``after_ns``), so the loop thread finds the interpreter lock free
-    when its tick is due instead of waiting for a switch interval. It waits at
-    most once per wake: a loop that is late (or a virtual clock that does not
-    move) is not waited for again. Reading the grid from this thread is a hint
-    only (no lock); anything unexpected means "no wait".
+    Call it between pieces of work: when the master timer's next wake is
+    nearer than the room a piece needs, it sleeps until just after the wake
+    (``after_ns``, then until the loop has started that wake's runs), so the
+    loop thread finds the interpreter lock free when its tick is due instead of
+    waiting for a switch interval. The room a piece needs is ``need_ns`` or
+    twice the longest recent piece (timed between calls, decaying by an eighth a
+    call), whichever is more: on a loaded host a piece takes several times its
+    quiet cost. It waits at most once per wake: a loop that is late (or a
+    virtual clock that does not move) is not waited for again. Reading the grid
+    from this thread is a hint only (no lock); anything unexpected means "no wait".
     """
 
-    __slots__ = ("_after_ns", "_need_ns", "_sched", "_waited", "waits")
+    __slots__ = ("_after_ns", "_last", "_need_ns", "_piece", "_sched", "_waited", "waits")
 
     def __init__(
         self, sched: Scheduler, *, need_ns: int = GATE_NEED_NS, after_ns: int = GATE_AFTER_NS
@@ -360,10 +410,22 @@ class GridGate:
         self._need_ns = need_ns
         self._after_ns = after_ns
         self._waited: int | None = None
+        self._last = 0  # perf_counter_ns at the end of the last call (0: none yet)
+        self._piece = 0  # the longest recent piece of work between calls (ns, decaying)
         self.waits = 0
         """How many times it slept."""
 
     def __call__(self) -> None:
+        t = time.perf_counter_ns()
+        if self._last:
+            piece = self._piece
+            self._piece = max(t - self._last, piece - (piece >> 3))
+        try:
+            self._gate()
+        finally:
+            self._last = time.perf_counter_ns()
+
+    def _gate(self) -> None:
         sched = self._sched
         try:
             heads = [g.grid.next_deadline_ns() for g in sched._grid_groups if g.grid is not None]
@@ -375,11 +437,20 @@ class GridGate:
             idle = wake - sched._now()
         except Exception:  # the task set changed under us: no hint this time
             return
-        if idle >= self._need_ns or wake == self._waited:
+        if idle >= max(self._need_ns, 2 * self._piece) or wake == self._waited:
             return
         self._waited = wake
         self.waits += 1
+        ticks = getattr(sched, "_ticks", None)
         time.sleep((max(idle, 0) + self._after_ns) / 1e9)
+        # On until the loop has started that wake's runs (it counts the wake's ticks
+        # right after): a phase that takes longer than ``after_ns`` is not made to
+        # share the interpreter lock. At most ``GATE_LONGEST_NS`` past the wake.
+        if ticks is None:
+            return
+        give_up = time.perf_counter_ns() + GATE_LONGEST_NS
+        while getattr(sched, "_ticks", None) == ticks and time.perf_counter_ns() < give_up:
+            time.sleep(GATE_POLL_NS / 1e9)
 
 
 def _settle(setter: Callable[[Any], None], value: Any) -> None:
