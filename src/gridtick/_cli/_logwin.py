@@ -100,6 +100,7 @@ class WinSeg:
         "opens",
         "paused",
         "skipped",
+        "standby",
     )
 
     def __init__(
@@ -122,7 +123,9 @@ class WinSeg:
         self.first_prev_slot = prev_slot
         self.first_paused = paused
         self.last_index, self.last_slot = first_index - 1, prev_slot
-        self.cycles = self.skipped = self.paused = 0
+        self.cycles = self.skipped = self.paused = self.standby = 0
+        """``standby``: a ``"one"`` task's slots its grid moved on by without a run, skip
+        or pause here: owned elsewhere (0 for any other task)."""
         self.drift = 0.0
         """The last window's ``drift_ns_per_cycle``: cumulative over the segment."""
         self.drift_ci: float | None = None
@@ -143,6 +146,7 @@ class WindowAcc:
         "lmin",
         "mean_sum",
         "n",
+        "one",
         "overruns",
         "p99max",
         "paused",
@@ -176,6 +180,8 @@ class WindowAcc:
         self.problem_at: Where | None = None
         self.plot_max = Decimator() if plot else None
         self.plot_p99 = Decimator() if plot else None
+        self.one = False
+        """A ``"one"`` task's windows (with ``slots``, SPEC §14)."""
 
     @property
     def first_index(self) -> int:
@@ -227,11 +233,15 @@ class WindowAcc:
         drift_ci: tuple[bool, float | None] = (False, None),
         split: list[int] | None = None,
         hist: list[int] | None = None,
+        one: bool = False,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
         its lateness split sums (``_logacc.window_split``), if it has one; ``hist``: its
-        lateness histogram (``window_hist``), if it has one, checked here."""
+        lateness histogram (``window_hist``), if it has one, checked here; ``one``: a
+        ``"one"`` task's (it has ``slots``): slots its task's grid moved on by past the
+        previous window without a run, skip or pause here were owned elsewhere
+        (``standby``), not a gap."""
         if split is not None:
             self._add_split(split)
         (
@@ -256,6 +266,13 @@ class WindowAcc:
             _we,
         ) = values
         prev_slot = last_slot - cycles - skipped - paused
+        if one:
+            self.one = True
+        if self.one and self.segs and segment == self.segs[-1].number:
+            jump = prev_slot - self.segs[-1].last_slot
+            if jump > 0:
+                self.segs[-1].standby += jump
+                prev_slot -= jump
         if not self.segs or not self._seam(at, segment, first_index, prev_slot):
             opens = first_index == 0 or (bool(self.segs) and segment > self.segs[-1].number)
             self.segs.append(
@@ -312,12 +329,19 @@ class WindowAcc:
         if later.split is not None:
             self._add_split(later.split)
         first, rest = later.segs[0], later.segs[1:]
+        self.one = self.one or later.one
+        if self.one and first.number == self.segs[-1].number:
+            jump = first.first_prev_slot - self.segs[-1].last_slot
+            if jump > 0:
+                first.standby += jump
+                first.first_prev_slot -= jump
         if self._seam(first.first_at, first.number, first.first_index, first.first_prev_slot):
             seg = self.segs[-1]
             seg.last_index, seg.last_slot = first.last_index, first.last_slot
             seg.cycles += first.cycles
             seg.skipped += first.skipped
             seg.paused += first.paused
+            seg.standby += first.standby
             seg.drift = first.drift
             seg.ci_logged, seg.drift_ci = first.ci_logged, first.drift_ci
         else:
