@@ -41,6 +41,7 @@ from ._modes import DispatchMode, SchedulerState
 from ._record._log import FOREVER, EventLog
 from ._record._stats import TaskStats, WakeStats
 from ._records import CycleRecord
+from ._replica.placement import Placement, check_one_task, new_placement
 from ._units import exact_ns, to_ns
 from ._wake._clock import as_now_ns
 from ._wake._lead import LeadState, parse_lead, spin_until
@@ -51,6 +52,7 @@ from ._wake._trigger import Trigger
 
 if TYPE_CHECKING:
     from ._isolation._thread import ThreadRun
+    from ._replica.coordinator import ReplicaStats
 
 __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 
@@ -112,6 +114,16 @@ class Scheduler(StartStop):
     * ``timer``: factory of the master timer (default: timerfd, or absolute
       ``call_at`` where timerfd is missing); ``relative_timer``: factory of
       LEGACY's relative timer, given the loop.
+    * ``replicas``: a coordinator (``gridtick.replicas.Local()``, ``Etcd``, ``Redis``,
+      or any ``gridtick.replicas.Coordinator``): the scheduler is a member of the
+      replica set named ``name``, and each slot of a ``placement="one"`` task starts
+      on one member only (see ``gridtick.replicas``). Needs a shared grid
+      (``align=True`` or ``timebase="realtime"``; the realtime timebase for a
+      coordinator across hosts). ``replica_timeout``: seconds for joining the set at
+      start (a ``ReplicaError`` naming the coordinator's endpoint after it) and for
+      each release and leave at stop (default 5). ``replica_id``: this member's name in
+      the set (unique among its members; default ``host:pid:random``); the member id
+      in logs is it plus ``#`` and a digest of the "one" task names.
 
     A scheduler runs once: after ``stop()`` it is closed (``run()`` again raises
     ``SchedulerStateError``); create a new one to run again.
@@ -144,6 +156,9 @@ class Scheduler(StartStop):
         lead: object = None,
         lead_ns: int | None = None,
         cpu_latency_us: int | None = None,
+        replicas: object = None,
+        replica_timeout: float = 5.0,
+        replica_id: str | None = None,
     ) -> None:
         if not isinstance(mode, DispatchMode):
             raise ConfigurationError(
@@ -247,6 +262,12 @@ class Scheduler(StartStop):
         self._default_clock = clock is None
         # the realtime timebase's clock steps (none on the monotonic one)
         self._steps = None if wall is None else ClockSteps(wall, self)
+        self._lease_until = FOREVER  # the replica lease's end while "one" tasks run
+        self._replica: Placement | None = None
+        if replicas is not None:
+            self._replica = new_placement(
+                self, replicas, replica_timeout, replica_id, timebase=timebase, align=self._align
+            )
 
     # ------------------------------------------------------------------ public state
 
@@ -327,6 +348,11 @@ class Scheduler(StartStop):
             host_stalls=wakes.measured_host_stalls(),
         )
 
+    def replica_stats(self) -> ReplicaStats | None:
+        """This replica's view of its replica set (``None`` without ``replicas=``): its
+        member id, the live members, the "one" tasks it owns and its lease."""
+        return None if self._replica is None else self._replica.stats()
+
     def run_in_thread(self, **options: Any) -> ThreadRun:
         """Run on a new event loop in a dedicated thread (see ``gridtick.ThreadRun``)."""
         from ._isolation._thread import run_in_thread
@@ -350,6 +376,7 @@ class Scheduler(StartStop):
         budget: object = None,
         budget_ns: int | None = None,
         on_overrun: str = "continue",
+        placement: str = "each",
     ) -> Callable[..., Any]:
         """Register ``fn`` to run every period on the grid; returns ``fn``.
 
@@ -372,6 +399,11 @@ class Scheduler(StartStop):
         run once it has outlived its budget (or, without one, its next slot);
         CPU-bound code cannot be preempted: see ``loop_stalled``.
 
+        Replicas (``Scheduler(replicas=...)``): ``placement="each"`` (default) runs
+        the task on every replica; ``placement="one"`` runs each of its slots on one
+        replica of the set only (see ``gridtick.replicas``); its runs carry
+        ``Cycle.fence``.
+
         On a running scheduler the task starts at the first slot of its lattice
         strictly after now (the scheduler's epoch is kept), and runs in a copy of
         the caller's context. From another thread it joins at the loop's next
@@ -379,12 +411,16 @@ class Scheduler(StartStop):
         """
         lattice = resolve_period(period, period_ns, offset, offset_ns)
         faults = resolve_fault_options(on_fault, max_faults, budget, budget_ns, on_overrun)
+        one = check_one_task(placement, self._replica, lattice[0])
         tasks = self._tasks
         with tasks.lock:
             running = self._check_open()
             argument = "period_ns" if period is None else "period"
             task = tasks.new_task(fn, name, group, "cyclic", lattice, faults, argument)
             tasks.register(task, "cyclic", running)
+            if one:
+                assert self._replica is not None
+                self._replica.add(task)
         if running:
             self._on_loop(self._join_live, task)
         return fn
@@ -455,7 +491,7 @@ class Scheduler(StartStop):
         if task.fault_state is None:
             return
         task.fault_state, task.consecutive_faults = None, 0
-        task.disabled = task.pending_skips > 0  # the next run still reports them
+        task.disabled = task.pending_skips > 0 or task.parked  # the next run reports them
         use_body(task, task.body)
         self._events.defer("info", "fault_cleared", {"task": task.name})
 
@@ -511,7 +547,7 @@ class Scheduler(StartStop):
             if not running:
                 if task.paused:
                     task.paused = task.held = False
-                    task.disabled = task.fault_state == "disabled"
+                    task.disabled = task.fault_state == "disabled" or task.parked
                 return
         self._on_loop(self._resume_live, task)
 
@@ -538,6 +574,9 @@ class Scheduler(StartStop):
         with self._tasks.lock:
             running = self._check_open()
             task = self._tasks.lookup(name)
+            if task.replica is not None and (period is not None or period_ns is not None):
+                # a "one" task's lease must outlive its new slot (checked before any change)
+                check_one_task("one", self._replica, resolve_period(period, period_ns, None, 0)[0])
             lattice = self._tasks.retime(task, period, period_ns, offset, offset_ns)
             if lattice is None:
                 return  # the lattice it has (or is about to get): nothing to re-time
@@ -615,6 +654,8 @@ class Scheduler(StartStop):
         else:
             duration_value = None
         loop = asyncio.get_running_loop()
+        if self._replica is not None:  # bounded; on failure nothing is held or running
+            await self._replica.join()
         self._loop = loop
         self._stopped = loop.create_future()
         cancelled = False

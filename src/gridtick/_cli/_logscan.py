@@ -64,6 +64,7 @@ from ._logschema import (
     TaskKey,
     Where,
     checked,
+    fence_of,
     field_error,
     host_of,
     not_json,
@@ -249,7 +250,8 @@ def _first(part: Partial, name: Name, c: Cycle, at: Where, plot: bool) -> CycleA
     checked("cycle", obj, *at)
     t = part.current.get(name)
     if t is None:
-        return new_cycles(part, name, c.index, c.slot, c.skipped, at, plot)
+        anchor = None if c.fence is None else c.nominal_ns
+        return new_cycles(part, name, c.index, c.slot, c.skipped, at, plot, anchor)
     t.step_break(at, c.index, c.slot, c.skipped)
     return t
 
@@ -336,7 +338,8 @@ def _lines(part: Partial, lines: list[bytes], path: str, lineno: int, plot: bool
                     # full check (every int within int64). In between, index and slot
                     # only step by 1 + skipped, so they cannot run away unchecked.
                     checked("cycle", obj, path, lineno)
-                    t = new_cycles(part, key, index, slot, skipped, (path, lineno), plot)
+                    anchor = None if fence_of(obj, path, lineno) is None else nominal
+                    t = new_cycles(part, key, index, slot, skipped, (path, lineno), plot, anchor)
                 elif index != t.last_index + 1 or slot != t.last_slot + 1 + skipped:
                     checked("cycle", obj, path, lineno)
                     t.step_break((path, lineno), index, slot, skipped)
@@ -346,6 +349,8 @@ def _lines(part: Partial, lines: list[bytes], path: str, lineno: int, plot: bool
                 t.last_slot = slot
                 if skipped:
                     t.skipped += skipped
+                    if t.starts is not None:
+                        t.starts.skip(slot, skipped)
                 if faulted:
                     t.faults += 1
                 if overrun:

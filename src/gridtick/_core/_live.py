@@ -193,6 +193,8 @@ class LiveSet(Dispatcher):
                 task.pending = False
                 self._fire(task)
         self._events.defer("info", "task_added", fields)
+        if task.replica is not None and self._replica is not None:
+            self._replica.wake()  # placed in the background's next round
 
     def _leave_live(self, task: Task, cancel: bool, box: list[Future]) -> None:
         self._removing.add(task)
@@ -233,6 +235,8 @@ class LiveSet(Dispatcher):
         either way.
         """
         self._removing.discard(task)
+        if task.replica is not None and self._replica is not None:
+            self._replica.drop(task)  # its grant goes back (with its last slot)
         future: Future | None = task.removal
         task.removal = None
         if future is not None and (future.done() or _unobserved(future)):
@@ -308,7 +312,10 @@ class LiveSet(Dispatcher):
             self._loop.add_reader(task.fd, self._on_fd_ready, task)
         # the next run hands the skipped and paused slots over (see Dispatcher._submit)
         task.disabled = (
-            task.fault_state == "disabled" or bool(task.pending_skips) or bool(task.pending_paused)
+            task.fault_state == "disabled"
+            or bool(task.pending_skips)
+            or bool(task.pending_paused)
+            or task.parked
         )
         self._events.defer(
             "info",
@@ -339,6 +346,8 @@ class LiveSet(Dispatcher):
             self._lattice_in(period, offset)
         self._account_left(task, skipped, paused)  # the old segment's last slots, then
         self._events.flush_window_of(task.telemetry)  # its last window, with them
+        if task.replica is not None and self._replica is not None:
+            self._replica.retimed(task, at)  # the old lattice's slots end here
         task.period_ns, task.offset_ns = period, offset
         task.telemetry.new_segment(period, task.budget_ns or period)
         if task.group.legacy and not task.paused:
@@ -395,6 +404,14 @@ class LiveSet(Dispatcher):
         if task.pending_skips:  # skipped while disabled, reported with its next run
             stats = dataclasses.replace(
                 stats, skipped_slots=stats.skipped_slots + task.pending_skips
+            )
+        replica = task.replica
+        if replica is not None:  # a "one" task (see _replica.placement)
+            stats = dataclasses.replace(
+                stats,
+                owner=replica.state in ("granted", "running"),
+                standby_slots=replica.standby,
+                handover_slots=replica.handover,
             )
         return stats
 
