@@ -496,6 +496,19 @@ def test_plot_needs_matplotlib(
     assert "pip install 'gridtick[plot]'" in one_error(capsys)
 
 
+@pytest.mark.parametrize("name", ["p.xyz", "p.jpg", "p"])
+def test_plot_of_an_unknown_format_is_refused_before_reading(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str
+) -> None:
+    """``--plot p.xyz``: exit 2 naming the formats, before the logs are read (it was a
+    matplotlib traceback and exit 1, read as a violation, after the audit)."""
+    assert run_audit(tmp_path / "not-read.log", "--plot", tmp_path / name) == 2
+    assert one_error(capsys) == (
+        f"gridtick audit: error: `--plot` must end in one of .png, .svg, .pdf "
+        f"(got '{tmp_path / name}')"
+    )
+
+
 def test_plot_draws(tmp_path: Path) -> None:
     """With matplotlib, ``--plot`` writes a PNG for cycle- and window-sourced tasks."""
     pytest.importorskip("matplotlib")

@@ -330,6 +330,9 @@ def _unchecked_stalls(reports: Sequence[TaskReport], stops: dict[Proc, Stop]) ->
     return out
 
 
+_PLOT_SUFFIXES = (".png", ".svg", ".pdf")  # the formats of `gridtick bench --plot`
+
+
 # --- options --------------------------------------------------------------------------------
 
 
@@ -365,6 +368,10 @@ def _options(args: argparse.Namespace) -> _Options:
     plot = None
     if args.plot is not None:
         plot = _output(args.plot, "--plot")
+        if plot.suffix.lower() not in _PLOT_SUFFIXES:  # checked before the scan, as bench does
+            raise UsageError(
+                f"`--plot` must end in one of {', '.join(_PLOT_SUFFIXES)} (got {args.plot!r})"
+            )
         try:
             importlib.import_module("matplotlib")
         except ImportError:
