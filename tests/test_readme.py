@@ -40,3 +40,20 @@ def test_the_default_benchs_length_is_the_same_everywhere() -> None:
         assert found, f"{page.name} does not say how long the default bench takes"
         figures[page.name] = set(found)
     assert len(set().union(*figures.values())) == 1, figures
+
+
+def test_the_virtual_time_example_passes_as_a_users_test(tmp_path: Path) -> None:
+    """The README's ``virtual_time`` test, pasted into a project of its own, passes under
+    pytest-asyncio's default (strict) mode."""
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    (code,) = [b for b in blocks if "virtual_time" in b and "def test_" in b]
+    (tmp_path / "test_user.py").write_text(code)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "test_user.py"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "1 passed" in proc.stdout
