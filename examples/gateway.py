@@ -41,11 +41,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
 import math
 import random
 import re
 import signal
+import sys
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -427,12 +429,21 @@ def main() -> None:
     parser.add_argument("--loop", choices=["auto", "asyncio", "uvloop"], default="auto")
     args = parser.parse_args()
 
-    with asyncio.Runner(loop_factory=gridtick.loop_factory(args.loop)) as runner:
-        if args.log is None:
-            stats = runner.run(serve(args.port, args.duration, None))
-        else:
-            with args.log.open("w") as log_file:
-                stats = runner.run(serve(args.port, args.duration, log_file))
+    try:
+        with asyncio.Runner(loop_factory=gridtick.loop_factory(args.loop)) as runner:
+            if args.log is None:
+                stats = runner.run(serve(args.port, args.duration, None))
+            else:
+                with args.log.open("w") as log_file:
+                    stats = runner.run(serve(args.port, args.duration, log_file))
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE:
+            raise
+        print(
+            f"gateway.py: error: port {args.port} on {HOST} is in use (--port 0 picks a free one)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
     print("stopped; final statistics:")
     print(gridtick.format_stats(stats))
     if args.log is not None:

@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import errno
 import math
 import os
 import signal
@@ -200,6 +201,15 @@ def main() -> int:
         except (gridtick.RealtimeError, gridtick.WorkerFailedError) as exc:
             print(f"robot_cell: {exc}", file=sys.stderr)
             return 1
+        except OSError as exc:  # the worker has stopped and the image is unlinked
+            if exc.errno != errno.EADDRINUSE:
+                raise
+            print(
+                f"robot_cell.py: error: port {args.port} on {HOST} is in use "
+                "(--port 0 picks a free one)",
+                file=sys.stderr,
+            )
+            return 2
     print("final statistics (controller in the worker process):")
     print(gridtick.format_stats(stats))
     if args.log is not None:

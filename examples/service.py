@@ -27,10 +27,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
 import math
 import random
 import signal
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
@@ -168,12 +170,21 @@ def main() -> None:
 
         loop_factory = uvloop.new_event_loop
 
-    with asyncio.Runner(loop_factory=loop_factory) as runner:
-        if args.log is None:
-            stats = runner.run(serve(args.port, args.duration))
-        else:
-            with args.log.open("w") as log_file:
-                stats = runner.run(serve(args.port, args.duration, log_file))
+    try:
+        with asyncio.Runner(loop_factory=loop_factory) as runner:
+            if args.log is None:
+                stats = runner.run(serve(args.port, args.duration))
+            else:
+                with args.log.open("w") as log_file:
+                    stats = runner.run(serve(args.port, args.duration, log_file))
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE:
+            raise
+        print(
+            f"service.py: error: port {args.port} on {HOST} is in use (--port 0 picks a free one)",
+            file=sys.stderr,
+        )
+        raise SystemExit(2) from None
     print("stopped; final statistics:")
     print(gridtick.format_stats(stats))
     if args.log is not None:
