@@ -177,7 +177,7 @@ class Etcd:
             if remaining <= 0:
                 failures.append(f"{host}:{port}: not tried (time was up)")
                 continue
-            client = aetcd.Client(host=host, port=port)
+            client = aetcd.Client(host=host, port=port, options=self._channel_options())
             self._client, self._connected = client, f"{host}:{port}"
             try:
                 await self._call("connect", client.connect(), remaining)
@@ -339,6 +339,16 @@ class Etcd:
         if self._client is None or not self._lease_id:
             raise ReplicaError(f"etcd {self.endpoint}: {method}() before join()")
         return self._client
+
+    def _channel_options(self) -> dict[str, int]:
+        """Reconnect quickly after a lost connection (gRPC's own backoff starts at 1 s and
+        grows to 2 min, longer than a lease): at most a quarter of the ttl apart."""
+        most = max(100, self.ttl_ns // 4_000_000)
+        return {
+            "grpc.initial_reconnect_backoff_ms": 100,
+            "grpc.min_reconnect_backoff_ms": 100,
+            "grpc.max_reconnect_backoff_ms": most,
+        }
 
     def _reset_keepalive(self) -> None:
         call, self._keepalive = self._keepalive, None
