@@ -120,7 +120,7 @@ async def test_a_store_paused_past_the_ttl(kind: str, fresh_server: object) -> N
         assert old is not None
         server.pause()
         started = time.monotonic()
-        with pytest.raises(ReplicaError, match="no answer|failed"):
+        with pytest.raises(ReplicaError, match=r"no answer|failed"):
             await owner.renew()
         assert time.monotonic() - started < 0.5 + 0.5  # the call bound is ttl / 2
         await asyncio.sleep(1.5)  # past the ttl, the store still paused
