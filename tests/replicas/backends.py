@@ -11,9 +11,10 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from gridtick.replicas import Coordinator, Etcd, Redis
+from gridtick.replicas import Coordinator, Etcd, Local, Redis
 from gridtick.testing import MemoryCoordinator, MemoryStore
 
 TTL = "1s"
@@ -37,6 +38,9 @@ class Backend:
     expiry_slack_s: float
     """How late after ttl the store may free an expired lease's grants (etcd revokes
     expired leases in a loop every 500 ms)."""
+    ttl_ns: int = TTL_NS
+    guard_ns: int = GUARD_NS
+    realtime: bool = True
     group: str = field(default_factory=lambda: f"set-{uuid.uuid4().hex[:8]}")
     handles: list[Any] = field(default_factory=list)
 
@@ -65,6 +69,13 @@ def memory_backend() -> Backend:
         lambda ttl=TTL: MemoryCoordinator(store, ttl=ttl, guard_ns=GUARD_NS),
         f"memory:{id(store):x}",
         0.0,
+        realtime=False,
+    )
+
+
+def local_backend(path: Path) -> Backend:
+    return Backend(
+        "local", lambda: Local(path), str(path), 0.0, ttl_ns=0, guard_ns=0, realtime=False
     )
 
 

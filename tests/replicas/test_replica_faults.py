@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from gridtick import ReplicaError
-from gridtick.replicas import Coordinator, Etcd, Grant, Redis
+from gridtick.replicas import Coordinator, Etcd, Grant, Local, Redis
 
 from .backends import eventually, now_ns
 from .servers import EtcdServer, RedisServer, Server
@@ -20,11 +20,13 @@ from .servers import EtcdServer, RedisServer, Server
 pytestmark = [pytest.mark.asyncio, pytest.mark.realtime]
 
 CHILD = Path(__file__).with_name("owner_child.py")
-SLACK_S = {"etcd": 1.25, "redis": 0.5}  # etcd revokes expired leases every 500 ms
+SLACK_S = {"etcd": 1.25, "redis": 0.5, "local": 0.5}  # etcd revokes expired leases every 0.5 s
 HANDOVERS: dict[str, float] = {}
 
 
-def make(kind: str, endpoint: str, ttl: str) -> Etcd | Redis:
+def make(kind: str, endpoint: str, ttl: str) -> Etcd | Redis | Local:
+    if kind == "local":
+        return Local(endpoint)
     if kind == "etcd":
         return Etcd(endpoint, ttl=ttl, prefix="test/")
     return Redis(endpoint, ttl=ttl, prefix="test:")
@@ -53,15 +55,16 @@ async def renew_until_ok(member: Coordinator, within: float) -> int:
             await asyncio.sleep(0.05)
 
 
-@pytest.mark.parametrize("kind", ["etcd", "redis"])
+@pytest.mark.parametrize("kind", ["local", "etcd", "redis"])
 async def test_a_killed_owner_s_task_moves_after_its_ttl(
-    kind: str, request: pytest.FixtureRequest
+    kind: str, request: pytest.FixtureRequest, tmp_path: Path
 ) -> None:
-    """SIGKILL of the owner's process: its grant expires after ttl and another member
-    acquires it with a higher fence, starting after the dead owner's lease."""
-    endpoint = server_of(kind, request).endpoint
+    """SIGKILL of the owner's process: its grant expires after ttl (Local: at once, the lock
+    dies with it) and another member acquires it with a higher fence, starting after the
+    dead owner's lease."""
+    endpoint = str(tmp_path) if kind == "local" else server_of(kind, request).endpoint
     group = f"kill-{kind}-{time.monotonic_ns()}"
-    ttl_s = 1.0
+    ttl_s = 0.0 if kind == "local" else 1.0
     child = await asyncio.create_subprocess_exec(
         sys.executable,
         str(CHILD),
@@ -95,8 +98,11 @@ async def test_a_killed_owner_s_task_moves_after_its_ttl(
         print(f"{kind}: handover {handover * 1000:.0f} ms after SIGKILL (ttl {ttl_s} s)")
         assert grant.fence > int(fence)
         assert grant.after_slot is None
-        assert grant.not_before_ns >= int(sent) + survivor.ttl_ns - survivor.guard_ns
-        assert grant.not_before_ns >= killed_ns
+        if survivor.ttl_ns:
+            assert grant.not_before_ns >= int(sent) + survivor.ttl_ns - survivor.guard_ns
+            assert grant.not_before_ns >= killed_ns
+        else:
+            assert grant.not_before_ns == 0  # the dead owner cannot start anything
         assert handover <= ttl_s + SLACK_S[kind], handover
         assert await survivor.members() == {"survivor"}
     finally:
