@@ -300,3 +300,36 @@ async def test_the_renewal_returns_the_send_instant(
         assert readings[before:] == [sent]  # one reading, before the request
         await handle.leave()
         await handle.close()
+
+
+@pytest_asyncio.fixture(params=["etcd", "redis"])
+async def networked(request: pytest.FixtureRequest) -> AsyncIterator[Backend]:
+    """The coordinators on a real server."""
+    made = build(request.param, request)
+    try:
+        yield made
+    finally:
+        await made.close_all()
+
+
+async def test_changed_returns_when_a_dead_member_s_lease_ends(networked: Backend) -> None:
+    """A member that dies publishes nothing: changed() still returns once its lease has
+    ended in the store, and members() no longer lists it."""
+    a = await networked.joined("a", ttl="5s")  # outlives the wait without renewing
+    b = await networked.joined("b")
+    assert_grant(await b.acquire("t"), "t")
+    sent = await b.renew()  # b's last renewal: it "dies" here
+    await a.renew()
+    assert await a.members() == {"a", "b"}
+    calls = 0
+    while True:  # early returns are allowed (the protocol's), a late one is not
+        await a.changed(5.0)
+        calls += 1
+        if "b" not in await a.members():
+            break
+        assert calls < 20
+    returned = now_ns()
+    assert returned >= sent + b.ttl_ns - b.guard_ns
+    assert returned <= sent + b.ttl_ns + (networked.expiry_slack_s + 0.5) * 1e9
+    await a.renew()
+    assert_grant(await a.acquire("t"), "t")

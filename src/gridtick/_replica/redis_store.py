@@ -20,9 +20,12 @@ names percent-encoded):
     owner key recording the last slot. A task without history (never held, or its
     record lost with the data) is first started one ttl + guard after acquisition, so a
     holder that Redis forgot can no longer be starting slots.
-``epoch``
-    Raised at every join, leave and release; ``changed`` polls it with the live
-    members (a fraction of the ttl apart), so no keyspace notification setup is needed.
+``events``
+    A pub/sub channel: every join, leave and release publishes on it, and ``changed``
+    waits for it. A member that dies publishes nothing: ``members()`` also learns when
+    the first other member key will expire (its ``PTTL``), and ``changed`` returns then,
+    so a dead member is seen as its key expires, with no polling in between and no
+    keyspace-notification setup on the server.
 
 Redis must keep keys with a time to live (``maxmemory-policy noeviction`` or an
 ``allkeys`` policy that never selects them); an owner key evicted early makes the
@@ -46,10 +49,12 @@ __all__ = ["Redis"]
 
 T = TypeVar("T")
 
+# KEYS: member key, members set; ARGV: token, ttl ms, member name, events channel.
 _JOIN = """
 redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2])
 redis.call('SADD', KEYS[2], ARGV[3])
-return redis.call('INCR', KEYS[3])
+redis.call('PUBLISH', ARGV[4], 'join')
+return 1
 """
 
 # KEYS: member key, then the owner keys held; ARGV: token, ttl ms.
@@ -66,18 +71,23 @@ end
 return lost
 """
 
-# KEYS: members set, epoch; ARGV: member key prefix. The live members (expired ones
-# removed), then the epoch.
+# KEYS: members set; ARGV: member key prefix, this member's name. The live members
+# (expired ones removed), then the least time to live of the others' keys (ms, -1: none).
 _MEMBERS = """
 local live = {}
+local least = -1
 for _, name in ipairs(redis.call('SMEMBERS', KEYS[1])) do
-  if redis.call('EXISTS', ARGV[1] .. name) == 1 then
-    live[#live + 1] = name
-  else
+  local pttl = redis.call('PTTL', ARGV[1] .. name)
+  if pttl == -2 then
     redis.call('SREM', KEYS[1], name)
+  else
+    live[#live + 1] = name
+    if name ~= ARGV[2] and pttl >= 0 and (least < 0 or pttl < least) then
+      least = pttl
+    end
   end
 end
-live[#live + 1] = redis.call('GET', KEYS[2]) or '0'
+live[#live + 1] = least
 return live
 """
 
@@ -105,20 +115,20 @@ redis.call('SET', KEYS[2], ARGV[2])
 return {1, string.format('%d', fence), previous}
 """
 
-# KEYS: owner, state, epoch; ARGV: token, record.
+# KEYS: owner, state; ARGV: token, record, events channel.
 _RELEASE = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then
   redis.call('DEL', KEYS[1])
   redis.call('SET', KEYS[2], ARGV[2])
-  redis.call('INCR', KEYS[3])
+  redis.call('PUBLISH', ARGV[3], 'release')
   return 1
 end
 return 0
 """
 
-# KEYS: member, members set, epoch, then owner keys; ARGV: token, member name.
+# KEYS: member, members set, then owner keys; ARGV: token, member name, events channel.
 _LEAVE = """
-for i = 4, #KEYS do
+for i = 3, #KEYS do
   if redis.call('GET', KEYS[i]) == ARGV[1] then
     redis.call('DEL', KEYS[i])
   end
@@ -127,7 +137,8 @@ if redis.call('GET', KEYS[1]) == ARGV[1] then
   redis.call('DEL', KEYS[1])
 end
 redis.call('SREM', KEYS[2], ARGV[2])
-return redis.call('INCR', KEYS[3])
+redis.call('PUBLISH', ARGV[3], 'leave')
+return 1
 """
 
 _HELD = TaskRecord(True, 0, None).encode().decode()
@@ -184,7 +195,6 @@ class Redis:
         require_module("Redis", "redis", "redis")
         self.prefix = prefix
         self._call_s = call_bound_s(self.ttl_ns)
-        self._poll_s = max(self.ttl_ns / 8e9, 0.01)
         self._ttl_ms = str(max(1, -(-self.ttl_ns // 1_000_000)))  # whole ms, rounded up
         self._client: Any = None
         self._scripts: dict[str, Any] = {}
@@ -193,7 +203,8 @@ class Redis:
         self._member = ""
         self._token = ""
         self._base = ""
-        self._seen: tuple[str, frozenset[str]] | None = None
+        self._pubsub: Any = None
+        self._expiry_at: float | None = None  # loop time: the first other member key expires
 
     def __repr__(self) -> str:
         return f"Redis({self.endpoint!r}, ttl_ns={self.ttl_ns}, member={self._member!r})"
@@ -236,7 +247,7 @@ class Redis:
         self._token = f"{member}#{secrets.token_hex(8)}"
         self._base = f"{self.prefix}{{{key_part(group)}}}:"
         self._grants.clear()
-        self._seen = None
+        self._expiry_at = None
         client = aioredis.Redis.from_url(
             self._url,
             socket_connect_timeout=timeout,
@@ -261,11 +272,12 @@ class Redis:
                 "join",
                 self._run(
                     "join",
-                    [self._key("member", member), self._key("members"), self._key("epoch")],
-                    [self._token, self._ttl_ms, key_part(member)],
+                    [self._key("member", member), self._key("members")],
+                    [self._token, self._ttl_ms, key_part(member), self._key("events")],
                 ),
                 timeout,
             )
+            await self._subscribe(max(timeout, self._call_s))
         except ReplicaError as error:
             await self._drop_connection()
             raise ReplicaError(
@@ -296,9 +308,18 @@ class Redis:
     async def members(self) -> frozenset[str]:
         """The members whose key has not expired (the expired ones are pruned)."""
         self._require("members")
-        epoch, live = await self._poll()
-        self._seen = (epoch, live)
-        return live
+        reply = await self._call(
+            "members",
+            self._run(
+                "members",
+                [self._key("members")],
+                [self._key("member") + ":", key_part(self._member)],
+            ),
+        )
+        least_ms = int(reply[-1])
+        loop = asyncio.get_running_loop()
+        self._expiry_at = None if least_ms < 0 else loop.time() + least_ms / 1e3 + 0.002
+        return frozenset(unquote(name) for name in reply[:-1])
 
     async def acquire(self, task: str) -> Grant | None:
         """``SET NX`` of the task's owner key, with the member key's time to live."""
@@ -343,38 +364,49 @@ class Redis:
         if grant is None:
             return
         record = TaskRecord(False, grant.not_before_ns, last_slot).encode().decode()
-        keys = [self._key("owner", task), self._key("state", task), self._key("epoch")]
-        await self._call("release", self._run("release", keys, [self._token, record]))
+        keys = [self._key("owner", task), self._key("state", task)]
+        args = [self._token, record, self._key("events")]
+        await self._call("release", self._run("release", keys, args))
 
     async def leave(self) -> None:
         """Delete this member's owner keys and member key, leave the member set."""
         self._require("leave")
-        keys = [self._key("member", self._member), self._key("members"), self._key("epoch")]
+        keys = [self._key("member", self._member), self._key("members")]
         keys += [self._key("owner", task) for task in self._grants]
         self._grants.clear()
+        args = [self._token, key_part(self._member), self._key("events")]
         try:
-            await self._call(
-                "leave", self._run("leave", keys, [self._token, key_part(self._member)])
-            )
+            await self._call("leave", self._run("leave", keys, args))
         finally:
             await self._drop_connection()
 
     async def changed(self, timeout: float) -> None:
-        """Poll the members and the epoch until either differs from the last seen."""
+        """Return at the next join, leave or release in the set, when the first other
+        member key seen by ``members()`` expires, or after ``timeout``."""
         self._require("changed")
+        if self._pubsub is None:
+            await self._subscribe(self._call_s)
+            return  # messages may have been missed meanwhile
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
-        while True:
-            seen = await self._poll()
-            if seen != self._seen:
-                first = self._seen is None
-                self._seen = seen
-                if not first:
-                    return
-            remaining = deadline - loop.time()
-            if remaining <= 0:
+        wait = timeout
+        if self._expiry_at is not None:
+            wait = min(wait, max(self._expiry_at - loop.time(), 0.0))
+        pubsub = self._pubsub
+
+        async def next_message() -> None:
+            message = await pubsub.get_message(ignore_subscribe_messages=True, timeout=wait)
+            if message is None:
+                if self._expiry_at is not None and loop.time() >= self._expiry_at:
+                    self._expiry_at = None  # members() sets the next one
                 return
-            await asyncio.sleep(min(self._poll_s, remaining))
+            while await pubsub.get_message(ignore_subscribe_messages=True, timeout=0):
+                pass  # one return for everything that came together
+
+        try:
+            await self._call("changed", next_message(), wait + self._call_s)
+        except ReplicaError:
+            await self._drop_pubsub()
+            raise
 
     async def close(self) -> None:
         """Close the connections (grants still held run out with their ttl)."""
@@ -386,18 +418,25 @@ class Redis:
         if self._client is None:
             raise ReplicaError(f"redis {self.endpoint}: {method}() before join()")
 
-    async def _poll(self) -> tuple[str, frozenset[str]]:
-        reply = await self._call(
-            "members",
-            self._run(
-                "members",
-                [self._key("members"), self._key("epoch")],
-                [self._key("member") + ":"],
-            ),
-        )
-        return str(reply[-1]), frozenset(unquote(name) for name in reply[:-1])
+    async def _subscribe(self, bound: float) -> None:
+        await self._drop_pubsub()
+        pubsub = self._client.pubsub()
+        try:
+            await self._call("subscribe", pubsub.subscribe(self._key("events")), bound)
+        except ReplicaError:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(pubsub.aclose(), 1.0)
+            raise
+        self._pubsub = pubsub
+
+    async def _drop_pubsub(self) -> None:
+        pubsub, self._pubsub = self._pubsub, None
+        if pubsub is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(pubsub.aclose(), 1.0)
 
     async def _drop_connection(self) -> None:
+        await self._drop_pubsub()
         client, self._client = self._client, None
         if client is not None:
             with contextlib.suppress(Exception):
