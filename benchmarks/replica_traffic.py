@@ -11,7 +11,7 @@ replica owns). Rounds interleave the coordinators; medians and spread are printe
 (renew every ttl / 3, ``members()`` after every ``changed()``), ttl 2 s, two members
 holding 50 of the 100 tasks each: the CPU time per member over ``--window`` seconds.
 
-``handover``: two replica processes with ``ttl`` 1 s and 100 "one" tasks of period
+``handover``: two replica processes with ``ttl`` 1 s and ``--tasks`` (20) "one" tasks of period
 ``--period`` (default 100 ms); one is SIGKILLed; the survivor reports the first nominal
 time it ran each task, so the handover of each task it took over is that minus the kill.
 The bound of SPEC §14 is ttl + one period (the issue's figure: ttl + 2 periods).
@@ -261,6 +261,7 @@ def handover(args: argparse.Namespace) -> None:
             for kind in ("etcd", "redis"):
                 group = f"handover-{kind}-{round_}-{os.getpid()}"
                 options = {"ttl": "1s", "period": args.period, "window": 12, "settle": 4}
+                options["tasks"] = args.tasks
                 survivor = spawn(kind, running[kind].endpoint, group, **options)
                 time.sleep(1.0)
                 victim = spawn(kind, running[kind].endpoint, group, **options)
@@ -304,6 +305,7 @@ def main() -> None:
         p.add_argument("--rounds", type=int, default=3)
         p.add_argument("--window", type=float, default=20.0)
         p.add_argument("--period", default="100ms")
+        p.add_argument("--tasks", type=int, default=20)
     args = parser.parse_args()
     if args.command == "child" and args.mode == "loop":
         loop_child(args)
