@@ -4,6 +4,7 @@ store. The Etcd and Redis coordinators must keep the lease rule through each."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import signal
 import sys
 import time
@@ -182,3 +183,34 @@ async def test_a_restarted_store_keeps_the_grants(kind: str, fresh_server: objec
     finally:
         await owner.close()
         await other.close()
+
+
+@pytest.mark.parametrize("kind", ["etcd", "redis"])
+async def test_changed_does_not_spin_while_the_store_is_down(
+    kind: str, fresh_server: object
+) -> None:
+    """With the store stopped, changed() fails (ReplicaError) only once its timeout has passed,
+    so a background loop around it does not spin; it works again once the store is back."""
+    server: Server = fresh_server(kind)  # type: ignore[operator]
+    member = make(kind, server.endpoint, "4s")
+    try:
+        await member.join("down", "m", now_ns, timeout=5)
+        await member.members()
+        server.stop()
+        took = []
+        for _ in range(5):
+            started = time.monotonic()
+            with contextlib.suppress(ReplicaError):
+                await member.changed(0.5)
+            took.append(time.monotonic() - started)
+        # the calls that notice the lost connection may return early, not the later ones
+        assert min(took[2:]) >= 0.4, took
+        server.start()
+        await renew_until_ok(member, within=3)
+        for _ in range(2):  # the first call sets the watch or subscription up again
+            with contextlib.suppress(ReplicaError):
+                await member.changed(0.2)
+        await member.changed(0.2)
+        assert await member.members() == {"m"}
+    finally:
+        await member.close()

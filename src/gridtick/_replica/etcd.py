@@ -30,6 +30,7 @@ import contextlib
 import math
 from collections.abc import Callable, Coroutine, Sequence
 from typing import Any, TypeVar
+from urllib.parse import unquote
 
 from .._exceptions import ConfigurationError, ReplicaError
 from .coordinator import Grant
@@ -241,8 +242,6 @@ class Etcd:
         start = self._base + b"members/"
         request = rpc.RangeRequest(key=start, range_end=_prefix_end(start), keys_only=True)
         reply = await self._call("members range", client.kvstub.Range(request))
-        from urllib.parse import unquote
-
         return frozenset(unquote(kv.key[len(start) :].decode()) for kv in reply.kvs)
 
     async def acquire(self, task: str) -> Grant | None:
@@ -321,7 +320,15 @@ class Etcd:
         if self._client is None:
             raise ReplicaError(f"etcd {self.endpoint}: changed() before join()")
         if self._watch_task is None or self._watch_task.done():
-            await self._start_watch(timeout)
+            loop = asyncio.get_running_loop()
+            started = loop.time()
+            try:
+                await self._start_watch(timeout)
+            except ReplicaError:
+                # not back yet: wait the timeout out, so that a caller looping on
+                # changed() does not spin while the store is down
+                await asyncio.sleep(max(0.0, timeout - (loop.time() - started)))
+                raise
             return  # events may have been missed while it was down
         try:
             await asyncio.wait_for(self._event.wait(), timeout)

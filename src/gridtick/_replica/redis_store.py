@@ -385,7 +385,15 @@ class Redis:
         member key seen by ``members()`` expires, or after ``timeout``."""
         self._require("changed")
         if self._pubsub is None:
-            await self._subscribe(self._call_s)
+            loop = asyncio.get_running_loop()
+            started = loop.time()
+            try:
+                await self._subscribe(min(timeout, self._call_s))
+            except ReplicaError:
+                # not back yet: wait the timeout out, so that a caller looping on
+                # changed() does not spin while the store is down
+                await asyncio.sleep(max(0.0, timeout - (loop.time() - started)))
+                raise
             return  # messages may have been missed meanwhile
         loop = asyncio.get_running_loop()
         wait = timeout
