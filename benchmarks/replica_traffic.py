@@ -210,7 +210,7 @@ def finish(proc: subprocess.Popen[bytes], timeout: float) -> dict[str, Any]:
 def servers() -> dict[str, Any]:
     from replicas.servers import EtcdServer, RedisServer
 
-    started = {"etcd": EtcdServer(), "redis": RedisServer()}
+    started = {"etcd": EtcdServer(), "redis": RedisServer(fsync="everysec")}
     for server in started.values():
         server.start()
     return started
@@ -222,10 +222,10 @@ def spread(values: list[float]) -> str:
 
 def cpu(args: argparse.Namespace) -> None:
     running = servers()
-    figures: dict[str, list[float]] = {"none": [], "etcd": [], "redis": []}
+    figures: dict[str, list[float]] = {kind: [] for kind in args.kinds.split(",")}
     try:
         for round_ in range(args.rounds):
-            for kind in ("none", "etcd", "redis"):
+            for kind in args.kinds.split(","):
                 endpoint = running[kind].endpoint if kind in running else "-"
                 group = f"cpu-{kind}-{round_}-{os.getpid()}"
                 options = {"ttl": "2s", "period": "1.5s", "window": args.window, "settle": 4}
@@ -245,16 +245,16 @@ def cpu(args: argparse.Namespace) -> None:
             server.close()
     for kind, values in figures.items():
         print(f"{kind}: cpu % of one core per replica: {spread(values)}")
-    base = statistics.median(figures["none"])
-    for kind in ("etcd", "redis"):
+    base = statistics.median(figures.get("none") or [0.0])
+    for kind in set(figures) - {"none"}:
         print(f"{kind} minus no replicas: {statistics.median(figures[kind]) - base:.3f} %")
 
 
 def handover(args: argparse.Namespace) -> None:
     running = servers()
-    period_s = float(args.period.rstrip("s")) if args.period.endswith("s") else float(args.period)
-    if args.period.endswith("ms"):
-        period_s = float(args.period[:-2]) / 1000
+    from gridtick._task import to_ns
+
+    period_s = to_ns(args.period, "period") / 1e9
     figures: dict[str, list[float]] = {"etcd": [], "redis": []}
     try:
         for round_ in range(args.rounds):
@@ -306,6 +306,7 @@ def main() -> None:
         p.add_argument("--window", type=float, default=20.0)
         p.add_argument("--period", default="100ms")
         p.add_argument("--tasks", type=int, default=20)
+        p.add_argument("--kinds", default="none,etcd,redis")
     args = parser.parse_args()
     if args.command == "child" and args.mode == "loop":
         loop_child(args)

@@ -151,13 +151,15 @@ class EtcdServer(Server):
 
 
 class RedisServer(Server):
-    """A Redis with an append-only file written at every command, so a restart keeps all."""
+    """A Redis with an append-only file synced at every write (by default), so that a
+    restart keeps everything."""
 
     name = "redis"
 
-    def __init__(self) -> None:
+    def __init__(self, fsync: str = "always") -> None:
         super().__init__()
         self.exe = binary("redis-server", "redis-server")
+        self.fsync = fsync  # "everysec": Redis's default, for benchmarks
 
     @property
     def endpoint(self) -> str:
@@ -177,7 +179,7 @@ class RedisServer(Server):
             "--appendonly",
             "yes",
             "--appendfsync",
-            "always",
+            self.fsync,
             "--daemonize",
             "no",
             "--loglevel",
