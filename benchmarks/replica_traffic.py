@@ -12,8 +12,9 @@ replica owns). Rounds interleave the coordinators; medians and spread are printe
 holding 50 of the 100 tasks each: the CPU time per member over ``--window`` seconds.
 
 ``handover``: two replica processes with ``ttl`` 1 s and ``--tasks`` (20) "one" tasks of period
-``--period`` (default 100 ms); one is SIGKILLed; the survivor reports the first nominal
-time it ran each task, so the handover of each task it took over is that minus the kill.
+``--period`` (default 100 ms); one is SIGKILLed; the survivor reports the nominal time of
+every run, so the handover of each task it took over is its first run after the kill
+minus the kill.
 The bound of SPEC §14 is ttl + one period (the issue's figure: ttl + 2 periods).
 
 Run::
@@ -74,13 +75,14 @@ def child(args: argparse.Namespace) -> None:
         logger=quiet_logger(),
         log_window=None,
     )
-    first: dict[str, int] = {}
+    runs: dict[str, list[int]] = {}
     placement = "each" if coord is None else "one"
 
     def make(name: str) -> Any:
+        mine = runs.setdefault(name, [])
+
         def body(cycle: gridtick.Cycle) -> None:
-            if name not in first:
-                first[name] = cycle.nominal_ns
+            mine.append(cycle.nominal_ns)
 
         return body
 
@@ -103,7 +105,7 @@ def child(args: argparse.Namespace) -> None:
             result["members"] = len(stats.members)
             result["renewals"] = stats.renewals
             result["errors"] = stats.errors
-        result["first_ns"] = first
+        result["runs_ns"] = runs if args.record else {}
         sched.stop()
         await runner
 
@@ -228,7 +230,8 @@ def cpu(args: argparse.Namespace) -> None:
             for kind in args.kinds.split(","):
                 endpoint = running[kind].endpoint if kind in running else "-"
                 group = f"cpu-{kind}-{round_}-{os.getpid()}"
-                options = {"ttl": "2s", "period": "1.5s", "window": args.window, "settle": 4}
+                options = {"ttl": args.ttl, "period": args.task_period, "window": args.window}
+                options["settle"] = 4
                 options["tasks"] = TASKS // 2 if kind == "none" else TASKS
                 pair = [spawn(kind, endpoint, group, **options) for _ in range(2)]
                 results = [finish(p, args.window + 60) for p in pair]
@@ -262,6 +265,7 @@ def handover(args: argparse.Namespace) -> None:
                 group = f"handover-{kind}-{round_}-{os.getpid()}"
                 options = {"ttl": "1s", "period": args.period, "window": 12, "settle": 4}
                 options["tasks"] = args.tasks
+                options["record"] = 1
                 survivor = spawn(kind, running[kind].endpoint, group, **options)
                 time.sleep(1.0)
                 victim = spawn(kind, running[kind].endpoint, group, **options)
@@ -270,7 +274,12 @@ def handover(args: argparse.Namespace) -> None:
                 killed_ns = time.time_ns()
                 victim.wait()
                 result = finish(survivor, 60)
-                moved = [ns - killed_ns for ns in result["first_ns"].values() if ns > killed_ns]
+                moved = []
+                for nominals in result["runs_ns"].values():
+                    before = [ns for ns in nominals if killed_ns - 10**9 <= ns <= killed_ns]
+                    after = [ns for ns in nominals if ns > killed_ns]
+                    if not before and after:  # the victim's: the survivor took it over
+                        moved.append(min(after) - killed_ns)
                 worst = max(moved) / 1e9 if moved else float("nan")
                 figures[kind].append(worst)
                 print(
@@ -299,6 +308,7 @@ def main() -> None:
     c.add_argument("--settle", type=float, default=4.0)
     c.add_argument("--tasks", type=int, default=TASKS)
     c.add_argument("--mode", default="scheduler")
+    c.add_argument("--record", type=int, default=0)
     c.add_argument("--index", type=int, default=0)
     for name in ("cpu", "loop", "handover"):
         p = sub.add_parser(name)
@@ -307,6 +317,8 @@ def main() -> None:
         p.add_argument("--period", default="100ms")
         p.add_argument("--tasks", type=int, default=20)
         p.add_argument("--kinds", default="none,etcd,redis")
+        p.add_argument("--ttl", default="2s")
+        p.add_argument("--task-period", default="1.5s", help="cpu: the tasks' period (< ttl)")
     args = parser.parse_args()
     if args.command == "child" and args.mode == "loop":
         loop_child(args)
