@@ -26,6 +26,7 @@ Run::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -72,6 +73,7 @@ def child(args: argparse.Namespace) -> None:
         name=args.group,
         timebase="realtime",
         replicas=coord,
+        replica_timeout=30.0,  # joining takes a round of acquisitions: slow under load
         logger=quiet_logger(),
         log_window=None,
     )
@@ -92,19 +94,37 @@ def child(args: argparse.Namespace) -> None:
         )
     result: dict[str, Any] = {}
 
+    async def ready() -> None:
+        """Print ``ready`` once this replica runs "one" tasks in a set of two."""
+        while True:
+            stats = sched.replica_stats()
+            if stats is not None and len(stats.members) >= 2 and stats.owned:
+                if all(runs[name] for name in stats.owned):
+                    print("ready", flush=True)
+                    return
+            await asyncio.sleep(0.05)
+
     async def main() -> None:
         runner = asyncio.ensure_future(sched.run())
+        if coord is not None:
+            readiness = asyncio.ensure_future(ready())
         await asyncio.sleep(args.settle)
         wall0, cpu0 = time.monotonic(), cpu_s()
-        await asyncio.sleep(args.window)
+        ended = asyncio.Event()  # SIGINT ends the window early
+        asyncio.get_running_loop().add_signal_handler(signal.SIGINT, ended.set)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(ended.wait(), args.window)
         wall1, cpu1 = time.monotonic(), cpu_s()
         result["cpu_percent"] = 100 * (cpu1 - cpu0) / (wall1 - wall0)
+        if coord is not None:
+            readiness.cancel()
         stats = sched.replica_stats()
         if stats is not None:
             result["owned"] = len(stats.owned)
             result["members"] = len(stats.members)
             result["renewals"] = stats.renewals
             result["errors"] = stats.errors
+            result["lease_lost"] = stats.lease_lost
         result["runs_ns"] = runs if args.record else {}
         sched.stop()
         await runner
@@ -205,8 +225,21 @@ def finish(proc: subprocess.Popen[bytes], timeout: float) -> dict[str, Any]:
     out, _ = proc.communicate(timeout=timeout)
     if proc.returncode != 0:
         raise SystemExit(f"a replica exited with {proc.returncode}")
-    result: dict[str, Any] = json.loads(out)
+    result: dict[str, Any] = json.loads(out.decode().splitlines()[-1])
     return result
+
+
+def wait_ready(proc: subprocess.Popen[bytes], timeout: float) -> None:
+    """Block until ``proc`` prints ``ready`` (it runs its share of a set of two)."""
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            raise SystemExit("a replica ended before it was ready")
+        if line.strip() == b"ready":
+            return
+    raise SystemExit(f"a replica was not ready within {timeout} s")
 
 
 def servers() -> dict[str, Any]:
@@ -263,16 +296,19 @@ def handover(args: argparse.Namespace) -> None:
         for round_ in range(args.rounds):
             for kind in ("etcd", "redis"):
                 group = f"handover-{kind}-{round_}-{os.getpid()}"
-                options = {"ttl": "1s", "period": args.period, "window": 12, "settle": 4}
+                options = {"ttl": "1s", "period": args.period, "window": 60, "settle": 0}
                 options["tasks"] = args.tasks
                 options["record"] = 1
                 survivor = spawn(kind, running[kind].endpoint, group, **options)
-                time.sleep(1.0)
                 victim = spawn(kind, running[kind].endpoint, group, **options)
-                time.sleep(6.0)  # both joined, the rebalance done
+                wait_ready(victim, 60)
+                wait_ready(survivor, 60)
+                time.sleep(2.0)  # steady: both run their share
                 victim.send_signal(signal.SIGKILL)
                 killed_ns = time.time_ns()
                 victim.wait()
+                time.sleep(4.0)
+                survivor.send_signal(signal.SIGINT)  # ends the window early: the result
                 result = finish(survivor, 60)
                 moved = []
                 for nominals in result["runs_ns"].values():

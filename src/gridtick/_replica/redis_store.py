@@ -57,39 +57,56 @@ redis.call('PUBLISH', ARGV[4], 'join')
 return 1
 """
 
-# KEYS: member key, then the owner keys held; ARGV: token, ttl ms.
-# Returns the 1-based positions of the keys that no longer hold the token.
-_RENEW = """
-local lost = {}
-for i, key in ipairs(KEYS) do
-  if redis.call('GET', key) == ARGV[1] then
-    redis.call('PEXPIRE', key, ARGV[2])
-  else
-    lost[#lost + 1] = i
-  end
-end
-return lost
-"""
 
-# KEYS: members set; ARGV: member key prefix, this member's name. The live members
-# (expired ones removed), then the least time to live of the others' keys (ms, -1: none).
-_MEMBERS = """
-local live = {}
+def _members_lua(members: str, prefix: str, me: str) -> str:
+    """Lua: ``live``, the live members (expired ones removed from the set ``members``),
+    then the least time to live of the others' keys (ms, -1: none)."""
+    return f"""
+local live = {{}}
 local least = -1
-for _, name in ipairs(redis.call('SMEMBERS', KEYS[1])) do
-  local pttl = redis.call('PTTL', ARGV[1] .. name)
+for _, name in ipairs(redis.call('SMEMBERS', {members})) do
+  local pttl = redis.call('PTTL', {prefix} .. name)
   if pttl == -2 then
-    redis.call('SREM', KEYS[1], name)
+    redis.call('SREM', {members}, name)
   else
     live[#live + 1] = name
-    if name ~= ARGV[2] and pttl >= 0 and (least < 0 or pttl < least) then
+    if name ~= {me} and pttl >= 0 and (least < 0 or pttl < least) then
       least = pttl
     end
   end
 end
 live[#live + 1] = least
+"""
+
+
+# KEYS: members set, member key, then the owner keys held; ARGV: token, ttl ms, member key
+# prefix, this member's name. Returns {the 1-based positions (member key first) of the
+# keys that no longer hold the token, the members as _MEMBERS returns them}: the round
+# that follows a renewal needs no second call for the members.
+_RENEW = (
+    """
+local lost = {}
+for i = 2, #KEYS do
+  if redis.call('GET', KEYS[i]) == ARGV[1] then
+    redis.call('PEXPIRE', KEYS[i], ARGV[2])
+  else
+    lost[#lost + 1] = i - 1
+  end
+end
+"""
+    + _members_lua("KEYS[1]", "ARGV[3]", "ARGV[4]")
+    + """
+return {lost, live}
+"""
+)
+
+# KEYS: members set; ARGV: member key prefix, this member's name.
+_MEMBERS = (
+    _members_lua("KEYS[1]", "ARGV[1]", "ARGV[2]")
+    + """
 return live
 """
+)
 
 # KEYS: owner, state, fence, member; ARGV: token, held record.
 # {-1}: this member's lease is gone; {0, holder, fence}: held; {1, fence, previous record}.
@@ -142,6 +159,7 @@ return 1
 """
 
 _HELD = TaskRecord(True, 0, None).encode().decode()
+_FRESH_S = 0.05  # members() right after renew() uses what the renewal read
 
 
 def _check_url(url: object) -> str:
@@ -205,6 +223,7 @@ class Redis:
         self._base = ""
         self._pubsub: Any = None
         self._expiry_at: float | None = None  # loop time: the first other member key expires
+        self._fresh: tuple[float, frozenset[str]] | None = None  # members read by renew()
 
     def __repr__(self) -> str:
         return f"Redis({self.endpoint!r}, ttl_ns={self.ttl_ns}, member={self._member!r})"
@@ -248,6 +267,7 @@ class Redis:
         self._base = f"{self.prefix}{{{key_part(group)}}}:"
         self._grants.clear()
         self._expiry_at = None
+        self._fresh = None
         client = aioredis.Redis.from_url(
             self._url,
             socket_connect_timeout=timeout,
@@ -285,12 +305,15 @@ class Redis:
             ) from error.__cause__
 
     async def renew(self) -> int:
-        """Extend the member key and every owner key still holding this member's token."""
+        """Extend the member key and every owner key still holding this member's token
+        (and read the members on the way, for the ``members()`` call that follows)."""
         self._require("renew")
         tasks = list(self._grants)
-        keys = [self._key("member", self._member)] + [self._key("owner", t) for t in tasks]
+        keys = [self._key("members"), self._key("member", self._member)]
+        keys += [self._key("owner", t) for t in tasks]
+        args = [self._token, self._ttl_ms, self._key("member") + ":", key_part(self._member)]
         sent = self._now()
-        lost = await self._call("renew", self._run("renew", keys, [self._token, self._ttl_ms]))
+        lost, live = await self._call("renew", self._run("renew", keys, args))
         if lost:
             gone = [tasks[i - 2] for i in lost if i >= 2]
             if 1 in lost:
@@ -303,11 +326,16 @@ class Redis:
                 f"redis {self.endpoint}: grants of {', '.join(gone)} vanished before their "
                 "lease ended (evicted or deleted)"
             )
+        self._fresh = (asyncio.get_running_loop().time(), self._seen_members(live))
         return sent
 
     async def members(self) -> frozenset[str]:
-        """The members whose key has not expired (the expired ones are pruned)."""
+        """The members whose key has not expired (the expired ones are pruned); right after
+        a renewal, the members that renewal read."""
         self._require("members")
+        fresh, self._fresh = self._fresh, None
+        if fresh is not None and asyncio.get_running_loop().time() - fresh[0] < _FRESH_S:
+            return fresh[1]
         reply = await self._call(
             "members",
             self._run(
@@ -316,6 +344,9 @@ class Redis:
                 [self._key("member") + ":", key_part(self._member)],
             ),
         )
+        return self._seen_members(reply)
+
+    def _seen_members(self, reply: list[Any]) -> frozenset[str]:
         least_ms = int(reply[-1])
         loop = asyncio.get_running_loop()
         self._expiry_at = None if least_ms < 0 else loop.time() + least_ms / 1e3 + 0.002
@@ -324,6 +355,7 @@ class Redis:
     async def acquire(self, task: str) -> Grant | None:
         """``SET NX`` of the task's owner key, with the member key's time to live."""
         self._require("acquire")
+        self._fresh = None
         held = self._grants.get(task)
         keys = [
             self._key("owner", task),
@@ -360,6 +392,7 @@ class Redis:
     async def release(self, task: str, last_slot: int | None) -> None:
         """Compare-and-delete of the owner key, recording ``last_slot``."""
         self._require("release")
+        self._fresh = None
         grant = self._grants.pop(task, None)
         if grant is None:
             return
