@@ -29,18 +29,36 @@ at least ``q`` percent of the values are ``<=`` it, i.e. the value of rank
 ``max(1, ceil(q * count / 100))`` (``q`` taken to 1e-6 %, so 99.9 means
 exactly 999/10). Querying an empty histogram raises ``ValueError``;
 ``summary()`` is the total form (all zeros when empty).
+
+The bucket counts of an interval travel in the log (``cycle_window``'s
+``lateness_hist``) as one list of ints, ``encode_buckets``: the first bucket's
+index, then the counts in bucket order, ``-k`` for ``k`` empty buckets between two
+counted ones. The body of a distribution is a run of adjacent buckets (a count
+each) and its tail a few skips, so a window of a 1 kHz task costs about 160-190
+items, 600-950 bytes; added up (``add_buckets``) they give the same percentiles as
+the histogram they were taken from, bucket for bucket.
 """
 
 from __future__ import annotations
 
 from bisect import bisect_left
+from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from itertools import accumulate
 from operator import itemgetter
 from typing import Any, ClassVar
 
-__all__ = ["Histogram", "Summary"]
+__all__ = [
+    "MAX_BUCKET",
+    "MIN_BUCKET",
+    "Histogram",
+    "Summary",
+    "add_buckets",
+    "bucket_of",
+    "decode_buckets",
+    "encode_buckets",
+]
 
 _SUB_BITS = 6
 """log2 of the sub-buckets per power of two; relative error <= 2**-(_SUB_BITS + 1)."""
@@ -81,6 +99,74 @@ def _key_and_upper(value: int) -> tuple[int, int]:
     e = a.bit_length() - _SHIFT
     top = a >> e
     return -((e << _SUB_BITS) + top), 1 - (top << e)
+
+
+def bucket_of(value: int) -> int:
+    """The bucket index of ``value`` (what ``Histogram.record`` counts it under)."""
+    return _key_and_upper(value)[0]
+
+
+MIN_BUCKET = bucket_of(-(1 << 63))
+"""The bucket index of the smallest int64 value (-3712)."""
+MAX_BUCKET = bucket_of((1 << 63) - 1)
+"""The bucket index of the largest int64 value (3711)."""
+
+
+def encode_buckets(buckets: Iterable[tuple[int, int]]) -> list[int]:
+    """Sparse bucket counts, in bucket order, as one compact list of ints.
+
+    The first item is the first bucket's index; then each bucket's count (> 0), in
+    order, a negative ``-k`` standing for ``k`` empty buckets skipped between two
+    counted ones: ``[(5, 2), (6, 1), (9, 4)]`` is ``[5, 2, 1, -2, 4]``. Adjacent buckets
+    (the body of a distribution) cost a count each; ``[]`` is no value.
+    """
+    out: list[int] = []
+    append = out.append
+    following = None
+    for key, n in buckets:
+        if following is None:
+            append(key)
+        elif key != following:
+            append(following - key)
+        append(n)
+        following = key + 1
+    return out
+
+
+def add_buckets(into: defaultdict[int, int], encoded: list[int]) -> tuple[int, int, int]:
+    """Add ``encode_buckets``'s list to the bucket counts ``into``; returns ``(values
+    added, first bucket, last bucket)``.
+
+    The items are not type-checked here (the caller validates them): a count must be
+    ``> 0`` and a skip ``< 0``; 0 raises ``ValueError``, and so does a list of no count
+    or ending in a skip (``into`` is then unchanged). One pass, no list or dict of its
+    own (a log holds a window's list per task and window): ``into`` is a
+    ``defaultdict(int)``, twice as fast here as ``get`` on a dict.
+    """
+    if len(encoded) < 2:
+        raise ValueError("no count")
+    if encoded[-1] < 0:
+        raise ValueError("no count after the last skip")
+    if 0 in encoded[1:]:
+        raise ValueError("a bucket count of 0")
+    first = key = encoded[0]
+    total = 0
+    for n in encoded[1:]:
+        if n > 0:
+            into[key] += n
+            total += n
+            key += 1
+        else:
+            key -= n
+    return total, first, key - 1
+
+
+def decode_buckets(encoded: list[int]) -> tuple[dict[int, int], int, int]:
+    """``encode_buckets``'s list back as ``(bucket counts, first bucket, last bucket)``
+    (``ValueError`` as ``add_buckets``)."""
+    counts: defaultdict[int, int] = defaultdict(int)
+    _, first, last = add_buckets(counts, encoded)
+    return dict(counts), first, last
 
 
 def _rank(q_scaled: int, count: int) -> int:
@@ -215,17 +301,26 @@ class Histogram:
         """A copy of the bucket counts, to measure a later interval with ``percentile_since``."""
         return dict(self._counts)
 
-    def percentile_since(self, earlier: dict[int, int], q: float) -> int:
-        """The ``q`` percentile of the values recorded since ``earlier = self.counts()``.
+    def counts_since(self, earlier: dict[int, int]) -> list[tuple[int, int]]:
+        """``(bucket, count)`` of the values recorded since ``earlier = self.counts()``,
+        the non-empty buckets in order (what ``encode_buckets`` writes)."""
+        if not earlier:
+            return sorted(self._counts.items())
+        get = earlier.get
+        counts = self._counts.items()
+        return sorted((key, n - get(key, 0)) for key, n in counts if n != get(key, 0))
+
+    def percentile_since(
+        self, earlier: dict[int, int], q: float, delta: list[tuple[int, int]] | None = None
+    ) -> int:
+        """The ``q`` percentile of the values recorded since ``earlier = self.counts()``
+        (``delta``: their ``counts_since(earlier)``, if already taken).
 
         Bucket resolution (the bucket's representative value), not clamped: the
         caller knows the interval's exact min and max.
         """
-        delta = sorted(
-            (key, n - earlier.get(key, 0))
-            for key, n in self._counts.items()
-            if n != earlier.get(key, 0)
-        )
+        if delta is None:
+            delta = self.counts_since(earlier)
         total = sum(n for _, n in delta)
         if not total:
             raise ValueError(_EMPTY_MESSAGE)
