@@ -24,11 +24,11 @@ from importlib import import_module as _import_module
 from ._replica.coordinator import Coordinator, Grant, ReplicaStats
 
 if _typing.TYPE_CHECKING:
+    from ._replica.etcd import Etcd
     from ._replica.local import Local
-    # Etcd and Redis (gridtick._replica.etcd, gridtick._replica.redis_store) are typed
-    # through __getattr__ until their modules are imported here for type checkers too.
+    from ._replica.redis_store import Redis
 
-__all__ = ["Coordinator", "Etcd", "Grant", "Local", "Redis", "ReplicaStats"]  # noqa: F822
+__all__ = ["Coordinator", "Etcd", "Grant", "Local", "Redis", "ReplicaStats"]
 
 _LAZY = {
     "Etcd": "gridtick._replica.etcd",
