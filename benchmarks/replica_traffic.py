@@ -98,10 +98,10 @@ def child(args: argparse.Namespace) -> None:
         """Print ``ready`` once this replica runs "one" tasks in a set of two."""
         while True:
             stats = sched.replica_stats()
-            if stats is not None and len(stats.members) >= 2 and stats.owned:
-                if all(runs[name] for name in stats.owned):
-                    print("ready", flush=True)
-                    return
+            two = stats is not None and len(stats.members) >= 2 and bool(stats.owned)
+            if two and stats is not None and all(runs[name] for name in stats.owned):
+                print("ready", flush=True)
+                return
             await asyncio.sleep(0.05)
 
     async def main() -> None:
