@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import gridtick
-from gridtick import _telemetry as telemetry_module
-from gridtick._worker_stream import StreamMirror, take_row
+from gridtick._isolation._worker._stream import StreamMirror, take_row
+from gridtick._record import _telemetry as telemetry_module
 from gridtick.testing import VirtualTime
 
 MS = 1_000_000
@@ -141,7 +141,7 @@ async def test_rows_carry_changes_not_the_account() -> None:
     assert len(lateness) + len(second[4][2]) == 600 + len(first[4][2])
     mirror.apply(vt.now_ns(), [second])
     assert mirror.stats() == sched.stats()
-    tel = sched._by_name["t"].telemetry
+    tel = sched._tasks.by_name["t"].telemetry
     tel.tap = [(telemetry_module.TAP_EXEC, [])] * telemetry_module._TAP_MAX  # a full tap
     await vt.advance(300 * MS)
     assert tel.tap is None  # dropped at its next change
@@ -192,7 +192,7 @@ async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
     sched = vt.scheduler(log_window=None)
     sched.add_cyclic(lambda: None, period_ns=MS, name="t")
     run = asyncio.get_running_loop().create_task(sched.run())
-    tel = sched._by_name["t"].telemetry
+    tel = sched._tasks.by_name["t"].telemetry
     most = 0
     for _ in range(30):
         await vt.advance(100 * MS)
@@ -206,7 +206,7 @@ async def test_rows_every_100_ms_leave_the_background_fold_its_turn() -> None:
 @pytest.mark.asyncio
 async def test_unread_messages_are_taken_in_before_they_pile_up() -> None:
     """Messages nobody reads wait at most ``_QUEUED`` deep; the figures stay exact."""
-    from gridtick import _worker_stream
+    from gridtick._isolation._worker import _stream as _worker_stream
 
     vt = VirtualTime()
     sched = vt.scheduler(log_window=None)

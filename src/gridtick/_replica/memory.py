@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from .._exceptions import ConfigurationError, ReplicaError
-from .._task import exact_ns, to_ns
+from .._units import exact_ns, to_ns
 from .coordinator import Grant
 
 if TYPE_CHECKING:
