@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from urllib.parse import quote
 
 from .._exceptions import ConfigurationError
-from .._task import to_ns
+from .._units import to_ns
 
 __all__ = ["TaskRecord", "call_bound_s", "key_part", "parse_lease", "require_module"]
 
