@@ -288,7 +288,7 @@ def cpu(args: argparse.Namespace) -> None:
 
 def handover(args: argparse.Namespace) -> None:
     running = servers()
-    from gridtick._task import to_ns
+    from gridtick._units import to_ns
 
     period_s = to_ns(args.period, "period") / 1e9
     figures: dict[str, list[float]] = {"etcd": [], "redis": []}
