@@ -417,6 +417,7 @@ class Redis:
         """Return at the next join, leave or release in the set, when the first other
         member key seen by ``members()`` expires, or after ``timeout``."""
         self._require("changed")
+        self._fresh = None  # what renew() read may be older than what changed() reports
         if self._pubsub is None:
             loop = asyncio.get_running_loop()
             started = loop.time()
