@@ -223,6 +223,9 @@ async def test_a_worker_process_is_a_replica_through_its_build_function(tmp_path
             await asyncio.sleep(1.0)
             stats = sched.replica_stats()
             assert stats is not None and len(stats.members) == 2  # the worker joined
+            streamed = worker.stats()["poll"]  # the child's replica fields stream back
+            assert streamed.owner is not None and streamed.owner != sched.stats()["poll"].owner
+            assert streamed.standby_slots + streamed.cycles > 0
         await asyncio.sleep(0.5)  # the worker stopped cleanly: the parent has the task
     sink.close()
     rows = [tuple(map(int, line.split())) for line in out.read_text().splitlines()]

@@ -405,15 +405,17 @@ class LiveSet(Dispatcher):
             stats = dataclasses.replace(
                 stats, skipped_slots=stats.skipped_slots + task.pending_skips
             )
-        replica = task.replica
-        if replica is not None:  # a "one" task (see _replica.placement)
+        if task.replica is not None:  # a "one" task (see _replica.placement)
+            owner, standby, handover = self._replica_counts(task)
             stats = dataclasses.replace(
-                stats,
-                owner=replica.state in ("granted", "running"),
-                standby_slots=replica.standby,
-                handover_slots=replica.handover,
+                stats, owner=owner, standby_slots=standby, handover_slots=handover
             )
         return stats
+
+    def _replica_counts(self, task: Task) -> tuple[bool, int, int]:
+        """A "one" task's ``(owner, standby_slots, handover_slots)`` now."""
+        replica = task.replica
+        return replica.state in ("granted", "running"), replica.standby, replica.handover
 
     def _new_timer(self) -> MasterTimer:
         factory = self._timer_factory or functools.partial(default_master_timer, self._now)

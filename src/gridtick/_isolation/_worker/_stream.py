@@ -39,6 +39,7 @@ the next message. A task missing from a message was removed in the child.
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from typing import TYPE_CHECKING, Any
 
@@ -58,7 +59,8 @@ Row = tuple[Any, ...]
 
 ``counters``: period_ns, segment, cycles, skipped, overruns, faults, paused, last
 lateness, fault state, consecutive faults, paused now, the split's six sums (``None``:
-not measured). ``state``: ``None``, or the lateness, jitter and exec-time histograms'
+not measured), a "one" task's ``(owner, standby slots, handover slots)`` (``None`` for
+others). ``state``: ``None``, or the lateness, jitter and exec-time histograms'
 ``state()``, the fit's and the blocks'. ``changes``: the tap (``None`` with a state).
 ``pending``: the fit's and the blocks' ``x`` of the first pending lateness value, and
 the pending lateness, jitter and exec-time values."""
@@ -98,6 +100,7 @@ def take_row(sched: Scheduler, name: str) -> Row | None:
         task.consecutive_faults,
         task.paused,
         tel.split[:] if measured else None,
+        None if task.replica is None else sched._replica_counts(task),
     )
     lat = tel._lat
     pending = (tel._fit_index0, tel.cycles - len(lat), lat[:], tel._jit[:], tel._exe[:])
@@ -136,6 +139,7 @@ class _Account:
         "overruns",
         "paused",
         "period_ns",
+        "replica",
         "seen",
         "segment",
         "skipped",
@@ -207,19 +211,26 @@ class _Account:
             self.consecutive_faults,
             self.is_paused,
             split,
+            self.replica,
         ) = counters
         self.split_measured = split is not None
         self.split = split or [0] * 6
 
     def stats(self) -> TaskStats:
         """The task's ``TaskStats``."""
-        return account_stats(
+        stats = account_stats(
             self,
             self.split_measured,
             self.fault_state,
             self.consecutive_faults,
             paused=self.is_paused,
         )
+        if self.replica is not None:  # a "one" task's (owner, standby, handover)
+            owner, standby, handover = self.replica
+            stats = dataclasses.replace(
+                stats, owner=owner, standby_slots=standby, handover_slots=handover
+            )
+        return stats
 
 
 class StreamMirror:
