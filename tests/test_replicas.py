@@ -590,3 +590,40 @@ async def test_a_moved_task_is_released_after_its_run_in_flight(vt: VirtualTime)
     assert_once_per_slot(starts)
     await a.stop(vt)
     await b.stop(vt)
+
+
+@pytest.mark.asyncio
+async def test_a_release_in_progress_when_the_lease_runs_out_is_logged_once(
+    vt: VirtualTime,
+) -> None:
+    """A rebalance release still waiting on the store when the lease runs out logs only
+    the lease_lost release: no second task_released without a fence."""
+    store, starts = MemoryStore(vt), []
+    a = Replica(vt, store, starts, "a", tasks=30)
+    await a.start(vt)
+    await vt.advance(S + P // 4)
+    answer = asyncio.Event()
+    release = a.coordinator.release
+    waiting: list[str] = []
+
+    async def slow(task: str, last_slot: int | None) -> None:  # the store does not answer
+        waiting.append(task)
+        await answer.wait()
+        await release(task, last_slot)
+
+    a.coordinator.release = slow  # type: ignore[method-assign]
+    b = Replica(vt, store, starts, "b", tasks=30)
+    await b.start(vt)
+    await vt.advance(P)
+    assert len(waiting) == 1  # a's first rebalance release hangs
+    a.coordinator.reachable = False
+    await vt.advance(2 * S)  # a's lease runs out: every task it held is released, lost
+    answer.set()
+    await vt.advance(S)
+    released = a.log.of("task_released")
+    assert all(type(r["fence"]) is int for r in released)
+    assert len({(r["task"], r["fence"]) for r in released}) == len(released)
+    assert [r["reason"] for r in released if r["task"] == waiting[0]] == ["lease_lost"]
+    a.coordinator.reachable = True
+    await a.stop(vt)
+    await b.stop(vt)

@@ -752,12 +752,15 @@ class Placement:
         if replica.ran:
             replica.close_range()  # the run that was in flight is accounted now
         last = replica.last_slot if replica.ran else replica.after_slot
+        grant = replica.grant
         try:
             async with asyncio.timeout(self.timeout):
                 await self.coordinator.release(task.name, last)
         except Exception as exc:
             self.errors += 1
             self._error("release", exc)
+        if replica.state is not RELEASING or replica.grant is not grant:
+            return  # the lease ran out meanwhile: that release is logged (lease_lost)
         self._released(replica, reason)
         replica.state = STANDBY
 
