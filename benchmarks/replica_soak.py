@@ -221,7 +221,8 @@ class Soak:
     def fault(self, k: int) -> None:
         kinds = ["kill", "stop-replica"] + ([] if self.kind == "local" else ["stop-store"])
         what = kinds[k % len(kinds)]
-        victim = self.replicas[k % 3]
+        nth = k // len(kinds)  # the how-manieth fault of this kind: the victim rotates
+        victim = self.replicas[(nth + (what == "stop-replica")) % 3]
         at = time.monotonic()
         if what == "kill":
             victim.sample()
