@@ -46,7 +46,7 @@ from .._runner import loop_factory
 from .._scheduler import Scheduler, SchedulerState
 from .._units import to_ns
 
-__all__ = ["ThreadRun", "run_in_thread", "start_dispatch"]
+__all__ = ["SWITCH_INTERVAL", "ThreadRun", "run_in_thread", "set_done", "start_dispatch"]
 
 DEFAULT_SWITCH_INTERVAL = 200e-6
 """Seconds: the interpreter switch interval while a run is active."""
@@ -83,7 +83,7 @@ class _SwitchInterval:
                 self._saved = None
 
 
-_SWITCH = _SwitchInterval()
+SWITCH_INTERVAL = _SwitchInterval()
 _CLAIMED: weakref.WeakSet[Scheduler] = weakref.WeakSet()  # schedulers given to a thread
 _CLAIM_LOCK = threading.Lock()
 
@@ -126,7 +126,7 @@ class ThreadRun:
         )
         self._thread = thread
         if switch_interval is not None:
-            _SWITCH.hold(id(self), switch_interval)
+            SWITCH_INTERVAL.hold(id(self), switch_interval)
         try:
             thread.start()
             deadline = time.monotonic() + _START_TIMEOUT
@@ -140,7 +140,7 @@ class ThreadRun:
             self.stop()
             if thread.ident is not None:
                 thread.join()
-            _SWITCH.release(id(self))
+            SWITCH_INTERVAL.release(id(self))
             raise
         if self._error is not None and not self._dispatched:  # the start failed
             thread.join()
@@ -155,7 +155,7 @@ class ThreadRun:
             if self._error is None:
                 self._error = exc
         finally:
-            _SWITCH.release(id(self))
+            SWITCH_INTERVAL.release(id(self))
             with self._lock:  # with the lock: a wait() either sees it done or is woken
                 self._loop = None
                 self._done.set()
@@ -163,7 +163,7 @@ class ThreadRun:
             self._started.set()  # a start that failed wakes the caller too
             for loop, future in waiters:
                 with contextlib.suppress(RuntimeError):  # a closed loop: nobody waits
-                    loop.call_soon_threadsafe(_set_done, future)
+                    loop.call_soon_threadsafe(set_done, future)
 
     async def _dispatch(self, duration: object) -> None:
         sched = self.scheduler
@@ -374,7 +374,7 @@ async def start_dispatch(
     return run
 
 
-def _set_done(future: asyncio.Future[None]) -> None:
+def set_done(future: asyncio.Future[None]) -> None:
     if not future.done():
         future.set_result(None)
 

@@ -56,8 +56,10 @@ __all__ = [
     "Summary",
     "add_buckets",
     "bucket_of",
+    "bucket_value",
     "decode_buckets",
     "encode_buckets",
+    "key_and_upper",
 ]
 
 _SUB_BITS = 6
@@ -75,17 +77,17 @@ _Q_SCALE = 1_000_000
 _Q_FULL = 100 * _Q_SCALE
 
 
-def _bucket_value(key: int) -> int:
+def bucket_value(key: int) -> int:
     """The representative (midpoint) value of bucket ``key``."""
     if key < 0:
-        return -_bucket_value(-key)
+        return -bucket_value(-key)
     if key < _EXACT:
         return key
     e = (key >> _SUB_BITS) - 1
     return ((key - (e << _SUB_BITS)) << e) + (1 << (e - 1))
 
 
-def _key_and_upper(value: int) -> tuple[int, int]:
+def key_and_upper(value: int) -> tuple[int, int]:
     """The bucket key of ``value`` and the smallest value above its bucket."""
     if value >= 0:
         if value < _EXACT:
@@ -103,7 +105,7 @@ def _key_and_upper(value: int) -> tuple[int, int]:
 
 def bucket_of(value: int) -> int:
     """The bucket index of ``value`` (what ``Histogram.record`` counts it under)."""
-    return _key_and_upper(value)[0]
+    return key_and_upper(value)[0]
 
 
 MIN_BUCKET = bucket_of(-(1 << 63))
@@ -273,14 +275,14 @@ class Histogram:
         i = 0
         while i < n:
             value = ordered[i]
-            if value >= _EXACT:  # _key_and_upper, inlined for the common cases
+            if value >= _EXACT:  # key_and_upper, inlined for the common cases
                 e = value.bit_length() - _SHIFT
                 top = value >> e
                 key, upper = (e << _SUB_BITS) + top, (top + 1) << e
             elif value >= 0:  # a bucket of its own
                 key, upper = value, value + 1
             else:
-                key, upper = _key_and_upper(value)
+                key, upper = key_and_upper(value)
             j = bisect_left(ordered, upper, i) if last >= upper else n
             counts[key] = get(key, 0) + j - i
             i = j
@@ -329,8 +331,8 @@ class Histogram:
         for key, n in delta:
             seen += n
             if seen >= rank:
-                return _bucket_value(key)
-        return _bucket_value(delta[-1][0])  # pragma: no cover - rank <= total
+                return bucket_value(key)
+        return bucket_value(delta[-1][0])  # pragma: no cover - rank <= total
 
     @property
     def count(self) -> int:
@@ -414,7 +416,7 @@ class Histogram:
                 while seen < rank:
                     i += 1
                     seen += values[i]
-                out.append(min(max(_bucket_value(keys[i]), lo), hi))
+                out.append(min(max(bucket_value(keys[i]), lo), hi))
         return n, out
 
     def reset(self) -> None:

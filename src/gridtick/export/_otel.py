@@ -33,8 +33,8 @@ from collections.abc import Iterable
 from typing import Any
 
 from .._exceptions import ConfigurationError, SignatureError
-from .._isolation._thread import _SWITCH
-from .._record._histogram import _bucket_value
+from .._isolation._thread import SWITCH_INTERVAL
+from .._record._histogram import bucket_value
 from .._scheduler import Scheduler
 from ._prometheus import DEFAULT_BUCKETS_NS, SCRAPE_SWITCH_INTERVAL
 from ._snapshot import (
@@ -103,7 +103,7 @@ class _Feed:
         with self.lock:
             token = object()
             if SCRAPE_SWITCH_INTERVAL is not None:
-                _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
+                SWITCH_INTERVAL.hold(id(token), SCRAPE_SWITCH_INTERVAL)
             try:
                 snap = self.snap = take_snapshot(self.sched)
                 if not self.histograms:
@@ -119,7 +119,7 @@ class _Feed:
                 self.fed = fed  # removed tasks are forgotten
             finally:
                 if SCRAPE_SWITCH_INTERVAL is not None:
-                    _SWITCH.release(id(token))
+                    SWITCH_INTERVAL.release(id(token))
             return snap
 
     @staticmethod
@@ -132,7 +132,7 @@ class _Feed:
         for key, n in counts.items():
             grew = n - before.get(key, 0) if before else n
             if grew > 0:
-                value = max(_bucket_value(key), 0) / 1e9
+                value = max(bucket_value(key), 0) / 1e9
                 for _ in range(grew):
                     record(value, attributes)
 

@@ -32,7 +32,7 @@ from itertools import repeat
 from typing import Any, ClassVar
 
 from .._exceptions import ConfigurationError, SignatureError
-from .._isolation._thread import _SWITCH
+from .._isolation._thread import SWITCH_INTERVAL
 from .._scheduler import Scheduler
 from ._delta import FIT as _FIT
 from ._delta import SERIES as _SERIES
@@ -404,7 +404,7 @@ class PrometheusCollector:
         """
         token = object()
         if SCRAPE_SWITCH_INTERVAL is not None:
-            _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
+            SWITCH_INTERVAL.hold(id(token), SCRAPE_SWITCH_INTERVAL)
         try:
             with self._render_lock:  # concurrent scrapes share the state
                 try:
@@ -417,7 +417,7 @@ class PrometheusCollector:
                     raise
         finally:
             if SCRAPE_SWITCH_INTERVAL is not None:
-                _SWITCH.release(id(token))
+                SWITCH_INTERVAL.release(id(token))
 
     def _forget(self) -> None:
         self._memory = {}  # a new object: a late slice of a given-up capture writes the old
@@ -531,7 +531,7 @@ class PrometheusCollector:
         """
         token = object()
         if SCRAPE_SWITCH_INTERVAL is not None:
-            _SWITCH.hold(id(token), SCRAPE_SWITCH_INTERVAL)
+            SWITCH_INTERVAL.hold(id(token), SCRAPE_SWITCH_INTERVAL)
         paused = GC_PAUSE
         if paused:
             _GC_PAUSE.hold()
@@ -551,7 +551,7 @@ class PrometheusCollector:
             if paused:
                 _GC_PAUSE.release()
             if SCRAPE_SWITCH_INTERVAL is not None:
-                _SWITCH.release(id(token))
+                SWITCH_INTERVAL.release(id(token))
 
     def _capture(self) -> tuple[Snapshot, list[Capture], array[int]]:
         """The loop's part of a scrape (``_delta.capture`` of each task, in slices)."""

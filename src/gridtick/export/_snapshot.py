@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Any
 
 from .._core._dispatch import in_loop_thread
 from .._modes import SchedulerState
-from .._record._histogram import Histogram, _bucket_value, _key_and_upper
+from .._record._histogram import Histogram, bucket_value, key_and_upper
 from .._record._stats import LinearFit
 
 if TYPE_CHECKING:
@@ -466,7 +466,7 @@ class KeysAt(list[int]):
 
     def __init__(self, keys: list[int]) -> None:
         super().__init__(keys)
-        self.uppers = [_key_and_upper(_bucket_value(k))[1] for k in keys]
+        self.uppers = [key_and_upper(bucket_value(k))[1] for k in keys]
 
 
 _THRESHOLDS: dict[tuple[int, ...], KeysAt] = {}
@@ -488,8 +488,8 @@ def thresholds(bounds_ns: Sequence[int]) -> KeysAt:
         return found
     keys = []
     for bound in key:
-        k, _ = _key_and_upper(bound)
-        keys.append(k if _bucket_value(k) <= bound else k - 1)
+        k, _ = key_and_upper(bound)
+        keys.append(k if bucket_value(k) <= bound else k - 1)
     out = KeysAt(keys)
     with _THRESHOLDS_LOCK:
         if len(_THRESHOLDS) > 4096:  # many periods came and went: start again

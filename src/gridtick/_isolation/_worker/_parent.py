@@ -52,7 +52,7 @@ from ..._runner import loop_factory
 from ..._scheduler import SchedulerState
 from ..._units import to_ns
 from ..._wake._realtime import RealtimeSettings
-from .._thread import _set_done
+from .._thread import set_done
 from ._stream import StreamMirror
 from ._supervisor import Supervisor, set_result
 
@@ -400,7 +400,7 @@ async def _wait(future: concurrent.futures.Future[None]) -> None:
 
     def done(_: object) -> None:
         with contextlib.suppress(RuntimeError):  # that loop is closed: nobody waits
-            loop.call_soon_threadsafe(_set_done, relay)
+            loop.call_soon_threadsafe(set_done, relay)
 
     future.add_done_callback(done)
     await relay
