@@ -11,7 +11,7 @@ what it holds (``docs/architecture.md`` has the picture):
 * ``_core._clock_steps.ClockSteps``: the realtime timebase's clock steps (or None);
 * ``_wake._lead.LeadState``: the precision wake's lead (or None).
 
-Three layers of the class itself remain, one file each: ``_core._lifecycle.StartStop``
+Three layers of the class itself remain, one file each: ``_core._lifecycle.Lifecycle``
 (what ``run`` arms before the first tick and undoes after it), ``_core._live.LiveSet``
 (changes applied on the loop between passes) and ``_core._dispatch.Dispatcher`` (the
 dispatch pass, with the state it owns).
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from ._core._clock_steps import ClockSteps
 from ._core._dispatch import Group, in_loop_thread, no_wake, use_body
 from ._core._eager import StandIn
-from ._core._lifecycle import StartStop
+from ._core._lifecycle import Lifecycle
 from ._core._live import Future
 from ._core._registration import Registry, resolve_trigger
 from ._core._task import Task, resolve_fault_options, resolve_period
@@ -57,7 +57,7 @@ __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-class Scheduler(StartStop):
+class Scheduler(Lifecycle):
     """Runs cyclic and event tasks in the running asyncio (or uvloop) event loop.
 
     Options (all keyword-only):

@@ -2,7 +2,7 @@
 
 A block of whole lines becomes one JSON array (each newline followed by a
 comma, so a line holding two values, a value over two lines or a blank line
-cannot decode), decoded in C into ``Cycle`` structs (only the fields the audit
+cannot decode), decoded in C into ``CycleEvent`` structs (only the fields the audit
 reads, each with the type ``_logschema`` requires) or, for the other gridtick
 events, structs of the fields their handlers read. A block that does not
 decode as a whole (a line of another library, a blank line, bad JSON, a wrong
@@ -23,13 +23,13 @@ import msgspec
 from ._logacc import CycleAcc
 from ._logschema import OPTIONAL, SPECS, Where
 
-__all__ = ["Cycle", "scan_block"]
+__all__ = ["CycleEvent", "scan_block"]
 
 _I64 = Annotated[int, msgspec.Meta(ge=-(1 << 63), le=(1 << 63) - 1)]
 _COUNT = Annotated[int, msgspec.Meta(ge=0, le=(1 << 63) - 1)]
 
 
-class Cycle(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
+class CycleEvent(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
     """A ``cycle`` event's fields (``_logschema.SPECS["cycle"]``, plus ``host``)."""
 
     scheduler: str
@@ -77,7 +77,7 @@ def _rare(event: str) -> type[msgspec.Struct]:
 
 
 _RARE: Final = tuple(_rare(event) for event in SPECS if event != "cycle")
-_ITEM: Any = Union[(Cycle, *_RARE, None)]
+_ITEM: Any = Union[(CycleEvent, *_RARE, None)]
 _DECODER: Final = msgspec.json.Decoder(list[_ITEM])
 _UNSET: Final = msgspec.UNSET
 _CYCLE_NAMES: Final = [name for name, _ in SPECS["cycle"]]
@@ -93,15 +93,15 @@ def as_dict(obj: msgspec.Struct) -> dict[str, Any]:
     return out
 
 
-def cycle_dict(c: Cycle) -> dict[str, Any]:
-    """A ``Cycle`` as the stdlib decoder gives it (for the full checks)."""
+def cycle_dict(c: CycleEvent) -> dict[str, Any]:
+    """A ``CycleEvent`` as the stdlib decoder gives it (for the full checks)."""
     out = {name: getattr(c, name) for name in _CYCLE_NAMES}
     out["event"] = "cycle"
     return out
 
 
 Rare = Callable[[Any, dict[str, Any], Where, bool], None]
-Break = Callable[[Any, tuple[str, int, str, str], Cycle, Where, bool], CycleAcc]
+Break = Callable[[Any, tuple[str, int, str, str], CycleEvent, Where, bool], CycleAcc]
 Lines = Callable[[Any, list[bytes], str, int, bool], int]
 
 _LINE_DECODER: Final = msgspec.json.Decoder(_ITEM)
@@ -180,7 +180,7 @@ def _rows(
     # Forgotten at any event that may change ``part.current``.
     seen: dict[str, tuple[CycleAcc, int, str, str]] = {}
     for i, c in enumerate(objs, lineno + 1):
-        if c.__class__ is Cycle:
+        if c.__class__ is CycleEvent:
             e = seen.get(c.task)
             if e is not None and e[1] == c.pid and e[2] == c.scheduler and e[3] == c.host:
                 t = e[0]

@@ -53,7 +53,7 @@ from ._logacc import (
     LiveAcc,
     NeedSequential,
 )
-from ._logfast import Cycle, cycle_dict, scan_block
+from ._logfast import CycleEvent, cycle_dict, scan_block
 from ._logpart import HANDLERS, Name, Partial, new_cycles
 from ._logschema import (
     CYCLE_FIELDS,
@@ -243,7 +243,7 @@ def _rare(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     HANDLERS[obj["event"]](part, obj, at, plot)
 
 
-def _first(part: Partial, name: Name, c: Cycle, at: Where, plot: bool) -> CycleAcc:
+def _first(part: Partial, name: Name, c: CycleEvent, at: Where, plot: bool) -> CycleAcc:
     """A record of the fast path that is a task's first or breaks its continuity."""
     obj = cycle_dict(c)
     checked("cycle", obj, *at)

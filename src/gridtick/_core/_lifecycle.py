@@ -24,10 +24,10 @@ from .._wake._timer import NEVER_NS
 from ._dispatch import Group
 from ._live import LiveSet
 
-__all__ = ["StartStop"]
+__all__ = ["Lifecycle"]
 
 
-class StartStop(LiveSet):
+class Lifecycle(LiveSet):
     """The scheduler's start-up and shut-down (see the module docstring)."""
 
     _default_clock: bool  # no clock injected: the selector can be probed on ours
