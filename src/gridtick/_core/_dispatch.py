@@ -431,7 +431,7 @@ class Dispatcher:
         planned = None  # the grid, if this is the phase it announced
         if upcoming is not None and upcoming[0] <= now < upcoming[1]:
             # Most wakes: the runs start first and the grid is updated after them,
-            # off the wake-to-start path (see _grid).
+            # off the wake-to-start path (see _due._grid).
             planned = grid
             start, _, members, skipped = upcoming
             late_by, nominal = now - start, start

@@ -98,7 +98,7 @@ class Background:
         callbacks get their turn in between). A piece starts only while the next grid
         slot is at least a fold budget away: the room is the scheduler's own
         (``_idle_ns``), so a piece never starts with a tick overdue either. Without room
-        the fold is held as any background work is (``_yield_to_grid``) until the next
+        the fold is held as any background work is (``yield_to_grid``) until the next
         wake has started its runs; that wake's piece goes whatever the room, so folding
         keeps pace with a task set that leaves little of it.
         """
@@ -176,7 +176,7 @@ class Background:
 
     @loop_callback
     def run_postponed(self) -> None:
-        """Run the background work held by ``_yield_to_grid``, in order."""
+        """Run the background work held by ``yield_to_grid``, in order."""
         jobs, self.postponed = self.postponed, []
         for job, args in jobs:
             job(*args)

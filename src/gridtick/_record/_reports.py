@@ -22,7 +22,7 @@ __all__ = ["Account", "TelemetryReports", "account_stats"]
 
 class Account(Protocol):
     """What ``TaskStats`` is made of: a task's telemetry, folded, or a copy of it (a
-    Worker's statistics stream keeps one in the parent, ``_worker_stream``)."""
+    Worker's statistics stream keeps one in the parent, ``_worker._stream``)."""
 
     __slots__ = ()
 

@@ -165,7 +165,7 @@ class TaskTelemetry(TelemetryReports):
         self.w_split = [0, 0, 0, 0]  # the window's runs and sums
         self.tap: list[tuple[Any, ...]] | None = None
         """Every change to the histograms, the fit and the drift blocks since it was set,
-        in order (a Worker's statistics stream, ``_worker_stream``); ``None``: not kept."""
+        in order (a Worker's statistics stream, ``_worker._stream``); ``None``: not kept."""
 
     def push(self, start_ns: int, end_ns: int) -> None:
         """Buffer an ordinary run of an anchored cyclic task.

@@ -16,7 +16,7 @@ Messages on *status* (pickled tuples):
 
 * ``("started", pid, stats)``: dispatching; the first statistics snapshot.
 * ``("rows", taken_ns, rows)``: every ``stats_interval`` while running, what changed
-  in each task's account (``_worker_stream``: the parent keeps the account).
+  in each task's account (``_worker._stream``: the parent keeps the account).
 * ``("log", level, event_dict)``: one structlog event (exceptions rendered
   to text, values that do not pickle sent as their ``repr``).
 * ``("failed", kind, message, traceback_text)``: ``kind`` is the family of
@@ -33,7 +33,7 @@ objects costs several times more.
 
 On *control*: ``("stop",)``, and ``("call", call_id, op, args)`` (a live change,
 answered on *status* with ``("reply", call_id, ok, value)``; see
-``_worker_live``). End of file on it means the parent is gone (the watchdog
+``_worker._live``). End of file on it means the parent is gone (the watchdog
 beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
 
 Two things the child does for its grid, found by tracing a loaded worker
@@ -376,7 +376,7 @@ async def _stream(
 ) -> None:
     """Send the statistics stream's rows every ``interval`` s, counting its CPU time in ``cpu``.
 
-    A message is one row per task (``_worker_stream.take_row``, or ``take``): what
+    A message is one row per task (``_worker._stream.take_row``, or ``take``): what
     changed in its account since the last one. The rows are taken in slices of
     ``_SLICE_NS`` with a loop pass between them, so a scheduler with many tasks is
     never blocked for long; the interval stretches so that the stream stays within

@@ -7,7 +7,7 @@ travels as a *call* by name (``pause``, ``resume``, ``reschedule``,
 (``add_cyclic("package.module:body")``, or a factory
 ``make(image, **kwargs)`` that returns the body, with ``factory=True``).
 
-Wire (pickled tuples, on the pipes of ``_worker_child``):
+Wire (pickled tuples, on the pipes of ``_worker._child``):
 
 * control, parent -> child: ``("call", call_id, op, args)``;
 * status, child -> parent: ``("reply", call_id, True, value)`` once the change
