@@ -131,7 +131,14 @@ class Lifecycle(LiveSet):
             base_period_ns=self._base_ns,
             tasks=len(tasks),
             loop=type(loop).__module__.split(".")[0],
+            **(
+                {}
+                if self._replica is None
+                else {"replica": self._replica.member, "replica_set": self._replica.group}
+            ),
         )
+        if self._replica is not None:  # renewals, membership, grants: in the background
+            self._replica.start(loop)
 
     async def _shutdown(self, cancelled: bool) -> None:
         if self._state is SchedulerState.RUNNING:
@@ -148,6 +155,8 @@ class Lifecycle(LiveSet):
                 if late:
                     await asyncio.wait(late, timeout=max(self._stop_timeout, 0.1))
                 await asyncio.sleep(0)  # let their done callbacks close the barriers
+            if self._replica is not None:  # after the last runs: release with their slots
+                await self._replica.stop()
         finally:
             for task in tasks:  # overrun watches still armed (runs are done now)
                 if task.cancel_handle is not None:
