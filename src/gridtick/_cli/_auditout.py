@@ -161,7 +161,7 @@ def stall_lines(scanned: Partial, reports: Sequence[TaskReport]) -> list[str]:
             continue
         where = f"pid {pid}" + (f", host {host}" if host else "")
         whose = (
-            "whose not measured (no wake split: uvloop, or a log before 0.2)"
+            "not split into the host's and the loop's (uvloop, or a log before 0.2)"
             if host_stalls is None
             else f"{host_stalls} the host's, {stalls - host_stalls} the loop's"
         )
@@ -338,8 +338,11 @@ def _to_us(values: Sequence[int]) -> list[float]:
 def write_json(target: str, doc: dict[str, Any]) -> None:
     text = json.dumps(doc, indent=2) + "\n"
     if target == "-":
-        sys.stdout.write(text)
-        sys.stdout.flush()
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except BrokenPipeError:  # the reader left: the verdict stands, like the table's
+            _fit.drop_output(sys.stdout)
         return
     try:
         Path(target).write_text(text, encoding="utf-8")
