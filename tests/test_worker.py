@@ -440,7 +440,7 @@ async def test_cancelled_start_leaves_nothing_running() -> None:
     with pytest.raises(asyncio.TimeoutError):
         await asyncio.wait_for(worker.start(), 0.5)
     for _ in range(100):
-        if worker._done.done():
+        if worker._supervisor.done.done():
             break
         await asyncio.sleep(0.02)
     nothing_left()
@@ -488,7 +488,7 @@ class Null:
     debug = info = warning = error = critical = _drop
 if __name__ == "__main__":
     worker = gridtick.Worker({target!r}, logger=Null())
-    worker._death_signal = {death_signal}
+    worker._supervisor.death_signal = {death_signal}
     worker.start_sync()
     print(worker.pid, flush=True)
     time.sleep(60)

@@ -185,7 +185,7 @@ async def test_unanswered_call_times_out_and_a_call_pending_at_the_end_fails() -
         with pytest.raises(SchedulerStateError, match=r"has 64 calls unanswered"):
             await worker.resume("u")
         image.inputs.write(go=True)  # the loop runs again; the late answers are dropped
-        await wait_until(lambda: worker._unanswered == 0)
+        await wait_until(lambda: worker._calls.unanswered == 0)
         await worker.resume("u")
         image.inputs.write(go=False)  # blocked again from t's next run
         await wait_until(lambda: image.outputs.snapshot().holding)

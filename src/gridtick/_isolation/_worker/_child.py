@@ -32,8 +32,8 @@ form (tuples of the fields, ``encode_stats``): building and pickling the frozen
 objects costs several times more.
 
 On *control*: ``("stop",)``, and ``("call", call_id, op, args)`` (a live change,
-answered on *status* with ``("reply", call_id, ok, value)``; see
-``_worker._live``). End of file on it means the parent is gone (the watchdog
+answered on *status* with ``("reply", call_id, ok, value)``; see ``_worker._calls``
+and ``_worker._answer``). End of file on it means the parent is gone (the watchdog
 beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
 
 Two things the child does for its grid, found by tracing a loaded worker
@@ -282,7 +282,7 @@ async def _serve(
     cpu: list[int],
 ) -> None:
     from .._thread import start_dispatch
-    from ._live import answer_call
+    from ._answer import answer_call
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)

@@ -6,7 +6,9 @@ child process has its own interpreter: only the kernel's scheduler stands
 between its timer and its tasks, and ``priority=`` (SCHED_FIFO) puts it first.
 
 The parent side is one *supervisor* thread per worker
-(``gridtick._isolation._worker._supervisor``). It starts the child
+(``_worker._supervisor.Supervisor``, which ``Worker`` holds: the façade
+validates the arguments and delegates; the live calls are
+``_worker._calls.LiveCalls``, the statistics ``_worker._stream.StreamMirror``). It starts the child
 (the ``spawn`` method: a fresh interpreter, never a copy of a parent that has
 an event loop and threads), reads the child's status pipe (statistics
 snapshots, forwarded structlog events, the start-up and final outcome), reaps
@@ -27,38 +29,27 @@ so one ``gridtick audit`` keeps the processes apart), and the parent's
 from __future__ import annotations
 
 import asyncio
-import atexit
 import concurrent.futures
 import contextlib
-import multiprocessing
-import multiprocessing.connection
+import os
 import pickle
-import re
-import threading
 from collections.abc import Iterable, Mapping
 from types import TracebackType
 from typing import Any, Literal
 
-import structlog
-
-from ..._exceptions import (
-    ConfigurationError,
-    GridtickError,
-    SchedulerStateError,
-    WorkerFailedError,
-)
+from ..._exceptions import ConfigurationError, GridtickError, WorkerFailedError
 from ..._record._stats import TaskStats
 from ..._runner import loop_factory
 from ..._scheduler import SchedulerState
 from ..._units import to_ns
 from ..._wake._realtime import RealtimeSettings
 from .._thread import set_done
+from ._calls import TARGET, add_args, check_name, lattice_args
+from ._child import ChildConfig
 from ._stream import StreamMirror
-from ._supervisor import Supervisor, set_result
+from ._supervisor import RestartPolicy, Supervisor
 
 __all__ = ["Worker"]
-
-_TARGET = re.compile(r"^[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*$")
 
 
 def _pickled(value: object, argument: str) -> bytes:
@@ -77,7 +68,11 @@ def _seconds(value: object, argument: str) -> float:
     return to_ns(value, argument) / 1e9
 
 
-class Worker(Supervisor):
+def _kill_after(timeout: object) -> float | None:
+    return None if timeout is None else _seconds(timeout, "timeout")
+
+
+class Worker:
     """A scheduler built and run in a child process, supervised from this one.
 
     ``target`` is an import path ``"package.module:build"``; in the child,
@@ -107,7 +102,7 @@ class Worker(Supervisor):
     Live changes name the child's tasks (a task body cannot cross the process
     boundary; ``add_cyclic`` takes an import path): the child's scheduler
     applies them and answers, and what it refuses is raised here as the same
-    exception, with nothing changed (see ``gridtick._isolation._worker._live``).
+    exception, with nothing changed (see ``gridtick._isolation._worker._calls``).
 
     The child configures structlog to forward its events; a ``build`` that
     calls ``structlog.configure()`` itself, or gives its scheduler a logger of
@@ -136,7 +131,7 @@ class Worker(Supervisor):
         stop_timeout: object = 5.0,
         control_timeout: object = 5.0,
     ) -> None:
-        if not isinstance(target, str) or not _TARGET.match(target):
+        if not isinstance(target, str) or not TARGET.match(target):
             raise ConfigurationError(
                 f"`target` must be an import path 'package.module:callable' (got {target!r})"
             )
@@ -150,71 +145,67 @@ class Worker(Supervisor):
             raise ConfigurationError(f"`name` must be a non-empty str (got {name!r})")
         if kwargs is not None and not isinstance(kwargs, Mapping):
             raise ConfigurationError(f"`kwargs` must be a mapping or None (got {kwargs!r})")
-        settings = RealtimeSettings(None, priority, cpus)  # validated here, applied there
+        RealtimeSettings(None, priority, cpus)  # validated here, applied there
         loop_factory(loop)  # an unknown loop, or uvloop missing, is refused here
         self.target = target
         self.name = name or target
         self.image = image
-        self._priority = priority
-        self._cpus = None if cpus is None else tuple(sorted({int(c) for c in cpus}))
-        self._restart = restart
-        self._max_restarts = max_restarts
-        self._backoff = _seconds(backoff, "backoff")
-        self._max_backoff = _seconds(max_backoff, "max_backoff")
-        self._loop = loop
-        self._duration_ns = None if duration is None else to_ns(duration, "duration")
-        self._stats_ns = (
-            None if stats_interval is None else to_ns(stats_interval, "stats_interval")
+        policy = RestartPolicy(
+            restart,
+            max_restarts,
+            _seconds(backoff, "backoff"),
+            _seconds(max_backoff, "max_backoff"),
         )
-        self._start_timeout = _seconds(start_timeout, "start_timeout")
-        self._stop_timeout = _seconds(stop_timeout, "stop_timeout")
-        self._control_timeout = _seconds(control_timeout, "control_timeout")
-        self._image_bytes = _pickled(image, "image")
-        self._kwargs_bytes = _pickled(dict(kwargs or {}), "kwargs")
-        del settings
-        self._logger = logger
-        self._log: Any = None
-        self._death_signal = True  # tests turn it off to see the pipe watchdog alone
-
-        self._lock = threading.Lock()
-        self._state = SchedulerState.CREATED
-        self._begun = False
-        self._thread: threading.Thread | None = None
-        self._proc: Any = None
-        self._control: multiprocessing.connection.Connection | None = None
-        self._stop_requested = False
-        self._stop_event = threading.Event()
-        self._kill_after = self._stop_timeout
-        self._started: concurrent.futures.Future[None] = concurrent.futures.Future()
-        self._done: concurrent.futures.Future[None] = concurrent.futures.Future()
-        self._failed: WorkerFailedError | None = None
+        duration_ns = None if duration is None else to_ns(duration, "duration")
+        stats_ns = None if stats_interval is None else to_ns(stats_interval, "stats_interval")
+        timeouts = {
+            "start_timeout": _seconds(start_timeout, "start_timeout"),
+            "stop_timeout": _seconds(stop_timeout, "stop_timeout"),
+            "control_timeout": _seconds(control_timeout, "control_timeout"),
+        }
+        config = ChildConfig(
+            name=self.name,
+            target=target,
+            image=_pickled(image, "image"),
+            kwargs=_pickled(dict(kwargs or {}), "kwargs"),
+            priority=priority,
+            cpus=None if cpus is None else tuple(sorted({int(c) for c in cpus})),
+            loop=loop,
+            duration_ns=duration_ns,
+            stats_interval_ns=stats_ns,
+            parent_pid=os.getpid(),
+        )
         self._stream = StreamMirror()
-        self._pid: int | None = None
-        self._restarts = 0
-        self._backoff_ns = 0
-        self._init_calls()
+        self._supervisor = Supervisor(
+            config,
+            policy,
+            logger=logger,
+            stream=self._stream,
+            **timeouts,
+        )
+        self._calls = self._supervisor.calls
 
     # ------------------------------------------------------------------ state
 
     @property
     def state(self) -> SchedulerState:
         """created -> running -> stopping -> closed (or failed)."""
-        return self._state
+        return self._supervisor.state
 
     @property
     def pid(self) -> int | None:
         """The current (or last) child's process id."""
-        return self._pid
+        return self._supervisor.pid
 
     @property
     def restarts(self) -> int:
         """How many times the child was started again after a failure."""
-        return self._restarts
+        return self._supervisor.restarts
 
     @property
     def failed(self) -> WorkerFailedError | None:
         """The failure that ended the worker, once it has (``None`` otherwise)."""
-        return self._failed
+        return self._supervisor.failed
 
     def stats(self) -> dict[str, TaskStats]:
         """The child's latest statistics snapshot, by task name (``{}`` before the start).
@@ -230,28 +221,9 @@ class Worker(Supervisor):
         return self._stream.ns
 
     def __repr__(self) -> str:
-        return (
-            f"<Worker {self.name!r} {self._state.value} pid={self._pid} restarts={self._restarts}>"
-        )
+        return f"<Worker {self.name!r} {self.state.value} pid={self.pid} restarts={self.restarts}>"
 
-    # ------------------------------------------------------------------ control
-
-    def _begin(self) -> concurrent.futures.Future[None]:
-        with self._lock:
-            if self._begun:
-                raise SchedulerStateError(
-                    f"start() needs a worker that has not started yet (state is "
-                    f"{self._state.value}); a worker runs once, create a new one"
-                )
-            self._begun = True
-        self._log = self._logger if self._logger is not None else structlog.get_logger("gridtick")
-        thread = threading.Thread(
-            target=self._supervise, name=f"gridtick-worker:{self.name}", daemon=True
-        )
-        self._thread = thread
-        atexit.register(self._at_exit)
-        thread.start()
-        return self._started
+    # ------------------------------------------------------------------ start, stop, wait
 
     async def start(self) -> None:
         """Start the child; return once its scheduler dispatches.
@@ -262,35 +234,25 @@ class Worker(Supervisor):
         ``RealtimeError`` (priority or CPUs refused), ``WorkerFailedError``
         (the build raised, or the child died), with the child's traceback.
         """
-        started = self._begin()
+        started = self._supervisor.begin()
         try:
             await _wait(started)
         except asyncio.CancelledError:
-            self._request_stop(None)
+            self._supervisor.request_stop(None)
             raise
         except BaseException:
-            self._join_thread()
+            self._supervisor.join()
             raise
 
     def start_sync(self) -> None:
         """``start()`` for a plain thread (blocks until the child dispatches)."""
-        started = self._begin()
+        started = self._supervisor.begin()
         try:
             started.result()
         except BaseException:
-            self._request_stop(None)
-            self._join_thread()
+            self._supervisor.request_stop(None)
+            self._supervisor.join()
             raise
-
-    def _request_stop(self, timeout: object) -> None:
-        with self._lock:
-            if timeout is not None:
-                self._kill_after = _seconds(timeout, "timeout")
-            self._stop_requested = True
-            if self._state is SchedulerState.RUNNING:
-                self._state = SchedulerState.STOPPING
-            self._stop_event.set()
-            self._send_stop()
 
     async def stop(self, timeout: object = None) -> None:
         """Stop the child and wait for it to end; raise ``WorkerFailedError`` if it failed.
@@ -298,65 +260,146 @@ class Worker(Supervisor):
         ``timeout`` (default ``stop_timeout``): seconds before a child that does
         not stop is killed. Idempotent; a worker never started is just closed.
         """
-        if not self._stop_unstarted():
-            self._request_stop(timeout)
-            await _wait(self._done)
-            self._join_thread()
-        self._raise_failure()
+        supervisor = self._supervisor
+        if not supervisor.close_unstarted():
+            supervisor.request_stop(_kill_after(timeout))
+            await _wait(supervisor.done)
+            supervisor.join()
+        supervisor.raise_failure()
 
     def stop_sync(self, timeout: object = None) -> None:
         """``stop()`` for a plain thread."""
-        if not self._stop_unstarted():
-            self._request_stop(timeout)
-            self._done.result()
-            self._join_thread()
-        self._raise_failure()
+        supervisor = self._supervisor
+        if not supervisor.close_unstarted():
+            supervisor.request_stop(_kill_after(timeout))
+            supervisor.done.result()
+            supervisor.join()
+        supervisor.raise_failure()
 
     async def wait(self) -> None:
         """Wait for the worker to end by itself (its ``duration``, or a failure)."""
-        self._check_begun("wait")
-        await _wait(self._done)
-        self._join_thread()
-        self._raise_failure()
+        supervisor = self._supervisor
+        supervisor.check_begun("wait")
+        await _wait(supervisor.done)
+        supervisor.join()
+        supervisor.raise_failure()
 
     def wait_sync(self, timeout: float | None = None) -> None:
         """``wait()`` for a plain thread; ``TimeoutError`` if still running after ``timeout``."""
-        self._check_begun("wait_sync")
+        supervisor = self._supervisor
+        supervisor.check_begun("wait_sync")
         try:
-            self._done.result(timeout)
+            supervisor.done.result(timeout)
         except concurrent.futures.TimeoutError:
             raise TimeoutError(
                 f"worker {self.name!r} still running after wait_sync(timeout={timeout})"
             ) from None
-        self._join_thread()
-        self._raise_failure()
+        supervisor.join()
+        supervisor.raise_failure()
 
-    def _stop_unstarted(self) -> bool:
-        with self._lock:
-            if self._begun:
-                return False
-            self._begun = True
-            self._state = SchedulerState.CLOSED
-            set_result(self._started)
-            set_result(self._done)
-            return True
+    # ------------------------------------------------------------------ live changes
 
-    def _check_begun(self, method: str) -> None:
-        if not self._begun:
-            raise SchedulerStateError(f"{method}() needs a started worker (state is created)")
+    async def pause(self, name: str, *, timeout: object = None) -> None:
+        """Pause the child's task ``name`` (a no-op if paused); see ``Scheduler.pause``."""
+        await self._calls.ask("pause", (check_name(name),), timeout)
 
-    def _raise_failure(self) -> None:
-        if self._failed is not None:
-            raise self._failed
+    def pause_sync(self, name: str, *, timeout: object = None) -> None:
+        """``pause()`` for a plain thread."""
+        self._calls.ask_sync("pause", (check_name(name),), timeout)
 
-    def _join_thread(self) -> None:
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            thread.join()
+    async def resume(self, name: str, *, timeout: object = None) -> None:
+        """Resume the child's task ``name`` at its next slot; see ``Scheduler.resume``."""
+        await self._calls.ask("resume", (check_name(name),), timeout)
 
-    def _at_exit(self) -> None:
-        with contextlib.suppress(BaseException):
-            self.stop_sync()
+    def resume_sync(self, name: str, *, timeout: object = None) -> None:
+        """``resume()`` for a plain thread."""
+        self._calls.ask_sync("resume", (check_name(name),), timeout)
+
+    async def reschedule(
+        self,
+        name: str,
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+        timeout: object = None,
+    ) -> None:
+        """Move the child's task to a new lattice; see ``Scheduler.reschedule``."""
+        args = (check_name(name), lattice_args(period, period_ns, offset, offset_ns))
+        await self._calls.ask("reschedule", args, timeout)
+
+    def reschedule_sync(
+        self,
+        name: str,
+        *,
+        period: object = None,
+        period_ns: int | None = None,
+        offset: object = None,
+        offset_ns: int | None = None,
+        timeout: object = None,
+    ) -> None:
+        """``reschedule()`` for a plain thread."""
+        args = (check_name(name), lattice_args(period, period_ns, offset, offset_ns))
+        self._calls.ask_sync("reschedule", args, timeout)
+
+    async def remove(
+        self, name: str, *, cancel: bool = False, timeout: object = None
+    ) -> TaskStats:
+        """Remove the child's task; return its final ``TaskStats`` (see ``Scheduler.remove``).
+
+        Returns once its run in flight (if any) is done, or cancelled with ``cancel=True``.
+        """
+        args = (check_name(name), bool(cancel))
+        stats: TaskStats = await self._calls.ask("remove", args, timeout)
+        return stats
+
+    def remove_sync(self, name: str, *, cancel: bool = False, timeout: object = None) -> TaskStats:
+        """``remove()`` for a plain thread."""
+        stats: TaskStats = self._calls.ask_sync(
+            "remove", (check_name(name), bool(cancel)), timeout
+        )
+        return stats
+
+    async def add_cyclic(
+        self,
+        target: str,
+        *,
+        factory: bool = False,
+        kwargs: Mapping[str, Any] | None = None,
+        timeout: object = None,
+        **options: Any,
+    ) -> str:
+        """Add a cyclic task to the child's running scheduler; return its name.
+
+        ``target`` is an import path ``"package.module:body"`` resolved in the
+        child: the task's body itself, or with ``factory=True`` a callable
+        ``make(image, **kwargs)`` that returns the body (so it can hold the
+        image and its parameters). ``options`` are ``Scheduler.add_cyclic``'s
+        (``period``, ``offset``, ``name``, ``group``, ``budget``, ...; an
+        ``on_fault`` policy by name). The child validates them as its scheduler
+        does; a refusal is raised here, and nothing was added. A module not yet
+        imported in the child is imported in its loop (import it in the build
+        to keep that off the grid).
+        """
+        args = add_args(target, factory, kwargs, options)
+        name: str = await self._calls.ask("add_cyclic", args, timeout)
+        return name
+
+    def add_cyclic_sync(
+        self,
+        target: str,
+        *,
+        factory: bool = False,
+        kwargs: Mapping[str, Any] | None = None,
+        timeout: object = None,
+        **options: Any,
+    ) -> str:
+        """``add_cyclic()`` for a plain thread."""
+        name: str = self._calls.ask_sync(
+            "add_cyclic", add_args(target, factory, kwargs, options), timeout
+        )
+        return name
 
     # ------------------------------------------------------------------ context managers
 

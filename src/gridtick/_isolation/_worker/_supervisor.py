@@ -8,8 +8,12 @@ zombie) and, with ``restart="on-failure"``, starts it again after a back-off.
 What it saw of one child is an ``_Outcome``; a failure becomes the exception
 that ``start()`` or ``stop()``/``wait()`` raises in the caller's thread.
 
-A mixin of ``Worker`` (``gridtick._isolation._worker._parent``): the state is the worker's, set up
-in ``Worker.__init__``; the public methods there hand requests to this thread.
+``Supervisor`` owns the worker's lifecycle: its state, its thread, the child
+process and its control pipe, the stop request, the outcome. The façade
+``Worker`` (``_worker._parent``) holds it and hands it requests (``begin``,
+``request_stop``); the live calls (``_worker._calls.LiveCalls``) send through
+``sending``, and their replies and the child's statistics rows are routed from
+here to the ``LiveCalls`` and the ``StreamMirror`` it is given.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import atexit
 import concurrent.futures
 import contextlib
+import dataclasses
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -25,8 +30,11 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Iterator
+from multiprocessing.connection import Connection
 from typing import Any
+
+import structlog
 
 from ..._exceptions import (
     ConfigurationError,
@@ -36,10 +44,11 @@ from ..._exceptions import (
 )
 from ..._modes import SchedulerState
 from ..._wake._realtime import RealtimeError
+from ._calls import LiveCalls
 from ._child import ChildConfig, child_main, decode_stats
-from ._live import LiveControl
+from ._stream import StreamMirror
 
-__all__ = ["Supervisor", "set_result"]
+__all__ = ["RestartPolicy", "Supervisor", "set_result"]
 
 _POLL_S = 0.1  # the supervisor's wake-up for deadlines (messages wake it at once)
 _START_ERRORS: dict[str, type[Exception]] = {
@@ -65,60 +74,162 @@ class _Outcome:
         self.cpu = (0, 0, 0)  # stats stream CPU ns, snapshots, CPU ns while dispatching
 
 
-class Supervisor(LiveControl):
-    """The supervisor thread's side of ``Worker`` (a mixin: the state is the worker's)."""
+@dataclasses.dataclass(frozen=True)
+class RestartPolicy:
+    """``restart``, ``max_restarts`` and the back-off (seconds) of a worker."""
 
-    target: str
-    image: object
-    _log: Any
-    _priority: int | None
-    _cpus: tuple[int, ...] | None
-    _restart: str
-    _max_restarts: int
-    _backoff: float
-    _max_backoff: float
-    _backoff_ns: int
-    _loop: str
-    _duration_ns: int | None
-    _stats_ns: int | None
-    _start_timeout: float
-    _stop_timeout: float
-    _kill_after: float
-    _image_bytes: bytes
-    _kwargs_bytes: bytes
-    _death_signal: bool
-    _proc: Any
-    _stop_requested: bool
-    _stop_event: threading.Event
-    _started: concurrent.futures.Future[None]
-    _done: concurrent.futures.Future[None]
-    _failed: WorkerFailedError | None
-    _pid: int | None
-    _restarts: int
-    _at_exit: Callable[[], None]
+    restart: str
+    max_restarts: int
+    backoff: float
+    max_backoff: float
+
+    def delay(self, restarts: int) -> float | None:
+        """Seconds before the next start after ``restarts`` restarts; ``None``: give up."""
+        if self.restart != "on-failure" or restarts >= self.max_restarts:
+            return None
+        return min(self.backoff * 2**restarts, self.max_backoff)
+
+
+class Supervisor:
+    """One worker's child process from start to reaping, and the thread that serves it."""
+
+    def __init__(
+        self,
+        config: ChildConfig,
+        policy: RestartPolicy,
+        *,
+        logger: Any,
+        start_timeout: float,
+        stop_timeout: float,
+        control_timeout: float,
+        stream: StreamMirror,
+    ) -> None:
+        self.name = config.name
+        self._config = config
+        self._policy = policy
+        self._logger = logger
+        self._log: Any = None
+        self._start_timeout = start_timeout
+        self._stop_timeout = stop_timeout
+        self._stream = stream
+        self.calls = LiveCalls(self.name, control_timeout, stream, self.sending)
+        self.death_signal = config.death_signal  # tests turn it off to see the pipe watchdog
+
+        self._lock = threading.Lock()
+        self.state = SchedulerState.CREATED
+        self._begun = False
+        self._thread: threading.Thread | None = None
+        self._control: Connection | None = None
+        self._stop_requested = False
+        self._stop_event = threading.Event()
+        self._kill_after = stop_timeout
+        self.started: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self.done: concurrent.futures.Future[None] = concurrent.futures.Future()
+        self.failed: WorkerFailedError | None = None
+        self.pid: int | None = None
+        self.restarts = 0
+        self._backoff_ns = 0
+
+    # ------------------------------------------------------------------ requests
+
+    def begin(self) -> concurrent.futures.Future[None]:
+        """Start the supervisor thread (once); the future resolves when the child dispatches."""
+        with self._lock:
+            if self._begun:
+                raise SchedulerStateError(
+                    f"start() needs a worker that has not started yet (state is "
+                    f"{self.state.value}); a worker runs once, create a new one"
+                )
+            self._begun = True
+        self._log = self._logger if self._logger is not None else structlog.get_logger("gridtick")
+        thread = threading.Thread(
+            target=self._supervise, name=f"gridtick-worker:{self.name}", daemon=True
+        )
+        self._thread = thread
+        atexit.register(self._at_exit)
+        thread.start()
+        return self.started
+
+    def request_stop(self, kill_after: float | None) -> None:
+        """Ask the child to stop; kill it ``kill_after`` s later (``None``: ``stop_timeout``)."""
+        with self._lock:
+            if kill_after is not None:
+                self._kill_after = kill_after
+            self._stop_requested = True
+            if self.state is SchedulerState.RUNNING:
+                self.state = SchedulerState.STOPPING
+            self._stop_event.set()
+            self._send_stop()
+
+    def close_unstarted(self) -> bool:
+        """Close a worker never started (and say so); ``False`` if it was started."""
+        with self._lock:
+            if self._begun:
+                return False
+            self._begun = True
+            self.state = SchedulerState.CLOSED
+            set_result(self.started)
+            set_result(self.done)
+            return True
+
+    def check_begun(self, method: str) -> None:
+        """Refuse ``method`` on a worker never started."""
+        if not self._begun:
+            raise SchedulerStateError(f"{method}() needs a started worker (state is created)")
+
+    def raise_failure(self) -> None:
+        """Raise the failure that ended the worker, if one did."""
+        if self.failed is not None:
+            raise self.failed
+
+    def join(self) -> None:
+        """Wait for the supervisor thread to end (not from that thread itself)."""
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join()
+
+    @contextlib.contextmanager
+    def sending(self, op: str) -> Iterator[Connection]:
+        """The running child's control pipe, under the lock; or refuse ``op``."""
+        with self._lock:
+            control = self._control
+            if self.state is not SchedulerState.RUNNING or control is None:
+                state = "restarting" if self.state is SchedulerState.RUNNING else self.state.value
+                raise SchedulerStateError(
+                    f"{op}() needs a running worker (worker {self.name!r} is {state})"
+                )
+            yield control
+
+    def _at_exit(self) -> None:
+        with contextlib.suppress(BaseException):
+            self.request_stop(None)
+            self.done.result()
+            self.join()
 
     def _send_stop(self) -> None:  # with the lock held
         if self._control is not None:
             with contextlib.suppress(OSError):
                 self._control.send(("stop",))
 
+    # ------------------------------------------------------------------ the thread
+
     def _supervise(self) -> None:
         try:
             while True:
                 outcome = self._run_child()
-                if not self._started.done():  # the first start failed: raise it from start()
+                if not self.started.done():  # the first start failed: raise it from start()
                     stopped = self._stop_requested and outcome.failure is None
-                    self._state = SchedulerState.CLOSED if stopped else SchedulerState.FAILED
-                    self._started.set_exception(self._start_error(outcome))
+                    self.state = SchedulerState.CLOSED if stopped else SchedulerState.FAILED
+                    self.started.set_exception(self._start_error(outcome))
                     return
                 if outcome.clean or (self._stop_requested and not outcome.failure):
-                    self._state = SchedulerState.CLOSED
+                    self.state = SchedulerState.CLOSED
                     self._event(
                         "info",
                         "worker_stopped",
                         worker_pid=outcome.pid,
                         exitcode=outcome.exitcode,
-                        restarts=self._restarts,
+                        restarts=self.restarts,
                         reason=outcome.killed or ("stopped" if outcome.clean else "killed"),
                         stats_stream_cpu_ns=outcome.cpu[0],
                         stats_snapshots=outcome.cpu[1],
@@ -132,51 +243,41 @@ class Supervisor(LiveControl):
                     worker_pid=outcome.pid,
                     exitcode=outcome.exitcode,
                     error=str(failure),
-                    restarts=self._restarts,
+                    restarts=self.restarts,
                     exception=failure.traceback,
                 )
-                if self._restart == "on-failure" and self._restarts < self._max_restarts:
-                    delay = min(self._backoff * 2**self._restarts, self._max_backoff)
+                delay = self._policy.delay(self.restarts)
+                if delay is not None:
                     self._backoff_ns = round(delay * 1e9)
                     if self._stop_event.wait(delay):  # asked to stop meanwhile
-                        self._state = SchedulerState.CLOSED
+                        self.state = SchedulerState.CLOSED
                         return
-                    self._restarts += 1
+                    self.restarts += 1
                     continue
-                if self._restart == "on-failure":
+                if self._policy.restart == "on-failure":
                     failure = WorkerFailedError(
-                        f"{failure} (gave up after {self._restarts} restarts)",
+                        f"{failure} (gave up after {self.restarts} restarts)",
                         traceback=failure.traceback,
                         exitcode=failure.exitcode,
                     )
-                self._failed = failure
-                self._state = SchedulerState.FAILED
+                self.failed = failure
+                self.state = SchedulerState.FAILED
                 return
         except BaseException as exc:  # a bug here must not leave callers waiting forever
-            self._failed = WorkerFailedError(f"worker {self.name!r} supervisor failed: {exc!r}")
-            self._state = SchedulerState.FAILED
-            if not self._started.done():
-                self._started.set_exception(self._failed)
+            self.failed = WorkerFailedError(f"worker {self.name!r} supervisor failed: {exc!r}")
+            self.state = SchedulerState.FAILED
+            if not self.started.done():
+                self.started.set_exception(self.failed)
         finally:
             atexit.unregister(self._at_exit)
-            set_result(self._started)
-            set_result(self._done)
+            set_result(self.started)
+            set_result(self.done)
 
     def _run_child(self) -> _Outcome:
         """Start one child, serve its pipe until it ends, reap it."""
         ctx = multiprocessing.get_context("spawn")
-        config = ChildConfig(
-            name=self.name,
-            target=self.target,
-            image=self._image_bytes,
-            kwargs=self._kwargs_bytes,
-            priority=self._priority,
-            cpus=self._cpus,
-            loop=self._loop,
-            duration_ns=self._duration_ns,
-            stats_interval_ns=self._stats_ns,
-            parent_pid=os.getpid(),
-            death_signal=self._death_signal,
+        config = dataclasses.replace(
+            self._config, parent_pid=os.getpid(), death_signal=self.death_signal
         )
         status_r, status_w = ctx.Pipe(duplex=False)
         control_r, control_w = ctx.Pipe(duplex=False)
@@ -196,13 +297,13 @@ class Supervisor(LiveControl):
         control_r.close()
         out.pid = proc.pid
         with self._lock:
-            self._proc, self._control = proc, control_w
+            self._control = control_w
         try:
             self._serve_pipe(proc, status_r, out)
         finally:
             with self._lock:
                 self._control = None
-            self._fail_calls(out.pid)
+            self.calls.fail_all(out.pid)
             control_w.close()
             status_r.close()
             proc.join(self._stop_timeout)
@@ -250,34 +351,34 @@ class Supervisor(LiveControl):
         elif kind == "rows":
             self._stream.apply(message[1], message[2])
         elif kind == "reply":
-            self._on_reply(message[1], message[2], message[3])
+            self.calls.answer(message[1], message[2], message[3])
         elif kind == "started":
             out.started = True
-            self._pid = message[1]
+            self.pid = message[1]
             self._stream.reset(time.monotonic_ns(), decode_stats(message[2]))
-            first = not self._started.done()
+            first = not self.started.done()
             with self._lock:
-                if self._state is SchedulerState.CREATED:
-                    self._state = SchedulerState.RUNNING
+                if self.state is SchedulerState.CREATED:
+                    self.state = SchedulerState.RUNNING
                 if self._stop_requested:
                     self._send_stop()
             if first:
                 self._event(
                     "info",
                     "worker_started",
-                    worker_pid=self._pid,
-                    target=self.target,
-                    priority=self._priority,
-                    cpus=list(self._cpus) if self._cpus is not None else None,
-                    loop=self._loop,
+                    worker_pid=self.pid,
+                    target=self._config.target,
+                    priority=self._config.priority,
+                    cpus=list(self._config.cpus) if self._config.cpus is not None else None,
+                    loop=self._config.loop,
                 )
-                set_result(self._started)
+                set_result(self.started)
             else:
                 self._event(
                     "warning",
                     "worker_restarted",
-                    worker_pid=self._pid,
-                    restarts=self._restarts,
+                    worker_pid=self.pid,
+                    restarts=self.restarts,
                     backoff_ns=self._backoff_ns,
                 )
         elif kind == "failed":
