@@ -42,6 +42,7 @@ from typing import Any
 
 __all__ = [
     "RUN_DONE",
+    "CurrentTaskStandIn",
     "StandIn",
     "continue_in_task",
     "enter_task",
@@ -53,7 +54,7 @@ __all__ = [
 _Coro = Coroutine[Any, Any, Any]
 
 
-class StandIn:
+class CurrentTaskStandIn:
     """The current task during a dispatch pass, for the synchronous part of each run.
 
     Before each run the dispatcher sets ``name`` to the task's and clears
@@ -103,6 +104,10 @@ class StandIn:
 
     def __repr__(self) -> str:
         return f"<gridtick eager run {self.name!r}>"
+
+
+StandIn = CurrentTaskStandIn
+"""The former name, still imported by the dispatch pass and the scheduler."""
 
 
 class _RunDone:
@@ -196,7 +201,7 @@ def continue_in_task(
     driver: Driver,
     yielded: Any,
     context: contextvars.Context,
-    stand_in: StandIn,
+    stand_in: CurrentTaskStandIn,
 ) -> asyncio.Task[Any]:
     """The rest of a run that suspended in its eager step, as a Task.
 

@@ -32,10 +32,12 @@ _DEFAULT_THROTTLE_NS = 10 * 1_000_000_000
 class EventLog:
     """Queue, throttle and window bookkeeping for one scheduler's events."""
 
-    def __init__(self, logger: Any, name: str, window_ns: int, tnow: Callable[[], int]) -> None:
+    def __init__(
+        self, logger: Any, name: str, window_ns: int, telemetry_now: Callable[[], int]
+    ) -> None:
         self._base = logger
         self._name = name
-        self._tnow = tnow
+        self._telemetry_now = telemetry_now  # the scheduler's telemetry clock (ns)
         self.window_ns = window_ns
         self.throttle_ns = window_ns or _DEFAULT_THROTTLE_NS
         self.log: Any = None
@@ -63,7 +65,7 @@ class EventLog:
         self.log = base.bind(scheduler=self._name, pid=os.getpid(), host=socket.gethostname())
         self._flush_soon = flush_soon
         if self.window_ns:
-            self.window_start_ns = self._tnow()
+            self.window_start_ns = self._telemetry_now()
             self.next_window_ns = self.window_start_ns + self.window_ns
 
     # -- queued events
@@ -106,7 +108,7 @@ class EventLog:
     # -- throttled anomalies
 
     def _throttled(self, key: tuple[str, str]) -> bool:
-        now = self._tnow()
+        now = self._telemetry_now()
         last = self._last_logged.get(key)
         if last is not None and now - last < self.throttle_ns:
             return True
@@ -159,7 +161,7 @@ class EventLog:
         worse = blocked_ns > self._worst_stall_ns
         if self._throttled(key) and not worse:
             return
-        self._last_logged[key] = self._tnow()
+        self._last_logged[key] = self._telemetry_now()
         self._worst_stall_ns = blocked_ns
         fields = {"blocked_ns": blocked_ns, "missed_ticks": missed_ticks, "stalls": stalls}
         if parts is not None:
@@ -191,7 +193,7 @@ class EventLog:
         once, queued behind the events already queued and written with them."""
         if not self.window_ns or self.log is None:
             return
-        window = telemetry.take_window(self.window_start_ns, self._tnow())
+        window = telemetry.take_window(self.window_start_ns, self._telemetry_now())
         if window is not None:
             wake = self.wake_fields() if self.wake_fields is not None else {}
             self.defer("info", "cycle_window", {"task": telemetry.name, **window, **wake})
@@ -222,7 +224,7 @@ class EventLog:
             self.flush()  # events queued before the windows come first
         todo = self._window_todo
         if not todo:
-            self._window_end_ns = self._tnow()
+            self._window_end_ns = self._telemetry_now()
             todo.extend(telemetries)
             self._wake_values = self.wake_fields() if self.wake_fields is not None else {}
         start, end = self.window_start_ns, self._window_end_ns
@@ -231,11 +233,11 @@ class EventLog:
             telemetry = todo[0]
             if ready(telemetry):
                 todo.popleft()
-                began = self._tnow()
+                began = self._telemetry_now()
                 window = telemetry.take_window(start, end)
                 if window is not None:
                     self.log.info("cycle_window", task=telemetry.name, **window, **wake)
-                self.summary_ns = self._tnow() - began
+                self.summary_ns = self._telemetry_now() - began
             if todo and not go_on():
                 return True
         self.window_start_ns = end

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from .._record._stats import LinearFit
-from ._snapshot import KeysAt, cumulative_base, cumulative_raw
+from ._snapshot import BoundKeys, cumulative_base, cumulative_raw
 
 if TYPE_CHECKING:
     from .._core._task import Task
@@ -144,7 +144,7 @@ class SeriesState:
         base_total: int,
         tail: Sequence[int] | None,
         offset: int,
-        keys_at: KeysAt,
+        keys_at: BoundKeys,
     ) -> tuple[list[int], int, int]:
         """Take one capture's fields; the cumulative counts, their count and sum (ns)."""
         if base is not None:

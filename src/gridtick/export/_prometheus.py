@@ -42,8 +42,8 @@ from ._replicas import OWNER as _OWNER
 from ._replicas import replica_samples, text_lines
 from ._snapshot import (
     DEFAULT_TIMEOUT_S,
+    BoundKeys,
     GridGate,
-    KeysAt,
     Snapshot,
     take_snapshot,
     thresholds,
@@ -246,7 +246,7 @@ class _TaskLines:
 
     period_ns: int
     segment: int
-    keys_at: KeysAt
+    keys_at: BoundKeys
     templates: list[bytes]  # per histogram: its lines, %d for every count and %r for the sum
     series: list[SeriesState]  # per histogram, in ``_HISTOGRAMS`` order
     simple: list[bytes]  # counters, then the drift and period gauges: "name{labels} %d"
@@ -304,7 +304,7 @@ class PrometheusCollector:
             )
         self._bounds = DEFAULT_BUCKETS_NS if buckets is None else _check_buckets(buckets)
         self._sched = sched
-        self._per_period: dict[int, tuple[list[str], KeysAt]] = {}
+        self._per_period: dict[int, tuple[list[str], BoundKeys]] = {}
         self._lines: dict[object, _TaskLines] = {}  # by task (identity), for render()
         self._memory: dict[object, list[list[Any]]] = {}  # the loop's side of render()
         self._render_lock = threading.Lock()
@@ -385,7 +385,7 @@ class PrometheusCollector:
         """The metric families without samples (for the registry's name check; cheap)."""
         return self._families()
 
-    def _bounds_of(self, period_ns: int) -> tuple[list[str], KeysAt]:
+    def _bounds_of(self, period_ns: int) -> tuple[list[str], BoundKeys]:
         found = self._per_period.get(period_ns)
         if found is None:
             bounds = self._bounds

@@ -56,9 +56,9 @@ if TYPE_CHECKING:
 
 __all__ = [
     "SLICE_BUDGET_NS",
+    "BoundKeys",
     "GridGate",
     "HistSnapshot",
-    "KeysAt",
     "Snapshot",
     "TaskSnapshot",
     "cumulative",
@@ -268,7 +268,7 @@ def take_snapshot(
         or sched._state in _FINAL
     ):
         return _at_once(sched, capture)
-    taker = _Taker(sched, loop, budget, capture)
+    taker = _SlicedSnapshot(sched, loop, budget, capture)
     answer = taker.answer
     try:
         loop.call_soon_threadsafe(taker.step)
@@ -295,7 +295,7 @@ def take_snapshot(
                 ) from None
 
 
-class _Taker:
+class _SlicedSnapshot:
     """One snapshot taken on the loop, a slice per ``step`` call.
 
     An object rather than a closure: a closure that queues itself holds itself in a
@@ -458,7 +458,7 @@ def _settle(setter: Callable[[Any], None], value: Any) -> None:
         setter(value)
 
 
-class KeysAt(list[int]):
+class BoundKeys(list[int]):
     """Threshold keys (see ``thresholds``), with ``uppers``: for each, the smallest
     raw value (ns) above its bucket, to count raw values under the same bounds."""
 
@@ -469,11 +469,11 @@ class KeysAt(list[int]):
         self.uppers = [key_and_upper(bucket_value(k))[1] for k in keys]
 
 
-_THRESHOLDS: dict[tuple[int, ...], KeysAt] = {}
+_THRESHOLDS: dict[tuple[int, ...], BoundKeys] = {}
 _THRESHOLDS_LOCK = threading.Lock()
 
 
-def thresholds(bounds_ns: Sequence[int]) -> KeysAt:
+def thresholds(bounds_ns: Sequence[int]) -> BoundKeys:
     """For each bound ``B`` (ns, positive), the last bucket key whose value is ``<= B``.
 
     A bucket is counted under the first bound at or above its representative
@@ -490,7 +490,7 @@ def thresholds(bounds_ns: Sequence[int]) -> KeysAt:
     for bound in key:
         k, _ = key_and_upper(bound)
         keys.append(k if bucket_value(k) <= bound else k - 1)
-    out = KeysAt(keys)
+    out = BoundKeys(keys)
     with _THRESHOLDS_LOCK:
         if len(_THRESHOLDS) > 4096:  # many periods came and went: start again
             _THRESHOLDS.clear()
@@ -511,7 +511,7 @@ def cumulative_base(counts: dict[int, int], keys_at: Sequence[int]) -> tuple[lis
     return list(map(running.__getitem__, at)), running[-1]
 
 
-def cumulative_raw(values: Sequence[int], keys_at: KeysAt) -> list[int]:
+def cumulative_raw(values: Sequence[int], keys_at: BoundKeys) -> list[int]:
     """Cumulative counts of raw values (ns) at each threshold key: sorted once, C-level."""
     if not values:
         return [0] * len(keys_at)
@@ -526,7 +526,7 @@ def cumulative(hist: HistSnapshot, keys_at: Sequence[int]) -> tuple[list[int], i
     """
     out, n = cumulative_base(hist.base, keys_at)
     if hist.pending:
-        at = keys_at if isinstance(keys_at, KeysAt) else KeysAt(list(keys_at))
+        at = keys_at if isinstance(keys_at, BoundKeys) else BoundKeys(list(keys_at))
         out = list(map(operator.add, out, cumulative_raw(hist.pending, at)))
         n += len(hist.pending)
     return out, n
