@@ -590,3 +590,31 @@ async def test_a_moved_task_is_released_after_its_run_in_flight(vt: VirtualTime)
     assert_once_per_slot(starts)
     await a.stop(vt)
     await b.stop(vt)
+
+
+@pytest.mark.asyncio
+async def test_a_new_owner_stalled_before_its_first_run_keeps_its_grid(vt: VirtualTime) -> None:
+    """A new owner whose loop stalled before its first run: no skip, no shifted nominal."""
+    store, starts = MemoryStore(vt), []
+    a = Replica(vt, store, starts, "a", ttl=0)
+    b = Replica(vt, store, starts, "b", ttl=0, log_cycles=True)
+    await a.start(vt)
+    await b.start(vt)
+    await vt.advance(S + P // 2)
+    a.run.cancel()  # type: ignore[union-attr]
+    store.kill(a.member)  # its locks die with it: b is granted the task at once
+    await vt.settle()
+    assert b.sched.replica_stats().owned == ("poll4",)  # type: ignore[union-attr]
+    vt.consume(4 * P)  # then b's loop stalls: its first run comes after a skip-realign
+    await vt.advance(S)
+    last_a, ran_b = slots_of(starts, "poll4", "a")[-1], slots_of(starts, "poll4", "b")
+    assert last_a == 110 and ran_b == list(range(114, 125))
+    runs = [c for c in b.log.of("cycle") if c["task"] == "poll4"]
+    assert [c["nominal_ns"] // P for c in runs] == ran_b  # the grid of the slots it ran
+    assert {c["skipped"] for c in runs} == {0} and min(c["lateness_ns"] for c in runs) >= 0
+    (acquired,) = b.log.of("task_acquired")
+    assert acquired["first_slot"] == 114 and acquired["handover_slots"] == 3  # 111-113
+    stats = b.sched.stats()["poll4"]
+    assert stats.skipped_slots == 0 and stats.handover_slots == 3
+    assert stats.standby_slots + stats.handover_slots + stats.cycles == 124 - 100
+    await b.stop(vt)

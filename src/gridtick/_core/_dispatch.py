@@ -557,8 +557,8 @@ class Dispatcher:
             if task.pending_paused:  # resumed: its grid moves on by the paused slots first
                 task.telemetry.add_paused(task.pending_paused)
                 task.pending_paused = 0
-        elif skipped and task.replica is not None:  # a "one" task's started range breaks
-            task.replica.split((nominal - task.offset_ns) // task.period_ns, skipped)
+        elif skipped and task.replica is not None:  # a "one" task's: its own skips only
+            skipped = task.replica.carry((nominal - task.offset_ns) // task.period_ns, skipped)
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.

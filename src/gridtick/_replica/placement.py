@@ -109,6 +109,7 @@ class ReplicaTask:
     __slots__ = (
         "abs_base",
         "after_slot",
+        "carried",
         "fence",
         "grant",
         "handover",
@@ -118,6 +119,7 @@ class ReplicaTask:
         "ran",
         "range_start",
         "ranges",
+        "seen",
         "standby",
         "state",
         "task",
@@ -142,6 +144,10 @@ class ReplicaTask:
         self.tel_base = 0  # ... and its slot on the task's telemetry grid
         self.range_start = 0  # first slot of the open range (RUNNING)
         self.ranges: list[list[int]] = []  # closed ranges started in the current window
+        self.seen: int | None = None  # the slot of the last dispatch while parked
+        # slots abandoned by the admitting dispatch's skip-realign: the grid reports them
+        # with the next dispatch, but they came before the first run here (see carry)
+        self.carried = 0
 
     def slot_of(self, nominal_ns: int) -> int:
         task = self.task
@@ -160,6 +166,20 @@ class ReplicaTask:
             return self.last_slot
         telemetry = self.task.telemetry
         return self.abs_base + telemetry.slot + len(telemetry._starts) - self.tel_base
+
+    def carry(self, slot: int, skipped: int) -> int:
+        """A running task's dispatch reports ``skipped`` abandoned slots: those this member
+        owned (returned), the range broken there.
+
+        The grid reports a skip-realign's abandoned slots with the dispatch after it; when
+        the realign was the admitting dispatch's, they came before this member's first run
+        (``admit`` counted them as standby or handover slots): not this task's skips.
+        """
+        carried, self.carried = self.carried, 0
+        if carried:
+            skipped -= min(carried, skipped)
+        self.split(slot, skipped)
+        return skipped
 
     def split(self, slot: int, skipped: int) -> None:
         """A run of ``slot`` after ``skipped`` abandoned slots: the range breaks there."""
@@ -368,7 +388,7 @@ class Placement:
             self._park(replica, GRANTED)
             replica.ran = False
             replica.lo_ns, replica.after_slot = at_ns + 1, None
-        replica.last_slot = None  # slot numbers of the old lattice mean nothing now
+        replica.last_slot = replica.seen = None  # the old lattice's slot numbers
         replica.range_start = 0
 
     # ------------------------------------------------------------------ the pass's side
@@ -378,6 +398,7 @@ class Placement:
         replica: ReplicaTask = task.replica
         sched = self.sched
         slot = replica.slot_of(nominal)
+        seen, replica.seen = replica.seen, slot
         if (
             replica.state is GRANTED
             and nominal >= replica.lo_ns
@@ -388,7 +409,11 @@ class Placement:
             # The slots nobody ran while the task moved here: after a clean release,
             # exactly those after the predecessor's last; after an expired lease, at
             # least those from its end on; else those this replica waited for it.
-            pending = replica.pending_handover + skipped
+            # A skip-realign at this dispatch abandoned the slots since the last one:
+            # reported with the next dispatch (dropped there, see carry), counted here.
+            realigned = slot - seen - 1 if seen is not None and seen < slot else 0
+            replica.carried = realigned
+            pending = replica.pending_handover + skipped + realigned
             if replica.after_slot is not None:
                 handover = max(slot - replica.after_slot - 1, 0)
             elif replica.lo_ns > 0:
@@ -466,6 +491,8 @@ class Placement:
         task = replica.task
         if replica.state is RUNNING:
             replica.close_range()
+            replica.seen = replica.last_slot  # its last dispatch: its last run
+        replica.carried = 0
         replica.state = state
         task.parked = task.disabled = True
         if not any(t.replica.state is RUNNING for t in self.tasks.values()):
