@@ -165,10 +165,13 @@ async def test_local_sees_a_killed_member_gone(tmp_path: Path) -> None:
         assert await local.acquire("t") is None
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+        died_ns = time.monotonic_ns()
         assert await local.members() == frozenset({"me"})
         assert not (tmp_path / "svc" / "members" / "child").exists()
         grant = await local.acquire("t")
-        assert grant is not None and grant.fence == 2 and grant.not_before_ns == 0
+        # no release record: its first slot is one whose nominal time comes after the death
+        assert grant is not None and grant.fence == 2 and grant.after_slot is None
+        assert died_ns <= grant.not_before_ns <= time.monotonic_ns()
         await local.close()
     finally:
         if proc.poll() is None:

@@ -103,7 +103,8 @@ async def test_a_killed_owner_s_task_moves_after_its_ttl(
             assert grant.not_before_ns >= int(sent) + survivor.ttl_ns - survivor.guard_ns
             assert grant.not_before_ns >= killed_ns
         else:
-            assert grant.not_before_ns == 0  # the dead owner cannot start anything
+            # the dead owner started nothing after the lock was found free
+            assert killed_ns <= grant.not_before_ns <= now_ns()
         assert handover <= ttl_s + SLACK_S[kind], handover
         assert await survivor.members() == {"survivor"}
     finally:

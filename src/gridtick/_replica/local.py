@@ -14,7 +14,11 @@ grant is its file's lock; the file holds ``fence after_slot`` as text, rewritten
 under the lock on acquire (fence + 1, no record) and on release (the last slot
 started). A lock that died with its process needs no lease and no guard: the
 lease lives with the process (``ttl_ns == 0``), a dead owner starts nothing, and
-the next grant may start at once (``not_before_ns == 0``).
+the next grant may start at once: after a clean release, at the slot after the
+released one (``not_before_ns == 0``); after a death, at the first slot whose
+nominal time is at or after the lock was found free (``not_before_ns``: the
+acquirer's clock then), so a tick served late never starts a slot the dead owner
+may have started just before it died.
 
 File names are the group's and task's names, percent-encoded. A process that
 forks after joining shares its locks with the child (an open file is shared);
@@ -129,6 +133,7 @@ class Local:
         self._notify_fd: int | None = None
         self._notified: asyncio.Event | None = None
         self._recheck = False
+        self._now: Callable[[], int] | None = None
 
     def __repr__(self) -> str:
         return f"Local({str(self.path)!r})"
@@ -177,6 +182,7 @@ class Local:
             raise
         self.group, self.member = group, member
         self._member_fd, self._member_file = fd, final
+        self._now = now_ns
 
     async def renew(self) -> int:
         # The lock lives with the process: nothing to renew (ttl_ns == 0).
@@ -253,7 +259,10 @@ class Local:
             os.close(fd)  # the lock goes with it
             raise self._error(f"cannot take task {task!r}", exc) from None
         self._held[task] = (fd, fence)
-        return Grant(task, fence, 0, after_slot)
+        if after_slot is not None or self._now is None:
+            return Grant(task, fence, 0, after_slot)
+        # no release record: the holder died (or never was); it started nothing after now
+        return Grant(task, fence, self._now(), None)
 
     async def release(self, task: str, last_slot: int | None) -> None:
         held = self._held.pop(task, None)
