@@ -119,9 +119,11 @@ class Scheduler(StartStop):
       replica set named ``name``, and each slot of a ``placement="one"`` task starts
       on one member only (see ``gridtick.replicas``). Needs a shared grid
       (``align=True`` or ``timebase="realtime"``; the realtime timebase for a
-      coordinator across hosts). ``replica_timeout``: seconds for joining the set at
-      start (a ``ReplicaError`` naming the coordinator's endpoint after it) and for
-      each release and leave at stop (default 5). ``replica_id``: this member's name in
+      coordinator across hosts). ``replica_timeout``: seconds for each call to the
+      coordinator: while joining the set at start (a ``ReplicaError`` naming the
+      coordinator's endpoint after it; the first round takes one call per "one" task,
+      renewing the lease when due between them), in the background, and for each
+      release and leave at stop (default 5). ``replica_id``: this member's name in
       the set (unique among its members; default ``host:pid:random``); the member id
       in logs is it plus ``#`` and a digest of the "one" task names.
 

@@ -92,3 +92,40 @@ def test_a_killed_replica_s_tasks_move_without_a_double_start(
         moved[task] = min(after) - killed_slot
     print(f"{kind}: slots from the kill to the survivor's first start: {moved}")
     assert max(moved.values()) <= bound, (moved, bound)
+
+
+@pytest.mark.asyncio
+async def test_a_hundred_one_tasks_join_on_etcd_at_a_two_second_ttl(
+    etcd_server: EtcdServer,
+) -> None:
+    """100 "one" tasks on etcd at ttl 2 s: the first round's acquisitions (one write each)
+    renew the lease between them and are not bounded as a whole: the join succeeds."""
+    import asyncio
+
+    import structlog
+
+    import gridtick
+    from gridtick import replicas
+
+    sched = gridtick.Scheduler(
+        name=f"hundred-{time.monotonic_ns()}",
+        timebase="realtime",
+        replicas=replicas.Etcd(etcd_server.endpoint, ttl="2s", prefix="test/"),
+        replica_timeout=0.5,  # each call's bound: well above a write, far below the join
+        logger=structlog.wrap_logger(structlog.ReturnLogger()),
+        log_window=None,
+    )
+    for i in range(100):
+        sched.add_cyclic(lambda: None, period="100ms", name=f"t{i}", placement="one")
+    began = time.monotonic()
+    async with sched:
+        joined = time.monotonic() - began
+        at_start = sched.replica_stats()
+        assert at_start is not None and len(at_start.owned) == 100
+        assert at_start.renewals >= 1 + int(joined / (2 / 3))  # renewed while joining
+        await asyncio.sleep(0.5)
+        stats = sched.replica_stats()
+        assert stats is not None and len(stats.owned) == 100 and stats.lease_lost == 0
+        ran = sched.stats()
+    print(f"etcd: 100 tasks joined in {joined:.2f} s ({at_start.renewals} renewals)")
+    assert all(s.cycles >= 1 for s in ran.values())

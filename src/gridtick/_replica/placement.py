@@ -44,8 +44,8 @@ import hashlib
 import math
 import os
 import socket
-from collections.abc import Iterable
-from typing import TYPE_CHECKING, Any
+from collections.abc import Awaitable, Iterable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from .._exceptions import ConfigurationError, ReplicaError
 from .._record._log import FOREVER
@@ -54,6 +54,8 @@ from .coordinator import Coordinator, Grant, ReplicaStats
 if TYPE_CHECKING:
     from .._core._task import Task
     from .._scheduler import Scheduler
+
+T = TypeVar("T")
 
 __all__ = ["FOREVER", "Placement", "ReplicaTask", "check_one_task", "new_placement", "place"]
 
@@ -533,14 +535,16 @@ class Placement:
             self.member = member_id(self.digest)
 
     async def join(self) -> None:
-        """Join the set (bounded), see the members, take this member's grants: before start.
+        """Join the set, see the members, take this member's grants: before start.
 
-        On failure nothing is held: a ``ReplicaError`` naming the endpoint.
+        Each call to the coordinator is bounded by the timeout (not the whole: the first
+        round acquires every task placed here, one call each, renewing when due between
+        them). On failure nothing is held: a ``ReplicaError`` naming the endpoint.
         """
         coordinator = self.coordinator
         self.new_member()
         try:
-            await asyncio.wait_for(self._join_once(), self.timeout)
+            await self._join_once()
         except (ReplicaError, TimeoutError, OSError) as exc:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(coordinator.leave(), self.timeout)
@@ -558,7 +562,9 @@ class Placement:
 
     async def _join_once(self) -> None:
         coordinator = self.coordinator
-        await coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        await self._bounded(
+            coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        )
         self.joined = True
         await self._renew()
         await self._round()
@@ -630,13 +636,12 @@ class Placement:
         coordinator = self.coordinator
         loop = asyncio.get_running_loop()
         while not self._stopping:  # (a cancellation alone can be lost in a wait_for)
-            try:
-                async with asyncio.timeout(self.timeout):  # a store that hangs: retried
-                    if self.rejoin:
-                        await self._rejoin()
-                    if self.joined and not self.rejoin:
-                        await self._renew_if_due()
-                        await self._round()
+            try:  # each call bounded by the timeout: a store that hangs is retried
+                if self.rejoin:
+                    await self._rejoin()
+                if self.joined and not self.rejoin:
+                    await self._renew_if_due()
+                    await self._round()
             except (ReplicaError, TimeoutError) as exc:
                 self.errors += 1
                 self._error("background", exc)
@@ -673,9 +678,13 @@ class Placement:
             return 1_000_000_000
         return max(self.next_renew - self._now(), 1_000_000)
 
+    async def _bounded(self, call: Awaitable[T]) -> T:
+        """One coordinator call, bounded by the timeout (``TimeoutError`` past it)."""
+        return await asyncio.wait_for(call, self.timeout)
+
     async def _renew(self) -> None:
         coordinator = self.coordinator
-        sent = await coordinator.renew()
+        sent = await self._bounded(coordinator.renew())
         ttl = coordinator.ttl_ns
         self.renewals += 1
         self.valid_until = FOREVER if not ttl else sent + ttl - coordinator.guard_ns
@@ -695,16 +704,18 @@ class Placement:
     async def _rejoin(self) -> None:
         coordinator = self.coordinator
         with contextlib.suppress(Exception):
-            await coordinator.leave()
+            await self._bounded(coordinator.leave())
         self.joined = False
-        await coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        await self._bounded(
+            coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        )
         self.joined, self.rejoin = True, False
         await self._renew()
         self.log_joined()
 
     async def _round(self) -> None:
         """See the members, then release what moved away and take what moved here."""
-        members = await self.coordinator.members()
+        members = await self._bounded(self.coordinator.members())
         if self.member not in members:  # our lease is gone in the store's view: stop now
             if self.sched._lease_until != FOREVER or any(
                 t.replica.state is GRANTED for t in self.tasks.values()
@@ -762,14 +773,17 @@ class Placement:
             if replica.state is not WANTED or self.tasks.get(name) is not task:
                 self._wanted.pop(name, None)
                 continue
-            grant = await self.coordinator.acquire(name)
+            # a round that takes many tasks (the first, with many "one" tasks on a store
+            # of tens of ms a call) keeps the lease renewed between them
+            await self._renew_if_due()
+            grant = await self._bounded(self.coordinator.acquire(name))
             if grant is None:
                 continue  # another member still holds it: again at the next round
             self._wanted.pop(name, None)
             if self.tasks.get(name) is task and replica.state is WANTED:
                 self._granted(replica, grant)
             else:  # removed or lost meanwhile
-                await self.coordinator.release(name, grant.after_slot)
+                await self._bounded(self.coordinator.release(name, grant.after_slot))
 
     async def _release(self, replica: ReplicaTask, reason: str) -> None:
         """Give a parked task's grant back (its run in flight, if any, is done)."""
