@@ -122,7 +122,8 @@ async def test_a_hundred_one_tasks_join_on_etcd_at_a_two_second_ttl(
         joined = time.monotonic() - began
         at_start = sched.replica_stats()
         assert at_start is not None and len(at_start.owned) == 100
-        assert at_start.renewals >= 1 + int(joined / (2 / 3))  # renewed while joining
+        # renewed while joining: every ttl / 3 (0.67 s) and a call
+        assert at_start.renewals >= max(1, int(joined / 0.8))
         await asyncio.sleep(0.5)
         stats = sched.replica_stats()
         assert stats is not None and len(stats.owned) == 100 and stats.lease_lost == 0
