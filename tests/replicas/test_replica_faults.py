@@ -215,3 +215,38 @@ async def test_changed_does_not_spin_while_the_store_is_down(
         assert await member.members() == {"m"}
     finally:
         await member.close()
+
+
+async def test_etcd_takes_over_a_member_at_its_published_validity(
+    etcd_server: EtcdServer,
+) -> None:
+    """Etcd: a member that stops renewing is taken over by another at its published
+    validity + guard, before etcd's own expiry (its lease is whole seconds: 2 s for a
+    1.5 s ttl), and its grant starts no earlier; its next renewal fails."""
+    group = f"takeover-{time.monotonic_ns()}"
+    a = Etcd(etcd_server.endpoint, ttl="1.5s", prefix="test/")
+    b = Etcd(etcd_server.endpoint, ttl="1.5s", prefix="test/")
+    try:
+        await a.join(group, "a", now_ns, timeout=5)
+        await b.join(group, "b", now_ns, timeout=5)
+        assert await a.acquire("t") is not None
+        sent = await a.renew()  # a "dies" here: it renews no more
+        valid_until = sent + a.ttl_ns - a.guard_ns
+        assert a.ttl_ns == 1_500_000_000 and await b.members() == {"a", "b"}
+
+        async def gone() -> frozenset[str] | None:
+            await b.renew()
+            members = await b.members()
+            return members if "a" not in members else None
+
+        _, _ = await eventually(gone, within=5, every=0.01)
+        freed = now_ns()
+        assert valid_until + a.guard_ns <= freed < sent + 2_000_000_000  # before etcd's expiry
+        grant = await b.acquire("t")
+        assert grant is not None and grant.not_before_ns >= valid_until + a.guard_ns
+        with pytest.raises(ReplicaError):
+            await a.renew()
+        print(f"etcd: taken over {(freed - valid_until) / 1e6:.0f} ms after the validity")
+    finally:
+        await a.close()
+        await b.close()

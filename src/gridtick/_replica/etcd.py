@@ -3,10 +3,14 @@
 Keys, under ``<prefix><set>/`` (names percent-encoded as one segment each):
 
 ``members/<member>``
-    The member's name, bound to its lease. The lease is granted at ``join``
+    The member's name, bound to its lease, and after each renewal the end of its
+    validity as the member itself counts it (``<member> <valid_until_ns>``: the
+    renewal's send instant + ttl - guard). The lease is granted at ``join``
     (``ceil(ttl)`` whole seconds, as etcd counts them) and kept alive by ``renew``
-    (one keep-alive on a long-lived stream); when it is not kept alive etcd revokes
-    it and deletes every key bound to it.
+    (one keep-alive on a long-lived stream, then the member key rewritten only if it
+    is still the one this member last wrote: a renewal whose write fails does not
+    extend the member's validity); when it is not kept alive etcd revokes it and
+    deletes every key bound to it.
 ``owner/<task>``
     The task's grant: created only if absent (a transaction comparing its create
     revision with 0), bound to the owner's lease. Its create revision is the grant's
@@ -20,7 +24,16 @@ Keys, under ``<prefix><set>/`` (names percent-encoded as one segment each):
     ``guard``: by then the previous lease has ended in etcd, which was at least ``ttl``
     after the previous owner's last renewal was sent.
 
-``changed`` waits on a watch of the set's keys (any put or delete).
+Clock-based takeover: etcd checks for expired leases only every 500 ms, so a dead
+member's keys may outlive its lease by that much. A member that lists the set and
+finds another member's ``valid_until`` + ``guard`` passed on its own clock deletes
+that member's key and owner keys itself, in one transaction that holds only if the
+member key is still the one read (a renewal written meanwhile wins), then revokes
+its lease. The other member started nothing at or after its ``valid_until`` (its
+renewal's write did not land, so it never counted a later one), and the clocks agree
+within ``guard``: no slot starts twice, and the handover comes within ttl + one
+period. ``changed`` waits on a watch of the set's keys (any put or delete), at most
+until the next such takeover is due.
 """
 
 from __future__ import annotations
@@ -119,6 +132,8 @@ class Etcd:
         self._event = asyncio.Event()
         self._grants: dict[str, Grant] = {}
         self._now: Callable[[], int] = lambda: 0
+        self._member_mod = 0  # the mod revision of this member's key as it last wrote it
+        self._takeover_ns: int | None = None  # when another member's validity + guard ends
         self._group = ""
         self._member = ""
         self._base = b""
@@ -196,9 +211,10 @@ class Etcd:
                 put = rpc.PutRequest(
                     key=self._key("members", member), value=member.encode(), lease=granted.ID
                 )
-                await self._call(
+                written = await self._call(
                     "member put", client.kvstub.Put(put), max(deadline - loop.time(), 0.001)
                 )
+                self._member_mod = written.header.revision
                 await self._start_watch(max(deadline - loop.time(), 0.001))
                 return
             except ReplicaError as error:
@@ -233,16 +249,79 @@ class Etcd:
             raise ReplicaError(
                 f"etcd {self._connected}: lease of {self._member} expired (renewal too late)"
             )
+        # the validity this renewal gives, published for a clock-based takeover: only once
+        # it is written does it count (a member taken over meanwhile fails here)
+        key = self._key("members", self._member)
+        value = f"{self._member} {sent + self.ttl_ns - self.guard_ns}".encode()
+        txn = rpc.TxnRequest(
+            compare=[_modified_at(rpc, key, self._member_mod)],
+            success=[
+                rpc.RequestOp(
+                    request_put=rpc.PutRequest(key=key, value=value, lease=self._lease_id)
+                )
+            ],
+        )
+        written = await self._call("member validity put", client.kvstub.Txn(txn))
+        if not written.succeeded:
+            raise ReplicaError(
+                f"etcd {self._connected}: {self._member} was taken over (its validity ended)"
+            )
+        self._member_mod = written.header.revision
         return sent
 
     async def members(self) -> frozenset[str]:
-        """The members whose key (bound to a live lease) is in the set."""
+        """The members whose key (bound to a live lease) is in the set; a member whose
+        published validity + guard has passed is taken over first (see the module)."""
         rpc = self._rpc()
         client = self._require("members")
         start = self._base + b"members/"
-        request = rpc.RangeRequest(key=start, range_end=_prefix_end(start), keys_only=True)
+        request = rpc.RangeRequest(key=start, range_end=_prefix_end(start))
         reply = await self._call("members range", client.kvstub.Range(request))
-        return frozenset(unquote(kv.key[len(start) :].decode()) for kv in reply.kvs)
+        live = set()
+        self._takeover_ns = None
+        for kv in reply.kvs:
+            name = unquote(kv.key[len(start) :].decode())
+            valid_until = _valid_until(kv.value)
+            if name != self._member and valid_until is not None:
+                due = valid_until + self.guard_ns
+                if self._now() >= due:
+                    if await self._take_over(kv):
+                        continue
+                elif self._takeover_ns is None or due < self._takeover_ns:
+                    self._takeover_ns = due
+            live.add(name)
+        return frozenset(live)
+
+    async def _take_over(self, member: Any) -> bool:
+        """Delete a member whose validity has ended, with its owner keys, if its key is
+        still the one read (else it renewed meanwhile: False); then revoke its lease."""
+        rpc = self._rpc()
+        client = self._require("members")
+        start = self._base + b"owner/"
+        owned = await self._call(
+            "owner range",
+            client.kvstub.Range(rpc.RangeRequest(key=start, range_end=_prefix_end(start))),
+        )
+        mine = [kv for kv in owned.kvs if kv.lease == member.lease]
+        txn = rpc.TxnRequest(
+            compare=[
+                _modified_at(rpc, member.key, member.mod_revision),
+                *(_created_at(rpc, kv.key, kv.create_revision) for kv in mine),
+            ],
+            success=[
+                rpc.RequestOp(request_delete_range=rpc.DeleteRangeRequest(key=kv.key))
+                for kv in (member, *mine)
+            ],
+        )
+        reply = await self._call("takeover transaction", client.kvstub.Txn(txn))
+        if not reply.succeeded:
+            return False
+        with contextlib.suppress(ReplicaError):
+            await self._call(
+                "lease revoke",
+                client.leasestub.LeaseRevoke(rpc.LeaseRevokeRequest(ID=member.lease)),
+            )
+        return True
 
     async def acquire(self, task: str) -> Grant | None:
         """Create the task's owner key if absent, bound to this member's lease."""
@@ -330,6 +409,8 @@ class Etcd:
                 await asyncio.sleep(max(0.0, timeout - (loop.time() - started)))
                 raise
             return  # events may have been missed while it was down
+        if self._takeover_ns is not None:  # a look when another member's validity ends
+            timeout = min(timeout, max((self._takeover_ns - self._now()) / 1e9, 0.001))
         try:
             await asyncio.wait_for(self._event.wait(), timeout)
         except TimeoutError:
@@ -427,6 +508,24 @@ def _created_at(rpc: Any, key: bytes, revision: int) -> Any:
     return rpc.Compare(
         key=key, target=rpc.Compare.CREATE, result=rpc.Compare.EQUAL, create_revision=revision
     )
+
+
+def _modified_at(rpc: Any, key: bytes, revision: int) -> Any:
+    """The comparison "``key`` was last written at ``revision``" (0: it does not exist)."""
+    return rpc.Compare(
+        key=key, target=rpc.Compare.MOD, result=rpc.Compare.EQUAL, mod_revision=revision
+    )
+
+
+def _valid_until(value: bytes) -> int | None:
+    """The validity a member key publishes (None: not yet renewed, or not ours)."""
+    parts = value.split(b" ")
+    if len(parts) != 2:
+        return None
+    try:
+        return int(parts[1])
+    except ValueError:
+        return None
 
 
 def _grant_after(
