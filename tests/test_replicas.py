@@ -618,3 +618,32 @@ async def test_a_new_owner_stalled_before_its_first_run_keeps_its_grid(vt: Virtu
     assert stats.skipped_slots == 0 and stats.handover_slots == 3
     assert stats.standby_slots + stats.handover_slots + stats.cycles == 124 - 100
     await b.stop(vt)
+
+
+@pytest.mark.asyncio
+async def test_a_task_taken_back_after_a_stall_keeps_its_grid(vt: VirtualTime) -> None:
+    """A task that comes back after a clean release, its first run after a stall: the
+    telemetry moves on by the slots run elsewhere, nothing is reported as skipped."""
+    store, starts = MemoryStore(vt), []
+    b = Replica(vt, store, starts, "b", log_cycles=True)
+    await b.start(vt)
+    await vt.advance(S // 2)
+    a = Replica(vt, store, starts, "a")  # "a" is placed the task: b gives it up
+    await a.start(vt)
+    await vt.advance(S // 2)
+    await a.stop(vt)  # a releases after its last run; b is granted the task back at once
+    await vt.settle()
+    vt.consume(4 * P)  # b's loop stalls before its first run of the new grant
+    await vt.advance(S)
+    assert slots_of(starts, "poll4", "a") == list(range(106, 111))
+    ran_b = slots_of(starts, "poll4", "b")
+    assert ran_b == [*range(101, 106), *range(114, 125)]
+    runs = [c for c in b.log.of("cycle") if c["task"] == "poll4"]
+    assert [c["nominal_ns"] // P for c in runs] == ran_b
+    assert [c["slot"] for c in runs] == [s - 101 for s in ran_b]  # on its own grid
+    assert {c["skipped"] for c in runs} == {0}
+    acquired = b.log.of("task_acquired")[-1]
+    assert acquired["first_slot"] == 114 and acquired["handover_slots"] == 3  # 111-113
+    stats = b.sched.stats()["poll4"]
+    assert (stats.skipped_slots, stats.handover_slots, stats.standby_slots) == (0, 3, 5)
+    await b.stop(vt)
