@@ -44,8 +44,8 @@ import hashlib
 import math
 import os
 import socket
-from collections.abc import Iterable
-from typing import TYPE_CHECKING, Any
+from collections.abc import Awaitable, Iterable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from .._exceptions import ConfigurationError, ReplicaError
 from .._record._log import FOREVER
@@ -54,6 +54,8 @@ from .coordinator import Coordinator, Grant, ReplicaStats
 if TYPE_CHECKING:
     from .._core._task import Task
     from .._scheduler import Scheduler
+
+T = TypeVar("T")
 
 __all__ = ["FOREVER", "Placement", "ReplicaTask", "check_one_task", "new_placement", "place"]
 
@@ -109,6 +111,7 @@ class ReplicaTask:
     __slots__ = (
         "abs_base",
         "after_slot",
+        "carried",
         "fence",
         "grant",
         "handover",
@@ -118,6 +121,7 @@ class ReplicaTask:
         "ran",
         "range_start",
         "ranges",
+        "seen",
         "standby",
         "state",
         "task",
@@ -142,6 +146,10 @@ class ReplicaTask:
         self.tel_base = 0  # ... and its slot on the task's telemetry grid
         self.range_start = 0  # first slot of the open range (RUNNING)
         self.ranges: list[list[int]] = []  # closed ranges started in the current window
+        self.seen: int | None = None  # the slot of the last dispatch while parked
+        # slots abandoned by the admitting dispatch's skip-realign: the grid reports them
+        # with the next dispatch, but they came before the first run here (see carry)
+        self.carried = 0
 
     def slot_of(self, nominal_ns: int) -> int:
         task = self.task
@@ -160,6 +168,20 @@ class ReplicaTask:
             return self.last_slot
         telemetry = self.task.telemetry
         return self.abs_base + telemetry.slot + len(telemetry._starts) - self.tel_base
+
+    def carry(self, slot: int, skipped: int) -> int:
+        """A running task's dispatch reports ``skipped`` abandoned slots: those this member
+        owned (returned), the range broken there.
+
+        The grid reports a skip-realign's abandoned slots with the dispatch after it; when
+        the realign was the admitting dispatch's, they came before this member's first run
+        (``admit`` counted them as standby or handover slots): not this task's skips.
+        """
+        carried, self.carried = self.carried, 0
+        if carried:
+            skipped -= min(carried, skipped)
+        self.split(slot, skipped)
+        return skipped
 
     def split(self, slot: int, skipped: int) -> None:
         """A run of ``slot`` after ``skipped`` abandoned slots: the range breaks there."""
@@ -368,7 +390,7 @@ class Placement:
             self._park(replica, GRANTED)
             replica.ran = False
             replica.lo_ns, replica.after_slot = at_ns + 1, None
-        replica.last_slot = None  # slot numbers of the old lattice mean nothing now
+        replica.last_slot = replica.seen = None  # the old lattice's slot numbers
         replica.range_start = 0
 
     # ------------------------------------------------------------------ the pass's side
@@ -378,6 +400,7 @@ class Placement:
         replica: ReplicaTask = task.replica
         sched = self.sched
         slot = replica.slot_of(nominal)
+        seen, replica.seen = replica.seen, slot
         if (
             replica.state is GRANTED
             and nominal >= replica.lo_ns
@@ -388,7 +411,11 @@ class Placement:
             # The slots nobody ran while the task moved here: after a clean release,
             # exactly those after the predecessor's last; after an expired lease, at
             # least those from its end on; else those this replica waited for it.
-            pending = replica.pending_handover + skipped
+            # A skip-realign at this dispatch abandoned the slots since the last one:
+            # reported with the next dispatch (dropped there, see carry), counted here.
+            realigned = slot - seen - 1 if seen is not None and seen < slot else 0
+            replica.carried = realigned
+            pending = replica.pending_handover + skipped + realigned
             if replica.after_slot is not None:
                 handover = max(slot - replica.after_slot - 1, 0)
             elif replica.lo_ns > 0:
@@ -466,6 +493,8 @@ class Placement:
         task = replica.task
         if replica.state is RUNNING:
             replica.close_range()
+            replica.seen = replica.last_slot  # its last dispatch: its last run
+        replica.carried = 0
         replica.state = state
         task.parked = task.disabled = True
         if not any(t.replica.state is RUNNING for t in self.tasks.values()):
@@ -506,14 +535,16 @@ class Placement:
             self.member = member_id(self.digest)
 
     async def join(self) -> None:
-        """Join the set (bounded), see the members, take this member's grants: before start.
+        """Join the set, see the members, take this member's grants: before start.
 
-        On failure nothing is held: a ``ReplicaError`` naming the endpoint.
+        Each call to the coordinator is bounded by the timeout (not the whole: the first
+        round acquires every task placed here, one call each, renewing when due between
+        them). On failure nothing is held: a ``ReplicaError`` naming the endpoint.
         """
         coordinator = self.coordinator
         self.new_member()
         try:
-            await asyncio.wait_for(self._join_once(), self.timeout)
+            await self._join_once()
         except (ReplicaError, TimeoutError, OSError) as exc:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(coordinator.leave(), self.timeout)
@@ -531,7 +562,9 @@ class Placement:
 
     async def _join_once(self) -> None:
         coordinator = self.coordinator
-        await coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        await self._bounded(
+            coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        )
         self.joined = True
         await self._renew()
         await self._round()
@@ -603,13 +636,12 @@ class Placement:
         coordinator = self.coordinator
         loop = asyncio.get_running_loop()
         while not self._stopping:  # (a cancellation alone can be lost in a wait_for)
-            try:
-                async with asyncio.timeout(self.timeout):  # a store that hangs: retried
-                    if self.rejoin:
-                        await self._rejoin()
-                    if self.joined and not self.rejoin:
-                        await self._renew_if_due()
-                        await self._round()
+            try:  # each call bounded by the timeout: a store that hangs is retried
+                if self.rejoin:
+                    await self._rejoin()
+                if self.joined and not self.rejoin:
+                    await self._renew_if_due()
+                    await self._round()
             except (ReplicaError, TimeoutError) as exc:
                 self.errors += 1
                 self._error("background", exc)
@@ -646,9 +678,13 @@ class Placement:
             return 1_000_000_000
         return max(self.next_renew - self._now(), 1_000_000)
 
+    async def _bounded(self, call: Awaitable[T]) -> T:
+        """One coordinator call, bounded by the timeout (``TimeoutError`` past it)."""
+        return await asyncio.wait_for(call, self.timeout)
+
     async def _renew(self) -> None:
         coordinator = self.coordinator
-        sent = await coordinator.renew()
+        sent = await self._bounded(coordinator.renew())
         ttl = coordinator.ttl_ns
         self.renewals += 1
         self.valid_until = FOREVER if not ttl else sent + ttl - coordinator.guard_ns
@@ -668,16 +704,18 @@ class Placement:
     async def _rejoin(self) -> None:
         coordinator = self.coordinator
         with contextlib.suppress(Exception):
-            await coordinator.leave()
+            await self._bounded(coordinator.leave())
         self.joined = False
-        await coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        await self._bounded(
+            coordinator.join(self.group, self.member, self._now, timeout=self.timeout)
+        )
         self.joined, self.rejoin = True, False
         await self._renew()
         self.log_joined()
 
     async def _round(self) -> None:
         """See the members, then release what moved away and take what moved here."""
-        members = await self.coordinator.members()
+        members = await self._bounded(self.coordinator.members())
         if self.member not in members:  # our lease is gone in the store's view: stop now
             if self.sched._lease_until != FOREVER or any(
                 t.replica.state is GRANTED for t in self.tasks.values()
@@ -735,14 +773,17 @@ class Placement:
             if replica.state is not WANTED or self.tasks.get(name) is not task:
                 self._wanted.pop(name, None)
                 continue
-            grant = await self.coordinator.acquire(name)
+            # a round that takes many tasks (the first, with many "one" tasks on a store
+            # of tens of ms a call) keeps the lease renewed between them
+            await self._renew_if_due()
+            grant = await self._bounded(self.coordinator.acquire(name))
             if grant is None:
                 continue  # another member still holds it: again at the next round
             self._wanted.pop(name, None)
             if self.tasks.get(name) is task and replica.state is WANTED:
                 self._granted(replica, grant)
             else:  # removed or lost meanwhile
-                await self.coordinator.release(name, grant.after_slot)
+                await self._bounded(self.coordinator.release(name, grant.after_slot))
 
     async def _release(self, replica: ReplicaTask, reason: str) -> None:
         """Give a parked task's grant back (its run in flight, if any, is done)."""
