@@ -15,6 +15,7 @@ one call into a metrics library per run.
 from __future__ import annotations
 
 from ._otel import instrument_otel
-from ._prometheus import PrometheusCollector, make_asgi_app, start_http_server
+from ._prom_serve import make_asgi_app, start_http_server
+from ._prometheus import PrometheusCollector
 
 __all__ = ["PrometheusCollector", "instrument_otel", "make_asgi_app", "start_http_server"]

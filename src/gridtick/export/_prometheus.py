@@ -13,21 +13,20 @@ would otherwise hold the lock for whole milliseconds at a time.
 ``prometheus_client`` samples from the same state, in lists whose iteration steps
 aside for the grid (``GatedSamples``), with automatic garbage collection paused
 until the registry's encoder is done with them (``_GcPause``).
-``start_http_server`` and ``make_asgi_app`` serve ``render()``.
+
+The metric definitions and text templates are ``_prom_metrics``; serving
+``render()`` (``start_http_server``, ``make_asgi_app``) is ``_prom_serve``.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import gc
-import math
 import threading
 import weakref
 from array import array
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 from itertools import repeat
 from typing import Any, ClassVar
 
@@ -36,9 +35,25 @@ from .._isolation._thread import SWITCH_INTERVAL
 from .._scheduler import Scheduler
 from ._delta import FIT as _FIT
 from ._delta import SERIES as _SERIES
-from ._delta import Capture, OutOfStep, SeriesState, capture
-from ._replicas import HANDOVER as _HANDOVER
-from ._replicas import OWNER as _OWNER
+from ._delta import Capture, OutOfStep, capture
+from ._prom_metrics import (
+    CONTENT_TYPE,
+    COUNTERS,
+    DEFAULT_BUCKETS_NS,
+    DRIFT,
+    HEADERS_B,
+    HEADERS_HOST_STALLS,
+    HEADERS_STALLS,
+    HISTOGRAMS,
+    HOST_STALLS,
+    PERIOD,
+    STALLS,
+    TaskLines,
+    check_buckets,
+    escape,
+    families,
+    task_lines,
+)
 from ._replicas import replica_samples, text_lines
 from ._snapshot import (
     DEFAULT_TIMEOUT_S,
@@ -52,72 +67,14 @@ from ._snapshot import (
 __all__ = [
     "CONTENT_TYPE",
     "DEFAULT_BUCKETS_NS",
+    "GATE_EVERY",
     "SCRAPE_SWITCH_INTERVAL",
+    "GatedSamples",
     "PrometheusCollector",
-    "make_asgi_app",
-    "start_http_server",
 ]
-
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
-"""The media type of ``PrometheusCollector.render()``'s output."""
-
-DEFAULT_BUCKETS_NS: tuple[int, ...] = (
-    *(m * 10**e for e in range(3, 9) for m in (1, 2, 5)),
-    1_000_000_000,
-)
-"""1-2-5 bounds from 1 µs to 1 s, in ns (the task's period is added to them)."""
 
 SCRAPE_SWITCH_INTERVAL: float | None = 200e-6
 """Seconds: the interpreter switch interval while a scrape runs (``None``: left alone)."""
-
-_LABELS = ("scheduler", "task", "group")
-
-_HISTOGRAMS = (
-    (
-        "gridtick_task_lateness_seconds",
-        "Start of a run minus its grid point, seconds (signed: early runs fall in the first "
-        "bucket).",
-        "lateness",
-    ),
-    (
-        "gridtick_task_jitter_seconds",
-        "|actual period - declared period| of consecutive runs, seconds.",
-        "jitter",
-    ),
-    (
-        "gridtick_task_execution_duration_seconds",
-        "Execution time of a run's body, seconds.",
-        "exec_time",
-    ),
-)
-_COUNTERS = (
-    ("gridtick_task_cycles", "Runs of the task (faulted runs included).", "cycles"),
-    ("gridtick_task_skipped_slots", "Grid slots abandoned by skip-realigns.", "skipped_slots"),
-    ("gridtick_task_paused_slots", "Grid slots missed while paused.", "paused_slots"),
-    ("gridtick_task_overruns", "Runs longer than the period or budget.", "overruns"),
-    ("gridtick_task_faults", "Runs whose body raised.", "faults"),
-)
-_STALLS = ("gridtick_loop_stalls", "Master-timer wakes that found merged ticks.")
-_HOST_STALLS = (
-    "gridtick_host_stalls",
-    "Of the stalled wakes, those the host owed (its part at least half of the wake).",
-)
-_DRIFT = (
-    "gridtick_task_drift_seconds_per_cycle",
-    "Least-squares slope of lateness over the run index, seconds per cycle.",
-)
-_PERIOD = ("gridtick_task_period_seconds", "Declared period, seconds (0 for an event task).")
-
-_HEADERS = [
-    *(f"# HELP {n} {d}\n# TYPE {n} histogram" for n, d, _ in _HISTOGRAMS),
-    *(f"# HELP {n} {d}\n# TYPE {n} counter" for n, d, _ in _COUNTERS),
-    *(f"# HELP {n} {d}\n# TYPE {n} gauge" for n, d in (_DRIFT, _PERIOD)),
-]
-_HEADERS_STALLS = f"# HELP {_STALLS[0]} {_STALLS[1]}\n# TYPE {_STALLS[0]} counter"
-_HEADERS_HOST_STALLS = (
-    f"# HELP {_HOST_STALLS[0]} {_HOST_STALLS[1]}\n# TYPE {_HOST_STALLS[0]} counter"
-)
-_HEADERS_B = [h.encode() for h in _HEADERS]
 
 GRID_GATE = True
 """Whether ``render()`` keeps its per-task work away from the grid's wakes (``GridGate``)."""
@@ -138,40 +95,6 @@ def _import_prometheus() -> Any:
             f"gridtick.export.PrometheusCollector needs prometheus_client: {_IMPORT_HINT}"
         ) from exc
     return core, floatToGoString
-
-
-def _check_buckets(buckets: object) -> tuple[int, ...]:
-    """Custom bounds (seconds) as strictly increasing positive ns; ConfigurationError if not."""
-    rule = "must be a non-empty sequence of strictly increasing, finite, positive seconds"
-    if isinstance(buckets, str | bytes) or not isinstance(buckets, Sequence):
-        raise ConfigurationError(f"`buckets` {rule} (got {buckets!r})")
-    if not buckets:
-        raise ConfigurationError(f"`buckets` {rule} (got {buckets!r})")
-    out: list[int] = []
-    for b in buckets:
-        if isinstance(b, bool) or not isinstance(b, int | float) or not math.isfinite(b):
-            raise ConfigurationError(f"`buckets` {rule}; +Inf is always added (got {b!r})")
-        ns = round(b * 1_000_000_000)
-        if ns <= 0 or (out and ns <= out[-1]):
-            raise ConfigurationError(
-                f"`buckets` {rule}, at least 1 ns apart (got {list(buckets)!r})"
-            )
-        out.append(ns)
-    return tuple(out)
-
-
-def _escape(value: str) -> str:
-    """A label value in the text format: backslash, double quote and newline escaped."""
-    return value.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
-
-
-def _go(value: float) -> str:
-    """A float as Go (and ``prometheus_client``) writes it: ``+Inf``, ``NaN``, else repr."""
-    if value != value:
-        return "NaN"
-    if math.isinf(value):
-        return "+Inf" if value > 0 else "-Inf"
-    return repr(value)
 
 
 class _GcPause:
@@ -240,20 +163,6 @@ class GatedSamples(list[Any]):
             yield s
 
 
-@dataclass(slots=True)
-class _TaskLines:
-    """One task's text templates (label strings built once) and series: see ``render``."""
-
-    period_ns: int
-    segment: int
-    keys_at: BoundKeys
-    templates: list[bytes]  # per histogram: its lines, %d for every count and %r for the sum
-    series: list[SeriesState]  # per histogram, in ``_HISTOGRAMS`` order
-    simple: list[bytes]  # counters, then the drift and period gauges: "name{labels} %d"
-    labels: dict[str, str]  # for collect(): the task's labels, one dict for its samples
-    le_labels: list[dict[str, str]]  # the same with each bucket's "le"
-
-
 class PrometheusCollector:
     """A ``prometheus_client`` collector of one scheduler's statistics (SPEC §11).
 
@@ -302,10 +211,10 @@ class PrometheusCollector:
             raise SignatureError(
                 f"`sched` must be a gridtick.Scheduler (got {type(sched).__name__}: {sched!r})"
             )
-        self._bounds = DEFAULT_BUCKETS_NS if buckets is None else _check_buckets(buckets)
+        self._bounds = DEFAULT_BUCKETS_NS if buckets is None else check_buckets(buckets)
         self._sched = sched
         self._per_period: dict[int, tuple[list[str], BoundKeys]] = {}
-        self._lines: dict[object, _TaskLines] = {}  # by task (identity), for render()
+        self._lines: dict[object, TaskLines] = {}  # by task (identity), for render()
         self._memory: dict[object, list[list[Any]]] = {}  # the loop's side of render()
         self._render_lock = threading.Lock()
         self.timeout = DEFAULT_TIMEOUT_S
@@ -371,15 +280,7 @@ class PrometheusCollector:
                 del _REGISTERED[registry]
 
     def _families(self) -> list[Any]:
-        core = self._core
-        hists = [core.HistogramMetricFamily(n, d, labels=_LABELS) for n, d, _ in _HISTOGRAMS]
-        counters = [core.CounterMetricFamily(n, d, labels=_LABELS) for n, d, _ in _COUNTERS]
-        gauges = [core.GaugeMetricFamily(n, d, labels=_LABELS) for n, d in (_DRIFT, _PERIOD)]
-        stalls = core.CounterMetricFamily(*_STALLS, labels=("scheduler",))
-        host_stalls = core.CounterMetricFamily(*_HOST_STALLS, labels=("scheduler",))
-        owner = core.GaugeMetricFamily(*_OWNER, labels=_LABELS)
-        handover = core.CounterMetricFamily(*_HANDOVER, labels=_LABELS)
-        return [*hists, *counters, *gauges, stalls, host_stalls, owner, handover]
+        return families(self._core)
 
     def describe(self) -> list[Any]:
         """The metric families without samples (for the registry's name check; cheap)."""
@@ -434,49 +335,21 @@ class PrometheusCollector:
     def _render_delta(self) -> bytes:
         return self._text(*self._capture())
 
-    def _lines_of(self, c: Capture) -> _TaskLines:
+    def _lines_of(self, c: Capture) -> TaskLines:
         """One task's templates, built on its first scrape (and again when re-timed)."""
         task, name, group, period_ns, segment = c[:5]
         found = self._lines.get(task)
         if found is None or found.period_ns != period_ns or found.segment != segment:
             les, keys_at = self._bounds_of(period_ns)
-            labels = (
-                f'scheduler="{_escape(self._sched.name)}",task="{_escape(name)}",'
-                f'group="{_escape(group)}"'
-            ).replace("%", "%%")
-            templates = [
-                "\n".join(
-                    [
-                        *(f'{name}_bucket{{{labels},le="{le}"}} %d' for le in les),
-                        f"{name}_count{{{labels}}} %d",
-                        f"{name}_sum{{{labels}}} %r",
-                    ]
-                ).encode()
-                for name, _, _ in _HISTOGRAMS
-            ]
-            simple = [
-                f"{name}{{{labels}}} %d".encode()
-                for name in (f"{n}_total" for n, _, _ in _COUNTERS)
-            ]
-            simple += [f"{name}{{{labels}}} %r".encode() for name in (_DRIFT[0], _PERIOD[0])]
-            series = [SeriesState() for _ in _HISTOGRAMS]
-            plain = {"scheduler": self._sched.name, "task": name, "group": group}
-            found = self._lines[task] = _TaskLines(
-                period_ns,
-                segment,
-                keys_at,
-                templates,
-                series,
-                simple,
-                plain,
-                [{**plain, "le": le} for le in les],
+            found = self._lines[task] = task_lines(
+                self._sched.name, name, group, period_ns, segment, les, keys_at
             )
         return found
 
     def _text(self, snap: Snapshot, captures: list[Capture], buf: array[int]) -> bytes:
         hist_chunks: list[list[bytes]] = [[], [], []]
-        simple_values: list[list[Any]] = [[] for _ in range(len(_COUNTERS) + 2)]
-        simple_lines: list[list[bytes]] = [[] for _ in range(len(_COUNTERS) + 2)]
+        simple_values: list[list[Any]] = [[] for _ in range(len(COUNTERS) + 2)]
+        simple_lines: list[list[bytes]] = [[] for _ in range(len(COUNTERS) + 2)]
         gate = GridGate(self._sched) if GRID_GATE and snap.slices else None
         ends = [c[i + 2] for c in captures for i in _SERIES][1:]
         ends.append(len(buf))
@@ -504,22 +377,22 @@ class PrometheusCollector:
                 lines.append(line)
                 values_of.append(value)
         out: list[bytes] = []
-        for header, chunks in zip(_HEADERS_B, hist_chunks, strict=False):
+        for header, chunks in zip(HEADERS_B, hist_chunks, strict=False):
             out.append(header)
             out.extend(chunks)
         for header, lines, values_of in zip(
-            _HEADERS_B[3:], simple_lines, simple_values, strict=True
+            HEADERS_B[3:], simple_lines, simple_values, strict=True
         ):
             out.append(header)
             if lines:  # one % per family
                 out.append(b"\n".join(lines) % tuple(values_of))
-        name, _ = _STALLS
-        out.append(_HEADERS_STALLS.encode())
-        label = _escape(snap.scheduler)
+        name, _ = STALLS
+        out.append(HEADERS_STALLS.encode())
+        label = escape(snap.scheduler)
         out.append(f'{name}_total{{scheduler="{label}"}} {snap.loop_stalls}'.encode())
-        out.append(_HEADERS_HOST_STALLS.encode())
+        out.append(HEADERS_HOST_STALLS.encode())
         if snap.host_stalls is not None:  # no sample where wakes are not split
-            name, _ = _HOST_STALLS
+            name, _ = HOST_STALLS
             out.append(f'{name}_total{{scheduler="{label}"}} {snap.host_stalls}'.encode())
         out += text_lines(snap.scheduler, replica_samples(self._sched))
         out.append(b"")
@@ -584,8 +457,8 @@ class PrometheusCollector:
         hists, counters = families[0:3], families[3:8]
         drift, period, stalls, host_stalls = families[8:12]
         hist_samples: list[list[Any]] = [[], [], []]
-        simple_samples: list[list[Any]] = [[] for _ in range(len(_COUNTERS) + 2)]
-        simple_names = [f"{n}_total" for n, _, _ in _COUNTERS] + [_DRIFT[0], _PERIOD[0]]
+        simple_samples: list[list[Any]] = [[] for _ in range(len(COUNTERS) + 2)]
+        simple_names = [f"{n}_total" for n, _, _ in COUNTERS] + [DRIFT[0], PERIOD[0]]
         ends = [c[i + 2] for c in captures for i in _SERIES][1:]
         ends.append(len(buf))
         k = 0
@@ -596,7 +469,7 @@ class PrometheusCollector:
             lateness = tl.series[0]
             lateness.refit(c[_FIT], c[_SERIES[0]] is not None)
             for out, s, (name, _, _), i in zip(
-                hist_samples, tl.series, _HISTOGRAMS, _SERIES, strict=True
+                hist_samples, tl.series, HISTOGRAMS, _SERIES, strict=True
             ):
                 start, stop = c[i + 2], ends[k]
                 k += 1
@@ -622,120 +495,3 @@ class PrometheusCollector:
             owner.add_metric([snap.scheduler, r.task, r.group], r.owner)
             handover.add_metric([snap.scheduler, r.task, r.group], r.handover_slots)
         return families
-
-
-def _collector_of(source: object, buckets: Sequence[float] | None) -> PrometheusCollector:
-    if isinstance(source, PrometheusCollector):
-        if buckets is not None:
-            raise ConfigurationError(
-                "`buckets` is the collector's own: give it to PrometheusCollector(...), "
-                f"not with a collector (got buckets={buckets!r})"
-            )
-        return source
-    if not isinstance(source, Scheduler):
-        raise SignatureError(
-            "`sched` must be a gridtick.Scheduler or a PrometheusCollector "
-            f"(got {type(source).__name__}: {source!r})"
-        )
-    return PrometheusCollector(source, buckets=buckets)
-
-
-def start_http_server(
-    sched: Scheduler | PrometheusCollector,
-    port: int,
-    addr: str = "127.0.0.1",
-    *,
-    buckets: Sequence[float] | None = None,
-) -> tuple[Any, threading.Thread]:
-    """Serve ``render()`` of ``sched``'s metrics over HTTP from a thread of its own.
-
-    Every ``GET`` (any path, as ``prometheus_client.start_http_server``) answers the
-    metrics in the text format; other methods get 405. ``port`` 0 picks a free port
-    (``server.server_address[1]``). Loopback by default: pass ``addr="0.0.0.0"`` to
-    be scraped from other hosts. Returns the server and its (daemon) thread; stop it
-    with ``server.shutdown()`` and ``server.server_close()``.
-
-    ``sched``: a scheduler (a collector is made for it, with ``buckets``) or a
-    ``PrometheusCollector``.
-
-    Raises:
-        ImportError: ``prometheus_client`` is not installed.
-        SignatureError: ``sched`` is neither a scheduler nor a collector.
-        ConfigurationError: ``port`` is not an integer from 0 to 65535, or bad ``buckets``.
-        OSError: the address cannot be bound (in use, not local).
-    """
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-
-    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
-        raise ConfigurationError(f"`port` must be an integer from 0 to 65535 (got {port!r})")
-    collector = _collector_of(sched, buckets)
-
-    class Metrics(BaseHTTPRequestHandler):
-        def do_GET(self) -> None:
-            body = collector.render()
-            self.send_response(200)
-            self.send_header("Content-Type", CONTENT_TYPE)
-            self.send_header("Content-Length", str(len(body)))
-            self.end_headers()
-            with contextlib.suppress(ConnectionError):  # the scraper gave up: its loss
-                self.wfile.write(body)
-
-        def _refuse(self) -> None:
-            self.send_response(405)
-            self.send_header("Allow", "GET")
-            self.send_header("Content-Length", "0")
-            self.end_headers()
-
-        do_POST = do_PUT = do_DELETE = do_PATCH = _refuse
-
-        def log_message(self, format: str, *args: Any) -> None:
-            """Quiet: a scrape every few seconds is not news."""
-
-    class Server(ThreadingHTTPServer):
-        daemon_threads = True
-
-    server = Server((addr, port), Metrics)
-    thread = threading.Thread(
-        target=server.serve_forever, name=f"gridtick-metrics:{port}", daemon=True
-    )
-    thread.start()
-    return server, thread
-
-
-def make_asgi_app(
-    sched: Scheduler | PrometheusCollector, *, buckets: Sequence[float] | None = None
-) -> Callable[..., Any]:
-    """An ASGI app answering ``render()`` of ``sched``'s metrics, rendered in a thread.
-
-    Unlike ``prometheus_client.make_asgi_app``, which collects on the event loop
-    (the scheduler's, in a service that shares it), the scrape runs in a worker
-    thread (``asyncio.to_thread``) and the loop only awaits it. Mount it or add it
-    as a route (Starlette, FastAPI: ``app.mount("/metrics", make_asgi_app(sched))``).
-    ``GET`` and ``HEAD`` answer the metrics; other methods get 405.
-
-    Raises:
-        ImportError, SignatureError, ConfigurationError: as ``start_http_server``.
-    """
-    import asyncio
-
-    collector = _collector_of(sched, buckets)
-
-    async def app(scope: dict[str, Any], receive: Any, send: Any) -> None:
-        if scope.get("type") != "http":
-            return
-        if scope.get("method", "GET") not in ("GET", "HEAD"):
-            headers = [(b"allow", b"GET, HEAD"), (b"content-length", b"0")]
-            await send({"type": "http.response.start", "status": 405, "headers": headers})
-            await send({"type": "http.response.body", "body": b""})
-            return
-        body = await asyncio.to_thread(collector.render)
-        headers = [
-            (b"content-type", CONTENT_TYPE.encode()),
-            (b"content-length", str(len(body)).encode()),
-        ]
-        await send({"type": "http.response.start", "status": 200, "headers": headers})
-        await send(
-            {"type": "http.response.body", "body": b"" if scope["method"] == "HEAD" else body}
-        )
-
-    return app
