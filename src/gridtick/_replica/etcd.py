@@ -47,7 +47,7 @@ from urllib.parse import unquote
 
 from .._exceptions import ConfigurationError, ReplicaError
 from .coordinator import Grant
-from .network import TaskRecord, call_bound_s, key_part, parse_lease, require_module
+from .network import TaskRecord, bounded, call_bound_s, key_part, parse_lease, require_module
 
 __all__ = ["Etcd"]
 
@@ -153,18 +153,8 @@ class Etcd:
     ) -> T:
         """``coro`` bounded in time, its failures as ``ReplicaError`` naming the endpoint."""
         limit = self._call_s if bound is None else bound
-        try:
-            return await asyncio.wait_for(coro, limit)
-        except ReplicaError:
-            raise
-        except TimeoutError:
-            raise ReplicaError(
-                f"etcd {self._connected or self.endpoint}: {what} got no answer within {limit:g} s"
-            ) from None
-        except Exception as error:  # grpc and aetcd errors, lost connections
-            raise ReplicaError(
-                f"etcd {self._connected or self.endpoint}: {what} failed: {_describe(error)}"
-            ) from error
+        where = f"etcd {self._connected or self.endpoint}"
+        return await bounded(where, what, coro, limit, _describe)
 
     def _rpc(self) -> Any:
         from aetcd import rpc

@@ -3,14 +3,48 @@ the record a task's ownership history is kept in, and error wording."""
 
 from __future__ import annotations
 
+import asyncio
 import importlib.util
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
+from typing import Any, TypeVar
 from urllib.parse import quote
 
-from .._exceptions import ConfigurationError
+from .._exceptions import ConfigurationError, ReplicaError
 from .._units import to_ns
 
-__all__ = ["TaskRecord", "call_bound_s", "key_part", "parse_lease", "require_module"]
+__all__ = [
+    "TaskRecord",
+    "bounded",
+    "call_bound_s",
+    "key_part",
+    "parse_lease",
+    "require_module",
+]
+
+T = TypeVar("T")
+
+
+async def bounded(
+    where: str,
+    what: str,
+    coro: Coroutine[Any, Any, T],
+    limit: float,
+    describe: Callable[[BaseException], str] = str,
+) -> T:
+    """``coro`` bounded by ``limit`` seconds, its failures as ``ReplicaError``.
+
+    ``where`` names the store (``"etcd host:port"``), ``what`` the call; a client's own
+    errors and lost connections are described by ``describe``.
+    """
+    try:
+        return await asyncio.wait_for(coro, limit)
+    except ReplicaError:
+        raise
+    except TimeoutError:
+        raise ReplicaError(f"{where}: {what} got no answer within {limit:g} s") from None
+    except Exception as error:  # the client's errors, lost connections
+        raise ReplicaError(f"{where}: {what} failed: {describe(error)}") from error
 
 
 def parse_lease(kind: str, ttl: object, guard: object) -> tuple[int, int]:

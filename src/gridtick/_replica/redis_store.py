@@ -43,7 +43,7 @@ from urllib.parse import unquote, urlsplit
 
 from .._exceptions import ConfigurationError, ReplicaError
 from .coordinator import Grant
-from .network import TaskRecord, call_bound_s, key_part, parse_lease, require_module
+from .network import TaskRecord, bounded, call_bound_s, key_part, parse_lease, require_module
 
 __all__ = ["Redis"]
 
@@ -234,17 +234,9 @@ class Redis:
     async def _call(
         self, what: str, coro: Coroutine[Any, Any, T], bound: float | None = None
     ) -> T:
+        """``coro`` bounded in time, its failures as ``ReplicaError`` naming the endpoint."""
         limit = self._call_s if bound is None else bound
-        try:
-            return await asyncio.wait_for(coro, limit)
-        except ReplicaError:
-            raise
-        except TimeoutError:
-            raise ReplicaError(
-                f"redis {self.endpoint}: {what} got no answer within {limit:g} s"
-            ) from None
-        except Exception as error:  # redis-py's errors, lost connections
-            raise ReplicaError(f"redis {self.endpoint}: {what} failed: {error}") from error
+        return await bounded(f"redis {self.endpoint}", what, coro, limit)
 
     def _run(self, name: str, keys: list[str], args: list[str]) -> Coroutine[Any, Any, Any]:
         script = self._scripts[name]
