@@ -103,8 +103,8 @@ def test_gzip_and_several_files(tmp_path: Path, capsys: pytest.CaptureFixture[st
     b.unlink()
     code = run_audit(a, packed, "--max-drift", "1e9")
     err = capsys.readouterr().err
-    # the second file repeats the first one's processes: refused for that, not the cut
-    assert code == 2 and "scheduler_started again" in err
+    # the second file repeats the first one's log: refused for that, not the cut
+    assert code == 2 and f"{packed}:1: scheduler_started identical to {a}:1" in err
     assert f"warning: {a}:{last_a}: last line cut short" in err
     assert f"warning: {packed}:{last_b}: last line cut short" in err
     assert len(err.strip().splitlines()) == 3

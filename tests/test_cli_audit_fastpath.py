@@ -132,7 +132,7 @@ def mixed_log(path: Path, seed: int, *, bad: str | bytes | None = None) -> Path:
         )
         for p in range(rng.randint(2, 3))
     ]
-    if rng.random() < 0.3:  # a scheduler started again under its name: a clash
+    if rng.random() < 0.3:  # a scheduler started again under its name: a second run
         procs.append(_process(rng, 100, None, 1, 30))
     lines: list[str] = []
     queues = [list(p) for p in procs]

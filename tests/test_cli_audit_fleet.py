@@ -1,4 +1,4 @@
-"""gridtick audit over several hosts: keys with host, clashes, --phase, the block decoder."""
+"""gridtick audit over several hosts: keys with host, repeats, --phase, the block decoder."""
 
 from __future__ import annotations
 
@@ -129,51 +129,54 @@ def test_log_without_host_audits_as_before(
     assert "task" in header and "host" in header
 
 
-def test_same_key_started_twice_is_a_clash(
+def test_same_log_of_one_host_twice_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Two scheduler_started of one host/pid/scheduler: exit 2, both lines named."""
+    """A copy of a host's log given beside it: exit 2, both files and lines named."""
     a = host_log(tmp_path / "a.log", "alpha")
     b = host_log(tmp_path / "b.log", "alpha")
     assert run_audit(a, b) == 2
     assert one_error(capsys) == (
-        f"gridtick audit: error: {b}:1: scheduler_started again for host 'alpha', pid 1, "
-        f"scheduler 'main' (first at {a}:1); two runs under one key are never merged: "
-        "audit their logs apart"
+        f"gridtick audit: error: {b}:1: scheduler_started identical to {a}:1: the same log "
+        "given twice (a copy?); give each log once"
     )
 
 
-def test_old_logs_of_two_machines_clash(
+def test_old_logs_of_two_machines_are_never_mixed(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """Without host, two machines' pid 1 cannot be told apart: exit 2, never mixed."""
-    a = host_log(tmp_path / "a.log", None)
-    b = host_log(tmp_path / "b.log", None)
-    c = host_log(tmp_path / "c.log", None)
-    assert run_audit(a, b, c) == 2
-    assert one_error(capsys) == (
-        f"gridtick audit: error: {b}:1: scheduler_started again for pid 1, scheduler 'main' "
-        f"(first at {a}:1); logs without a host field (before 0.2) of several machines, or "
-        "a scheduler started again under its name: never merged, audit them apart (1 more)"
-    )
+    """Without host, two machines' pid 1 cannot be told apart: each log's start opens a run
+    of its own, with its own accounts, never merged into the other's."""
+
+    def log(name: str, n: int, at: str) -> Path:  # structlog's TimeStamper tells them apart
+        start = {**started(pid=1), "timestamp": at}
+        return write(tmp_path / name, [start, *cycles("control", n, pid=1), stopped(pid=1)])
+
+    a = log("a.log", 200, "2026-03-01T10:00:00.000001Z")
+    b = log("b.log", 300, "2026-03-01T10:00:00.000002Z")
+    code, doc = report(capsys, a, b)
+    assert code == 0, doc["violations"]
+    assert [(t["run"], t["cycles"], t["slot_accounting"]["status"]) for t in doc["tasks"]] == [
+        (1, 200, "ok"),
+        (2, 300, "ok"),
+    ]
 
 
-def test_clash_inside_one_file_and_across_chunks(
+def test_second_start_inside_one_file_and_across_chunks(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The clash is found in one pass and across a parallel seam, with the same lines."""
-    one = on("h", [started(pid=5), *cycles("t", 3000, pid=5), started(pid=5)])
-    log = write(tmp_path / "one.log", one)
-    expected = (
-        f"gridtick audit: error: {log}:3002: scheduler_started again for host 'h', pid 5, "
-        f"scheduler 'main' (first at {log}:1); two runs under one key are never merged: "
-        "audit their logs apart"
+    """A scheduler started again in one file is a second run, in one pass and across a
+    parallel seam alike."""
+    one = on(
+        "h",
+        [started(pid=5), *cycles("t", 3000, pid=5), started(pid=5), *cycles("t", 100, pid=5)],
     )
-    assert run_audit(log, "--jobs", "1") == 2
-    assert one_error(capsys) == expected
+    log = write(tmp_path / "one.log", one)
+    code, doc = report(capsys, log, "--jobs", "1")
+    assert code == 0, doc["violations"]
+    assert [(t["run"], t["cycles"]) for t in doc["tasks"]] == [(1, 3000), (2, 100)]
     monkeypatch.setattr(_logscan, "PARALLEL_MIN_BYTES", 1)
-    assert run_audit(log, "--jobs", "2") == 2
-    assert one_error(capsys) == expected
+    assert report(capsys, log, "--jobs", "2")[1] == doc
 
 
 def test_bad_host_and_timebase_are_refused(

@@ -103,6 +103,7 @@ def columns(reports: Sequence[TaskReport], failed: set[int]) -> list[Column]:
         return r.scheduler
 
     hosts = any(r.host for r in rows)  # a log before 0.2 has none: no host column
+    runs = rerun(rows)
     cols = [
         Column("task", [name(i, r) for i, r in enumerate(rows)], "left", key=True),
         *(
@@ -113,6 +114,7 @@ def columns(reports: Sequence[TaskReport], failed: set[int]) -> list[Column]:
         # What tells the rows apart is always shown; what all rows share can give way.
         Column("scheduler", each(lambda r: Text(r.scheduler)), "left", 18, varies(scheduler)),
         Column("pid", each(lambda r: str(r.pid)), rank=19, key=varies(pid)),
+        *((Column("run", each(lambda r: str(r.run)), key=True),) if runs else ()),
         Column("mode", each(lambda r: Text(r.mode or "—")), "left", 16),
         Column("source", each(lambda r: r.source), "left", 15),
         Column("cycles", each(lambda r: "—" if r.cycles is None else f"{r.cycles:,}"), rank=5),
@@ -137,6 +139,12 @@ def columns(reports: Sequence[TaskReport], failed: set[int]) -> list[Column]:
     return cols
 
 
+def rerun(reports: Sequence[TaskReport]) -> bool:
+    """Some scheduler ran more than once in one process: the reports say which run."""
+    seen: dict[tuple[str, int, str], int] = {}
+    return any(seen.setdefault((r.host, r.pid, r.scheduler), r.run) != r.run for r in reports)
+
+
 def print_table(
     out: Any, reports: Sequence[TaskReport], failed: set[int], *, wide: bool = False
 ) -> None:
@@ -147,19 +155,22 @@ def print_table(
 
 
 def _stopped(scanned: Partial, reports: Sequence[TaskReport]) -> list[tuple[Any, ...]]:
-    """``(host, pid, scheduler, reason, loop_stalls, host_stalls)`` of each reported
-    task's scheduler that logged ``scheduler_stopped``, in key order."""
-    procs = sorted({(r.host, r.pid, r.scheduler) for r in reports})
+    """``(host, pid, scheduler, run, reason, loop_stalls, host_stalls)`` of each reported
+    task's scheduler run that logged ``scheduler_stopped``, in key order."""
+    procs = sorted({(r.host, r.pid, r.scheduler, r.run) for r in reports})
     return [(*proc, *scanned.stops[proc]) for proc in procs if proc in scanned.stops]
 
 
 def stall_lines(scanned: Partial, reports: Sequence[TaskReport]) -> list[str]:
     """A line per scheduler whose wakes stalled, and whose the stalls were, if measured."""
     out = []
-    for host, pid, scheduler, _reason, stalls, host_stalls in _stopped(scanned, reports):
+    runs = rerun(reports)
+    for host, pid, scheduler, run, _reason, stalls, host_stalls in _stopped(scanned, reports):
         if not stalls:
             continue
-        where = f"pid {pid}" + (f", host {host}" if host else "")
+        where = (
+            f"pid {pid}" + (f", run {run}" if runs else "") + (f", host {host}" if host else "")
+        )
         whose = (
             "not split into the host's and the loop's (uvloop, or a log before 0.2)"
             if host_stalls is None
@@ -169,7 +180,7 @@ def stall_lines(scanned: Partial, reports: Sequence[TaskReport]) -> list[str]:
     return out
 
 
-def _task_json(r: TaskReport, ok: bool, hosts: bool) -> dict[str, Any]:
+def _task_json(r: TaskReport, ok: bool, hosts: bool, runs: bool) -> dict[str, Any]:
     lat = r.lateness
     acc = r.accounting
     a = r.anomalies
@@ -177,6 +188,7 @@ def _task_json(r: TaskReport, ok: bool, hosts: bool) -> dict[str, Any]:
         **({"host": r.host or None} if hosts else {}),
         "pid": r.pid,
         "scheduler": r.scheduler,
+        **({"run": r.run} if runs else {}),
         "task": r.task,
         "instance": r.instance,
         "mode": r.mode,
@@ -241,6 +253,7 @@ def document(
 ) -> dict[str, Any]:
     failed = {id(v.report) for v in violations}
     hosts = any(r.host for r in reports)  # "host" only in a document of logs that have it
+    runs = rerun(reports)  # "run" only when a scheduler ran twice in one process
     doc: dict[str, Any] = {
         "schema": SCHEMA,
         "files": list(o.logs),
@@ -254,12 +267,13 @@ def document(
             "max_overruns": o.max_overruns,
             "max_loop_stalls": o.max_loop_stalls,
         },
-        "tasks": [_task_json(r, id(r) not in failed, hosts) for r in reports],
+        "tasks": [_task_json(r, id(r) not in failed, hosts, runs) for r in reports],
         "violations": [
             {
                 **({"host": v.report.host or None} if hosts else {}),
                 "pid": v.report.pid,
                 "scheduler": v.report.scheduler,
+                **({"run": v.report.run} if runs else {}),
                 "task": v.report.task,
                 "instance": v.report.instance,
                 "check": v.check,
@@ -274,11 +288,14 @@ def document(
                 **({"host": host or None} if hosts else {}),
                 "pid": pid,
                 "scheduler": scheduler,
+                **({"run": run} if runs else {}),
                 "reason": reason,
                 "loop_stalls": stalls,
                 "host_stalls": host_stalls,
             }
-            for host, pid, scheduler, reason, stalls, host_stalls in _stopped(scanned, reports)
+            for host, pid, scheduler, run, reason, stalls, host_stalls in _stopped(
+                scanned, reports
+            )
         ],
         "ok": not violations,
         "exit_code": 1 if violations else 0,
@@ -300,7 +317,7 @@ def plot(path: Path, scanned: Partial, reports: Sequence[TaskReport]) -> None:
         layout="constrained",
     )
     for ax, r in zip(axes[:, 0], reports, strict=True):
-        key = (r.host, r.pid, r.scheduler, r.task, r.instance)
+        key = r.key
         c, w = scanned.cycles.get(key), scanned.windows.get(key)
         if c is not None and c.plot is not None:
             xs, los, his = c.plot.series()

@@ -36,7 +36,7 @@ def replica_tasks(scanned: Partial, tasks: frozenset[str] | None = None) -> list
     keys = {k for k, c in scanned.cycles.items() if c.starts is not None}
     keys |= set(scanned.win_starts)
     for key in sorted(keys):
-        if tasks is not None and key[3] not in tasks:
+        if tasks is not None and key[4] not in tasks:
             continue
         c = scanned.cycles.get(key)
         ws = scanned.win_starts.get(key)
@@ -59,7 +59,7 @@ def replica_tasks(scanned: Partial, tasks: frozenset[str] | None = None) -> list
 
 def violations(rtasks: Sequence[ReplicaTask], reports: Sequence[TaskReport]) -> list[Violation]:
     """A violation per double start and per fence that does not increase."""
-    by_key = {(r.host, r.pid, r.scheduler, r.task, r.instance): r for r in reports}
+    by_key = {r.key: r for r in reports}
     out = []
     for t in rtasks:
         for o in t.double_starts:
@@ -68,12 +68,16 @@ def violations(rtasks: Sequence[ReplicaTask], reports: Sequence[TaskReport]) -> 
                 o.owners,
                 key=lambda x: max((a for a, b in x.slots if a <= o.last and b >= o.first)),
             )
-            r = by_key.get((later.host, later.pid, later.scheduler, t.task, later.instance))
+            r = by_key.get(
+                (later.host, later.pid, later.scheduler, later.run, t.task, later.instance)
+            )
             if r is not None:
                 out.append(Violation(r, "double_start", o.slots, 0, overlap_message(t, o)))
         if t.fence_problem is not None and t.owners:
             first = t.owners[-1]
-            r = by_key.get((first.host, first.pid, first.scheduler, t.task, first.instance))
+            r = by_key.get(
+                (first.host, first.pid, first.scheduler, first.run, t.task, first.instance)
+            )
             if r is not None:
                 text = f"fence not increasing across owners of task {t.task!r}: {t.fence_problem}"
                 out.append(Violation(r, "fence", 0, 0, text))

@@ -188,12 +188,21 @@ class TaskReport:
     anomalies: AnomalyEvents
     lateness_split: LatenessParts | None = None
     """From the windows, where the scheduler measured its wakes (``None``: not logged)."""
+    run: int = 0
+    """The run of its scheduler (``TaskKey``'s: 1 for the first ``scheduler_started``, 2
+    for the scheduler run again in the same process, ...)."""
+
+    @property
+    def key(self) -> tuple[str, int, str, int, str, int]:
+        """Its ``TaskKey``."""
+        return (self.host, self.pid, self.scheduler, self.run, self.task, self.instance)
 
     @property
     def label(self) -> str:
         """``task (scheduler main, pid 42)``; ``, instance 1`` for a task added again;
         ``host h,`` first when the log names the machine."""
-        again = f", instance {self.instance}" if self.instance else ""
+        again = f", run {self.run}" if self.run > 1 else ""
+        again += f", instance {self.instance}" if self.instance else ""
         host = f"host {self.host}, " if self.host else ""
         return f"{self.task} ({host}scheduler {self.scheduler}, pid {self.pid}{again})"
 
@@ -500,13 +509,13 @@ def _from_events(
 
 
 def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
-    """One report per task instance seen, in ``(host, pid, scheduler, task, instance)`` order."""
+    """One report per task instance seen, in ``TaskKey`` order."""
     keys = sorted(
         set(scanned.cycles) | set(scanned.windows) | set(scanned.anomalies) | set(scanned.live)
     )
     out = []
     for key in keys:
-        host, pid, scheduler, task, instance = key
+        host, pid, scheduler, run, task, instance = key
         c = scanned.cycles.get(key)
         w = scanned.windows.get(key)
         a = scanned.anomalies.get(key) or AnomalyAcc()
@@ -530,7 +539,7 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
                 scheduler=scheduler,
                 task=task,
                 instance=instance,
-                mode=scanned.modes.get((host, pid, scheduler)),
+                mode=scanned.modes.get((host, pid, scheduler, run)),
                 period_ns=None if w is None else w.period_ns,
                 source=source,
                 cycles=cycles,
@@ -550,6 +559,7 @@ def reports(scanned: Partial, max_drift: float) -> list[TaskReport]:
                     a.slot_skipped, a.task_overrun, a.task_failed, a.last_error
                 ),
                 lateness_split=None if w is None else _parts(w.split),
+                run=run,
             )
         )
     return out

@@ -51,7 +51,7 @@ class Cycle(msgspec.Struct, tag_field="event", tag="cycle", gc=False):
 
 
 _EXTRA: Final[dict[str, tuple[str, ...]]] = {
-    "scheduler_started": ("timebase", "replica", "replica_set"),
+    "scheduler_started": ("timebase", "replica", "replica_set", "timestamp"),
     "scheduler_stopped": ("loop_stalls", "host_stalls"),
     "cycle_window": (
         "drift_ci_ns_per_cycle",

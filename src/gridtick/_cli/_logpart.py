@@ -17,6 +17,8 @@ from ._logacc import PAUSED, SEGMENT, AnomalyAcc, CycleAcc, LiveAcc, window_spli
 from ._logphase import PhaseAcc
 from ._logreplicas import Acquired, Released, ReplicaEvents, WinStarts, replica_of, window_fields
 from ._logschema import (
+    OPTIONAL,
+    SPECS,
     LogInputError,
     TaskKey,
     Where,
@@ -28,13 +30,28 @@ from ._logschema import (
 )
 from ._logwin import WindowAcc, window_hist
 
-__all__ = ["HANDLERS", "Name", "Partial", "Proc", "Stop", "clash_message", "new_cycles"]
+__all__ = ["HANDLERS", "Name", "Partial", "Proc", "Run", "Stop", "new_cycles"]
 
 Name = tuple[str, int, str, str]
 """``(host, pid, scheduler, task)``: a task name, whichever instance."""
 
 Proc = tuple[str, int, str]
 """``(host, pid, scheduler)``: one scheduler of one process."""
+
+Run = tuple[str, int, str, int]
+"""``(host, pid, scheduler, run)``: one run of one scheduler of one process (``run``:
+``TaskKey``'s)."""
+
+_START_KEYS: Final = frozenset(
+    [
+        "event",
+        *(name for name, _ in SPECS["scheduler_started"]),
+        *(name for name, _ in OPTIONAL.get("scheduler_started", ())),
+        *("host", "timebase", "replica", "replica_set", "timestamp"),
+    ]
+)
+"""The fields that tell two ``scheduler_started`` apart (``epoch_ns``; structlog's
+``timestamp`` where logged): the same in the block decoder's events (``_logfast``)."""
 
 Stop = tuple[str, int | None, int | None]
 """``(reason, loop_stalls, host_stalls)`` of a ``scheduler_stopped`` (``None``: not in the
@@ -56,18 +73,25 @@ class Partial:
     windows: dict[TaskKey, WindowAcc] = field(default_factory=dict)
     anomalies: dict[TaskKey, AnomalyAcc] = field(default_factory=dict)
     live: dict[TaskKey, LiveAcc] = field(default_factory=dict)
-    modes: dict[Proc, str] = field(default_factory=dict)
-    """``(host, pid, scheduler)`` -> ``mode`` of its ``scheduler_started``."""
-    timebases: dict[Proc, str] = field(default_factory=dict)
-    """``(host, pid, scheduler)`` -> ``timebase`` of its ``scheduler_started``."""
-    started: dict[Proc, Where] = field(default_factory=dict)
-    """Where each scheduler's ``scheduler_started`` is."""
-    stops: dict[Proc, Stop] = field(default_factory=dict)
-    """Each scheduler's ``scheduler_stopped``: its reason and stalls (``Stop``)."""
-    clashes: list[tuple[Proc, Where, Where]] = field(default_factory=list)
-    """A ``scheduler_started`` seen again: the key, the first and the second."""
-    removed: dict[Name, int] = field(default_factory=dict)
-    """``task_removed`` events per name (count): the instance its next events belong to."""
+    modes: dict[Run, str] = field(default_factory=dict)
+    """``(host, pid, scheduler, run)`` -> ``mode`` of its ``scheduler_started``."""
+    timebases: dict[Run, str] = field(default_factory=dict)
+    """``(host, pid, scheduler, run)`` -> ``timebase`` of its ``scheduler_started``."""
+    started: dict[Run, Where] = field(default_factory=dict)
+    """Where each run's ``scheduler_started`` is."""
+    stops: dict[Run, Stop] = field(default_factory=dict)
+    """Each run's ``scheduler_stopped``: its reason and stalls (``Stop``)."""
+    runs: dict[Proc, int] = field(default_factory=dict)
+    """``scheduler_started`` events per scheduler (count): the run its next events belong
+    to. In a chunk other than a file's first, run 0 is the run the chunk began in."""
+    start_lines: dict[str, Where] = field(default_factory=dict)
+    """Each distinct ``scheduler_started`` (its fields, canonical JSON) -> where first seen."""
+    repeats: list[tuple[Where, Where]] = field(default_factory=list)
+    """A ``scheduler_started`` seen again, field for field, in another file: the first and
+    the second (the same log given twice: refused by the audit)."""
+    removed: dict[tuple[str, int, str, int, str], int] = field(default_factory=dict)
+    """``task_removed`` events per name and run (count): the instance its next events
+    belong to."""
     current: dict[Name, CycleAcc] = field(default_factory=dict)
     """While scanning: the accumulator each name's ``cycle`` events go to."""
     phase: bool = False
@@ -75,8 +99,8 @@ class Partial:
     cut: list[tuple[str, int, str]] = field(default_factory=list)
     """``(path, line, reason)`` of each file's last line left out, cut short (a writer
     killed mid-line)."""
-    replicas: dict[Proc, tuple[str, str]] = field(default_factory=dict)
-    """``(host, pid, scheduler)`` -> ``(replica, replica_set)`` of its ``scheduler_started``
+    replicas: dict[Run, tuple[str, str]] = field(default_factory=dict)
+    """``(host, pid, scheduler, run)`` -> ``(replica, replica_set)`` of its ``scheduler_started``
     (schedulers with ``replicas=``)."""
     replica_events: ReplicaEvents = field(default_factory=ReplicaEvents)
     win_starts: dict[TaskKey, WinStarts] = field(default_factory=dict)
@@ -84,7 +108,19 @@ class Partial:
 
     def key(self, host: str, pid: int, scheduler: str, task: str) -> TaskKey:
         """The instance a name's event belongs to at this point of the stream."""
-        return (host, pid, scheduler, task, self.removed.get((host, pid, scheduler, task), 0))
+        run = self.runs.get((host, pid, scheduler), 0)
+        return (
+            host,
+            pid,
+            scheduler,
+            run,
+            task,
+            self.removed.get((host, pid, scheduler, run, task), 0),
+        )
+
+    def run(self, host: str, pid: int, scheduler: str) -> Run:
+        """The run a scheduler's event belongs to at this point of the stream."""
+        return (host, pid, scheduler, self.runs.get((host, pid, scheduler), 0))
 
     def relocate(self, offset: int) -> None:
         """Make every stored line number file-absolute (this chunk starts after ``offset``)."""
@@ -98,11 +134,12 @@ class Partial:
             v.relocate(self.path, offset)
         for proc, (path, line) in self.started.items():
             self.started[proc] = (path, line + offset)
-        self.cut = [(path, line + offset, reason) for path, line, reason in self.cut]
-        self.clashes = [  # both in this chunk
-            (proc, (path, first + offset), (path, second + offset))
-            for proc, (path, first), (_, second) in self.clashes
+        for text, (path, line) in self.start_lines.items():
+            self.start_lines[text] = (path, line + offset)
+        self.repeats = [  # both in this chunk: never, a repeat is in another file
+            ((p1, l1 + offset), (p2, l2 + offset)) for (p1, l1), (p2, l2) in self.repeats
         ]
+        self.cut = [(path, line + offset, reason) for path, line, reason in self.cut]
 
     def extend(self, later: Partial) -> None:
         """Fold in ``later`` (the next chunk or file, in order); ``NeedSequential`` if
@@ -110,10 +147,15 @@ class Partial:
         self.lines += later.lines
         self.events += later.events
 
-        def mine(key: TaskKey) -> TaskKey:  # later's instance numbers continue ours
-            host, pid, scheduler, task, instance = key
-            name = (host, pid, scheduler, task)
-            return (host, pid, scheduler, task, self.removed.get(name, 0) + instance)
+        def run(r: Run) -> Run:  # later's run numbers continue ours (0: the one going on)
+            host, pid, scheduler, n = r
+            return (host, pid, scheduler, self.runs.get((host, pid, scheduler), 0) + n)
+
+        def mine(key: TaskKey) -> TaskKey:  # and so do its instance numbers, in a run
+            host, pid, scheduler, n, task, instance = key
+            r = run((host, pid, scheduler, n))[3]
+            before = self.removed.get((host, pid, scheduler, r, task), 0) if n == 0 else 0
+            return (host, pid, scheduler, r, task, before + instance)
 
         # The live-set events first: those before later's first record of an instance
         # apply to our records of it.
@@ -155,21 +197,24 @@ class Partial:
                 self.win_starts[k] = ws
             else:
                 ours_ws.extend(ws)
-        self.replicas.update(later.replicas)
-        self.replica_events.extend(later.replica_events)
-        self.modes.update(later.modes)
-        self.timebases.update(later.timebases)
-        self.stops.update(later.stops)
-        for proc, at in later.started.items():
-            first = self.started.get(proc)
-            if first is None:
-                self.started[proc] = at
-            else:
-                self.clashes.append((proc, first, at))
-        self.clashes += later.clashes
+        self.replicas.update({run(r): v for r, v in later.replicas.items()})
+        self.replica_events.extend(later.replica_events, lambda r: run(r)[3])
+        self.modes.update({run(r): v for r, v in later.modes.items()})
+        self.timebases.update({run(r): v for r, v in later.timebases.items()})
+        self.stops.update({run(r): v for r, v in later.stops.items()})
+        self.started.update({run(r): v for r, v in later.started.items()})
         self.cut += later.cut
-        for name, count in later.removed.items():
+        for text, at in later.start_lines.items():
+            first = self.start_lines.setdefault(text, at)
+            if first[0] != at[0]:
+                self.repeats.append((first, at))
+        self.repeats += later.repeats
+        for (host, pid, scheduler, n, task), count in later.removed.items():
+            r = run((host, pid, scheduler, n))[3]
+            name = (host, pid, scheduler, r, task)
             self.removed[name] = self.removed.get(name, 0) + count
+        for proc, count in later.runs.items():  # last: run() above reads ours
+            self.runs[proc] = self.runs.get(proc, 0) + count
 
 
 # --- the rare events ------------------------------------------------------------------------
@@ -218,18 +263,26 @@ def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:
 
 def _on_started(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, mode, *_ = checked("scheduler_started", obj, *at)
-    proc = (host_of("scheduler_started", obj, *at), pid, scheduler)
+    host = host_of("scheduler_started", obj, *at)
     timebase = timebase_of(obj, *at)
-    first = part.started.get(proc)
-    if first is not None:
-        part.clashes.append((proc, first, at))  # refused by the audit, never merged
-        return
-    part.started[proc] = at
-    part.modes[proc] = mode
-    part.timebases[proc] = timebase
     replica = replica_of(obj, at)
+    text = json.dumps(
+        {k: v for k, v in obj.items() if k in _START_KEYS}, sort_keys=True, default=repr
+    )
+    first = part.start_lines.setdefault(text, at)
+    if first[0] != at[0]:  # the same line in another file: that file repeats a log
+        part.repeats.append((first, at))
+    # A new run: its tasks are new instances, whatever the old run left going.
+    proc = (host, pid, scheduler)
+    part.runs[proc] = part.runs.get(proc, 0) + 1
+    for name in [n for n in part.current if n[:3] == proc]:
+        del part.current[name]
+    run = part.run(host, pid, scheduler)
+    part.started[run] = at
+    part.modes[run] = mode
+    part.timebases[run] = timebase
     if replica is not None:
-        part.replicas[proc] = replica
+        part.replicas[run] = replica
 
 
 def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
@@ -242,9 +295,9 @@ def _on_checked(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
 
 def _on_stopped(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, reason, _cycles = checked("scheduler_stopped", obj, *at)
-    proc = (host_of("scheduler_stopped", obj, *at), pid, scheduler)
+    run = part.run(host_of("scheduler_stopped", obj, *at), pid, scheduler)
     stalls = count_of("scheduler_stopped", "loop_stalls", obj, *at)
-    part.stops[proc] = (reason, stalls, count_of("scheduler_stopped", "host_stalls", obj, *at))
+    part.stops[run] = (reason, stalls, count_of("scheduler_stopped", "host_stalls", obj, *at))
 
 
 def _on_slot_skipped(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
@@ -318,30 +371,33 @@ def _on_removed(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> No
     host = host_of("task_removed", obj, *at)
     v = _live(part, host, pid, scheduler, task)
     v.removed, v.removed_at = (cycles, skipped, paused), at
-    name = (host, pid, scheduler, task)
-    part.removed[name] = part.removed.get(name, 0) + 1  # later events: the next instance
-    part.current.pop(name, None)
+    run = part.runs.get((host, pid, scheduler), 0)
+    counted = (host, pid, scheduler, run, task)
+    part.removed[counted] = part.removed.get(counted, 0) + 1  # later events: the next instance
+    part.current.pop((host, pid, scheduler, task), None)
 
 
 def _on_acquired(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, replica, fence, first_slot, handover = checked("task_acquired", obj, *at)
     host = host_of("task_acquired", obj, *at)
-    e = Acquired(host, pid, scheduler, task, replica, fence, first_slot, handover)
+    run = part.runs.get((host, pid, scheduler), 0)
+    e = Acquired(host, pid, scheduler, task, replica, fence, first_slot, handover, run)
     part.replica_events.acquired.append(e)
 
 
 def _on_released(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, task, replica, fence, last_slot, reason = checked("task_released", obj, *at)
     host = host_of("task_released", obj, *at)
-    e = Released(host, pid, scheduler, task, replica, fence, last_slot, reason)
+    run = part.runs.get((host, pid, scheduler), 0)
+    e = Released(host, pid, scheduler, task, replica, fence, last_slot, reason, run)
     part.replica_events.released.append(e)
 
 
 def _on_lease_lost(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> None:
     scheduler, pid, _replica = checked("replica_lease_lost", obj, *at)
-    proc = (host_of("replica_lease_lost", obj, *at), pid, scheduler)
+    run = part.run(host_of("replica_lease_lost", obj, *at), pid, scheduler)
     lost = part.replica_events.lease_lost
-    lost[proc] = lost.get(proc, 0) + 1
+    lost[run] = lost.get(run, 0) + 1
 
 
 def new_cycles(
@@ -389,19 +445,3 @@ HANDLERS: Final[dict[str, Handler]] = {
     "task_released": _on_released,
     "replica_lease_lost": _on_lease_lost,
 }
-
-
-def clash_message(proc: Proc, first: Where, again: Where) -> str:
-    """The audit's refusal of a ``scheduler_started`` seen twice."""
-    host, pid, scheduler = proc
-    who = f"host {host!r}, " if host else ""
-    hint = (
-        "two runs under one key are never merged: audit their logs apart"
-        if host
-        else "logs without a host field (before 0.2) of several machines, or a scheduler "
-        "started again under its name: never merged, audit them apart"
-    )
-    return (
-        f"{again[0]}:{again[1]}: scheduler_started again for {who}pid {pid}, scheduler "
-        f"{scheduler!r} (first at {first[0]}:{first[1]}); {hint}"
-    )

@@ -112,17 +112,18 @@ def _differences(a: PhaseAcc, b: PhaseAcc) -> list[int]:
 
 
 def pairs(
-    tasks: dict[tuple[str, int, str, str, int], PhaseAcc], timebases: dict[Process, str]
+    tasks: dict[tuple[str, int, str, int, str, int], PhaseAcc],
+    timebases: dict[tuple[str, int, str, int], str],
 ) -> list[PhasePair]:
     """Every comparable pair of task instances (module doc), in key order."""
     groups: dict[tuple[str, int, str, str], list[tuple[Process, PhaseAcc]]] = {}
     for key in sorted(tasks):
-        host, pid, scheduler, task, _instance = key
+        host, pid, scheduler, run, task, _instance = key
         acc = tasks[key]
         period = acc.period()
         if period is None:
             continue
-        timebase = timebases.get((host, pid, scheduler), "monotonic")
+        timebase = timebases.get((host, pid, scheduler, run), "monotonic")
         if timebase == "realtime":
             domain = ""
         elif host:
@@ -136,7 +137,7 @@ def pairs(
     for (task, period, timebase, _domain), members in groups.items():
         for (pa, a), (pb, b) in combinations(members, 2):
             if pa == pb:
-                continue  # one process: instances of a task added again
+                continue  # one process: instances of a task added again, or its runs
             diffs = _differences(a, b)
             ordered = sorted(abs(d) for d in diffs)
             out.append(

@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import itertools
 import json
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from ._logschema import COUNT, INT, STR, LogInputError, Where, _bad, _fits
@@ -168,6 +168,8 @@ class Acquired:
     fence: int
     first_slot: int
     handover_slots: int
+    run: int = 0
+    """The run of its scheduler (``TaskKey``'s)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,6 +186,8 @@ class Released:
     last_slot: int | None
     """``None``: it started nothing under that grant."""
     reason: str
+    run: int = 0
+    """The run of its scheduler (``TaskKey``'s)."""
 
 
 @dataclass(slots=True)
@@ -192,14 +196,21 @@ class ReplicaEvents:
 
     acquired: list[Acquired] = field(default_factory=list)
     released: list[Released] = field(default_factory=list)
-    lease_lost: dict[tuple[str, int, str], int] = field(default_factory=dict)
-    """``replica_lease_lost`` events per ``(host, pid, scheduler)`` (count)."""
+    lease_lost: dict[tuple[str, int, str, int], int] = field(default_factory=dict)
+    """``replica_lease_lost`` events per ``(host, pid, scheduler, run)`` (count)."""
 
-    def extend(self, later: ReplicaEvents) -> None:
-        """Append ``later``'s (the next chunk or file)."""
-        self.acquired += later.acquired
-        self.released += later.released
-        for k, n in later.lease_lost.items():
+    def extend(
+        self, later: ReplicaEvents, run: Callable[[tuple[str, int, str, int]], int]
+    ) -> None:
+        """Append ``later``'s (the next chunk or file); ``run`` maps its run numbers to ours."""
+        self.acquired += [
+            replace(e, run=run((e.host, e.pid, e.scheduler, e.run))) for e in later.acquired
+        ]
+        self.released += [
+            replace(e, run=run((e.host, e.pid, e.scheduler, e.run))) for e in later.released
+        ]
+        for (host, pid, scheduler, r), n in later.lease_lost.items():
+            k = (host, pid, scheduler, run((host, pid, scheduler, r)))
             self.lease_lost[k] = self.lease_lost.get(k, 0) + n
 
 
@@ -279,12 +290,16 @@ class Owner:
     """Slots owned elsewhere, from its windows (``None``: not logged)."""
     lease_lost: int
     """``replica_lease_lost`` events of its scheduler (count)."""
+    run: int = 0
+    """The run of its scheduler (``TaskKey``'s): a scheduler run again in one process is
+    another member."""
 
     @property
     def label(self) -> str:
-        """``r1 (pid 42)``, ``r1 (host h, pid 42)``."""
+        """``r1 (pid 42)``, ``r1 (host h, pid 42)``, ``r1 (pid 42, run 2)``."""
         host = f"host {self.host}, " if self.host else ""
-        return f"{self.replica} ({host}pid {self.pid})"
+        again = f", run {self.run}" if self.run > 1 else ""
+        return f"{self.replica} ({host}pid {self.pid}{again})"
 
 
 @dataclass(frozen=True, slots=True)
@@ -341,7 +356,7 @@ class ReplicaTask:
 class ReplicaInput:
     """What ``analyse`` reads for one task instance of one replica."""
 
-    key: tuple[str, int, str, str, int]
+    key: tuple[str, int, str, int, str, int]
     ranges: list[Range]
     runs: int
     fences: list[int]
@@ -441,7 +456,7 @@ def _handover(
 
 def analyse(
     inputs: Sequence[ReplicaInput],
-    replicas: dict[tuple[str, int, str], tuple[str, str]],
+    replicas: dict[tuple[str, int, str, int], tuple[str, str]],
     events: ReplicaEvents,
 ) -> list[ReplicaTask]:
     """The replica picture of every ``"one"`` task, per ``(replica_set, task)``.
@@ -450,18 +465,18 @@ def analyse(
     (a log starting after it) is put in the set of its scheduler name, under the
     member id its ``task_acquired`` events give, else ``pid N``.
     """
-    ids: dict[tuple[str, int, str], str] = {}
+    ids: dict[tuple[str, int, str, int], str] = {}
     for e in events.acquired:
-        ids.setdefault((e.host, e.pid, e.scheduler), e.replica)
+        ids.setdefault((e.host, e.pid, e.scheduler, e.run), e.replica)
     for r in events.released:
-        ids.setdefault((r.host, r.pid, r.scheduler), r.replica)
-    fences: dict[tuple[tuple[str, int, str], str], list[int]] = {}
+        ids.setdefault((r.host, r.pid, r.scheduler, r.run), r.replica)
+    fences: dict[tuple[tuple[str, int, str, int], str], list[int]] = {}
     for e in events.acquired:
-        fences.setdefault(((e.host, e.pid, e.scheduler), e.task), []).append(e.fence)
+        fences.setdefault(((e.host, e.pid, e.scheduler, e.run), e.task), []).append(e.fence)
     groups: dict[tuple[str, str], list[Owner]] = {}
     for inp in inputs:
-        host, pid, scheduler, task, instance = inp.key
-        proc = (host, pid, scheduler)
+        host, pid, scheduler, run, task, instance = inp.key
+        proc = (host, pid, scheduler, run)
         replica, group = replicas.get(proc, (ids.get(proc, f"pid {pid}"), scheduler))
         held = sorted(set(fences.get((proc, task), inp.fences)))
         owner = Owner(
@@ -475,6 +490,7 @@ def analyse(
             tuple(held),
             inp.standby,
             events.lease_lost.get(proc, 0),
+            run,
         )
         groups.setdefault((group, task), []).append(owner)
     out = []
@@ -533,12 +549,15 @@ def overlap_message(task: ReplicaTask, o: Overlap) -> str:
 def to_json(tasks: Sequence[ReplicaTask]) -> list[dict[str, Any]]:
     """The ``replicas`` part of ``--json``."""
 
+    again = any(o.run > 1 for t in tasks for o in t.owners)
+
     def owner(o: Owner) -> dict[str, Any]:
         return {
             "replica": o.replica,
             "host": o.host or None,
             "pid": o.pid,
             "scheduler": o.scheduler,
+            **({"run": o.run} if again else {}),
             "instance": o.instance,
             "slots": [list(r) for r in o.slots],
             "runs": o.runs,

@@ -22,10 +22,13 @@ in the rare case a seam cannot be merged exactly (a reschedule or resume pending
 across it while a straggling run continued the old lattice), the files are
 scanned again in one pass.
 
-Keys never mix two runs: a second ``scheduler_started`` of one ``(host, pid,
-scheduler)`` is a clash (two machines' logs without ``host``, the same log
-given twice under two names, a scheduler started again under its name),
-recorded in ``Partial.clashes`` and refused by the audit, never merged.
+Keys never mix two runs: each ``scheduler_started`` of one ``(host, pid,
+scheduler)`` opens a new run of it (a test suite or a script running a scheduler
+twice in one process), whose tasks are new instances with fresh accounts
+(``TaskKey``'s ``run``). A chunk counts its own starts; merged, its run 0 is the
+run going on at its seam. A ``scheduler_started`` seen again field for field in
+another file is the same log given twice (under another name, or a copy):
+recorded in ``Partial.repeats`` and refused by the audit.
 
 Speed: the file is read in blocks, and a block is decoded at once by
 ``_logfast`` (msgspec, typed: only the fields the audit reads are built); a
@@ -469,5 +472,5 @@ def scan(
             _scan_into(part, p, 0, None, plot, strict)
         part.current.clear()
     order = {p: i for i, p in enumerate(paths)}
-    part.clashes.sort(key=lambda c: (order.get(c[2][0], 0), c[2][1]))
+    part.repeats.sort(key=lambda c: (order.get(c[1][0], 0), c[1][1]))
     return part

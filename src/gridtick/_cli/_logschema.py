@@ -55,11 +55,14 @@ __all__ = [
     "timebase_of",
 ]
 
-TaskKey = tuple[str, int, str, str, int]
-"""``(host, pid, scheduler, task, instance)``: one task instance of one scheduler of one
-process of one machine (``host`` is ``""`` in logs written before 0.2, which lack
-it). ``instance`` counts the ``task_removed`` events of that name seen before
-(0 for the first task of that name; a name added again after its removal is 1, ...)."""
+TaskKey = tuple[str, int, str, int, str, int]
+"""``(host, pid, scheduler, run, task, instance)``: one task instance of one run of one
+scheduler of one process of one machine (``host`` is ``""`` in logs written before 0.2,
+which lack it). ``run`` counts the ``scheduler_started`` events of that ``(host, pid,
+scheduler)`` seen so far (1 for the first run; 0 for events before any in the log; a
+scheduler run again in the same process is 2, ...). ``instance`` counts the
+``task_removed`` events of that name in that run seen before (0 for the first task of
+that name; a name added again after its removal is 1, ...)."""
 
 Where = tuple[str, int]
 """``(path, line)`` of the line that showed something."""

@@ -134,7 +134,7 @@ from ._auditreport import (
     Violation,
 )
 from ._auditreport import reports as _reports
-from ._logpart import Proc, Stop, clash_message
+from ._logpart import Run, Stop
 from ._logscan import LogInputError, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
@@ -238,7 +238,7 @@ class _Options:
 
 
 def _violations(
-    reports: Sequence[TaskReport], o: _Options, stops: dict[Proc, Stop] | None = None
+    reports: Sequence[TaskReport], o: _Options, stops: dict[Run, Stop] | None = None
 ) -> list[Violation]:
     out: list[Violation] = []
     for r in reports:
@@ -280,7 +280,7 @@ def _violations(
                 out.append(
                     Violation(r, check, value, limit, f"{value} {what} exceeds {flag} {limit}")
                 )
-        stop = None if stops is None else stops.get((r.host, r.pid, r.scheduler))
+        stop = None if stops is None else stops.get((r.host, r.pid, r.scheduler, r.run))
         stalls = None if stop is None else stop[1]
         if o.max_loop_stalls is not None and stalls is not None and stalls > o.max_loop_stalls:
             out.append(
@@ -309,16 +309,21 @@ def _violations(
     return out
 
 
-def _unchecked_stalls(reports: Sequence[TaskReport], stops: dict[Proc, Stop]) -> list[str]:
+def _unchecked_stalls(reports: Sequence[TaskReport], stops: dict[Run, Stop]) -> list[str]:
     """A line per reported scheduler whose stalls ``--max-loop-stalls`` cannot judge: no
     ``scheduler_stopped`` (a process killed before it stopped), or one without the count
     (a log written before 0.2). A gate that passes them must not pass them silently."""
     out = []
-    for host, pid, scheduler in sorted({(r.host, r.pid, r.scheduler) for r in reports}):
-        stop = stops.get((host, pid, scheduler))
+    runs = _auditout.rerun(reports)
+    for host, pid, scheduler, run in sorted(
+        {(r.host, r.pid, r.scheduler, r.run) for r in reports}
+    ):
+        stop = stops.get((host, pid, scheduler, run))
         if stop is not None and stop[1] is not None:
             continue
-        where = f"pid {pid}" + (f", host {host}" if host else "")
+        where = (
+            f"pid {pid}" + (f", run {run}" if runs else "") + (f", host {host}" if host else "")
+        )
         why = (
             "logged no scheduler_stopped (killed before it stopped?)"
             if stop is None
@@ -382,12 +387,16 @@ def _options(args: argparse.Namespace) -> _Options:
     if args.jobs is not None:
         jobs = parse_positive_int(args.jobs, flag="--jobs", minimum=1)
     logs = tuple(args.logs)
-    seen: dict[str, str] = {}
+    seen: dict[object, str] = {}
     for log in logs:
-        real = os.path.realpath(log)
-        if real in seen:  # read twice, every task would look discontinuous
-            raise UsageError(f"LOG {log!r} is the same file as {seen[real]!r}")
-        seen[real] = log
+        try:  # a hard link is the same file under another path
+            st = os.stat(log)
+            same: object = (st.st_dev, st.st_ino)
+        except OSError:  # the scan names the file and the reason
+            same = os.path.realpath(log)
+        if same in seen:  # the same instances twice: refused, not a second run
+            raise UsageError(f"LOG {log!r} is the same file as {seen[same]!r}")
+        seen[same] = log
     return _Options(
         logs=logs,
         tasks=None if not args.task else frozenset(args.task),
@@ -433,11 +442,13 @@ def _run(args: argparse.Namespace) -> int:
             "(--strict refuses it)",
             file=sys.stderr,
         )
-    if scanned.clashes:
-        proc, first, again = scanned.clashes[0]
-        more = len(scanned.clashes) - 1
-        also = f" ({more} more)" if more else ""
-        print(f"gridtick audit: error: {clash_message(proc, first, again)}{also}", file=sys.stderr)
+    if scanned.repeats:
+        (a, line_a), (b, line_b) = scanned.repeats[0]
+        print(
+            f"gridtick audit: error: {b}:{line_b}: scheduler_started identical to "
+            f"{a}:{line_a}: the same log given twice (a copy?); give each log once",
+            file=sys.stderr,
+        )
         return 2
     names = ", ".join(o.logs)
     if not scanned.events:
@@ -487,7 +498,7 @@ def _run(args: argparse.Namespace) -> int:
         runs = {
             key: c.phase
             for key, c in scanned.cycles.items()
-            if c.phase is not None and (o.tasks is None or key[3] in o.tasks)
+            if c.phase is not None and (o.tasks is None or key[4] in o.tasks)
         }
         phase = _logphase.pairs(runs, scanned.timebases)
         if phase:
