@@ -435,7 +435,7 @@ class Dispatcher:
         planned = None  # the grid, if this is the phase it announced
         if upcoming is not None and upcoming[0] <= now < upcoming[1]:
             # Most wakes: the runs start first and the grid is updated after them,
-            # off the wake-to-start path (see _grid).
+            # off the wake-to-start path (see _due._grid).
             planned = grid
             start, _, members, skipped = upcoming
             late_by, nominal = now - start, start
@@ -557,8 +557,8 @@ class Dispatcher:
             if task.pending_paused:  # resumed: its grid moves on by the paused slots first
                 task.telemetry.add_paused(task.pending_paused)
                 task.pending_paused = 0
-        elif skipped and task.replica is not None:  # a "one" task's started range breaks
-            task.replica.split((nominal - task.offset_ns) // task.period_ns, skipped)
+        elif skipped and task.replica is not None:  # a "one" task's: its own skips only
+            skipped = task.replica.carry((nominal - task.offset_ns) // task.period_ns, skipped)
         if late_by is not None and not task.telemetry.anchored:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
