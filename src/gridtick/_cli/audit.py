@@ -1,10 +1,12 @@
 """``gridtick audit LOG [LOG...]``: check the timing gridtick schedulers logged, as a CI gate.
 
 Reads structlog JSON lines (plain or gzip, several files and processes merged,
-in the order given) and reports per task instance ``(host, pid, scheduler, task,
+in the order given) and reports per task instance ``(host, pid, scheduler, run, task,
 instance)`` (a name added again after its ``task_removed`` is a new instance;
-``host`` is ``""`` in logs before 0.2; a ``scheduler_started`` seen twice for one
-``(host, pid, scheduler)`` is refused, exit 2):
+``host`` is ``""`` in logs before 0.2; each ``scheduler_started`` of one ``(host, pid,
+scheduler)`` opens a new run, its tasks new instances: ``run`` is shown, and in the
+JSON, only when some scheduler ran more than once; the same log given twice, a
+``scheduler_started`` identical to one in another file, is refused, exit 2):
 cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
 (p50/p99/p99.9/max), the drift slope with the half-width of its 95 % interval and
 a verdict, and whether every grid slot of each segment is accounted for. The
@@ -43,7 +45,8 @@ A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windo
      "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
                     "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null,
                     "max_loop_stalls": int|null},
-     "tasks": [{"host": str|null, "pid": int, "scheduler": str, "task": str, "instance": int,
+     "tasks": [{"host": str|null, "pid": int, "scheduler": str, "run": int,
+                "task": str, "instance": int,
                 "mode": "grid"|"legacy"|null, "period_ns": int|null,
                 "source": "cycles"|"windows"|"anomalies"|"lifecycle",
                 "cycles": int|null, "skipped": int, "paused_slots": int,
@@ -61,12 +64,12 @@ A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windo
                                    "loop_mean_ns": int, "dispatch_mean_ns": int,
                                    "bound": "host"|"loop"|"dispatch"} | null,
                 "ok": bool}],
-     "violations": [{"host": str|null, "pid": int, "scheduler": str, "task": str,
+     "violations": [{"host": str|null, "pid": int, "scheduler": str, "run": int, "task": str,
                      "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"max_loop_stalls"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
-     "schedulers": [{"host": str|null, "pid": int, "scheduler": str, "reason": str,
+     "schedulers": [{"host": str|null, "pid": int, "scheduler": str, "run": int, "reason": str,
                      "loop_stalls": int|null, "host_stalls": int|null}],
      "ok": bool, "exit_code": 0|1,
      "phase": [{"task": str, "period_ns": int, "timebase": str,
@@ -74,7 +77,9 @@ A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windo
                 "slots": int, "offset_ns": int|null,
                 "abs_ns": {"p50": int|null, "p99": int|null, "max": int|null}}]}
 
-``host`` only when the logs carry it; ``phase`` only with ``--phase`` (``_logphase``).
+``host`` only when the logs carry it; ``run`` (here and in the replica ``owners``) only
+when some scheduler ran more than once in one process; ``phase`` only with ``--phase``
+(``_logphase``).
 
 Replicas (SPEC §14): when the logs hold ``"one"`` tasks (``cycle`` events with
 ``fence``, ``cycle_window`` summaries with ``slots``), a table per replica set
@@ -85,7 +90,7 @@ across owners). Give every replica's log (one file each, or one interleaved
 file). ``--json`` then has ``"replicas"`` (``_logreplicas.to_json``)::
 
     [{"replica_set": str, "task": str,
-      "owners": [{"replica": str, "host": str|null, "pid": int, "scheduler": str,
+      "owners": [{"replica": str, "host": str|null, "pid": int, "scheduler": str, "run": int,
                   "instance": int, "slots": [[first, last], ...], "runs": int,
                   "fences": [int], "standby_slots": int|null, "lease_lost": int}],
       "handovers": [{"from": str, "from_pid": int, "to": str, "to_pid": int,
