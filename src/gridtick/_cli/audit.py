@@ -1,10 +1,12 @@
 """``gridtick audit LOG [LOG...]``: check the timing gridtick schedulers logged, as a CI gate.
 
 Reads structlog JSON lines (plain or gzip, several files and processes merged,
-in the order given) and reports per task instance ``(host, pid, scheduler, task,
+in the order given) and reports per task instance ``(host, pid, scheduler, run, task,
 instance)`` (a name added again after its ``task_removed`` is a new instance;
-``host`` is ``""`` in logs before 0.2; a ``scheduler_started`` seen twice for one
-``(host, pid, scheduler)`` is refused, exit 2):
+``host`` is ``""`` in logs before 0.2; each ``scheduler_started`` of one ``(host, pid,
+scheduler)`` opens a new run, its tasks new instances: ``run`` is shown, and in the
+JSON, only when some scheduler ran more than once; the same log given twice, a
+``scheduler_started`` identical to one in another file, is refused, exit 2):
 cycles, skipped and paused slots, lattice segments, overruns, faults, lateness
 (p50/p99/p99.9/max), the drift slope with the half-width of its 95 % interval and
 a verdict, and whether every grid slot of each segment is accounted for. The
@@ -43,7 +45,8 @@ A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windo
      "thresholds": {"max_drift_ns_per_cycle": float, "max_p99_ns": int|null,
                     "max_skipped": int|null, "max_faults": int|null, "max_overruns": int|null,
                     "max_loop_stalls": int|null},
-     "tasks": [{"host": str|null, "pid": int, "scheduler": str, "task": str, "instance": int,
+     "tasks": [{"host": str|null, "pid": int, "scheduler": str, "run": int,
+                "task": str, "instance": int,
                 "mode": "grid"|"legacy"|null, "period_ns": int|null,
                 "source": "cycles"|"windows"|"anomalies"|"lifecycle",
                 "cycles": int|null, "skipped": int, "paused_slots": int,
@@ -61,12 +64,12 @@ A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windo
                                    "loop_mean_ns": int, "dispatch_mean_ns": int,
                                    "bound": "host"|"loop"|"dispatch"} | null,
                 "ok": bool}],
-     "violations": [{"host": str|null, "pid": int, "scheduler": str, "task": str,
+     "violations": [{"host": str|null, "pid": int, "scheduler": str, "run": int, "task": str,
                      "instance": int,
                      "check": "max_drift"|"max_p99"|"max_skipped"|"max_faults"|
                               "max_overruns"|"max_loop_stalls"|"slot_accounting",
                      "value": int|float, "limit": int|float, "message": str}],
-     "schedulers": [{"host": str|null, "pid": int, "scheduler": str, "reason": str,
+     "schedulers": [{"host": str|null, "pid": int, "scheduler": str, "run": int, "reason": str,
                      "loop_stalls": int|null, "host_stalls": int|null}],
      "ok": bool, "exit_code": 0|1,
      "phase": [{"task": str, "period_ns": int, "timebase": str,
@@ -74,7 +77,9 @@ A window's ``lateness_hist`` (0.2) makes its task's percentiles exact from windo
                 "slots": int, "offset_ns": int|null,
                 "abs_ns": {"p50": int|null, "p99": int|null, "max": int|null}}]}
 
-``host`` only when the logs carry it; ``phase`` only with ``--phase`` (``_logphase``).
+``host`` only when the logs carry it; ``run`` (here and in the replica ``owners``) only
+when some scheduler ran more than once in one process; ``phase`` only with ``--phase``
+(``_logphase``).
 
 Replicas (SPEC §14): when the logs hold ``"one"`` tasks (``cycle`` events with
 ``fence``, ``cycle_window`` summaries with ``slots``), a table per replica set
@@ -85,7 +90,7 @@ across owners). Give every replica's log (one file each, or one interleaved
 file). ``--json`` then has ``"replicas"`` (``_logreplicas.to_json``)::
 
     [{"replica_set": str, "task": str,
-      "owners": [{"replica": str, "host": str|null, "pid": int, "scheduler": str,
+      "owners": [{"replica": str, "host": str|null, "pid": int, "scheduler": str, "run": int,
                   "instance": int, "slots": [[first, last], ...], "runs": int,
                   "fences": [int], "standby_slots": int|null, "lease_lost": int}],
       "handovers": [{"from": str, "from_pid": int, "to": str, "to_pid": int,
@@ -134,7 +139,7 @@ from ._auditreport import (
     Violation,
 )
 from ._auditreport import reports as _reports
-from ._logpart import Proc, Stop, clash_message
+from ._logpart import Run, Stop
 from ._logscan import LogInputError, default_jobs, scan
 from ._units import UsageError, format_ns, parse_duration_ns, parse_positive_int
 
@@ -238,7 +243,7 @@ class _Options:
 
 
 def _violations(
-    reports: Sequence[TaskReport], o: _Options, stops: dict[Proc, Stop] | None = None
+    reports: Sequence[TaskReport], o: _Options, stops: dict[Run, Stop] | None = None
 ) -> list[Violation]:
     out: list[Violation] = []
     for r in reports:
@@ -280,7 +285,7 @@ def _violations(
                 out.append(
                     Violation(r, check, value, limit, f"{value} {what} exceeds {flag} {limit}")
                 )
-        stop = None if stops is None else stops.get((r.host, r.pid, r.scheduler))
+        stop = None if stops is None else stops.get((r.host, r.pid, r.scheduler, r.run))
         stalls = None if stop is None else stop[1]
         if o.max_loop_stalls is not None and stalls is not None and stalls > o.max_loop_stalls:
             out.append(
@@ -309,16 +314,21 @@ def _violations(
     return out
 
 
-def _unchecked_stalls(reports: Sequence[TaskReport], stops: dict[Proc, Stop]) -> list[str]:
+def _unchecked_stalls(reports: Sequence[TaskReport], stops: dict[Run, Stop]) -> list[str]:
     """A line per reported scheduler whose stalls ``--max-loop-stalls`` cannot judge: no
     ``scheduler_stopped`` (a process killed before it stopped), or one without the count
     (a log written before 0.2). A gate that passes them must not pass them silently."""
     out = []
-    for host, pid, scheduler in sorted({(r.host, r.pid, r.scheduler) for r in reports}):
-        stop = stops.get((host, pid, scheduler))
+    runs = _auditout.rerun(reports)
+    for host, pid, scheduler, run in sorted(
+        {(r.host, r.pid, r.scheduler, r.run) for r in reports}
+    ):
+        stop = stops.get((host, pid, scheduler, run))
         if stop is not None and stop[1] is not None:
             continue
-        where = f"pid {pid}" + (f", host {host}" if host else "")
+        where = (
+            f"pid {pid}" + (f", run {run}" if runs else "") + (f", host {host}" if host else "")
+        )
         why = (
             "logged no scheduler_stopped (killed before it stopped?)"
             if stop is None
@@ -382,12 +392,16 @@ def _options(args: argparse.Namespace) -> _Options:
     if args.jobs is not None:
         jobs = parse_positive_int(args.jobs, flag="--jobs", minimum=1)
     logs = tuple(args.logs)
-    seen: dict[str, str] = {}
+    seen: dict[object, str] = {}
     for log in logs:
-        real = os.path.realpath(log)
-        if real in seen:  # read twice, every task would look discontinuous
-            raise UsageError(f"LOG {log!r} is the same file as {seen[real]!r}")
-        seen[real] = log
+        try:  # a hard link is the same file under another path
+            st = os.stat(log)
+            same: object = (st.st_dev, st.st_ino)
+        except OSError:  # the scan names the file and the reason
+            same = os.path.realpath(log)
+        if same in seen:  # the same instances twice: refused, not a second run
+            raise UsageError(f"LOG {log!r} is the same file as {seen[same]!r}")
+        seen[same] = log
     return _Options(
         logs=logs,
         tasks=None if not args.task else frozenset(args.task),
@@ -433,11 +447,13 @@ def _run(args: argparse.Namespace) -> int:
             "(--strict refuses it)",
             file=sys.stderr,
         )
-    if scanned.clashes:
-        proc, first, again = scanned.clashes[0]
-        more = len(scanned.clashes) - 1
-        also = f" ({more} more)" if more else ""
-        print(f"gridtick audit: error: {clash_message(proc, first, again)}{also}", file=sys.stderr)
+    if scanned.repeats:
+        (a, line_a), (b, line_b) = scanned.repeats[0]
+        print(
+            f"gridtick audit: error: {b}:{line_b}: scheduler_started identical to "
+            f"{a}:{line_a}: the same log given twice (a copy?); give each log once",
+            file=sys.stderr,
+        )
         return 2
     names = ", ".join(o.logs)
     if not scanned.events:
@@ -487,7 +503,7 @@ def _run(args: argparse.Namespace) -> int:
         runs = {
             key: c.phase
             for key, c in scanned.cycles.items()
-            if c.phase is not None and (o.tasks is None or key[3] in o.tasks)
+            if c.phase is not None and (o.tasks is None or key[4] in o.tasks)
         }
         phase = _logphase.pairs(runs, scanned.timebases)
         if phase:
