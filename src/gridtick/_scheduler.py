@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from ._core._clock_steps import ClockSteps
 from ._core._dispatch import Group, in_loop_thread, no_wake, use_body
-from ._core._eager import StandIn
+from ._core._eager import CurrentTaskStandIn
 from ._core._lifecycle import Lifecycle
 from ._core._live import Future
 from ._core._registration import Registry, resolve_trigger
@@ -185,9 +185,9 @@ class Scheduler(Lifecycle):
             min_base_ns = 100_000
         self._mode = mode
         self._now: Callable[[], int] = as_now_ns(clock_arg, "clock")  # type: ignore[assignment]
-        self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
+        self._telemetry_now: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
         # One clock for both (the default): a telemetry instant may stand for "now".
-        self._one_clock = self._now == self._tnow
+        self._one_clock = self._now == self._telemetry_now
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
         stall_ns = 0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
@@ -205,7 +205,7 @@ class Scheduler(Lifecycle):
         spin = getattr(clock, "spin_until", None)  # the given clock (virtual time: its own)
         self._spin = spin if callable(spin) else functools.partial(spin_until, self._now)
         self._spin_to = 0  # set by a precision wake for its first phase (see _wake._lead)
-        self._spun = (0, 0)
+        self._spin_result = (0, 0)
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
@@ -219,7 +219,7 @@ class Scheduler(Lifecycle):
             self._timer_factory = RealtimeTimerFdMaster
         self._timebase = timebase
         self._relative_factory = relative_timer or RelativeTimer
-        self._events = EventLog(logger, name, self._window_ns, self._tnow)
+        self._events = EventLog(logger, name, self._window_ns, self._telemetry_now)
         if self._lead is not None:
             self._events.wake_fields = self._lead.fields
 
@@ -253,7 +253,7 @@ class Scheduler(Lifecycle):
         self._ticks = 0  # master timer expirations since it was armed
         self._tick_origin_ns = 0
         self._background = Background(self, gc_idle)
-        self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
+        self._stand_in = CurrentTaskStandIn()  # the current task of a dispatch pass (see _eager)
         self._wakes = WakeAccount(
             self._events,
             stall_ns,

@@ -104,4 +104,4 @@ class ClockSteps:
         group = task.group
         group.open -= 1
         if not group.open:
-            dispatch._close_barrier(group, dispatch._tnow())
+            dispatch._close_barrier(group, dispatch._telemetry_now())

@@ -44,7 +44,7 @@ from .._modes import SchedulerState
 from .._record._log import FOREVER
 from ._eager import (
     RUN_DONE,
-    StandIn,
+    CurrentTaskStandIn,
     continue_in_task,
     enter_task,
     leave_task,
@@ -117,10 +117,10 @@ class Dispatcher:
     name: str
     _mode: DispatchMode
     _now: Callable[[], int]
-    _tnow: Callable[[], int]
+    _telemetry_now: Callable[[], int]
     _spin: Callable[[int, int], tuple[int, int]]  # (target, now) -> (now, preempted gaps)
     _spin_to: int  # the grid point the first phase of a precision wake spins to (0: none)
-    _spun: tuple[int, int]  # what that spin returned, (now, preempted gaps)
+    _spin_result: tuple[int, int]  # what that spin returned, (now, preempted gaps)
     _one_clock: bool
     _window_ns: int
     _stop_timeout: float
@@ -154,7 +154,7 @@ class Dispatcher:
     _failure: TaskFailedError | None
     _ticks: int  # master timer expirations since it was armed
     _tick_origin_ns: int  # its arming: expiry k (from 1) is due at origin + k * base
-    _stand_in: StandIn
+    _stand_in: CurrentTaskStandIn
     _wakes: WakeAccount  # the master timer's wakes: their figures (see _wakes)
     _background: Background  # the work off the hot path (see _upkeep)
     _lead: LeadState | None
@@ -227,7 +227,7 @@ class Dispatcher:
             preempted = 0
             at = now
             if now < target:
-                self._spun, self._spin_to, at = (now, 0), target, target
+                self._spin_result, self._spin_to, at = (now, 0), target, target
             if at < self._end_ns:
                 for group in self._grid_groups:
                     if not group.open:
@@ -236,7 +236,7 @@ class Dispatcher:
                 self._serve(self._grid_groups, at)
             if at != now:
                 self._spin_to = 0  # if no phase started: nothing was due, nothing to spin for
-                now, preempted = self._spun
+                now, preempted = self._spin_result
             self._ticks = ticks + expirations
             # Accounting, after the runs started.
             tick = self._tick_origin_ns + (ticks + 1) * base
@@ -315,7 +315,7 @@ class Dispatcher:
         loop = self._loop
         enter_task(loop, self._stand_in)  # a pass of one run (see _start_phase)
         try:
-            end = self._submit(task, 0, None, 0, self._tnow())
+            end = self._submit(task, 0, None, 0, self._telemetry_now())
         finally:
             leave_task(loop, self._stand_in)
         group.open -= 1
@@ -331,7 +331,7 @@ class Dispatcher:
         if task.pending or task.held:
             return  # merged with a fire not yet served, or paused, or removed
         task.pending = True
-        task.fire_ns = self._tnow()
+        task.fire_ns = self._telemetry_now()
         if self._state is not SchedulerState.RUNNING:
             return  # kept; served at start
         task.group.pending.append(task)
@@ -456,12 +456,12 @@ class Dispatcher:
             self._replica.lapse(latest)  # type: ignore[union-attr]
         group.open = 1  # held until every submit is done, so no run closes the phase early
         cyclic = group.cyclic
-        loop, tnow, submit = self._loop, self._tnow, self._submit
+        loop, tnow, submit = self._loop, self._telemetry_now, self._submit
         stand_in = self._stand_in
         enter_task(loop, stand_in)  # the current task of the pass (see _eager)
         try:
             if self._spin_to:  # a precision wake: its one spin, as near the first run as can be
-                self._spun = self._spin(self._spin_to, self._now())
+                self._spin_result = self._spin(self._spin_to, self._now())
                 self._spin_to = 0
             t = tnow()  # each run's end is the next one's start: one clock read per run
             if due is not None:  # no lattice, or several: submit in registration order
@@ -563,7 +563,7 @@ class Dispatcher:
             # The anchor run: take late_by at the body's start, not at the wake, so the
             # wake-to-start delay of this first run is not hidden from every later one.
             # One clock for both: one read, so the anchored grid is the scheduler's exactly.
-            start = self._tnow()
+            start = self._telemetry_now()
             late_by = (start if self._one_clock else self._now()) - nominal
         context = task.context
         yielded: object = RUN_DONE
@@ -595,7 +595,7 @@ class Dispatcher:
             return self._raised(task, exc, skipped, late_by, nominal, start)
         if yielded is not RUN_DONE:
             return self._suspended(task, drive, yielded, skipped, late_by, nominal, start)
-        end = self._tnow()
+        end = self._telemetry_now()
         telemetry = task.telemetry
         if (
             not skipped
@@ -633,7 +633,7 @@ class Dispatcher:
         """
         task.drive = None  # a run that raised ended its driver
         task.run_exc = exc
-        end = self._tnow()
+        end = self._telemetry_now()
         self._to_barrier(task, skipped, late_by, nominal, start, end)
         if not isinstance(exc, Exception):
             raise exc
@@ -654,14 +654,14 @@ class Dispatcher:
         self._to_barrier(task, skipped, late_by, nominal, start, start)  # end: when done
         task.group.open += 1  # and holds the barrier until it is done
         self._continue_in_task(task, drive.__self__, yielded)
-        return self._tnow()
+        return self._telemetry_now()
 
     def _continue_in_task(self, task: Task, driver: Any, yielded: object) -> None:
         loop, stand_in = self._loop, self._stand_in
         # The stand-in now forwards to the run's Task; the pass goes on under a new one.
         leave_task(loop, stand_in)
         run = continue_in_task(loop, driver, yielded, task.context, stand_in)
-        self._stand_in = StandIn()
+        self._stand_in = CurrentTaskStandIn()
         enter_task(loop, self._stand_in)
         task.run_task = run
         run.add_done_callback(functools.partial(self._on_run_done, task))
@@ -670,7 +670,7 @@ class Dispatcher:
 
     @loop_callback
     def _on_run_done(self, task: Task, run: asyncio.Future[Any]) -> None:
-        task.run_end = self._tnow()
+        task.run_end = self._telemetry_now()
         task.run_task = None
         if task.cancel_handle is not None:
             task.cancel_handle.cancel()
@@ -802,7 +802,7 @@ class Dispatcher:
         # works alike for cyclic and event tasks, GRID and LEGACY, real and virtual time.
         limit = task.budget_ns or task.period_ns
         if limit:
-            left = task.run_start + limit - self._tnow()
+            left = task.run_start + limit - self._telemetry_now()
             task.cancel_handle = self._relative.call_later(
                 max(left, 0), functools.partial(self._cancel_overrun, task, task.run_task)
             )

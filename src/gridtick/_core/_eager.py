@@ -43,7 +43,6 @@ from typing import Any
 __all__ = [
     "RUN_DONE",
     "CurrentTaskStandIn",
-    "StandIn",
     "continue_in_task",
     "enter_task",
     "leave_task",
@@ -104,10 +103,6 @@ class CurrentTaskStandIn:
 
     def __repr__(self) -> str:
         return f"<gridtick eager run {self.name!r}>"
-
-
-StandIn = CurrentTaskStandIn
-"""The former name, still imported by the dispatch pass and the scheduler."""
 
 
 class _RunDone:

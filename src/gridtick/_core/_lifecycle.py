@@ -164,7 +164,7 @@ class Lifecycle(LiveSet):
                     task.cancel_handle = None
             for group in {t.group for t in tasks}:
                 if group.phase:  # left open by a KeyboardInterrupt/SystemExit in a body
-                    self._close_barrier(group, self._tnow())
+                    self._close_barrier(group, self._telemetry_now())
             for task in list(self._removing):  # removals whose last run never ended
                 self._removed(task)
             self._realtime.restore()

@@ -225,7 +225,7 @@ class Background:
             return  # the final account at stop does what is left
         if when == "soon" and self.yield_to_grid(self.flush_windows_soon, ("wake",)):
             return
-        budget, tnow, idle, events = self.budget_ns, d._tnow, d._idle_ns, d._events
+        budget, tnow, idle, events = self.budget_ns, d._telemetry_now, d._idle_ns, d._events
         last = tnow()
 
         def room() -> bool:  # asked after each step: the next one's estimated cost
