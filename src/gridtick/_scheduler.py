@@ -11,7 +11,7 @@ what it holds (``docs/architecture.md`` has the picture):
 * ``_core._clock_steps.ClockSteps``: the realtime timebase's clock steps (or None);
 * ``_wake._lead.LeadState``: the precision wake's lead (or None).
 
-Three layers of the class itself remain, one file each: ``_core._lifecycle.StartStop``
+Three layers of the class itself remain, one file each: ``_core._lifecycle.Lifecycle``
 (what ``run`` arms before the first tick and undoes after it), ``_core._live.LiveSet``
 (changes applied on the loop between passes) and ``_core._dispatch.Dispatcher`` (the
 dispatch pass, with the state it owns).
@@ -28,8 +28,8 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 from ._core._clock_steps import ClockSteps
 from ._core._dispatch import Group, in_loop_thread, no_wake, use_body
-from ._core._eager import StandIn
-from ._core._lifecycle import StartStop
+from ._core._eager import CurrentTaskStandIn
+from ._core._lifecycle import Lifecycle
 from ._core._live import Future
 from ._core._registration import Registry, resolve_trigger
 from ._core._task import Task, resolve_fault_options, resolve_period
@@ -59,7 +59,7 @@ __all__ = ["DispatchMode", "RelativeTimer", "Scheduler", "SchedulerState"]
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-class Scheduler(StartStop):
+class Scheduler(Lifecycle):
     """Runs cyclic and event tasks in the running asyncio (or uvloop) event loop.
 
     Options (all keyword-only):
@@ -119,9 +119,11 @@ class Scheduler(StartStop):
       replica set named ``name``, and each slot of a ``placement="one"`` task starts
       on one member only (see ``gridtick.replicas``). Needs a shared grid
       (``align=True`` or ``timebase="realtime"``; the realtime timebase for a
-      coordinator across hosts). ``replica_timeout``: seconds for joining the set at
-      start (a ``ReplicaError`` naming the coordinator's endpoint after it) and for
-      each release and leave at stop (default 5). ``replica_id``: this member's name in
+      coordinator across hosts). ``replica_timeout``: seconds for each call to the
+      coordinator: while joining the set at start (a ``ReplicaError`` naming the
+      coordinator's endpoint after it; the first round takes one call per "one" task,
+      renewing the lease when due between them), in the background, and for each
+      release and leave at stop (default 5). ``replica_id``: this member's name in
       the set (unique among its members; default ``host:pid:random``); the member id
       in logs is it plus ``#`` and a digest of the "one" task names.
 
@@ -183,9 +185,9 @@ class Scheduler(StartStop):
             min_base_ns = 100_000
         self._mode = mode
         self._now: Callable[[], int] = as_now_ns(clock_arg, "clock")  # type: ignore[assignment]
-        self._tnow: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
+        self._telemetry_now: Callable[[], int] = as_now_ns(telemetry_clock, "telemetry_clock")  # type: ignore[assignment]
         # One clock for both (the default): a telemetry instant may stand for "now".
-        self._one_clock = self._now == self._tnow
+        self._one_clock = self._now == self._telemetry_now
         self._window_ns = 0 if log_window is None else to_ns(log_window, "log_window")
         self._stop_timeout = to_ns(stop_timeout, "stop_timeout", allow_zero=True) / 1e9
         stall_ns = 0 if stall_threshold is None else to_ns(stall_threshold, "stall_threshold")
@@ -203,7 +205,7 @@ class Scheduler(StartStop):
         spin = getattr(clock, "spin_until", None)  # the given clock (virtual time: its own)
         self._spin = spin if callable(spin) else functools.partial(spin_until, self._now)
         self._spin_to = 0  # set by a precision wake for its first phase (see _wake._lead)
-        self._spun = (0, 0)
+        self._spin_result = (0, 0)
         self._realtime = RealtimeSettings(timer_slack_ns, priority, cpus, cpu_latency_us)
         if gc not in ("auto", "idle"):
             raise ConfigurationError(f'`gc` must be "auto" or "idle" (got {gc!r})')
@@ -217,7 +219,7 @@ class Scheduler(StartStop):
             self._timer_factory = RealtimeTimerFdMaster
         self._timebase = timebase
         self._relative_factory = relative_timer or RelativeTimer
-        self._events = EventLog(logger, name, self._window_ns, self._tnow)
+        self._events = EventLog(logger, name, self._window_ns, self._telemetry_now)
         if self._lead is not None:
             self._events.wake_fields = self._lead.fields
 
@@ -251,7 +253,7 @@ class Scheduler(StartStop):
         self._ticks = 0  # master timer expirations since it was armed
         self._tick_origin_ns = 0
         self._background = Background(self, gc_idle)
-        self._stand_in = StandIn()  # the current task of a dispatch pass (see _eager)
+        self._stand_in = CurrentTaskStandIn()  # the current task of a dispatch pass (see _eager)
         self._wakes = WakeAccount(
             self._events,
             stall_ns,

@@ -42,7 +42,7 @@ from typing import Any
 
 __all__ = [
     "RUN_DONE",
-    "StandIn",
+    "CurrentTaskStandIn",
     "continue_in_task",
     "enter_task",
     "leave_task",
@@ -53,7 +53,7 @@ __all__ = [
 _Coro = Coroutine[Any, Any, Any]
 
 
-class StandIn:
+class CurrentTaskStandIn:
     """The current task during a dispatch pass, for the synchronous part of each run.
 
     Before each run the dispatcher sets ``name`` to the task's and clears
@@ -196,7 +196,7 @@ def continue_in_task(
     driver: Driver,
     yielded: Any,
     context: contextvars.Context,
-    stand_in: StandIn,
+    stand_in: CurrentTaskStandIn,
 ) -> asyncio.Task[Any]:
     """The rest of a run that suspended in its eager step, as a Task.
 

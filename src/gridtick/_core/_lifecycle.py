@@ -24,10 +24,10 @@ from .._wake._timer import NEVER_NS
 from ._dispatch import Group
 from ._live import LiveSet
 
-__all__ = ["StartStop"]
+__all__ = ["Lifecycle"]
 
 
-class StartStop(LiveSet):
+class Lifecycle(LiveSet):
     """The scheduler's start-up and shut-down (see the module docstring)."""
 
     _default_clock: bool  # no clock injected: the selector can be probed on ours
@@ -164,7 +164,7 @@ class StartStop(LiveSet):
                     task.cancel_handle = None
             for group in {t.group for t in tasks}:
                 if group.phase:  # left open by a KeyboardInterrupt/SystemExit in a body
-                    self._close_barrier(group, self._tnow())
+                    self._close_barrier(group, self._telemetry_now())
             for task in list(self._removing):  # removals whose last run never ended
                 self._removed(task)
             self._realtime.restore()

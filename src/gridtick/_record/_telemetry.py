@@ -171,7 +171,7 @@ class TaskTelemetry(TelemetryReports):
         """A "one" task's: adds its replica fields to each ``cycle_window``."""
         self.tap: list[tuple[Any, ...]] | None = None
         """Every change to the histograms, the fit and the drift blocks since it was set,
-        in order (a Worker's statistics stream, ``_worker_stream``); ``None``: not kept."""
+        in order (a Worker's statistics stream, ``_worker._stream``); ``None``: not kept."""
 
     def push(self, start_ns: int, end_ns: int) -> None:
         """Buffer an ordinary run of an anchored cyclic task.

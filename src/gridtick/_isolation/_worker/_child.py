@@ -16,7 +16,7 @@ Messages on *status* (pickled tuples):
 
 * ``("started", pid, stats)``: dispatching; the first statistics snapshot.
 * ``("rows", taken_ns, rows)``: every ``stats_interval`` while running, what changed
-  in each task's account (``_worker_stream``: the parent keeps the account).
+  in each task's account (``_worker._stream``: the parent keeps the account).
 * ``("log", level, event_dict)``: one structlog event (exceptions rendered
   to text, values that do not pickle sent as their ``repr``).
 * ``("failed", kind, message, traceback_text)``: ``kind`` is the family of
@@ -32,8 +32,8 @@ form (tuples of the fields, ``encode_stats``): building and pickling the frozen
 objects costs several times more.
 
 On *control*: ``("stop",)``, and ``("call", call_id, op, args)`` (a live change,
-answered on *status* with ``("reply", call_id, ok, value)``; see
-``_worker_live``). End of file on it means the parent is gone (the watchdog
+answered on *status* with ``("reply", call_id, ok, value)``; see ``_worker._calls``
+and ``_worker._answer``). End of file on it means the parent is gone (the watchdog
 beside ``PR_SET_PDEATHSIG``): the scheduler stops at once.
 
 Two things the child does for its grid, found by tracing a loaded worker
@@ -282,7 +282,7 @@ async def _serve(
     cpu: list[int],
 ) -> None:
     from .._thread import start_dispatch
-    from ._live import answer_call
+    from ._answer import answer_call
 
     loop = asyncio.get_running_loop()
     run = await start_dispatch(sched, duration_ns=config.duration_ns)
@@ -376,7 +376,7 @@ async def _stream(
 ) -> None:
     """Send the statistics stream's rows every ``interval`` s, counting its CPU time in ``cpu``.
 
-    A message is one row per task (``_worker_stream.take_row``, or ``take``): what
+    A message is one row per task (``_worker._stream.take_row``, or ``take``): what
     changed in its account since the last one. The rows are taken in slices of
     ``_SLICE_NS`` with a loop pass between them, so a scheduler with many tasks is
     never blocked for long; the interval stretches so that the stream stays within
