@@ -40,3 +40,15 @@ def test_an_error_raised_before_its_name_is_looked_up_shows_the_public_name() ->
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout
     assert out.split() == ["gridtick", "ConfigurationError"]
+
+
+@pytest.mark.parametrize(
+    "name", ["Coordinator", "Etcd", "Grant", "Local", "Redis", "ReplicaStats"]
+)
+def test_a_replicas_name_reports_gridtick_replicas_as_its_module(name: str) -> None:
+    """``gridtick.replicas.Local`` and its siblings say ``gridtick.replicas`` is their module,
+    and a coordinator pickles by that name."""
+    import gridtick.replicas as replicas
+
+    assert getattr(replicas, name).__module__ == "gridtick.replicas"
+    assert type(pickle.loads(pickle.dumps(replicas.Local("/tmp/x")))) is replicas.Local

@@ -30,6 +30,16 @@ if _typing.TYPE_CHECKING:
 
 __all__ = ["Coordinator", "Etcd", "Grant", "Local", "Redis", "ReplicaStats"]
 
+
+def _publish(value: object) -> None:
+    """Say a public name's home is ``gridtick.replicas`` (reprs, tracebacks, pickles)."""
+    if getattr(value, "__module__", "").startswith("gridtick._"):
+        value.__module__ = __name__
+
+
+for _name in ("Coordinator", "Grant", "ReplicaStats"):
+    _publish(globals()[_name])
+
 _LAZY = {
     "Etcd": "gridtick._replica.etcd",
     "Local": "gridtick._replica.local",
@@ -42,6 +52,7 @@ def __getattr__(name: str) -> _typing.Any:
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     value = getattr(_import_module(module), name)
+    _publish(value)
     globals()[name] = value
     return value
 
