@@ -569,3 +569,80 @@ async def test_audit_of_real_schedulers_finds_a_double_start(
     doubles = [v for v in doc["violations"] if v["check"] == "double_start"]
     assert {v["task"] for v in doubles} == {"dev0", "dev1", "dev2", "dev3"}
     assert all("started by " in v["message"] and alone in v["message"] for v in doubles)
+
+
+@pytest.mark.asyncio
+async def test_a_release_and_re_acquire_inside_one_window_is_accounted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A replica's first cycle_window holding a release and a re-acquire of a "one" task
+    (two slot ranges, the slots between owned elsewhere or handed over): its slot
+    accounting holds, and a window whose span the runs do not fill still fails."""
+    from gridtick.testing import MemoryCoordinator, MemoryStore, VirtualTime
+
+    vt = VirtualTime(start_ns=10 * 1_000_000_000)
+    store = MemoryStore(vt)
+    names = [f"dev{t}" for t in range(8)]
+
+    def replica(i: int) -> Any:
+        sched = vt.scheduler(
+            replicas=MemoryCoordinator(store, ttl="1s"),
+            name="svc",
+            logger=FileLog(tmp_path / f"r{i}.jsonl", 100 + i),
+            align=True,
+            log_window=60,  # one window: the whole run
+        )
+        for name in names:
+            sched.add_cyclic(lambda: None, period_ns=P_ONE, name=name, placement="one")
+        return sched
+
+    loop = asyncio.get_running_loop()
+    a = replica(0)
+    run_a = loop.create_task(a.run())
+    await vt.settle()
+    await vt.advance(1_000_000_000)
+    b = replica(1)
+    run_b = loop.create_task(b.run())
+    await vt.advance(1_000_000_000)  # b took some tasks from a (a released them)
+    b.stop()
+    while not run_b.done():
+        await vt.advance(1_000_000)
+    await run_b
+    await vt.advance(1_000_000_000)  # a took them back
+    a.stop()
+    while not run_a.done():
+        await vt.advance(1_000_000)
+    await run_a
+    path = tmp_path / "r0.jsonl"
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    back = [w for w in lines if w["event"] == "cycle_window" and len(w["slots"]) == 2]
+    assert back  # the scenario: a's windows of the tasks it released and took back
+    assert all(w["first_index"] == 0 for w in back)
+    code, doc = report(capsys, path, tmp_path / "r1.jsonl")
+    assert code == 0, doc["violations"]
+    for w in back:
+        entry = task_of(doc, w["task"], pid=100)
+        assert entry["slot_accounting"]["status"] == "ok"
+    # scanned in chunks cut before each such window: the same report
+    log = str(path)
+    whole = _auditreport.reports(_logscan.scan([log]), 1000.0)
+    ends, marks = [0], []
+    with open(log, "rb") as f:
+        for line in f:
+            if b'"cycle_window"' in line and json.loads(line) in back:
+                marks.append(ends[-1])
+            ends.append(ends[-1] + len(line))
+    assert marks
+    for cut in marks:
+        plan = [(log, 0, cut, cut), (log, cut, None, ends[-1] - cut)]
+        parts = [_logscan.scan_chunk(p, a, b) for p, a, b, _ in plan]
+        assert _auditreport.reports(_logscan.merge(plan, parts), 1000.0) == whole, cut
+    # a span one slot longer than its runs and the slots between its ranges: a real gap
+    w = back[0]
+    bad = {**w, "last_slot": w["last_slot"] + 1}
+    write(tmp_path / "bad.jsonl", [lines[0], bad])
+    code, doc = report(capsys, tmp_path / "bad.jsonl", "--task", w["task"])
+    assert code == 1
+    (violation,) = doc["violations"]
+    assert violation["check"] == "slot_accounting"
+    assert "cycle_window spans slots" in violation["message"]

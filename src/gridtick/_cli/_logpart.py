@@ -28,7 +28,7 @@ from ._logschema import (
     optional,
     timebase_of,
 )
-from ._logwin import WindowAcc, window_hist
+from ._logwin import WindowAcc, window_between, window_hist
 
 __all__ = ["HANDLERS", "Name", "Partial", "Proc", "Run", "Stop", "new_cycles"]
 
@@ -240,7 +240,8 @@ def _on_window(part: Partial, obj: dict[str, Any], at: Where, plot: bool) -> Non
         ws.add(*one)
     hist = window_hist(obj, at)
     split = window_split(obj, at)
-    w.add(at, values, paused, segment, _drift_ci(obj, at), split, hist, one is not None)
+    between = 0 if one is None else window_between(one[0])
+    w.add(at, values, paused, segment, _drift_ci(obj, at), split, hist, one is not None, between)
 
 
 def _drift_ci(obj: dict[str, Any], at: Where) -> tuple[bool, float | None]:

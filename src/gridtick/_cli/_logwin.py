@@ -4,7 +4,10 @@ The rules (``_logacc`` states the whole model): inside a segment each window
 starts at the index after the previous one and ``last_slot - prev.last_slot ==
 cycles + skipped + paused``; at a new segment (``segment`` increases) only the
 index must follow on, and the slot check restarts as at an instance's first
-window. Windows without ``paused``/``segment`` (0.1 logs) read as 0. A segment's
+window. A ``"one"`` task's grid moves on by the slots owned elsewhere (SPEC §14):
+between two windows any forward jump is its ``standby``; inside an instance's or a
+segment's first window, up to the slots between its started ``slots`` ranges (a release
+and re-acquire there). Windows without ``paused``/``segment`` (0.1 logs) read as 0. A segment's
 drift is its last window's (cumulative over the segment), with that window's
 ``drift_ci_ns_per_cycle`` when it has the field (``None`` for too few cycles).
 Lateness is pooled over the segments: the windows' ``lateness_hist`` (0.2) are added
@@ -16,13 +19,14 @@ leaves only the bound, the largest window p99.
 from __future__ import annotations
 
 import json
+from itertools import pairwise
 from typing import Any
 
 from .._record._histogram import BucketRangeError, BucketSum, bucket_of
 from ._logacc import Decimator
 from ._logschema import LIMIT, LogInputError, Where
 
-__all__ = ["WinSeg", "WindowAcc", "window_hist"]
+__all__ = ["WinSeg", "WindowAcc", "window_between", "window_hist"]
 
 _INT = {int}
 _HIST_RULE = (
@@ -43,6 +47,12 @@ def window_hist(obj: dict[str, Any], at: Where) -> list[int] | None:
     ):
         raise LogInputError(*at, f"{_HIST_RULE} (got {json.dumps(encoded, default=repr)[:40]})")
     return encoded
+
+
+def window_between(ranges: list[tuple[int, int]]) -> int:
+    """The slots between a ``"one"`` task window's started ``slots`` ranges (skipped,
+    paused, or owned elsewhere while it was released); 0 for one range or none."""
+    return sum(max(b[0] - a[1] - 1, 0) for a, b in pairwise(ranges))
 
 
 def _add_hist(into: BucketSum, encoded: list[int], at: Where, values: tuple[Any, ...]) -> None:
@@ -234,6 +244,7 @@ class WindowAcc:
         split: list[int] | None = None,
         hist: list[int] | None = None,
         one: bool = False,
+        between: int = 0,
     ) -> None:
         """One window: ``values`` are its fields in spec order (``_logschema``), checked;
         ``drift_ci``: whether it has ``drift_ci_ns_per_cycle``, and its value; ``split``:
@@ -241,7 +252,12 @@ class WindowAcc:
         lateness histogram (``window_hist``), if it has one, checked here; ``one``: a
         ``"one"`` task's (it has ``slots``): slots its task's grid moved on by past the
         previous window without a run, skip or pause here were owned elsewhere
-        (``standby``), not a gap."""
+        (``standby``), not a gap. ``between``: the slots between the window's started
+        ``slots`` ranges (``window_between``): a release and re-acquire inside the window
+        moved the grid on by the slots owned elsewhere meanwhile (standby and handover
+        slots), which the window's span holds but no count of it does; at an instance's
+        or a segment's first window (no previous one to follow on from) up to that many
+        slots of the span are owned elsewhere, not a gap."""
         if split is not None:
             self._add_split(split)
         (
@@ -275,9 +291,13 @@ class WindowAcc:
                 prev_slot -= jump
         if not self.segs or not self._seam(at, segment, first_index, prev_slot):
             opens = first_index == 0 or (bool(self.segs) and segment > self.segs[-1].number)
+            elsewhere = prev_slot - first_slot + 1
+            elsewhere = elsewhere if self.one and 0 < elsewhere <= between else 0
+            prev_slot -= elsewhere
             self.segs.append(
                 WinSeg(segment, opens, at, first_index, first_slot, prev_slot, paused)
             )
+            self.segs[-1].standby += elsewhere
         seg = self.segs[-1]
         if cycles != last_index - first_index + 1:
             self.problem_seen(
