@@ -37,6 +37,23 @@ def alive(pid: int) -> bool:
     return True
 
 
+def wait_for_windows(log: Path, tasks: list[str], timeout: float) -> None:
+    """Wait until ``log`` holds a ``cycle_window`` with runs for each of ``tasks``."""
+    give_up = time.monotonic() + timeout
+    while True:
+        seen: set[str] = set()
+        with contextlib.suppress(FileNotFoundError):
+            for line in log.read_text().splitlines():
+                with contextlib.suppress(ValueError):
+                    event = json.loads(line)
+                    if event.get("event") == "cycle_window" and event.get("cycles"):
+                        seen.add(event.get("task"))
+        if seen >= set(tasks):
+            return
+        assert time.monotonic() < give_up, (log.name, sorted(seen), tasks)
+        time.sleep(0.1)
+
+
 async def device_reads(host: str, port: int, unit: int) -> int:
     """The device's count of polls, read at address 1 (not counted as a poll)."""
     from pymodbus.client import AsyncModbusTcpClient
@@ -69,6 +86,9 @@ def test_kill_a_worker_then_audit_the_three_logs(tmp_path: Path) -> None:
         time.sleep(1.5)
         victim = max(set(owners.values()), key=list(owners.values()).count)
         moved = sorted(name for name, pid in owners.items() if pid == victim)
+        # a loaded host may write the first window summaries late: kill only once the
+        # victim's log shows its devices' runs, so the audit can see what it owned
+        wait_for_windows(tmp_path / "logs" / f"worker-{victim}.jsonl", moved, 30.0)
         os.kill(victim, signal.SIGKILL)
         killed_at = time.monotonic()
         after = ex.wait_for(
