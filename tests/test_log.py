@@ -158,3 +158,52 @@ async def test_a_summary_folds_the_buffered_runs_in_pieces_first(
     assert len(gaps) >= 900 // _telemetry._PIECE  # ~0.5 ms each: not two in one gap
     stats = sched.stats()["t"]
     assert stats.skipped_slots == 0 and stats.lateness.max_ns == 20_000
+
+
+async def _busy_loop_windows(
+    monkeypatch: pytest.MonkeyPatch, run_ns: int = 80_000
+) -> tuple[Any, list[dict[str, Any]]]:
+    """Ten 1 kHz tasks whose runs take ``run_ns`` each (80 µs: after a wake's runs the next
+    slot is always nearer than a fold budget, 250 µs, so background work never finds
+    room). Summaries take 20 µs each; windows every 10 ms, 200 ms run."""
+    vt = VirtualTime(wake_latency_ns=20_000)
+    take_window = TaskTelemetry.take_window
+
+    def costly(self: TaskTelemetry, start_ns: int, end_ns: int) -> Any:
+        vt.consume(20_000)
+        return take_window(self, start_ns, end_ns)
+
+    monkeypatch.setattr(TaskTelemetry, "take_window", costly)
+    sched = vt.scheduler(log_window=0.01)
+    for i in range(10):
+        sched.add_cyclic(lambda: vt.consume(run_ns), period_ns=P, name=f"t{i}")
+    with structlog.testing.capture_logs() as logs:
+        await vt.run(sched, 200 * P)
+    return sched, [e for e in logs if e["event"] == "cycle_window"]
+
+
+@pytest.mark.asyncio
+async def test_windows_keep_their_cadence_when_the_loop_never_has_room(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A loop that never has room for a summary step still writes a window every window
+    length: once a window is a window length overdue, its steps go on without room for a
+    fold budget per wake (one step per wake took 3 windows' time per window)."""
+    sched, windows = await _busy_loop_windows(monkeypatch)
+    spans = [w["window_end_ns"] - w["window_start_ns"] for w in windows if w["task"] == "t0"]
+    # 10 ms and the 2 ms it took to be overdue (one step per wake: 1 window in 200 ms)
+    assert spans[:-1] == [11_820_000] + [12 * P] * 14  # the last one is cut by the stop
+    assert {s.skipped_slots for s in sched.stats().values()} == {0}
+
+
+@pytest.mark.asyncio
+async def test_windows_keep_their_cadence_when_phases_run_back_to_back(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Phases longer than the period (ten 110 µs runs per 1 ms slot) start one after the
+    other, not at timer wakes: each such start hands back the held background work as a
+    wake does, so the windows still come every window length."""
+    _, windows = await _busy_loop_windows(monkeypatch, 110_000)
+    spans = [w["window_end_ns"] - w["window_start_ns"] for w in windows if w["task"] == "t0"]
+    # (held until timer wakes, which back-to-back phases leave out: 1 window in 200 ms)
+    assert spans[:-1] == [13_120_000] + [14_500_000] * 12  # the last one is cut by the stop

@@ -821,6 +821,10 @@ class Dispatcher:
             # At or past the end, every group gets its last slots before the stop, as at
             # a tick (so back-to-back overrunning phases also end on time).
             self._serve(self._grid_groups if now >= self._end_ns else (group,), now)
+            # Its runs started, as a wake's do: the background work held for a wake goes
+            # now (phases back to back leave few timer wakes: held work would starve).
+            if self._background.postponed:
+                self._call_soon(self._background.run_postponed)
 
     def _serve(self, groups: Iterable[Group], now: int) -> None:
         """Start a phase in each of ``groups`` whose barrier is closed; stop at the end.

@@ -164,7 +164,8 @@ class Background:
         grid does not wait for. Started too close to a slot (less than a fold budget
         before it, or after it was due: the loop is late), they would delay its runs,
         so they wait until the master timer's next wake has started them (``_on_wake``
-        hands them back; they then run whatever the time). Held jobs keep their order:
+        hands them back, as does a phase started after an overrun, ``_resume_group``:
+        back-to-back phases leave few timer wakes; they then run whatever the time). Held jobs keep their order:
         while any is held, the next one queues behind it.
         """
         d = self._dispatch
@@ -219,6 +220,13 @@ class Background:
         at once and each further one while the room before the next slot holds the last
         step's and the last summary's cost (at least a fold budget); the rest after the
         next wake. No step runs through a tick that had room for it.
+
+        A loop that never has that room (100 tasks due every 20 ms on a loaded host:
+        one step per wake, three steps per task, so a 0.5 s window took 6 s to write and
+        the next one spanned as long) catches up: while the window being summarized
+        ended more than a window length ago, steps go on without room until this call
+        has spent a fold budget, so the windows keep their cadence at the cost of at
+        most a fold budget (and one step) of delay per wake.
         """
         d = self._dispatch
         if d._state is not SchedulerState.RUNNING:
@@ -226,13 +234,15 @@ class Background:
         if when == "soon" and self.yield_to_grid(self.flush_windows_soon, ("wake",)):
             return
         budget, tnow, idle, events = self.budget_ns, d._telemetry_now, d._idle_ns, d._events
-        last = tnow()
+        began = last = tnow()
 
         def room() -> bool:  # asked after each step: the next one's estimated cost
             nonlocal last
             now = tnow()
             cost, last = now - last, now
-            return idle() >= max(budget, cost, events.summary_ns)
+            if idle() >= max(budget, cost, events.summary_ns):
+                return True
+            return now - began < budget and events.window_overdue(now)  # catching up
 
         telemetries = [t.telemetry for t in list(d._tasks.by_name.values())]
         if events.flush_windows_while(telemetries, room, _folded):

@@ -177,6 +177,11 @@ class EventLog:
         self.next_window_ns = FOREVER
         return True
 
+    def window_overdue(self, now_ns: int) -> bool:
+        """Whether a window is being summarized that ended a window length or more before
+        ``now_ns`` (the next one would be due already)."""
+        return bool(self._window_todo) and now_ns - self._window_end_ns >= self.window_ns
+
     def flush_windows(self, telemetries: Iterable[TaskTelemetry]) -> None:
         """One ``cycle_window`` per task with runs (or skips) since the last window, at once.
 
