@@ -165,8 +165,8 @@ class Background:
         before it, or after it was due: the loop is late), they would delay its runs,
         so they wait until the master timer's next wake has started them (``_on_wake``
         hands them back, as does a phase started after an overrun, ``_resume_group``:
-        back-to-back phases leave few timer wakes; they then run whatever the time). Held jobs keep their order:
-        while any is held, the next one queues behind it.
+        back-to-back phases leave few timer wakes; they then run whatever the time).
+        Held jobs keep their order: while any is held, the next one queues behind it.
         """
         d = self._dispatch
         postponed = self.postponed
