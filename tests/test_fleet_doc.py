@@ -140,6 +140,13 @@ def test_node_serves_metrics_on_loopback_unless_told(
         while not listening(port) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.1)
         assert listening(port) == {expected}
+        # the metrics listen before gridtick.run installs its SIGTERM handler: wait for the
+        # scheduler to start, so the SIGTERM below is the clean stop it tests
+        log = tmp_path / "node.jsonl"
+        while time.monotonic() < deadline and proc.poll() is None:
+            if log.exists() and "scheduler_started" in log.read_text():
+                break
+            time.sleep(0.1)
     finally:
         proc.terminate()  # SIGTERM: gridtick.run stops cleanly
         assert proc.wait(timeout=30) == 0
