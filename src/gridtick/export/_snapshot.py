@@ -265,7 +265,7 @@ def take_snapshot(
         or loop.is_closed()
         or not loop.is_running()
         or in_loop_thread(loop)
-        or sched._state in _FINAL
+        or sched.state in _FINAL
     ):
         return _at_once(sched, capture)
     taker = _SlicedSnapshot(sched, loop, budget, capture)
@@ -281,7 +281,7 @@ def take_snapshot(
         except concurrent.futures.TimeoutError:
             # The loop ended, or the scheduler did (its final account is made; the loop
             # may be blocked by what its owner does next): the rest here, at once.
-            if loop.is_closed() or not loop.is_running() or sched._state in _FINAL:
+            if loop.is_closed() or not loop.is_running() or sched.state in _FINAL:
                 with taker.lock:  # not while a slice runs on the loop
                     given_up = answer.cancel()
                 if given_up:
@@ -340,7 +340,7 @@ class _SlicedSnapshot:
         if (
             not resumed
             and held is not None
-            and self.sched._state is SchedulerState.RUNNING
+            and self.sched.state is SchedulerState.RUNNING
             and held(self.step, (True,))
         ):
             return
